@@ -1,0 +1,1 @@
+"""swarmguard.agents: consensus (geometric median and friends), learners and policies."""
