@@ -1,0 +1,157 @@
+"""DDPG for a team of discrete-action agents (independent learners, Lillicrap et al. [37]).
+
+Each agent i has a deterministic actor ``pi_i(o_i) -> logits`` (relaxed to a
+one-hot action with Gumbel-softmax, straight-through) and its own critic
+``Q_i(o_i, a_i)`` that sees only its own observation and action.  All N actors
+and all N critics are evaluated together (:class:`agents.networks.AgentMLP`).
+
+Update, per minibatch of S transitions (shapes ``(S, N, ...)``)::
+
+    y_i   = r_i + gamma (1 - done) Q'_i(o'_i, onehot(argmax pi'_i(o'_i)))
+    L_Q   = mean_i (Q_i(o_i, a_i) - y_i)^2                  (eq. 3-4 of the paper)
+    L_pi  = -mean_i Q_i(o_i, gumbel_softmax(pi_i(o_i))) + reg * mean(logits^2)
+    theta' <- (1 - tau) theta' + tau theta                 (Polyak targets)
+
+:mod:`agents.learners.maddpg` changes only what the critic sees (every agent's
+observation and action); everything else is this file.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from agents.buffer import ReplayBuffer
+from agents.learners.common import (
+    Learner,
+    check_positive,
+    gumbel_softmax,
+    guarded_step,
+    polyak,
+    sample_actions,
+)
+from agents.networks import AgentMLP
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """Hyper-parameters of DDPG/MADDPG (defaults follow openai/maddpg where they fit a short budget)."""
+
+    lr_actor: float = 1e-2
+    """Adam learning rate of the actors."""
+    lr_critic: float = 1e-2
+    """Adam learning rate of the critics."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Polyak rate of the target networks."""
+    batch_size: int = 1024
+    """Minibatch size S of each update."""
+    buffer_size: int = 100_000
+    """Replay capacity in transitions (one transition = one env step of one env)."""
+    learning_starts: int = 2_500
+    """Transitions collected before the first update."""
+    update_every: int = 100
+    """One gradient update per this many collected transitions (independent of the env batch B)."""
+    hidden: int = 64
+    """Units per hidden layer (the paper: 2 x 64, ReLU)."""
+    n_layers: int = 2
+    """Hidden layers per MLP."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip per optimiser step (0 = off)."""
+    actor_reg: float = 1e-3
+    """Weight of the squared-logit penalty on the actor (keeps logits bounded)."""
+    gumbel_tau: float = 1.0
+    """Temperature of the Gumbel-softmax relaxation in the actor loss."""
+
+    def __post_init__(self) -> None:
+        check_positive(self, "lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every", "hidden", "gumbel_tau")
+        check_positive(self, "learning_starts", "max_grad_norm", "actor_reg", "n_layers", allow_zero=True)
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"{type(self).__name__}.gamma must be in [0, 1], got {self.gamma}")
+        if self.tau > 1.0:
+            raise ValueError(f"{type(self).__name__}.tau must be in (0, 1], got {self.tau}")
+
+
+class DDPG(Learner):
+    """Independent DDPG learners for N agents with discrete actions."""
+
+    algo = "ddpg"
+    centralized_critic = False
+    Config = DDPGConfig
+
+    def __init__(self, n_agents: int, obs_dim: int, cfg: DDPGConfig | None = None, **kw) -> None:
+        super().__init__(n_agents, obs_dim, **kw)
+        self.cfg = cfg = cfg or self.Config()
+        g, dev, A, N = self.generator, self.device, self.n_actions, n_agents
+        self.actor = AgentMLP(N, obs_dim, A, hidden=cfg.hidden, n_layers=cfg.n_layers, generator=g, device=dev)
+        self.critic = AgentMLP(N, self.critic_in_dim(), 1, hidden=cfg.hidden, n_layers=cfg.n_layers, generator=g, device=dev)
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.buffer = ReplayBuffer(cfg.buffer_size, N, obs_dim, device=dev)
+        self._since_update = 0
+        self._eye = torch.eye(N, device=dev)
+
+    # --- what the critic sees -------------------------------------------------
+    def critic_in_dim(self) -> int:
+        return self.obs_dim + self.n_actions
+
+    def critic_input(self, obs: Tensor, own: Tensor, others: Tensor) -> Tensor:
+        """Critic input ``(S, N, critic_in_dim)``: critic i scores action ``own[:, i]``.
+
+        obs ``(S, N, D)``; own/others ``(S, N, A)`` action vectors (``others``
+        are the actions of the other agents, unused by the independent critic).
+        """
+        return torch.cat([obs, own], dim=-1)
+
+    # --- acting -----------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: Tensor, explore: bool = True) -> Tensor:
+        """obs ``(B, N, D)`` -> actions ``(B, N)`` int64; exploring = sampling from the logits."""
+        logits = self.actor(obs.to(self.device))
+        return sample_actions(logits, self.generator) if explore else logits.argmax(-1)
+
+    # --- learning ---------------------------------------------------------------
+    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> dict[str, float]:
+        """Store the B transitions of one vector step; run the updates they are due."""
+        self._since_update += self.buffer.add(obs, actions, rewards, next_obs, dones)
+        if len(self.buffer) < max(self.cfg.learning_starts, 1):
+            self._since_update = 0
+            return {}
+        logs: dict[str, float] = {}
+        while self._since_update >= self.cfg.update_every:
+            self._since_update -= self.cfg.update_every
+            logs = self.update()
+        return logs
+
+    def update(self) -> dict[str, float]:
+        """One gradient step on the critics, then the actors, then the targets."""
+        cfg, A = self.cfg, self.n_actions
+        b = self.buffer.sample(cfg.batch_size, self.generator)
+        act = torch.nn.functional.one_hot(b.actions, A).float()  # (S, N, A)
+        with torch.no_grad():
+            next_a = torch.nn.functional.one_hot(self.target_actor(b.next_obs).argmax(-1), A).float()
+            q_next = self.target_critic(self.critic_input(b.next_obs, next_a, next_a)).squeeze(-1)  # (S, N)
+            y = b.rewards + cfg.gamma * (1.0 - b.dones).unsqueeze(-1) * q_next
+        q = self.critic(self.critic_input(b.obs, act, act)).squeeze(-1)
+        critic_loss = torch.mean((q - y) ** 2)
+        ok_c = guarded_step(self.critic_opt, critic_loss, list(self.critic.parameters()), cfg.max_grad_norm)
+
+        logits = self.actor(b.obs)  # (S, N, A)
+        pi = gumbel_softmax(logits, tau=cfg.gumbel_tau, hard=True, generator=self.generator)
+        self.critic.requires_grad_(False)  # the actor loss needs gradients w.r.t. actions only
+        q_pi = self.critic(self.critic_input(b.obs, pi, act)).squeeze(-1)
+        self.critic.requires_grad_(True)
+        actor_loss = -q_pi.mean() + cfg.actor_reg * (logits**2).mean()
+        ok_a = guarded_step(self.actor_opt, actor_loss, list(self.actor.parameters()), cfg.max_grad_norm)
+
+        polyak(self.target_critic, self.critic, cfg.tau)
+        polyak(self.target_actor, self.actor, cfg.tau)
+        self.n_updates += 1
+        self.skipped_updates += int(not ok_c) + int(not ok_a)
+        return {"loss/critic": critic_loss.item(), "loss/actor": actor_loss.item(), "q/mean": q.detach().mean().item()}

@@ -1,0 +1,406 @@
+"""Training runs: ``train(cfg) -> run folder``.
+
+One run = one learner on one batched scenario under one attack/defense
+setting and one seed.  The run folder (``<out_dir>/<run_name>/``) holds:
+
+- ``config.json``      the resolved :class:`TrainConfig` plus the learner's full hyper-parameters;
+- ``metrics.csv``      one row per batch of B episodes (columns below);
+- ``tb/``              TensorBoard events, only when ``tensorboard`` is installed and asked for;
+- ``checkpoints/``     ``policy_ep<k>.pt`` every ``checkpoint_every`` episodes and ``policy.pt`` (final),
+                       in the format of :mod:`agents.checkpoint`;
+- ``learning_curve.png`` mean episode reward against episodes;
+- ``summary.json``     headline figures (mean reward over training, over the last 10 %, env steps/s, ...).
+
+``metrics.csv`` columns: ``episode`` (episodes finished so far, counting each
+of the B envs), ``env_steps`` (agent-team steps so far), ``reward`` (mean over
+the B episodes of the team's mean per-agent return, mpe2 reward conventions),
+``reward_std`` (std over the B episodes), ``collisions`` (mean per agent per
+episode), ``wall_s``, then the latest learner losses (``loss/...``) and, with
+the resilient learner, ``consensus/beta``.
+
+The team whose reward is reported is every agent for cooperative navigation
+and the predators (``adversary_*``) for predator-prey.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from agents.checkpoint import save_checkpoint
+from agents.learners import ALGOS, config_class, make_learner
+from agents.learners.common import config_from_dict
+
+SCENARIOS = ("cooperative_navigation", "predator_prey")
+ATTACKS = ("none", "bias", "replacement", "colluding", "stealthy", "on_off", "self_position")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Unknown keys and bad values are errors naming the field."""
+
+    scenario: str = "cooperative_navigation"
+    """Batched scenario name passed to ``sim.make_env`` (cooperative_navigation, predator_prey)."""
+    algo: str = "maddpg"
+    """Learner: a2c, ddpg, maddpg or resilient (Algorithm 1)."""
+    defense: str = "none"
+    """Fusion of peer reports, a name for ``agents.consensus.make_defense``; "none" = the env's mean fusion.
+    The resilient learner defaults to the paper's defense when left at "none"."""
+    defense_params: dict = field(default_factory=dict)
+    """Extra keyword arguments for ``make_defense``."""
+    attack: str = "none"
+    """Attack model of the liars' reports (none, bias, replacement, colluding, stealthy, on_off, self_position)."""
+    attack_params: dict = field(default_factory=dict)
+    """Fields of the attack model (e.g. mu/sigma for bias; low/high for replacement); defaults are sim's."""
+    malicious: int = 0
+    """Number of liars in the reporting team (all agents for coop-nav, the predators for predator-prey)."""
+    agents: int = 3
+    """N: agents in cooperative navigation; predators in predator-prey."""
+    scenario_params: dict = field(default_factory=dict)
+    """Extra keyword arguments for the scenario (e.g. n_prey, n_obstacles)."""
+    episodes: int = 5000
+    """Training episodes in total (summed over the B parallel envs)."""
+    n_envs: int = 32
+    """B: environments stepped together."""
+    max_cycles: int = 25
+    """Episode length (paper: 25)."""
+    seed: int = 0
+    """Seeds the env's and the learner's generators."""
+    algo_params: dict = field(default_factory=dict)
+    """Overrides of the learner's hyper-parameters (see each learner's Config)."""
+    sensor_noise: float = 0.0
+    """Std of the agents' perception noise (world units)."""
+    device: str = "cpu"
+    """Torch device for env and networks."""
+    out_dir: str = "runs"
+    """Parent folder of the run folder."""
+    run_name: str | None = None
+    """Run folder name; default ``{scenario}__{algo}__{defense}__{attack}{malicious}__N{agents}__s{seed}__{time}``."""
+    checkpoint_every: int = 1000
+    """Save a checkpoint every this many episodes (0 = final only)."""
+    log_every: int = 1
+    """Write a metrics row every this many episode batches."""
+    progress: bool = True
+    """Show a rich progress bar."""
+    tensorboard: bool = False
+    """Also write TensorBoard events (needs the optional ``tensorboard`` package)."""
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"TrainConfig.scenario must be one of {list(SCENARIOS)}, got {self.scenario!r}")
+        if self.algo not in ALGOS:
+            raise ValueError(f"TrainConfig.algo must be one of {list(ALGOS)}, got {self.algo!r}")
+        if self.attack not in ATTACKS:
+            raise ValueError(f"TrainConfig.attack must be one of {list(ATTACKS)}, got {self.attack!r}")
+        for name in ("agents", "episodes", "n_envs", "max_cycles", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("malicious", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.malicious > self.agents:
+            raise ValueError(f"TrainConfig.malicious ({self.malicious}) cannot exceed agents ({self.agents})")
+        if self.attack != "none" and self.malicious == 0:
+            raise ValueError(f"TrainConfig.attack={self.attack!r} needs malicious >= 1")
+        if self.attack == "none" and self.malicious > 0:
+            raise ValueError("TrainConfig.malicious > 0 needs an attack (e.g. attack='bias')")
+        if not (self.sensor_noise >= 0 and math.isfinite(self.sensor_noise)):
+            raise ValueError(f"TrainConfig.sensor_noise must be a finite number >= 0, got {self.sensor_noise}")
+        for name in ("algo_params", "attack_params", "defense_params", "scenario_params"):
+            if not isinstance(getattr(self, name), dict):
+                raise ValueError(f"TrainConfig.{name} must be a dict, got {type(getattr(self, name)).__name__}")
+        # validate learner hyper-parameters now, not after the env is built
+        config_from_dict(config_class(self.algo), self.algo_params, what=f"TrainConfig.algo_params ({self.algo})")
+        if self.algo == "resilient" and self.defense in ("none", "mean"):
+            object.__setattr__(self, "defense", RESILIENT_DEFAULT_DEFENSE)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        return config_from_dict(cls, values, what="TrainConfig")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def default_run_name(self) -> str:
+        att = "clean" if self.attack == "none" else f"{self.attack}{self.malicious}"
+        return f"{self.scenario}__{self.algo}__{self.defense}__{att}__N{self.agents}__s{self.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+RESILIENT_DEFAULT_DEFENSE = "geomed_su"
+"""The paper's defense (geometric median + state update); used by ``algo=resilient`` unless set."""
+
+
+# --- building the pieces ------------------------------------------------------------------------
+def build_attack(cfg: TrainConfig, team_size: int):
+    """The ``sim.attacks.AttackConfig`` of ``cfg`` (None without an attack).
+
+    Liars are ``cfg.malicious`` of the ``team_size`` reporters, drawn per env at each reset.
+    """
+    if cfg.attack == "none":
+        return None
+    from sim.attacks import AttackConfig, attack_from_dict
+
+    frac = cfg.malicious / team_size
+    try:
+        model = attack_from_dict({"model": cfg.attack, **cfg.attack_params, "fraction": frac}, where="attack").model
+    except ValueError as exc:
+        raise ValueError(f"TrainConfig.attack_params: {exc}") from None
+    return AttackConfig(model=model, fraction=frac)
+
+
+def build_defense(cfg: TrainConfig, team_size: int):
+    """The Fusion object for ``cfg.defense`` (None = the env's default mean fusion)."""
+    if cfg.defense == "none":
+        return None
+    from agents.consensus import make_defense
+
+    try:
+        return make_defense(cfg.defense, n_agents=team_size, **cfg.defense_params)
+    except TypeError as exc:
+        raise ValueError(f"TrainConfig.defense_params: {exc}") from None
+
+
+def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | None = None, fusion=None, attack=None):
+    """``sim.make_env`` for ``cfg``; returns ``(env, team_index (T,) long)``."""
+    import sim
+
+    kw = dict(cfg.scenario_params)
+    env = sim.make_env(
+        cfg.scenario,
+        n_envs=n_envs or cfg.n_envs,
+        n_agents=cfg.agents,
+        max_cycles=cfg.max_cycles,
+        continuous_actions=False,
+        attack=attack,
+        fusion=fusion,
+        sensor_noise=cfg.sensor_noise,
+        generator=generator,
+        device=cfg.device,
+        **kw,
+    )
+    return env, team_index(env)
+
+
+def team_index(env) -> Tensor:
+    """Indices of the agents whose reward is reported: predators in predator-prey, else everyone."""
+    names = list(env.agent_names)
+    adv = [i for i, n in enumerate(names) if n.startswith("adversary")]
+    idx = adv if adv and len(adv) < len(names) else list(range(len(names)))
+    return torch.tensor(idx, dtype=torch.long)
+
+
+def team_size(cfg: TrainConfig) -> int:
+    return cfg.agents
+
+
+# --- the loop -----------------------------------------------------------------------------------
+def train(cfg: TrainConfig | dict, *, env=None) -> Path:
+    """Train ``cfg.algo`` on ``cfg.scenario``; returns the run folder.
+
+    ``env`` may be passed pre-built (it must match ``cfg``); by default it is
+    built with :func:`build_env`.
+    """
+    if isinstance(cfg, dict):
+        cfg = TrainConfig.from_dict(cfg)
+    run = Path(cfg.out_dir) / (cfg.run_name or cfg.default_run_name())
+    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
+
+    env_gen = torch.Generator().manual_seed(cfg.seed)
+    learn_gen = torch.Generator().manual_seed(cfg.seed + 1_000_003)
+    defense = build_defense(cfg, team_size(cfg))
+    if env is None:
+        env, team = build_env(cfg, env_gen, fusion=defense, attack=build_attack(cfg, team_size(cfg)))
+    else:
+        team = team_index(env)
+    B, N = env.n_envs, env.n_agents
+    learner = make_learner(cfg.algo, N, env.obs_dim, cfg.algo_params, n_envs=B, generator=learn_gen, device=cfg.device)
+    if hasattr(learner, "attach_defense") and defense is not None:
+        learner.attach_defense(defense, _beta_estimator(defense, cfg))
+
+    resolved = {"train": cfg.to_dict(), "algo_config": dataclasses.asdict(learner.cfg),
+                "env": {"obs_dim": env.obs_dim, "n_agents": N, "agent_names": list(env.agent_names), "team": team.tolist()}}
+    (run / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
+
+    tb = _tensorboard(run) if cfg.tensorboard else None
+    n_batches = math.ceil(cfg.episodes / B)
+    rows: list[dict[str, Any]] = []
+    metrics_f = open(run / "metrics.csv", "w", newline="")
+    writer: csv.DictWriter | None = None
+    logs: dict[str, float] = {}
+    t0 = time.perf_counter()
+    env_steps = 0
+    next_ckpt = cfg.checkpoint_every or None
+    progress = _progress(cfg.progress)
+    meta = _ckpt_meta(cfg, env, learner)
+    try:
+        with progress:
+            task = progress.add_task(f"{cfg.algo} {cfg.scenario} N={N}", total=n_batches * B, reward=float("nan"), sps=0.0)
+            obs = env.reset(seed=cfg.seed)
+            for k in range(n_batches):
+                ep_ret = torch.zeros(B, N, device=env.device)
+                ep_col = torch.zeros(B, N, device=env.device)
+                for _t in range(env.max_cycles):
+                    actions = learner.act(obs, explore=True)
+                    next_obs, reward, done, info = env.step(actions)
+                    step_logs = learner.observe(obs, actions, reward, next_obs, done)
+                    if step_logs:
+                        logs.update(step_logs)
+                    ep_ret += reward
+                    if "collisions" in info:
+                        ep_col += info["collisions"].float()
+                    obs = next_obs
+                    env_steps += B
+                    if bool(done.all()):
+                        break
+                ep_logs = learner.end_episode(ep_ret[:, team], {"episode_penalties": ep_col[:, team], **info})
+                logs.update(ep_logs)
+                obs = env.reset()
+                episodes_done = (k + 1) * B
+                team_ret = ep_ret[:, team].mean(-1)  # (B,)
+                wall = time.perf_counter() - t0
+                row = {
+                    "episode": episodes_done,
+                    "env_steps": env_steps,
+                    "reward": float(team_ret.mean()),
+                    "reward_std": float(team_ret.std()) if B > 1 else 0.0,
+                    "collisions": float(ep_col[:, team].mean()),
+                    "wall_s": round(wall, 3),
+                    **{key: logs.get(key, float("nan")) for key in _log_keys(learner)},
+                }
+                rows.append(row)
+                if k % cfg.log_every == 0 or k == n_batches - 1:
+                    if writer is None:
+                        writer = csv.DictWriter(metrics_f, fieldnames=list(row))
+                        writer.writeheader()
+                    writer.writerow(row)
+                    metrics_f.flush()
+                    if tb is not None:
+                        tb.add_scalar("reward/episode", row["reward"], episodes_done)
+                        for key, v in logs.items():
+                            tb.add_scalar(key, v, episodes_done)
+                if next_ckpt is not None and episodes_done >= next_ckpt:
+                    save_checkpoint(run / "checkpoints" / f"policy_ep{episodes_done}.pt", learner, meta)
+                    while next_ckpt <= episodes_done:
+                        next_ckpt += cfg.checkpoint_every
+                progress.update(task, completed=episodes_done, reward=row["reward"], sps=env_steps / max(wall, 1e-9))
+    finally:
+        metrics_f.close()
+        if tb is not None:
+            tb.close()
+    save_checkpoint(run / "checkpoints" / "policy.pt", learner, meta)
+    wall = time.perf_counter() - t0
+    summary = summarize(rows)
+    summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / wall, 1),
+                    "updates": learner.n_updates, "skipped_updates": learner.skipped_updates,
+                    "buffer_dropped": getattr(getattr(learner, "buffer", None), "dropped", 0)})
+    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_curve(rows, run / "learning_curve.png", title=run.name)
+    return run
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean reward over all training episodes and over the last 10 %."""
+    if not rows:
+        return {"episodes": 0}
+    r = torch.tensor([row["reward"] for row in rows], dtype=torch.float64)
+    tail = r[-max(1, len(r) // 10):]
+    return {"episodes": rows[-1]["episode"], "reward_mean": float(r.mean()), "reward_last10pct": float(tail.mean()),
+            "reward_first": float(r[0]), "reward_max": float(r.max())}
+
+
+def _log_keys(learner) -> list[str]:
+    keys = {"a2c": ["loss/policy", "loss/value", "loss/entropy"]}.get(learner.algo, ["loss/critic", "loss/actor", "q/mean"])
+    if learner.algo == "resilient":
+        keys = keys + ["consensus/beta"]
+    return keys
+
+
+def _ckpt_meta(cfg: TrainConfig, env, learner) -> dict[str, Any]:
+    return {"algo": cfg.algo, "scenario": cfg.scenario, "defense": cfg.defense, "attack": cfg.attack,
+            "malicious": cfg.malicious, "seed": cfg.seed, "agent_names": list(env.agent_names),
+            "obs_dims": list(getattr(env, "obs_dims", [env.obs_dim] * env.n_agents)), "max_cycles": cfg.max_cycles,
+            "train_config": cfg.to_dict()}
+
+
+def _beta_estimator(defense, cfg: TrainConfig):
+    """The consensus library's Byzantine estimate (Alg. 1 lines 10-13) bound to this run, if it offers one."""
+    try:
+        from agents.consensus import estimate_beta  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    n = team_size(cfg)
+
+    def est(episode_rewards: Tensor, penalties: Tensor):
+        return estimate_beta(episode_rewards, penalties, n_agents=n)
+
+    return est if hasattr(defense, "set_beta") else None
+
+
+def _tensorboard(run: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(run / "tb"))
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+    def add_task(self, *a, **k):
+        return 0
+
+    def update(self, *a, **k):
+        pass
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return _NoProgress()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes  reward {task.fields[reward]:8.2f}  {task.fields[sps]:7.0f} steps/s"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+
+
+def plot_curve(rows: list[dict[str, Any]], path: Path, *, title: str = "") -> None:
+    """Learning curve PNG: mean episode reward (± std over the B envs) against episodes."""
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["episode"] for r in rows]
+    y = torch.tensor([r["reward"] for r in rows])
+    s = torch.tensor([r["reward_std"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    ax.plot(x, y, lw=1.2)
+    ax.fill_between(x, y - s, y + s, alpha=0.2)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("mean episode reward (per agent)")
+    ax.set_title(title, fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
