@@ -1,0 +1,57 @@
+"""Consensus defenses: exact batched geometric median, robust aggregators, the paper's
+state update and beta estimate, residual (Lemma 1) reporter scoring, and Fusion-protocol
+defenses built by :func:`make_defense`. See docs/consensus.md."""
+
+from .aggregators import AGGREGATORS, aggregate, coord_median, krum, multikrum, trimmed_mean, wmsr
+from .defenses import (
+    DEFENSES,
+    AggregatorDefense,
+    GeoMedResidualExclusion,
+    GeoMedStateUpdate,
+    StateUpdateConfig,
+    WMSRDefense,
+    make_defense,
+)
+from .geomedian import GeoMedInfo, coordinate_median, geometric_median
+from .resilience import (
+    BetaConfig,
+    PaperBetaEstimator,
+    ResidualConfig,
+    ResidualScorer,
+    c_alpha,
+    clamp_beta,
+    lemma1_threshold,
+    noise_radius,
+    paper_beta,
+    state_update,
+)
+
+__all__ = [
+    "AGGREGATORS",
+    "DEFENSES",
+    "AggregatorDefense",
+    "BetaConfig",
+    "GeoMedInfo",
+    "GeoMedResidualExclusion",
+    "GeoMedStateUpdate",
+    "PaperBetaEstimator",
+    "ResidualConfig",
+    "ResidualScorer",
+    "StateUpdateConfig",
+    "WMSRDefense",
+    "aggregate",
+    "c_alpha",
+    "clamp_beta",
+    "coord_median",
+    "coordinate_median",
+    "geometric_median",
+    "krum",
+    "lemma1_threshold",
+    "make_defense",
+    "multikrum",
+    "noise_radius",
+    "paper_beta",
+    "state_update",
+    "trimmed_mean",
+    "wmsr",
+]

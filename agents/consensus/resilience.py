@@ -1,0 +1,315 @@
+"""The paper's resilience steps (Algorithm 1) and a residual-based reporter scorer.
+
+- :func:`state_update` — Algorithm 1 line 21,
+  ``s_hat = (1+beta)/N * own + (N-beta-1)/N * consensus``, beta clamped to
+  ``[0, min(N/2, N-1)]`` (line 13's range, and both weights stay >= 0).
+- :class:`PaperBetaEstimator` — lines 10-13: ``rho = r_avg - pen_avg`` and
+  ``beta = f(rho, N)``.  The paper gives only f's signature and range
+  (``beta in [0, N/2]``) and says low rewards / high penalties mean more
+  Byzantine agents.  We use the simplest f with those properties, a clipped
+  linear map between two calibration points::
+
+      f(rho, N) = clip( N/2 * (rho_clean - rho) / (rho_clean - rho_attacked), 0, N/2 )
+
+  ``rho_clean`` is the rho of an attack-free run, ``rho_attacked`` the rho when half
+  the swarm lies (both measured by the user for a scenario).  ``integer=True``
+  floors beta so that line 14's "median of N - beta agents" is well defined.
+- :class:`ResidualScorer` — beyond the paper (beta says how many liars, not who):
+  a report is *flagged* for an entity when it lies farther than
+  ``(1 + C_alpha) * r`` from the geometric median (Lemma 1: with fewer than
+  ``alpha*N`` liars the median is within ``C_alpha * r`` of any ball of radius r
+  holding the honest reports, so an honest report is within ``(1 + C_alpha) r`` of
+  it; r is the ``quantile`` radius of the sensor noise).  Flags are accumulated
+  over entities and time as a CUSUM of the Bernoulli log-likelihood ratio
+  (honest flag rate ``p_honest``, liar rate ``p_liar``); a reporter whose CUSUM
+  exceeds ``alarm`` is a suspect.  State is per env and cleared by
+  ``reset(env_mask)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+from scipy.stats import chi2
+from torch import Tensor
+
+__all__ = [
+    "c_alpha",
+    "noise_radius",
+    "lemma1_threshold",
+    "state_update",
+    "clamp_beta",
+    "paper_beta",
+    "BetaConfig",
+    "PaperBetaEstimator",
+    "ResidualConfig",
+    "ResidualScorer",
+    "check_config_kwargs",
+]
+
+
+def check_config_kwargs(cls, kw: dict, where: str) -> None:
+    """Raise ``ValueError`` naming any key of ``kw`` that is not a field of dataclass ``cls``."""
+    names = {f.name for f in fields(cls)}
+    bad = sorted(set(kw) - names)
+    if bad:
+        raise ValueError(f"{where}: unknown option(s) {bad}; valid: {sorted(names)}")
+
+
+def _finite(name: str, v, lo=None, hi=None, lo_open=False, hi_open=False) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}, got {v}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise ValueError(f"{name} must be {'<' if hi_open else '<='} {hi}, got {v}")
+
+
+def c_alpha(alpha: float) -> float:
+    """Lemma 1's constant ``C_alpha = (1 - alpha) / sqrt(1 - 2 alpha)``, alpha in (0, 1/2)."""
+    _finite("alpha", alpha, 0.0, 0.5, lo_open=True, hi_open=True)
+    return (1.0 - alpha) / math.sqrt(1.0 - 2.0 * alpha)
+
+
+def noise_radius(sigma: float, d: int, quantile: float = 0.999) -> float:
+    """Radius r holding an isotropic N(0, sigma^2 I_d) report with probability ``quantile``:
+    ``sigma * sqrt(chi2_d.ppf(quantile))`` (3.72 sigma for d=2, q=0.999)."""
+    _finite("sigma", sigma, 0.0)
+    _finite("quantile", quantile, 0.0, 1.0, lo_open=True, hi_open=True)
+    return float(sigma * math.sqrt(chi2.ppf(quantile, d)))
+
+
+def lemma1_threshold(sigma: float, d: int, *, alpha: float = 0.4, quantile: float = 0.999, r_min: float = 1e-3) -> float:
+    """Residual threshold ``(1 + C_alpha) * max(r, r_min)`` with ``r = noise_radius(sigma, d, quantile)``."""
+    return (1.0 + c_alpha(alpha)) * max(noise_radius(sigma, d, quantile), r_min)
+
+
+def clamp_beta(beta, n) -> Tensor:
+    """Clamp beta to ``[0, min(n/2, n-1)]`` (tensor in, tensor out; n int or tensor)."""
+    beta = torch.as_tensor(beta)
+    if not beta.is_floating_point():
+        beta = beta.to(torch.float32)
+    n = torch.as_tensor(n, dtype=beta.dtype, device=beta.device)
+    hi = torch.minimum(n / 2, (n - 1).clamp_min(0))
+    return torch.maximum(torch.minimum(beta, hi), torch.zeros_like(hi))
+
+
+def state_update(own: Tensor, consensus: Tensor, beta, n) -> Tensor:
+    """Algorithm 1 line 21: ``(1+beta)/N * own + (N-beta-1)/N * consensus``.
+
+    Args:
+        own: ``(B, R, E, d)`` each member's direct observation.
+        consensus: ``(B, R or 1, E, d)`` the consensus (indirect observations).
+        beta: float, ``(B,)`` or broadcastable to own, the estimated number of Byzantine
+            agents (clamped, see :func:`clamp_beta`).
+        n: int, ``(B,)`` or broadcastable to own: the number of agents N (e.g. reporters that arrived).
+    Returns ``(B, R, E, d)``; weights sum to 1.
+    """
+    bt = torch.as_tensor(beta, dtype=own.dtype, device=own.device)
+    nn = torch.as_tensor(n, dtype=own.dtype, device=own.device)
+    if bt.ndim == 1:
+        bt = bt[:, None, None, None]
+    if nn.ndim == 1:
+        nn = nn[:, None, None, None]
+    b = clamp_beta(bt, nn)
+    w_own = (1 + b) / nn.clamp_min(1)
+    return w_own * own + (1 - w_own) * consensus
+
+
+# ----------------------------------------------------------------------------- paper's beta
+
+
+@dataclass(frozen=True)
+class BetaConfig:
+    """Calibration of the paper's ``beta = f(rho, N)`` (see module docstring)."""
+
+    rho_clean: float = 0.0
+    """rho = r_avg - pen_avg of an attack-free run (beta = 0 at or above it)."""
+    rho_attacked: float = -1.0
+    """rho when half the swarm lies (beta = N/2 at or below it); must be < rho_clean."""
+    integer: bool = True
+    """Floor beta to an integer (needed for "median of N - beta agents")."""
+
+    def __post_init__(self) -> None:
+        _finite("BetaConfig.rho_clean", self.rho_clean)
+        _finite("BetaConfig.rho_attacked", self.rho_attacked)
+        if not self.rho_attacked < self.rho_clean:
+            raise ValueError(
+                f"BetaConfig.rho_attacked ({self.rho_attacked}) must be < BetaConfig.rho_clean ({self.rho_clean})"
+            )
+        if not isinstance(self.integer, bool):
+            raise ValueError(f"BetaConfig.integer must be a bool, got {self.integer!r}")
+
+
+def paper_beta(rho: Tensor, n, cfg: BetaConfig) -> Tensor:
+    """``f(rho, N)`` of Algorithm 1 line 13 (our documented choice): ``(B,)`` -> ``(B,)``."""
+    n_t = torch.as_tensor(n, dtype=rho.dtype, device=rho.device)
+    frac = (cfg.rho_clean - rho) / (cfg.rho_clean - cfg.rho_attacked)
+    beta = (n_t / 2 * frac).clamp_min(0)
+    beta = torch.minimum(beta, n_t / 2)
+    return torch.floor(beta) if cfg.integer else beta
+
+
+class PaperBetaEstimator:
+    """Lines 10-13 of Algorithm 1, per env: running averages of reward and penalty
+    over the episode so far, ``rho = r_avg - pen_avg``, ``beta = f(rho, N)``.
+
+    ``update(reward (B, N), penalty (B, N) | None)`` after each env step;
+    ``beta() -> (B,)``; ``reset(env_mask (B,) | None)`` at episode starts.
+    """
+
+    def __init__(self, n_envs: int, n_agents: int, cfg: BetaConfig | None = None, device="cpu"):
+        if n_envs < 1 or n_agents < 1:
+            raise ValueError(f"PaperBetaEstimator: n_envs and n_agents must be >= 1, got {n_envs}, {n_agents}")
+        self.cfg = cfg or BetaConfig()
+        self.n_agents = n_agents
+        self.r_sum = torch.zeros(n_envs, dtype=torch.float64, device=device)
+        self.p_sum = torch.zeros(n_envs, dtype=torch.float64, device=device)
+        self.count = torch.zeros(n_envs, dtype=torch.float64, device=device)
+
+    def update(self, reward: Tensor, penalty: Tensor | None = None) -> None:
+        """reward, penalty: ``(B, N)`` this step's per-agent reward and penalty (e.g. collisions)."""
+        if reward.shape != (self.r_sum.shape[0], self.n_agents):
+            raise ValueError(f"reward must be (B, N)={(self.r_sum.shape[0], self.n_agents)}, got {tuple(reward.shape)}")
+        self.r_sum += reward.to(self.r_sum).mean(-1)
+        if penalty is not None:
+            if penalty.shape != reward.shape:
+                raise ValueError(f"penalty must have reward's shape {tuple(reward.shape)}, got {tuple(penalty.shape)}")
+            self.p_sum += penalty.to(self.p_sum).mean(-1)
+        self.count += 1
+
+    def rho(self) -> Tensor:
+        """``(B,)`` r_avg - pen_avg (0 before the first update)."""
+        c = self.count.clamp_min(1)
+        return self.r_sum / c - self.p_sum / c
+
+    def beta(self) -> Tensor:
+        """``(B,)`` estimated number of Byzantine agents (0 before the first update)."""
+        b = paper_beta(self.rho(), self.n_agents, self.cfg)
+        return torch.where(self.count > 0, b, torch.zeros_like(b))
+
+    def reset(self, env_mask: Tensor | None = None) -> None:
+        if env_mask is None:
+            self.r_sum.zero_(), self.p_sum.zero_(), self.count.zero_()
+            return
+        m = env_mask.to(self.r_sum.device)
+        for t in (self.r_sum, self.p_sum, self.count):
+            t.masked_fill_(m, 0.0)
+
+
+# ----------------------------------------------------------------------------- residual scoring
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """Residual (Lemma 1) scoring of reporters."""
+
+    sensor_noise: float = 0.0
+    """Std sigma of honest reporters' per-coordinate Gaussian noise (world units)."""
+    alpha: float = 0.4
+    """Largest liar fraction assumed, in (0, 1/2); sets C_alpha."""
+    quantile: float = 0.999
+    """r is this quantile of the honest noise radius."""
+    r_min: float = 1e-3
+    """Floor on r (world units), so noiseless sensors do not flag rounding."""
+    p_honest: float = 0.002
+    """Assumed per-entity flag rate of an honest reporter (for the likelihood ratio)."""
+    p_liar: float = 0.5
+    """Assumed per-entity flag rate of a liar (for the likelihood ratio)."""
+    alarm: float = 6.9
+    """CUSUM level (nats) above which a reporter is a suspect (6.9 = log 1000)."""
+    max_exclude_fraction: float = 0.49
+    """At most floor(this * n_valid) reporters are excluded per env (keep < 1/2)."""
+
+    def __post_init__(self) -> None:
+        _finite("ResidualConfig.sensor_noise", self.sensor_noise, 0.0)
+        _finite("ResidualConfig.alpha", self.alpha, 0.0, 0.5, lo_open=True, hi_open=True)
+        _finite("ResidualConfig.quantile", self.quantile, 0.0, 1.0, lo_open=True, hi_open=True)
+        _finite("ResidualConfig.r_min", self.r_min, 0.0, lo_open=True)
+        _finite("ResidualConfig.p_honest", self.p_honest, 0.0, 1.0, lo_open=True, hi_open=True)
+        _finite("ResidualConfig.p_liar", self.p_liar, 0.0, 1.0, lo_open=True, hi_open=True)
+        if not self.p_liar > self.p_honest:
+            raise ValueError(f"ResidualConfig.p_liar ({self.p_liar}) must exceed p_honest ({self.p_honest})")
+        _finite("ResidualConfig.alarm", self.alarm, 0.0, lo_open=True)
+        _finite("ResidualConfig.max_exclude_fraction", self.max_exclude_fraction, 0.0, 0.5, hi_open=True)
+
+    def threshold(self, d: int) -> float:
+        """``(1 + C_alpha) * max(r, r_min)`` for d-dimensional reports."""
+        return lemma1_threshold(self.sensor_noise, d, alpha=self.alpha, quantile=self.quantile, r_min=self.r_min)
+
+
+class ResidualScorer:
+    """Per-env, per-reporter CUSUM of Lemma-1 residual flags.
+
+    State (lazily sized on the first ``update``): ``llr (B, R)`` the CUSUM in nats,
+    ``flags (B, R)`` and ``checks (B, R)`` cumulative counts of flagged / tested
+    (reporter, entity) pairs since the env's last reset.
+    """
+
+    def __init__(self, cfg: ResidualConfig | None = None):
+        self.cfg = cfg or ResidualConfig()
+        c = self.cfg
+        self._a = math.log(c.p_liar / c.p_honest)  # per flagged entity
+        self._b = math.log((1 - c.p_liar) / (1 - c.p_honest))  # per clean entity (< 0)
+        self.llr: Tensor | None = None
+        self.flags: Tensor | None = None
+        self.checks: Tensor | None = None
+
+    def _ensure(self, B: int, R: int, device) -> None:
+        if self.llr is None or self.llr.shape != (B, R) or self.llr.device != torch.device(device):
+            self.llr = torch.zeros(B, R, dtype=torch.float32, device=device)
+            self.flags = torch.zeros(B, R, dtype=torch.int64, device=device)
+            self.checks = torch.zeros(B, R, dtype=torch.int64, device=device)
+
+    def update(self, reports: Tensor, median: Tensor, valid: Tensor) -> Tensor:
+        """Score one step.
+
+        Args:
+            reports: ``(B, R, E, d)``.
+            median: ``(B, E, d)`` the consensus the residuals are measured against.
+            valid: ``(B, R, E)`` bool, which reports took part (arrived and finite).
+        Returns:
+            ``(B, R, E)`` bool flags of this step.
+        """
+        B, R, E, d = reports.shape
+        self._ensure(B, R, reports.device)
+        thr = self.cfg.threshold(d)
+        res = torch.linalg.vector_norm(reports - median[:, None], dim=-1)  # (B, R, E)
+        flag = (res > thr) & valid
+        nf = flag.sum(-1)
+        nc = valid.sum(-1)
+        step = self._a * nf.to(torch.float32) + self._b * (nc - nf).to(torch.float32)
+        self.llr = (self.llr + step).clamp_min(0)
+        self.flags += nf
+        self.checks += nc
+        return flag
+
+    def suspects(self) -> Tensor:
+        """``(B, R)`` bool, True = CUSUM above the alarm level."""
+        if self.llr is None:
+            raise RuntimeError("ResidualScorer.suspects: call update() first")
+        return self.llr > self.cfg.alarm
+
+    def exclusion(self, arrived: Tensor) -> Tensor:
+        """``(B, R)`` bool reporters to exclude: suspects, most suspicious first, at most
+        ``floor(max_exclude_fraction * n_arrived)`` per env."""
+        sus = self.suspects() & arrived
+        cap = torch.floor(self.cfg.max_exclude_fraction * arrived.sum(-1).to(torch.float32)).to(torch.int64)
+        score = torch.where(sus, self.llr, torch.full_like(self.llr, -1.0))
+        order = torch.argsort(score, dim=-1, descending=True)
+        rank = torch.empty_like(order)
+        rank.scatter_(-1, order, torch.arange(score.shape[-1], device=score.device).expand_as(order).contiguous())
+        return sus & (rank < cap[:, None])
+
+    def reset(self, env_mask: Tensor | None = None) -> None:
+        if self.llr is None:
+            return
+        if env_mask is None:
+            self.llr.zero_(), self.flags.zero_(), self.checks.zero_()
+            return
+        m = env_mask.to(self.llr.device)[:, None]
+        self.llr.masked_fill_(m, 0.0)
+        self.flags.masked_fill_(m, 0)
+        self.checks.masked_fill_(m, 0)
