@@ -1,0 +1,239 @@
+"""Typed configuration of the SITL vehicle simulator.
+
+Frames and units: the swarm frame is local NED (north, east, down) in metres
+with its origin at the home position (``home_*``); every vehicle's own
+``LOCAL_POSITION_NED`` frame has its origin at that vehicle's spawn point (as
+in PX4/ArduPilot multi-vehicle SITL, where each EKF origin is its own home).
+Scenario files (``.toml``) and attack parameters are in scenario units
+(mpe2's world: x = east, y = north), scaled by ``world_scale_m``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+__all__ = ["AUTOPILOTS", "SitlConfig", "config_from_dict"]
+
+AUTOPILOTS = ("px4", "ardupilot")
+"""Supported autopilot flavours."""
+
+_PORT_MAX = 65535
+
+
+def _finite(name: str, value: Any, *, low: float | None = None, high: float | None = None, strict_low: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"SitlConfig.{name} must be a finite number, got {value!r}")
+    if low is not None and (value < low or (strict_low and value == low)):
+        raise ValueError(f"SitlConfig.{name} must be {'>' if strict_low else '>='} {low}, got {value!r}")
+    if high is not None and value > high:
+        raise ValueError(f"SitlConfig.{name} must be <= {high}, got {value!r}")
+
+
+def _int(name: str, value: Any, *, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"SitlConfig.{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """Everything the loopback SITL swarm needs. Unknown keys / bad values raise ``ValueError`` naming the field."""
+
+    n_vehicles: int = 3
+    """Number of vehicles; sysid 1..n_vehicles, compid 1."""
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    """Flavour: ``px4`` (UDP, custom modes as PX4, offboard) or ``ardupilot`` (TCP server, ArduCopter modes, GUIDED)."""
+    speedup: float = 1.0
+    """Simulated seconds per wall-clock second (like PX4_SIM_SPEED_FACTOR / ArduPilot --speedup)."""
+    host: str = "127.0.0.1"
+    """Address every endpoint binds to / sends to. Loopback by default."""
+    udp_remote_base: int = 14540
+    """PX4: vehicle i (0-based) sends to ``host:udp_remote_base + i * udp_remote_stride`` until a peer talks to it."""
+    udp_remote_stride: int = 1
+    """PX4: port step between vehicles' remote ports (0 = all vehicles send to one port, e.g. a GCS on 14550)."""
+    udp_local_base: int = 14580
+    """PX4: vehicle i binds ``host:udp_local_base + i`` (PX4 SITL's own port); 0 = ephemeral ports."""
+    tcp_base: int = 5760
+    """ArduPilot: vehicle i listens on TCP ``host:tcp_base + tcp_stride * i``; 0 = ephemeral ports."""
+    tcp_stride: int = 10
+    """ArduPilot: port step between vehicles (ArduPilot SITL: 10)."""
+    tick_rate_hz: float = 50.0
+    """Wall-clock rate of the simulator's loop (physics, telemetry scheduling)."""
+    physics_dt_s: float = 0.02
+    """Physics step in simulated seconds; each tick runs as many steps as simulated time advanced."""
+    telemetry_rate_hz: float = 20.0
+    """Default rate of GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE (SET_MESSAGE_INTERVAL overrides per vehicle)."""
+    status_rate_hz: float = 2.0
+    """Default rate of SYS_STATUS and EXTENDED_SYS_STATE."""
+    heartbeat_rate_hz: float = 1.0
+    """HEARTBEAT rate."""
+    home_rate_hz: float = 0.5
+    """HOME_POSITION rate (it is also sent on request and on arming)."""
+    peer_report_rate_hz: float = 10.0
+    """Rate of SWARM_PEER_REPORT cycles (each vehicle reports every vehicle and landmark it senses)."""
+    peer_noise_std_m: float = 0.0
+    """Std-dev of the Gaussian noise on each sensed relative position, metres, per axis."""
+    sensing_range_m: float = math.inf
+    """Entities farther than this from a vehicle are not in its reports."""
+    home_lat_deg: float = 47.397742
+    """Home latitude (PX4 SITL's default, Zurich); a mission file's home overrides it."""
+    home_lon_deg: float = 8.545594
+    """Home longitude."""
+    home_alt_m: float = 488.0
+    """Home altitude AMSL, metres."""
+    spawn_spacing_m: float = 3.0
+    """Vehicles spawn on the ground on a square grid around home with this spacing."""
+    world_scale_m: float = 10.0
+    """Metres per scenario unit (``.toml`` scenario positions and attack parameters)."""
+    takeoff_alt_m: float = 2.5
+    """Default takeoff altitude above home (PX4 MIS_TAKEOFF_ALT; ArduPilot uses param7)."""
+    max_speed_m_s: float = 12.0
+    """Speed limit (integrate's max_speed)."""
+    max_accel_m_s2: float = 8.0
+    """Limit of the velocity controller's acceleration."""
+    position_gain_1_s: float = 1.0
+    """Position controller gain: commanded velocity = gain * position error (+ feed-forward)."""
+    land_speed_m_s: float = 0.7
+    """Descent speed in LAND/RTL (PX4 MPC_LAND_SPEED)."""
+    vehicle_radius_m: float = 0.3
+    """Collision radius of each vehicle (contact_forces' size)."""
+    damping: float = 0.25
+    """mpe2 damping per 0.1 s; rescaled to physics_dt_s so the decay per second is mpe2's."""
+    mass_kg: float = 1.0
+    """Vehicle mass."""
+    contact_force: float = 100.0
+    """Soft-contact stiffness (mpe2's)."""
+    contact_margin_m: float = 1e-3
+    """Soft-contact softplus width (mpe2's)."""
+    offboard_timeout_s: float | None = None
+    """No setpoint for this long (simulated s) -> hold. None = flavour default (PX4 COM_OF_LOSS_T 1 s, ArduPilot GUID_TIMEOUT 3 s)."""
+    byzantine: tuple[int, ...] = ()
+    """Sysids of the vehicles that falsify their peer reports."""
+    attack: Any = None
+    """``sim.attacks`` AttackConfig or attack model for the Byzantine vehicles (None with byzantine set = BiasAttack default)."""
+    seed: int = 0
+    """Seed of the simulator's own torch.Generator (sensor noise, attacks)."""
+    landmarks_ned_m: tuple[tuple[float, float, float], ...] = ()
+    """Landmark/target positions in the swarm frame (NED metres from home); usually from a mission file."""
+    spawn_ned_m: tuple[tuple[float, float, float], ...] | None = None
+    """Explicit spawn points (one per vehicle, NED metres from home); None = grid."""
+    truth_log: str | None = None
+    """Path of the JSON-lines truth log (true positions, who lies, what they sent); None = off."""
+
+    def __post_init__(self) -> None:
+        _int("n_vehicles", self.n_vehicles, low=1, high=250)
+        if self.autopilot not in AUTOPILOTS:
+            raise ValueError(f"SitlConfig.autopilot must be one of {AUTOPILOTS}, got {self.autopilot!r}")
+        _finite("speedup", self.speedup, low=0.0, strict_low=True, high=1000.0)
+        if not isinstance(self.host, str) or not self.host:
+            raise ValueError(f"SitlConfig.host must be a non-empty address string, got {self.host!r}")
+        n = self.n_vehicles
+        _int("udp_remote_base", self.udp_remote_base, low=1, high=_PORT_MAX)
+        _int("udp_remote_stride", self.udp_remote_stride, low=0, high=1000)
+        if self.udp_remote_base + self.udp_remote_stride * (n - 1) > _PORT_MAX:
+            raise ValueError("SitlConfig.udp_remote_base: the last vehicle's port exceeds 65535")
+        _int("udp_local_base", self.udp_local_base, low=0, high=_PORT_MAX)
+        if self.udp_local_base and self.udp_local_base + n - 1 > _PORT_MAX:
+            raise ValueError("SitlConfig.udp_local_base: the last vehicle's port exceeds 65535")
+        _int("tcp_base", self.tcp_base, low=0, high=_PORT_MAX)
+        _int("tcp_stride", self.tcp_stride, low=1, high=1000)
+        if self.tcp_base and self.tcp_base + self.tcp_stride * (n - 1) > _PORT_MAX:
+            raise ValueError("SitlConfig.tcp_base: the last vehicle's port exceeds 65535")
+        _finite("tick_rate_hz", self.tick_rate_hz, low=1.0, high=1000.0)
+        _finite("physics_dt_s", self.physics_dt_s, low=1e-4, high=0.1)
+        for name in ("telemetry_rate_hz", "status_rate_hz", "heartbeat_rate_hz", "home_rate_hz", "peer_report_rate_hz"):
+            _finite(name, getattr(self, name), low=0.0, high=1000.0)
+        _finite("peer_noise_std_m", self.peer_noise_std_m, low=0.0)
+        if not isinstance(self.sensing_range_m, (int, float)) or isinstance(self.sensing_range_m, bool) or not self.sensing_range_m > 0:
+            raise ValueError(f"SitlConfig.sensing_range_m must be > 0 (inf allowed), got {self.sensing_range_m!r}")
+        _finite("home_lat_deg", self.home_lat_deg, low=-89.0, high=89.0)
+        _finite("home_lon_deg", self.home_lon_deg, low=-180.0, high=180.0)
+        _finite("home_alt_m", self.home_alt_m, low=-1000.0, high=20000.0)
+        _finite("spawn_spacing_m", self.spawn_spacing_m, low=0.0)
+        _finite("world_scale_m", self.world_scale_m, low=0.0, strict_low=True)
+        _finite("takeoff_alt_m", self.takeoff_alt_m, low=0.1, high=1000.0)
+        for name in ("max_speed_m_s", "max_accel_m_s2", "position_gain_1_s", "land_speed_m_s", "vehicle_radius_m", "mass_kg", "contact_margin_m"):
+            _finite(name, getattr(self, name), low=0.0, strict_low=True)
+        _finite("damping", self.damping, low=0.0, high=0.999)
+        _finite("contact_force", self.contact_force, low=0.0)
+        if self.offboard_timeout_s is not None:
+            _finite("offboard_timeout_s", self.offboard_timeout_s, low=0.0, strict_low=True)
+        byz = tuple(self.byzantine)
+        for s in byz:
+            if isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= n:
+                raise ValueError(f"SitlConfig.byzantine: sysid {s!r} is not a vehicle (1..{n})")
+        if len(set(byz)) != len(byz):
+            raise ValueError(f"SitlConfig.byzantine has duplicate sysids: {byz!r}")
+        object.__setattr__(self, "byzantine", byz)
+        if self.attack is not None:
+            from sim import attacks
+
+            ok = isinstance(self.attack, (attacks.AttackConfig, *attacks.ATTACK_MODELS.values()))
+            if not ok:
+                raise ValueError(f"SitlConfig.attack must be a sim.attacks AttackConfig or attack model, got {type(self.attack).__name__}")
+        _int("seed", self.seed, low=0, high=2**63 - 1)
+        object.__setattr__(self, "landmarks_ned_m", _points("landmarks_ned_m", self.landmarks_ned_m))
+        if self.spawn_ned_m is not None:
+            sp = _points("spawn_ned_m", self.spawn_ned_m)
+            if len(sp) != n:
+                raise ValueError(f"SitlConfig.spawn_ned_m has {len(sp)} points for {n} vehicles")
+            object.__setattr__(self, "spawn_ned_m", sp)
+        if self.truth_log is not None and not isinstance(self.truth_log, str):
+            object.__setattr__(self, "truth_log", str(self.truth_log))
+
+    @property
+    def offboard_timeout(self) -> float:
+        """Effective offboard-loss timeout in simulated seconds."""
+        if self.offboard_timeout_s is not None:
+            return float(self.offboard_timeout_s)
+        return 1.0 if self.autopilot == "px4" else 3.0
+
+    def udp_remote_port(self, i: int) -> int:
+        """PX4 remote port of vehicle index i (0-based)."""
+        return self.udp_remote_base + self.udp_remote_stride * i
+
+    def udp_local_port(self, i: int) -> int:
+        """PX4 local (bound) port of vehicle index i; 0 = ephemeral."""
+        return self.udp_local_base + i if self.udp_local_base else 0
+
+    def tcp_port(self, i: int) -> int:
+        """ArduPilot TCP port of vehicle index i; 0 = ephemeral."""
+        return self.tcp_base + self.tcp_stride * i if self.tcp_base else 0
+
+
+def _points(name: str, pts: Any) -> tuple[tuple[float, float, float], ...]:
+    out = []
+    try:
+        seq = list(pts)
+    except TypeError:
+        raise ValueError(f"SitlConfig.{name} must be a sequence of (north, east, down) points") from None
+    for k, p in enumerate(seq):
+        try:
+            t = tuple(float(v) for v in p)
+        except (TypeError, ValueError):
+            raise ValueError(f"SitlConfig.{name}[{k}] must be 3 numbers, got {p!r}") from None
+        if len(t) != 3 or not all(math.isfinite(v) for v in t):
+            raise ValueError(f"SitlConfig.{name}[{k}] must be 3 finite numbers (north, east, down), got {p!r}")
+        out.append(t)
+    return tuple(out)
+
+
+def config_from_dict(data: Mapping[str, Any], where: str = "sitl") -> SitlConfig:
+    """Build a :class:`SitlConfig` from a mapping; unknown keys raise ``ValueError`` naming them."""
+    names = {f.name for f in dataclasses.fields(SitlConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
+    d = dict(data)
+    if "attack" in d and isinstance(d["attack"], Mapping):
+        from sim.attacks import attack_from_dict
+
+        d["attack"] = attack_from_dict(d["attack"], where=f"{where}.attack")
+    for key in ("byzantine",):
+        if key in d and isinstance(d[key], list):
+            d[key] = tuple(d[key])
+    return SitlConfig(**d)
+

@@ -1,0 +1,145 @@
+"""The swarmguard MAVLink dialect: ``common.xml`` plus ``SWARM_PEER_REPORT``.
+
+The dialect XML (``sim/sitl/swarmguard.xml``, shipped as package data) is
+turned into a pymavlink Python module with pymavlink's own generator
+(``pymavlink.generator.mavgen``) the first time it is needed, and cached:
+
+- cache folder: ``$SWARMGUARD_CACHE`` or ``$XDG_CACHE_HOME/swarmguard`` or
+  ``~/.cache/swarmguard`` (falls back to a temp folder if not writable), file
+  ``mavlink/swarmguard_<key>.py`` where ``key`` hashes the XML, pymavlink's
+  ``common.xml`` and pymavlink's version, so an edit or upgrade regenerates;
+- generation needs no network (``common.xml``, ``standard.xml`` and
+  ``minimal.xml`` come from the installed pymavlink) and takes about a second;
+- the file is written to a temp name and renamed, so concurrent first uses
+  (parallel test runs) never see half a module.
+
+``load()`` returns the module (it is also registered as
+``pymavlink.dialects.v20.swarmguard``, so
+``mavutil.mavlink_connection(url, dialect="swarmguard")`` works once it has
+been called in the process).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import io
+import os
+import shutil
+import sys
+import tempfile
+import threading
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+from types import ModuleType
+
+__all__ = ["DIALECT_NAME", "XML_PATH", "SWARM_PEER_REPORT_ID", "PEER_REPORT_MAX", "cache_dir", "load"]
+
+DIALECT_NAME = "swarmguard"
+"""Module name of the generated dialect."""
+XML_PATH = Path(__file__).with_name("swarmguard.xml")
+"""The dialect's message definitions."""
+SWARM_PEER_REPORT_ID = 54000
+"""MAVLink message id of SWARM_PEER_REPORT."""
+PEER_REPORT_MAX = 16
+"""Entities per SWARM_PEER_REPORT message."""
+
+_lock = threading.Lock()
+_module: ModuleType | None = None
+
+
+def cache_dir() -> Path:
+    """Folder the generated module is cached in (not created here)."""
+    env = os.environ.get("SWARMGUARD_CACHE")
+    if env:
+        return Path(env) / "mavlink"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "swarmguard" / "mavlink"
+
+
+def _pymavlink_defs() -> Path:
+    import pymavlink
+
+    return Path(pymavlink.__file__).parent / "dialects" / "v20"
+
+
+def _key() -> str:
+    import pymavlink
+
+    try:
+        from importlib.metadata import version
+
+        pv = version("pymavlink")
+    except Exception:  # pragma: no cover - metadata missing
+        pv = getattr(pymavlink, "__version__", "unknown")
+    h = hashlib.sha256()
+    h.update(XML_PATH.read_bytes())
+    for name in ("common.xml", "standard.xml", "minimal.xml"):
+        p = _pymavlink_defs() / name
+        if p.exists():
+            h.update(p.read_bytes())
+    h.update(pv.encode())
+    return h.hexdigest()[:16]
+
+
+def _generate(target: Path) -> None:
+    """Run mavgen on the dialect XML (with pymavlink's includes beside it) into ``target``."""
+    from pymavlink.generator import mavgen, mavparse
+
+    with tempfile.TemporaryDirectory(prefix="swarmguard-mavgen-") as tmp:
+        tmpd = Path(tmp)
+        shutil.copy(XML_PATH, tmpd / XML_PATH.name)
+        for name in ("common.xml", "standard.xml", "minimal.xml"):
+            src = _pymavlink_defs() / name
+            if src.exists():
+                shutil.copy(src, tmpd / name)
+        out_py = tmpd / f"{DIALECT_NAME}.py"
+        opts = mavgen.Opts(str(out_py), wire_protocol=mavparse.PROTOCOL_2_0, language="Python3", validate=False)
+        sink = io.StringIO()
+        with redirect_stdout(sink), redirect_stderr(sink):
+            ok = mavgen.mavgen(opts, [str(tmpd / XML_PATH.name)])
+        if not ok or not out_py.exists():
+            raise RuntimeError(f"mavgen failed to generate the {DIALECT_NAME} dialect from {XML_PATH}:\n{sink.getvalue()}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, part = tempfile.mkstemp(dir=target.parent, prefix=target.stem, suffix=".part")
+        os.close(fd)
+        shutil.copy(out_py, part)
+        os.replace(part, target)
+
+
+def _module_path() -> Path:
+    name = f"{DIALECT_NAME}_{_key()}.py"
+    primary = cache_dir() / name
+    if primary.exists():
+        return primary
+    try:
+        _generate(primary)
+        return primary
+    except OSError:
+        fallback = Path(tempfile.gettempdir()) / f"swarmguard-{os.getuid() if hasattr(os, 'getuid') else 0}" / name
+        if not fallback.exists():
+            _generate(fallback)
+        return fallback
+
+
+def load() -> ModuleType:
+    """The generated dialect module (``MAVLink``, ``MAVLink_swarm_peer_report_message``, enums...)."""
+    global _module
+    with _lock:
+        if _module is not None:
+            return _module
+        path = _module_path()
+        full = f"pymavlink.dialects.v20.{DIALECT_NAME}"
+        spec = importlib.util.spec_from_file_location(full, path)
+        if spec is None or spec.loader is None:  # pragma: no cover
+            raise ImportError(f"cannot load generated dialect {path}")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[full] = mod
+        try:
+            spec.loader.exec_module(mod)
+        except Exception:
+            del sys.modules[full]
+            raise
+        _module = mod
+        return mod

@@ -1,0 +1,390 @@
+"""The SITL's network edge: one asyncio loop, real MAVLink 2 bytes on loopback sockets.
+
+- PX4 flavour: vehicle i (0-based) binds UDP ``host:udp_local_base + i`` and
+  sends to ``host:udp_remote_base + i * udp_remote_stride`` (PX4 SITL's
+  offboard link, 14580+i -> 14540+i); once anything arrives it answers where
+  the traffic came from (as PX4 does).
+- ArduPilot flavour: vehicle i is a TCP server on ``host:tcp_base + 10 i``
+  (any number of clients; every client gets the vehicle's stream).
+
+One loop drives everything: a fixed-rate tick (``tick_rate_hz``) advances the
+batched :class:`~sim.sitl.vehicle.Swarm` and sends the telemetry due;
+datagrams/stream bytes are parsed as they arrive. Malformed bytes, bad CRCs,
+truncated packets, unknown message ids, wrong target sysids and NaN
+setpoints are dropped and counted (:attr:`SitlServer.counters`), never raised.
+
+:class:`SitlServer` is the asyncio API; :class:`SitlThread` runs one in a
+background thread for synchronous callers (tests, MAVSDK's blocking API).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any, TextIO
+
+from sim.sitl.config import SitlConfig
+from sim.sitl.vehicle import Swarm, m
+
+__all__ = ["EDGE_COUNTER_NAMES", "SitlServer", "SitlThread"]
+
+EDGE_COUNTER_NAMES = (
+    "rx_datagrams",
+    "rx_bytes",
+    "rx_packets",
+    "rx_bad_crc",
+    "rx_malformed",
+    "rx_unknown_msg",
+    "rx_errors",
+    "tx_packets",
+    "tx_bytes",
+    "tx_errors",
+    "tx_dropped_slow_client",
+    "ticks",
+    "late_ticks",
+    "skipped_ticks",
+)
+"""Counters of the network edge (summed over vehicles)."""
+
+_MAX_CLIENT_BUFFER = 1 << 20
+
+
+def _new_parser(sysid: int) -> Any:
+    p = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    p.robust_parsing = True
+    return p
+
+
+class _Link:
+    """One vehicle's endpoint: encoder, transports, where to send."""
+
+    def __init__(self, server: "SitlServer", index: int) -> None:
+        self.server = server
+        self.index = index
+        self.sysid = index + 1
+        self.encoder = m.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
+        self.udp: asyncio.DatagramTransport | None = None
+        self.udp_parser = _new_parser(self.sysid)
+        self.remote: tuple[str, int] | None = None
+        self.tcp_server: asyncio.base_events.Server | None = None
+        self.clients: set[asyncio.StreamWriter] = set()
+        self.endpoint = ""
+
+    def send(self, msg: Any) -> None:
+        c = self.server.counters
+        try:
+            data = msg.pack(self.encoder)
+        except Exception:  # a value out of its field's range: drop, count, go on
+            c["tx_errors"] += 1
+            return
+        if self.udp is not None and self.remote is not None:
+            try:
+                self.udp.sendto(data, self.remote)
+            except OSError:
+                c["tx_errors"] += 1
+                return
+        for w in list(self.clients):
+            tr = w.transport
+            if tr.is_closing():
+                self.clients.discard(w)
+                continue
+            if tr.get_write_buffer_size() > _MAX_CLIENT_BUFFER:
+                c["tx_dropped_slow_client"] += 1
+                continue
+            w.write(data)
+        c["tx_packets"] += 1
+        c["tx_bytes"] += len(data)
+
+    def feed(self, parser: Any, data: bytes, datagram: bool) -> None:
+        """Parse received bytes and let the vehicle handle each message."""
+        srv = self.server
+        c = srv.counters
+        c["rx_bytes"] += len(data)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:
+            c["rx_errors"] += 1
+            msgs = []
+            parser.buf, parser.buf_index = bytearray(), 0
+            parser.expected_length = m.HEADER_LEN_V1 + 2
+        if datagram and parser.buf_len() > 0:
+            c["rx_malformed"] += 1  # truncated packet at the end of a datagram
+            parser.buf, parser.buf_index = bytearray(), 0
+            parser.expected_length = m.HEADER_LEN_V1 + 2
+        now = srv.sim_now()
+        for msg in msgs:
+            t = msg.get_type()
+            if t == "BAD_DATA":
+                reason = str(getattr(msg, "reason", ""))
+                c["rx_bad_crc" if "CRC" in reason.upper() else "rx_malformed"] += 1
+                continue
+            if t.startswith("UNKNOWN"):
+                c["rx_unknown_msg"] += 1
+                continue
+            c["rx_packets"] += 1
+            try:
+                replies = srv.swarm.handle(self.index, msg, now)
+            except Exception:  # never let one message kill the simulator
+                c["rx_errors"] += 1
+                continue
+            for r in replies:
+                self.send(r)
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: _Link) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:  # noqa: D401
+        self.link.server.counters["rx_datagrams"] += 1
+        self.link.remote = (addr[0], addr[1])  # answer where traffic came from
+        self.link.feed(self.link.udp_parser, data, datagram=True)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP "port unreachable" while nobody listens on the remote port yet: harmless, not counted
+        pass
+
+
+class SitlServer:
+    """The SITL swarm on loopback sockets, driven by one asyncio loop.
+
+    Usage::
+
+        srv = SitlServer(cfg)
+        await srv.start()            # binds every endpoint; srv.endpoints lists them
+        await srv.run(stop_event)    # ticks until stop_event is set, then closes
+    """
+
+    def __init__(self, cfg: SitlConfig, *, swarm: Swarm | None = None, truth_log: TextIO | None = None) -> None:
+        self.cfg = cfg
+        self._truth_file: TextIO | None = None
+        if truth_log is None and cfg.truth_log:
+            self._truth_file = open(cfg.truth_log, "w", encoding="utf-8")
+            truth_log = self._truth_file
+        self.swarm = swarm if swarm is not None else Swarm(cfg, truth_log=truth_log)
+        self.counters = dict.fromkeys(EDGE_COUNTER_NAMES, 0)
+        self.links = [_Link(self, i) for i in range(cfg.n_vehicles)]
+        self.endpoints: list[str] = []
+        self._t0: float | None = None
+        self._started = False
+        self.tick_lag_s: list[float] = []
+        """Per-tick start lag behind schedule (s), kept when ``record_lag`` is True."""
+        self.record_lag = False
+        self.busy_s = 0.0
+        """Seconds spent inside ticks (stepping + encoding + sending)."""
+
+    def sim_now(self) -> float:
+        """Simulated seconds since start (wall time x speedup)."""
+        if self._t0 is None:
+            return 0.0
+        return (time.monotonic() - self._t0) * self.cfg.speedup
+
+    async def start(self) -> list[str]:
+        """Bind all endpoints; returns their descriptions (``udp 127.0.0.1:14580 -> 127.0.0.1:14540 sysid 1``)."""
+        loop = asyncio.get_running_loop()
+        cfg = self.cfg
+        try:
+            for link in self.links:
+                i = link.index
+                if cfg.autopilot == "px4":
+                    tr, _ = await loop.create_datagram_endpoint(lambda lk=link: _UdpProtocol(lk), local_addr=(cfg.host, cfg.udp_local_port(i)))
+                    link.udp = tr  # type: ignore[assignment]
+                    link.remote = (cfg.host, cfg.udp_remote_port(i))
+                    lp = tr.get_extra_info("sockname")[1]
+                    link.endpoint = f"sysid {link.sysid}: udp {cfg.host}:{lp} -> {cfg.host}:{cfg.udp_remote_port(i)}"
+                else:
+                    srv = await asyncio.start_server(lambda r, w, lk=link: self._client(lk, r, w), cfg.host, cfg.tcp_port(i))
+                    link.tcp_server = srv
+                    port = srv.sockets[0].getsockname()[1]
+                    link.endpoint = f"sysid {link.sysid}: tcp {cfg.host}:{port} (server)"
+                self.endpoints.append(link.endpoint)
+        except OSError:
+            await self.close()
+            raise
+        self._t0 = time.monotonic()
+        self._started = True
+        return self.endpoints
+
+    def local_ports(self) -> list[int]:
+        """Bound port of every vehicle (UDP local port or TCP server port)."""
+        out = []
+        for link in self.links:
+            if link.udp is not None:
+                out.append(link.udp.get_extra_info("sockname")[1])
+            elif link.tcp_server is not None:
+                out.append(link.tcp_server.sockets[0].getsockname()[1])
+        return out
+
+    async def _client(self, link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        link.clients.add(writer)
+        parser = _new_parser(link.sysid)
+        try:
+            while True:
+                data = await reader.read(65536)
+                if not data:
+                    break
+                link.feed(parser, data, datagram=False)
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            link.clients.discard(writer)
+            writer.close()
+
+    def tick_once(self) -> None:
+        """One simulator tick at the current simulated time: physics + telemetry due."""
+        t = time.perf_counter()
+        out = self.swarm.tick(self.sim_now())
+        links = self.links
+        for i, msg in out:
+            links[i].send(msg)
+        self.counters["ticks"] += 1
+        self.busy_s += time.perf_counter() - t
+
+    async def run(self, stop: asyncio.Event, *, duration_s: float | None = None) -> None:
+        """Tick at ``tick_rate_hz`` until ``stop`` is set (or ``duration_s`` wall seconds pass), then close.
+
+        A tick is *late* when it starts more than half a period after its
+        scheduled time; more than 5 periods behind, the schedule jumps ahead
+        (those ticks are counted as skipped; simulated time stays wall-clock).
+        """
+        if not self._started:
+            await self.start()
+        period = 1.0 / self.cfg.tick_rate_hz
+        start = time.monotonic()
+        k = 0
+        try:
+            while not stop.is_set():
+                if duration_s is not None and time.monotonic() - start >= duration_s:
+                    break
+                sched = start + k * period
+                delay = sched - time.monotonic()
+                if delay > 0:
+                    try:
+                        await asyncio.wait_for(stop.wait(), timeout=delay)
+                        break
+                    except asyncio.TimeoutError:
+                        pass
+                lag = time.monotonic() - sched
+                if self.record_lag:
+                    self.tick_lag_s.append(lag)
+                if lag > 0.5 * period:
+                    self.counters["late_ticks"] += 1
+                self.tick_once()
+                k += 1
+                if lag > 5 * period:
+                    jump = int(lag / period)
+                    self.counters["skipped_ticks"] += jump
+                    k += jump
+                await asyncio.sleep(0)  # let pending datagrams in
+        finally:
+            await self.close()
+
+    async def close(self) -> None:
+        """Close every socket and the truth log. Idempotent."""
+        for link in self.links:
+            if link.udp is not None:
+                link.udp.close()
+                link.udp = None
+            for w in list(link.clients):
+                w.close()
+            link.clients.clear()
+            if link.tcp_server is not None:
+                link.tcp_server.close()
+                try:
+                    await asyncio.wait_for(link.tcp_server.wait_closed(), timeout=1.0)
+                except (asyncio.TimeoutError, Exception):
+                    pass
+                link.tcp_server = None
+        if self._truth_file is not None:
+            try:
+                self._truth_file.close()
+            except OSError:
+                pass
+            self._truth_file = None
+
+    def all_counters(self) -> dict[str, int]:
+        """Edge counters plus the vehicles' state-machine counters."""
+        d = dict(self.counters)
+        for k, v in self.swarm.counters().items():
+            d[f"vehicle_{k}"] = v
+        return d
+
+
+class SitlThread:
+    """A :class:`SitlServer` on its own event loop in a background thread.
+
+    ``with SitlThread(cfg) as sitl: ...`` starts it (binding errors are raised in
+    the caller), ``sitl.ports`` are the bound ports; leaving stops it (bounded
+    wait). ``sitl.call(fn)`` runs ``fn(server)`` on the loop thread and returns its result.
+    """
+
+    def __init__(self, cfg: SitlConfig, *, start_timeout_s: float = 10.0, truth_log: TextIO | None = None) -> None:
+        self.cfg = cfg
+        self.start_timeout_s = start_timeout_s
+        self._truth_log = truth_log
+        self.server: SitlServer | None = None
+        self.ports: list[int] = []
+        self.endpoints: list[str] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="swarmguard-sitl", daemon=True)
+
+    def _main(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._amain())
+        except BaseException as exc:  # surfaced to the starter
+            self._error = exc
+            self._ready.set()
+        finally:
+            loop.close()
+
+    async def _amain(self) -> None:
+        self._stop = asyncio.Event()
+        self.server = SitlServer(self.cfg, truth_log=self._truth_log)
+        try:
+            self.endpoints = await self.server.start()
+        except BaseException as exc:
+            self._error = exc
+            self._ready.set()
+            return
+        self.ports = self.server.local_ports()
+        self._ready.set()
+        await self.server.run(self._stop)
+
+    def start(self) -> "SitlThread":
+        self._thread.start()
+        if not self._ready.wait(self.start_timeout_s):
+            raise TimeoutError("SITL did not start in time")
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def call(self, fn: Any, timeout_s: float = 5.0) -> Any:
+        """Run ``fn(server)`` on the SITL's loop thread; returns its result."""
+        assert self._loop is not None and self.server is not None
+        fut = asyncio.run_coroutine_threadsafe(_acall(fn, self.server), self._loop)
+        return fut.result(timeout_s)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:
+                pass
+        self._thread.join(timeout_s)
+
+    def __enter__(self) -> "SitlThread":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+async def _acall(fn: Any, server: SitlServer) -> Any:
+    return fn(server)
+
