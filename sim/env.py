@@ -1,0 +1,330 @@
+"""Batched multi-agent environments: ``make_env(name, ...) -> VecEnv``.
+
+B independent environments of one scenario, stepped together in torch with
+the batch dimension first and no Python loop over agents, entities or envs.
+Physics, rewards and observations are mpe2's (see ``sim.scenarios``); the
+equivalence is tested against mpe2 itself (``tests/test_sim_mpe2_equivalence.py``).
+
+Communication (``sim.comm``): when an attack or sensor noise is configured,
+every agent reports the absolute position of every entity to its team, liars'
+reports are corrupted (``sim.attacks``), each receiver fuses the reports with
+the ``fusion`` (default :class:`sim.comm.MeanFusion`) and its observation of
+other entities is ``estimate - own true position``. Own position and velocity
+(and the prey velocities in predator-prey) are always true. With
+``attack=None`` and ``sensor_noise=0`` the communication path is skipped and
+observations are exactly mpe2's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from sim.attacks import AttackConfig, apply_attack, sample_malicious
+from sim.comm import Fusion, MeanFusion, perceive
+from sim.physics import contact_forces, integrate
+from sim.scenarios import DISCRETE_DIRECTIONS, SCENARIOS, Scenario
+
+__all__ = ["VecEnv", "make_env", "SCENARIO_NAMES"]
+
+SCENARIO_NAMES = tuple(SCENARIOS)
+"""Scenario names accepted by :func:`make_env`."""
+
+
+class VecEnv:
+    """B environments of one scenario, stepped together (see module docstring).
+
+    Attributes:
+        n_envs (B), n_agents (N), obs_dim (max over agents), obs_dims (per agent),
+        n_actions (5), max_cycles, agent_names, device, dtype, scenario,
+        continuous_actions, attack, fusion, sensor_noise, generator.
+    State (read-only for callers; use :meth:`set_state` to write):
+        agent_pos, agent_vel ``(B, N, 2)``, landmark_pos ``(B, L, 2)``,
+        malicious ``(B, N)`` bool, t (steps taken this episode).
+    """
+
+    n_actions = 5
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        n_envs: int,
+        max_cycles: int,
+        continuous_actions: bool,
+        attack: AttackConfig | None,
+        fusion: Fusion | None,
+        sensor_noise: float,
+        generator: torch.Generator | None,
+        device: torch.device | str,
+        dtype: torch.dtype,
+    ) -> None:
+        if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
+            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+        if not isinstance(max_cycles, int) or isinstance(max_cycles, bool) or max_cycles < 1:
+            raise ValueError(f"max_cycles must be an int >= 1, got {max_cycles!r}")
+        if not isinstance(sensor_noise, (int, float)) or not math.isfinite(sensor_noise) or sensor_noise < 0:
+            raise ValueError(f"sensor_noise must be a finite number >= 0, got {sensor_noise!r}")
+        if attack is not None and not isinstance(attack, AttackConfig):
+            raise TypeError(f"attack must be an AttackConfig or None, got {type(attack).__name__}")
+        if fusion is not None and not callable(fusion):
+            raise TypeError(f"fusion must be callable (the Fusion protocol), got {type(fusion).__name__}")
+        self.device = torch.device(device)
+        if generator is None:
+            generator = torch.Generator(device=self.device)
+        elif not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        self.scenario = scenario
+        self.n_envs = n_envs
+        self.n_agents = scenario.n_agents
+        self.n_landmarks = scenario.n_landmarks
+        self.obs_dims = scenario.obs_dims
+        self.obs_dim = scenario.obs_dim
+        self.agent_names = scenario.agent_names
+        self.max_cycles = max_cycles
+        self.continuous_actions = bool(continuous_actions)
+        self.attack = attack
+        self.fusion: Fusion = fusion if fusion is not None else MeanFusion()
+        self._team_fusion = MeanFusion()
+        self.sensor_noise = float(sensor_noise)
+        self.generator = generator
+        self.dtype = dtype
+        self.comm_active = attack is not None or self.sensor_noise > 0
+        if attack is not None and attack.malicious is not None:
+            bad = [i for i in attack.malicious if i >= self.n_agents]
+            if bad:
+                raise ValueError(f"attack.malicious: indices {bad} out of range for {self.n_agents} agents")
+
+        s = scenario
+        self._dirs = torch.tensor(DISCRETE_DIRECTIONS, device=self.device, dtype=dtype)  # (5, 2)
+        self._accel = s.agent_accel.to(dtype).unsqueeze(-1)  # (N, 1)
+        self._max_speed = s.agent_max_speed.to(dtype) if s.has_max_speed else None
+        self._all_collide = s.collide_index.numel() == s.n_entities
+        self._agents_only_collide = bool(torch.equal(s.collide_index, torch.arange(s.n_agents, device=self.device)))
+        if not (self._all_collide or self._agents_only_collide):
+            raise NotImplementedError("scenario collide sets other than 'agents' or 'all' are not supported")
+        self._collide_size = s.entity_size.to(dtype) if self._all_collide else s.agent_size.to(dtype)
+        self._self_entity = torch.arange(self.n_agents, device=self.device)
+        self._swarm_index = torch.nonzero(s.swarm).squeeze(1)
+        self._single_team = len(s.teams) == 1 and s.teams[0].numel() == self.n_agents
+        self._done = torch.zeros(n_envs, dtype=torch.bool, device=self.device)
+        self._done_true = torch.ones(n_envs, dtype=torch.bool, device=self.device)
+        self.t = 0
+        self.agent_pos, self.landmark_pos = s.sample_state(n_envs, self.generator, dtype)
+        self.agent_vel = torch.zeros_like(self.agent_pos)
+        self.malicious = torch.zeros(n_envs, self.n_agents, dtype=torch.bool, device=self.device)
+        self._needs_reset = True
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None) -> Tensor:
+        """Start new episodes in all envs. A seed reseeds the env's own generator.
+
+        Returns:
+            obs ``(B, N, obs_dim)``.
+        """
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+        agent_pos, landmark_pos = self.scenario.sample_state(self.n_envs, self.generator, self.dtype)
+        return self.set_state(agent_pos, None, landmark_pos)
+
+    def set_state(self, agent_pos: Tensor, agent_vel: Tensor | None = None, landmark_pos: Tensor | None = None) -> Tensor:
+        """Start new episodes from a given state (t = 0); liars are redrawn.
+
+        Args:
+            agent_pos: ``(B, N, 2)``; agent_vel: ``(B, N, 2)`` or None (zeros);
+            landmark_pos: ``(B, L, 2)`` or None (keep the current landmarks).
+        Returns:
+            obs ``(B, N, obs_dim)``.
+        """
+        B, N, L = self.n_envs, self.n_agents, self.n_landmarks
+        kw = dict(device=self.device, dtype=self.dtype)
+        agent_pos = torch.as_tensor(agent_pos, **kw)
+        if agent_pos.shape != (B, N, 2):
+            raise ValueError(f"agent_pos must be (B, N, 2)={(B, N, 2)}, got {tuple(agent_pos.shape)}")
+        agent_vel = torch.zeros_like(agent_pos) if agent_vel is None else torch.as_tensor(agent_vel, **kw)
+        if agent_vel.shape != (B, N, 2):
+            raise ValueError(f"agent_vel must be (B, N, 2)={(B, N, 2)}, got {tuple(agent_vel.shape)}")
+        if landmark_pos is not None:
+            landmark_pos = torch.as_tensor(landmark_pos, **kw)
+            if landmark_pos.shape != (B, L, 2):
+                raise ValueError(f"landmark_pos must be (B, L, 2)={(B, L, 2)}, got {tuple(landmark_pos.shape)}")
+            self.landmark_pos = landmark_pos.clone()
+        for name, x in (("agent_pos", agent_pos), ("agent_vel", agent_vel), ("landmark_pos", self.landmark_pos)):
+            if not torch.isfinite(x).all():
+                raise ValueError(f"{name} contains NaN or inf")
+        self.agent_pos = agent_pos.clone()
+        self.agent_vel = agent_vel.clone()
+        self.t = 0
+        if self.attack is not None:
+            self.malicious = sample_malicious(self.attack, B, N, self._swarm_index, self.generator, self.device)
+        reset = getattr(self.fusion, "reset", None)
+        if callable(reset):
+            reset(None)
+        self._needs_reset = False
+        obs, _ = self._observe()
+        return obs
+
+    def step(self, actions: Tensor | np.ndarray) -> tuple[Tensor, Tensor, Tensor, dict[str, Any]]:
+        """Advance all envs by one step.
+
+        Args:
+            actions: ``(B, N)`` int in ``[0, 5)`` (no-op, -x, +x, -y, +y), or
+                ``(B, N, 5)`` float (clipped to [0, 1]) when ``continuous_actions``.
+        Returns:
+            obs ``(B, N, obs_dim)``, reward ``(B, N)``, done ``(B,)`` bool (all True at
+            ``max_cycles``; then call :meth:`reset`), info (see :func:`make_env`).
+        """
+        if self._needs_reset:
+            raise RuntimeError("episode is over (or never started): call reset() before step()")
+        u = self._action_force(actions)  # (B, N, 2)
+        s = self.scenario
+        if self._all_collide:
+            ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)
+            f = contact_forces(ent, self._collide_size)[:, : self.n_agents]
+        else:
+            f = contact_forces(self.agent_pos, self._collide_size)
+        self.agent_pos, self.agent_vel = integrate(self.agent_pos, self.agent_vel, u + f, max_speed=self._max_speed)
+        self.t += 1
+        reward, collisions, extras = s.reward(self.agent_pos, self.landmark_pos)
+        obs, true_obs = self._observe()
+        if self.t >= self.max_cycles:
+            done = self._done_true
+            self._needs_reset = True
+        else:
+            done = self._done
+        info: dict[str, Any] = {
+            "malicious": self.malicious,
+            "true_obs": true_obs,
+            "collisions": collisions,
+            "t": self.t,
+            **extras,
+        }
+        return obs, reward, done.clone(), info
+
+    # ------------------------------------------------------------ internals
+    def _action_force(self, actions: Tensor | np.ndarray) -> Tensor:
+        a = torch.as_tensor(actions, device=self.device)
+        B, N = self.n_envs, self.n_agents
+        if self.continuous_actions:
+            if a.shape != (B, N, 5) or not a.is_floating_point():
+                raise ValueError(f"continuous actions must be float (B, N, 5)={(B, N, 5)}, got {a.dtype} {tuple(a.shape)}")
+            if torch.isnan(a).any():
+                raise ValueError("continuous actions contain NaN")
+            a = a.to(self.dtype).clamp(0.0, 1.0)
+            u = torch.stack([a[..., 2] - a[..., 1], a[..., 4] - a[..., 3]], dim=-1)
+        else:
+            if a.shape != (B, N) or a.is_floating_point() or a.dtype == torch.bool:
+                raise ValueError(f"discrete actions must be int (B, N)={(B, N)}, got {a.dtype} {tuple(a.shape)}")
+            if ((a < 0) | (a >= 5)).any():
+                raise ValueError(f"discrete actions must be in [0, 5), got min {int(a.min())}, max {int(a.max())}")
+            u = self._dirs[a]
+        return u * self._accel
+
+    def _observe(self) -> tuple[Tensor, Tensor]:
+        """``(obs, true_obs)``, each ``(B, N, obs_dim)``; the same tensor when comm is off."""
+        s = self.scenario
+        B, N = self.n_envs, self.n_agents
+        ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
+        E = ent.shape[1]
+        truth = ent.unsqueeze(1).expand(B, N, E, 2)
+        true_obs = s.observation(self.agent_pos, self.agent_vel, truth)
+        if not self.comm_active:
+            return true_obs, true_obs
+        own = perceive(ent, N, self.sensor_noise, self.generator)  # (B, N, E, 2)
+        if self.attack is not None:
+            reports = apply_attack(own, self.malicious, self.attack, self.generator, self.t, self_entity=self._self_entity)
+        else:
+            reports = own
+        if self._single_team:
+            est = self.fusion(own, reports, None)
+        else:
+            est = torch.empty(B, N, E, 2, device=self.device, dtype=self.dtype)
+            for team in s.teams:  # at most 2 teams: predators, prey
+                fuse = self.fusion if bool(s.swarm[team[0]]) else self._team_fusion
+                est[:, team] = fuse(own[:, team], reports[:, team], None)
+        if est.shape != (B, N, E, 2):
+            raise ValueError(f"fusion returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
+        obs = s.observation(self.agent_pos, self.agent_vel, est)
+        return obs, true_obs
+
+
+def make_env(
+    name: str,
+    *,
+    n_envs: int = 1,
+    n_agents: int | None = None,
+    max_cycles: int = 25,
+    continuous_actions: bool = False,
+    attack: AttackConfig | None = None,
+    fusion: Fusion | None = None,
+    sensor_noise: float = 0.0,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    **scenario_kwargs: Any,
+) -> VecEnv:
+    """Build a batched environment.
+
+    Args:
+        name: ``"cooperative_navigation"`` (mpe2 simple_spread_v3) or ``"predator_prey"``
+            (mpe2 simple_tag_v3).
+        n_envs: B.
+        n_agents: N. Cooperative navigation: agents = landmarks (default 3). Predator-prey:
+            predators + prey; sets ``num_adversaries = n_agents - num_good`` (default 3 + 1).
+        max_cycles: episode length in steps (mpe2 default 25).
+        continuous_actions: ``(B, N, 5)`` float actions in [0, 1] instead of ``(B, N)`` int.
+        attack: who lies and how (:class:`sim.attacks.AttackConfig`); None = everyone honest.
+        fusion: how receivers fuse reports (:class:`sim.comm.Fusion`); None = :class:`MeanFusion`.
+            It serves the scenario's swarm team (predator-prey: the predators); other teams use
+            MeanFusion.
+        sensor_noise: std of Gaussian noise on every perceived position (world units).
+        generator: torch RNG for initial states, liar draws, noise and attacks (default: a fresh one).
+        device: torch device for all tensors.
+        dtype: float dtype of the state (float32 default; float64 for exact comparisons).
+        **scenario_kwargs: cooperative navigation: ``local_ratio``; predator-prey:
+            ``num_good``, ``num_adversaries``, ``num_obstacles``.
+
+    Returns:
+        a :class:`VecEnv`. ``info`` from ``step``: ``malicious (B, N)`` bool (evaluation only),
+        ``true_obs (B, N, obs_dim)``, ``collisions (B, N)``, ``t`` and scenario extras
+        (cooperative navigation: ``occupied_landmarks``, ``min_dists``; predator-prey: ``captures``).
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {list(SCENARIOS)}")
+    scen_cls, cfg_cls = SCENARIOS[name]
+    known = {f for f in cfg_cls.__dataclass_fields__}
+    unknown = sorted(set(scenario_kwargs) - known)
+    if unknown:
+        raise TypeError(f"unknown argument {unknown[0]!r} for scenario {name!r}; scenario arguments: {sorted(known - {'n_agents'})}")
+    kwargs = dict(scenario_kwargs)
+    if name == "cooperative_navigation":
+        if n_agents is not None:
+            kwargs["n_agents"] = n_agents
+    elif n_agents is not None:
+        if not isinstance(n_agents, int) or isinstance(n_agents, bool):
+            raise ValueError(f"n_agents must be an int, got {n_agents!r}")
+        num_good = kwargs.get("num_good", 1)
+        n_adv = n_agents - num_good if isinstance(num_good, int) else None
+        if "num_adversaries" in kwargs and kwargs["num_adversaries"] != n_adv:
+            raise ValueError(f"n_agents={n_agents} != num_adversaries + num_good = {kwargs['num_adversaries']} + {num_good}")
+        kwargs["num_adversaries"] = n_adv
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"dtype must be a torch float dtype, got {dtype!r}")
+    cfg = cfg_cls(**kwargs)
+    scenario = scen_cls(cfg, device=device, dtype=dtype)
+    return VecEnv(
+        scenario,
+        n_envs=n_envs,
+        max_cycles=max_cycles,
+        continuous_actions=continuous_actions,
+        attack=attack,
+        fusion=fusion,
+        sensor_noise=sensor_noise,
+        generator=generator,
+        device=device,
+        dtype=dtype,
+    )

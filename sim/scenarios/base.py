@@ -1,0 +1,88 @@
+"""The scenario interface: static entity properties, initial states, observations, rewards.
+
+A scenario holds only constant tensors (sizes, accelerations, team masks) and
+pure functions of the batched state; the state itself lives in
+:class:`sim.env.VecEnv`. Entities are ordered as in mpe2's ``world.entities``:
+the N agents first, then the L landmarks, so entity index ``i < N`` is agent i.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+__all__ = ["DISCRETE_DIRECTIONS", "Scenario", "others_index"]
+
+DISCRETE_DIRECTIONS = ((0.0, 0.0), (-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0))
+"""Unit force direction of mpe2's Discrete(5) actions: no-op, -x, +x, -y, +y."""
+
+
+def others_index(n: int, device: torch.device | str = "cpu") -> Tensor:
+    """``(n, n-1)`` int64: row i lists ``0..n-1`` without i, in order (mpe2's "others")."""
+    full = torch.arange(n, device=device).expand(n, n)
+    keep = ~torch.eye(n, dtype=torch.bool, device=device)
+    return full[keep].reshape(n, n - 1)
+
+
+class Scenario(ABC):
+    """Static description and task logic of one scenario (see module docstring).
+
+    Attributes (set by subclasses, all on ``device``):
+        name: scenario name (``make_env``'s ``name``).
+        mpe2_name: the equivalent mpe2 environment.
+        n_agents: N. n_landmarks: L. dim_p: 2.
+        agent_names: mpe2's agent names, length N.
+        obs_dims: per-agent observation length (mpe2's); ``obs_dim = max(obs_dims)``.
+        agent_size, agent_accel, agent_max_speed: ``(N,)`` (``inf`` = no limit).
+        landmark_size: ``(L,)``.
+        entity_size: ``(N + L,)``; collide_index: int64 indices of colliding entities.
+        swarm: ``(N,)`` bool, the team the ``fusion`` defends and liars are drawn from under ``fraction``.
+        teams: tuple of int64 agent-index tensors; reports are exchanged within a team.
+    """
+
+    name: str
+    mpe2_name: str
+    n_agents: int
+    n_landmarks: int
+    dim_p: int = 2
+    agent_names: tuple[str, ...]
+    obs_dims: tuple[int, ...]
+    agent_size: Tensor
+    agent_accel: Tensor
+    agent_max_speed: Tensor
+    landmark_size: Tensor
+    entity_size: Tensor
+    collide_index: Tensor
+    swarm: Tensor
+    teams: tuple[Tensor, ...]
+
+    @property
+    def obs_dim(self) -> int:
+        return max(self.obs_dims)
+
+    @property
+    def n_entities(self) -> int:
+        return self.n_agents + self.n_landmarks
+
+    @abstractmethod
+    def sample_state(self, n_envs: int, generator: torch.Generator | None, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """Initial ``agent_pos (B, N, 2)`` and ``landmark_pos (B, L, 2)`` (velocities start at 0)."""
+
+    @abstractmethod
+    def observation(self, agent_pos: Tensor, agent_vel: Tensor, est: Tensor) -> Tensor:
+        """``(B, N, obs_dim)`` observations, zero-padded past each agent's ``obs_dims[i]``.
+
+        Args:
+            agent_pos, agent_vel: ``(B, N, 2)`` true own state.
+            est: ``(B, N, N + L, 2)``: receiver i's estimate of every entity's absolute position.
+        """
+
+    @abstractmethod
+    def reward(self, agent_pos: Tensor, landmark_pos: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """``reward (B, N)``, ``collisions (B, N)`` and scenario extras for ``info``, from the new state."""
+
+    def _agent_distances(self, agent_pos: Tensor) -> Tensor:
+        """``(B, N, N)`` pairwise agent distances."""
+        return torch.linalg.vector_norm(agent_pos.unsqueeze(2) - agent_pos.unsqueeze(1), dim=-1)

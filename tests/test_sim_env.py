@@ -1,0 +1,162 @@
+"""sim.make_env / VecEnv: the contract (shapes, done, info, seeding, errors) and the comm path."""
+
+import numpy as np
+import pytest
+import torch
+
+import sim
+from sim import AttackConfig, BiasAttack, ReplacementAttack, make_env
+
+
+@pytest.mark.parametrize(
+    "name,n,obs_dims",
+    [
+        ("cooperative_navigation", 3, (18,) * 3),
+        ("cooperative_navigation", 9, (54,) * 9),
+        ("predator_prey", 4, (16, 16, 16, 14)),
+    ],
+)
+def test_contract_shapes_and_episode_end(name, n, obs_dims):
+    env = make_env(name, n_envs=5, n_agents=n, max_cycles=4)
+    assert (env.n_envs, env.n_agents, env.n_actions, env.max_cycles) == (5, n, 5, 4)
+    assert env.obs_dims == obs_dims and env.obs_dim == max(obs_dims)
+    obs = env.reset(seed=1)
+    assert obs.shape == (5, n, env.obs_dim) and obs.dtype == torch.float32
+    g = torch.Generator().manual_seed(0)
+    for t in range(4):
+        obs, rew, done, info = env.step(torch.randint(0, 5, (5, n), generator=g))
+        assert obs.shape == (5, n, env.obs_dim)
+        assert rew.shape == (5, n) and rew.dtype == torch.float32
+        assert done.shape == (5,) and done.dtype == torch.bool
+        assert done.all().item() == (t == 3)
+        assert info["malicious"].shape == (5, n) and not info["malicious"].any()
+        assert info["true_obs"].shape == obs.shape and torch.equal(info["true_obs"], obs)
+        assert info["collisions"].shape == (5, n)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(torch.zeros(5, n, dtype=torch.int64))
+    env.reset()
+    env.step(torch.zeros(5, n, dtype=torch.int64))
+
+
+def test_predator_prey_names_and_padding():
+    env = make_env("predator_prey", n_envs=2)
+    assert env.agent_names == ("adversary_0", "adversary_1", "adversary_2", "agent_0")
+    obs = env.reset(seed=0)
+    assert (obs[:, 3, 14:] == 0).all()
+    with pytest.raises(ValueError, match="num_adversaries"):
+        make_env("predator_prey", n_agents=5, num_adversaries=2)
+    assert make_env("predator_prey", n_agents=6, num_good=2).agent_names[-2:] == ("agent_0", "agent_1")
+
+
+def test_seeding_is_reproducible_and_explicit():
+    a = make_env("cooperative_navigation", n_envs=3)
+    b = make_env("cooperative_navigation", n_envs=3)
+    torch.testing.assert_close(a.reset(seed=7), b.reset(seed=7))
+    assert not torch.equal(a.reset(seed=7), a.reset(seed=8))
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    c = make_env("cooperative_navigation", n_envs=3, generator=g1)
+    d = make_env("cooperative_navigation", n_envs=3, generator=g2)
+    torch.testing.assert_close(c.reset(), d.reset())
+
+
+def test_bad_inputs_give_clear_errors():
+    env = make_env("cooperative_navigation", n_envs=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"\[0, 5\)"):
+        env.step(torch.full((2, 3), 5))
+    with pytest.raises(ValueError, match="int"):
+        env.step(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="B, N"):
+        env.step(torch.zeros(3, 3, dtype=torch.int64))
+    cont = make_env("cooperative_navigation", n_envs=2, continuous_actions=True)
+    cont.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        cont.step(torch.full((2, 3, 5), float("nan")))
+    # out-of-range continuous actions are clipped to [0, 1], as mpe2's wrapper does
+    o1 = cont.step(torch.full((2, 3, 5), 3.0))[0]
+    cont.reset(seed=0)
+    o2 = cont.step(torch.ones(2, 3, 5))[0]
+    torch.testing.assert_close(o1, o2)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        make_env("nope")
+    with pytest.raises(TypeError, match="local_ratoi"):
+        make_env("cooperative_navigation", local_ratoi=0.2)
+    with pytest.raises(ValueError, match="local_ratio"):
+        make_env("cooperative_navigation", local_ratio=2.0)
+    with pytest.raises(ValueError, match="sensor_noise"):
+        make_env("cooperative_navigation", sensor_noise=-1.0)
+    with pytest.raises(ValueError, match="out of range"):
+        make_env("cooperative_navigation", attack=AttackConfig(BiasAttack(), malicious=(5,)))
+    with pytest.raises(ValueError, match="NaN"):
+        env.set_state(torch.full((2, 3, 2), float("nan")))
+
+
+def test_numpy_actions_accepted():
+    env = make_env("cooperative_navigation", n_envs=2)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.zeros((2, 3), dtype=np.int64))
+    assert obs.shape == (2, 3, 18)
+
+
+def test_attack_corrupts_obs_liars_only_in_info():
+    cfg = AttackConfig(BiasAttack(mu=5.0, sigma=1.0), malicious=(1,))
+    env = make_env("cooperative_navigation", n_envs=4, n_agents=3, attack=cfg)
+    clean = make_env("cooperative_navigation", n_envs=4, n_agents=3)
+    obs = env.reset(seed=0)
+    clean_obs = clean.reset(seed=0)
+    torch.testing.assert_close(env.agent_pos, clean.agent_pos)
+    a = torch.zeros(4, 3, dtype=torch.int64)
+    obs, rew, _, info = env.step(a)
+    clean_obs, clean_rew, _, _ = clean.step(a)
+    # same physics and rewards; true_obs equals the clean obs
+    torch.testing.assert_close(rew, clean_rew)
+    torch.testing.assert_close(info["true_obs"], clean_obs)
+    # own vel/pos are true; relative positions are shifted by the mean of the bias (1 of 3 reporters lies)
+    torch.testing.assert_close(obs[..., :4], clean_obs[..., :4])
+    shift = (obs[..., 4:14] - clean_obs[..., 4:14]).mean()
+    assert 5.0 / 3 - 0.5 < shift.item() < 5.0 / 3 + 0.5
+    # comm slots stay zero; liars visible in info only
+    assert (obs[..., 14:] == 0).all()
+    assert info["malicious"][:, 1].all() and not info["malicious"][:, [0, 2]].any()
+
+
+def test_fraction_draws_liars_per_env_from_the_swarm():
+    cfg = AttackConfig(ReplacementAttack(), fraction=0.5)
+    env = make_env("predator_prey", n_envs=64, attack=cfg)
+    env.reset(seed=0)
+    m = env.malicious
+    assert (m.sum(1) == 2).all()  # floor(0.5 * 3 predators + 0.5) = 2
+    assert not m[:, 3].any()  # the prey is not in the swarm
+    assert len({tuple(r.tolist()) for r in m}) > 1  # drawn per env
+
+
+def test_sensor_noise_without_attack_and_custom_fusion():
+    calls = []
+
+    class OwnOnly:
+        def __call__(self, own, reports, mask):
+            calls.append(reports.shape)
+            return own
+
+        def reset(self, env_mask=None):
+            calls.append("reset")
+
+    env = make_env("predator_prey", n_envs=2, sensor_noise=0.1, fusion=OwnOnly())
+    obs = env.reset(seed=0)
+    _, _, _, info = env.step(torch.zeros(2, 4, dtype=torch.int64))
+    assert "reset" in calls and (2, 3, 6, 2) in calls  # fusion serves the 3 predators
+    diff = (info["true_obs"] - env._observe()[0]).abs()
+    assert diff[..., 4:].max() > 0  # noisy relative positions
+    assert diff[..., :4].max() == 0  # own state true
+
+
+def test_device_and_dtype_honoured():
+    env = make_env("cooperative_navigation", n_envs=2, device="cpu", dtype=torch.float64)
+    obs = env.reset(seed=0)
+    assert obs.dtype == torch.float64 and obs.device.type == "cpu"
+    assert env.device == torch.device("cpu")
+
+
+def test_exports():
+    assert callable(sim.make_env) and callable(sim.apply_attack)
+    assert set(sim.SCENARIO_NAMES) == {"cooperative_navigation", "predator_prey"}
