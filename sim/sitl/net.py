@@ -388,3 +388,63 @@ class SitlThread:
 async def _acall(fn: Any, server: SitlServer) -> Any:
     return fn(server)
 
+
+
+def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = None) -> dict[str, int]:
+    """Run the SITL in this thread until Ctrl-C / SIGTERM (or ``duration_s``); returns the counters.
+
+    ``on_ready(endpoints)`` is called once every endpoint is bound.
+    """
+    import signal
+
+    async def _main() -> dict[str, int]:
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+                installed.append(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+        srv = SitlServer(cfg)
+        try:
+            eps = await srv.start()
+            if on_ready is not None:
+                on_ready(eps)
+            await srv.run(stop, duration_s=duration_s)
+        finally:
+            await srv.close()
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+        return srv.all_counters()
+
+    return asyncio.run(_main())
+
+
+def free_port_block(n: int, *, kind: str = "udp", host: str = "127.0.0.1", stride: int = 1, tries: int = 200, seed: int | None = None) -> int:
+    """A base port such that ``base + k * stride`` (k < n) are all free right now (for tests, benches).
+
+    Probes by binding; another process may still take a port afterwards, so callers keep their own retries.
+    """
+    import random
+    import socket
+
+    rng = random.Random(seed)
+    st = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
+    top = 60000 - stride * n
+    for _ in range(tries):
+        base = rng.randrange(20000, top)
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, st)
+                socks.append(s)
+                s.bind((host, base + k * stride))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError(f"no block of {n} free {kind} ports found")

@@ -313,7 +313,9 @@ class Vehicle:
             if not _is_finite(alt):
                 alt_m = self.takeoff_alt_m
             elif self.px4:
-                alt_m = float(alt) - (self.cfg.home_alt_m - float(s.spawn[i, 2]))  # PX4: param7 is AMSL
+                # PX4: param7 is AMSL; below home it falls back to MIS_TAKEOFF_ALT (as PX4's commander does)
+                home_amsl = self.cfg.home_alt_m - float(s.spawn[i, 2])
+                alt_m = float(alt) - home_amsl if float(alt) > home_amsl + 0.1 else self.takeoff_alt_m
             else:
                 alt_m = float(alt)  # ArduPilot: param7 above home
             if not 0.1 <= alt_m <= 1000.0:
@@ -490,7 +492,7 @@ class Vehicle:
     def on_takeoff_done(self) -> None:
         if self.px4:
             self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_LOITER
-        self._hold_here()
+        self._set_phase(HOLD)  # keep holding the takeoff target
 
     def on_rtl_home(self) -> None:
         self._enter_land()

@@ -1,0 +1,152 @@
+"""``swarmguard sitl``: start a swarm of loopback MAVLink vehicles. Thin layer over :mod:`sim.sitl`."""
+
+from __future__ import annotations
+
+import ast
+import math
+from typing import Any, Optional
+
+import typer
+
+__all__ = ["register", "parse_attack", "parse_ids"]
+
+
+def parse_ids(text: str) -> tuple[int, ...]:
+    """``"2,5-7"`` -> ``(2, 5, 6, 7)``; raises ``ValueError`` naming the bad part."""
+    out: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ValueError(f"--byzantine: {part!r} is not a sysid or a range like 2-4") from None
+    return tuple(out)
+
+
+def _value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def parse_attack(text: str) -> dict[str, Any]:
+    """``"bias,mu=0.5,sigma=0.1"`` or ``"model=replacement,low=-1,high=1"`` -> a dict for ``sim.attacks.attack_from_dict``.
+
+    Values are Python literals (numbers, tuples like ``(1.0,0.0)``); ``inner.<k>=v`` fills an on_off
+    attack's inner model.
+    """
+    d: dict[str, Any] = {}
+    parts = _split_top(text)
+    if parts and "=" not in parts[0]:
+        d["model"] = parts.pop(0).strip()
+    for part in parts:
+        if "=" not in part:
+            raise ValueError(f"--attack: {part!r} is not key=value")
+        k, v = (s.strip() for s in part.split("=", 1))
+        if k.startswith("inner."):
+            d.setdefault("inner", {})[k[6:]] = _value(v)
+        else:
+            d[k] = _value(v)
+    return d
+
+
+def _split_top(text: str) -> list[str]:
+    """Split on commas outside parentheses/brackets."""
+    parts, depth, cur = [], 0, []
+    for ch in text:
+        if ch in "([":
+            depth += 1
+        elif ch in ")]":
+            depth -= 1
+        if ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+        else:
+            cur.append(ch)
+    if "".join(cur).strip():
+        parts.append("".join(cur))
+    return [p for p in parts if p.strip()]
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``swarmguard sitl`` to the CLI."""
+
+    @app.command("sitl")
+    def sitl(
+        vehicles: int = typer.Option(3, "--vehicles", "-n", help="Number of vehicles (sysid 1..N)."),
+        autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
+        speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/)."),
+        byzantine: str = typer.Option("", "--byzantine", help="Sysids that falsify their peer reports, e.g. 2,4-5."),
+        attack: str = typer.Option("bias,mu=0.5,sigma=0.1", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x world-scale)."),
+        host: str = typer.Option("127.0.0.1", "--host", help="Address to bind/send to."),
+        udp_remote_base: int = typer.Option(14540, "--udp-remote-base", help="PX4: vehicle i sends to this port + i*stride."),
+        udp_remote_stride: int = typer.Option(1, "--udp-remote-stride", help="PX4: port step (0: all vehicles to one port, e.g. QGC's 14550)."),
+        udp_local_base: int = typer.Option(14580, "--udp-local-base", help="PX4: vehicle i binds this port + i (0: ephemeral)."),
+        tcp_base: int = typer.Option(5760, "--tcp-base", help="ArduPilot: vehicle i listens on this port + 10*i (0: ephemeral)."),
+        telemetry_rate: float = typer.Option(20.0, "--telemetry-rate", help="Hz of GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE."),
+        tick_rate: float = typer.Option(50.0, "--tick-rate", help="Hz of the simulator loop."),
+        peer_rate: float = typer.Option(10.0, "--peer-rate", help="Hz of SWARM_PEER_REPORT cycles (0: off)."),
+        peer_noise: float = typer.Option(0.0, "--peer-noise", help="Std-dev (m) of the noise on sensed relative positions."),
+        sensing_range: float = typer.Option(math.inf, "--sensing-range", help="Metres; farther entities are not reported."),
+        world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (.toml scenarios, attack parameters)."),
+        truth_log: Optional[str] = typer.Option(None, "--truth-log", help="Write the JSON-lines truth log (true positions, liars, what they sent) here."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks)."),
+        duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many wall seconds (default: until Ctrl-C)."),
+    ) -> None:
+        """Start N simulated multirotors speaking MAVLink 2 on loopback (PX4 or ArduPilot flavour)."""
+        from rich.console import Console
+
+        from sim.sitl.config import SitlConfig
+        from sim.sitl.missions import MissionError, load_mission
+        from sim.sitl.net import serve
+
+        console = Console(stderr=True)
+        try:
+            kw: dict[str, Any] = {}
+            if mission:
+                ms = load_mission(mission, world_scale_m=world_scale)
+                kw["landmarks_ned_m"] = ms.landmarks_ned_m
+                if ms.home is not None:
+                    kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
+            byz = parse_ids(byzantine)
+            attack_cfg = None
+            if byz:
+                from sim.attacks import attack_from_dict
+
+                d = parse_attack(attack)
+                attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
+            cfg = SitlConfig(
+                n_vehicles=vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
+                udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
+                tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
+                peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
+                attack=attack_cfg, truth_log=truth_log, seed=seed, **kw,
+            )
+        except (ValueError, MissionError) as exc:
+            console.print(f"[red]error:[/red] {exc}")
+            raise typer.Exit(2) from None
+
+        def ready(eps: list[str]) -> None:
+            console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks, speedup {cfg.speedup:g}")
+            for e in eps:
+                console.print(f"  {e}")
+            if byz:
+                console.print(f"  byzantine sysids {list(byz)}: {attack}")
+            console.print("Ctrl-C to stop.")
+
+        try:
+            counters = serve(cfg, duration_s=duration, on_ready=ready)
+        except OSError as exc:
+            console.print(f"[red]error:[/red] cannot bind: {exc}")
+            raise typer.Exit(1) from None
+        nz = {k: v for k, v in counters.items() if v}
+        console.print("stopped; counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))

@@ -1,0 +1,242 @@
+"""Landmarks/targets for the SITL world from mission files.
+
+Formats (chosen by suffix):
+
+- ``.plan`` — QGroundControl's JSON plan (``fileType: "Plan"``). Every
+  ``SimpleItem`` of ``mission.items`` that is a position command
+  (NAV_WAYPOINT 16, NAV_LOITER_UNLIM 17, NAV_LOITER_TURNS 18,
+  NAV_LOITER_TIME 19, NAV_LOITER_TO_ALT 31) becomes a landmark at
+  ``params[4:7]`` = (lat, lon, alt); ``mission.plannedHomePosition`` (lat, lon,
+  alt AMSL) becomes home. Takeoff/land/RTL and other non-position commands
+  are skipped; ``ComplexItem`` s (surveys...) are an error. ``rallyPoints.points``
+  are landmarks too.
+- ``.waypoints`` — the ``QGC WPL 110`` text format (MAVProxy/Mission Planner):
+  tab-separated ``index current frame command p1 p2 p3 p4 lat lon alt
+  autocontinue``; line with index 0 is home (ArduPilot convention), the other
+  position commands become landmarks.
+- ``.toml`` — the project's own scenario files, loaded with ``sim.mission``;
+  their landmark positions (scenario units, x = east, y = north) are scaled by
+  ``world_scale_m`` (landmarks at ``landmark_alt_m`` above home).
+
+Latitude/longitude are degrees in both formats, whatever the frame. Altitude frames: 0 (GLOBAL, AMSL), 3 (GLOBAL_RELATIVE_ALT) and 10
+(GLOBAL_TERRAIN_ALT, flat terrain = relative), plus their ``_INT`` variants
+5, 6, 11; frame 1 (LOCAL_NED, x north, y east, z down, from home). Any other
+frame, a non-finite or out-of-range coordinate, a missing field or a
+malformed line raises :class:`MissionError` naming the file and the place.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sim.sitl.geo import geodetic_to_ned
+
+__all__ = ["MissionError", "SitlMission", "load_mission", "parse_plan", "parse_waypoints"]
+
+POSITION_COMMANDS = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME", 31: "NAV_LOITER_TO_ALT"}
+"""MAV_CMD ids whose (lat, lon, alt) become landmarks."""
+_AMSL_FRAMES = {0, 5}
+_REL_FRAMES = {3, 6, 10, 11}
+_LOCAL_FRAMES = {1}
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class SitlMission:
+    """What the SITL takes from a mission file."""
+
+    source: str
+    """Path of the file it came from."""
+    home: tuple[float, float, float] | None
+    """(lat_deg, lon_deg, alt_amsl_m) of home, if the file has one."""
+    landmarks_ned_m: tuple[tuple[float, float, float], ...]
+    """Landmarks relative to home, NED metres."""
+    n_agents: int | None = None
+    """Number of vehicles the file asks for (``.toml`` scenarios), if any."""
+
+
+def _num(where: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise MissionError(f"{where}: expected a number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise MissionError(f"{where}: must be finite, got {v!r}")
+    return f
+
+
+def _latlon(where: str, lat: float, lon: float) -> None:
+    if not -90.0 <= lat <= 90.0:
+        raise MissionError(f"{where}: latitude {lat} out of [-90, 90]")
+    if not -180.0 <= lon <= 180.0:
+        raise MissionError(f"{where}: longitude {lon} out of [-180, 180]")
+
+
+def _to_ned(where: str, frame: int, x: float, y: float, z: float, home: tuple[float, float, float]) -> tuple[float, float, float]:
+    if frame in _LOCAL_FRAMES:
+        return (x, y, z)
+    if frame in _AMSL_FRAMES or frame in _REL_FRAMES:
+        _latlon(where, x, y)
+        alt_amsl = z if frame in _AMSL_FRAMES else home[2] + z
+        return geodetic_to_ned(x, y, alt_amsl, *home)
+    raise MissionError(f"{where}: unsupported frame {frame} (use 0/5 AMSL, 3/6 relative, 10/11 terrain, 1 local NED)")
+
+
+def parse_plan(text: str, source: str = "<plan>", default_home: tuple[float, float, float] | None = None) -> SitlMission:
+    """Parse a QGC ``.plan`` (JSON) document."""
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise MissionError(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
+        raise MissionError(f"{source}: not a QGC plan (fileType must be \"Plan\")")
+    mission = doc.get("mission")
+    if not isinstance(mission, dict):
+        raise MissionError(f"{source}: missing 'mission' object")
+    home: tuple[float, float, float] | None = None
+    hp = mission.get("plannedHomePosition")
+    if hp is not None:
+        if not isinstance(hp, list) or len(hp) != 3:
+            raise MissionError(f"{source}: mission.plannedHomePosition must be [lat, lon, alt]")
+        home = tuple(_num(f"{source}: mission.plannedHomePosition[{k}]", v) for k, v in enumerate(hp))  # type: ignore[assignment]
+        _latlon(f"{source}: mission.plannedHomePosition", home[0], home[1])  # type: ignore[index]
+    ref = home or default_home
+    items = mission.get("items")
+    if not isinstance(items, list):
+        raise MissionError(f"{source}: mission.items must be a list")
+    landmarks = []
+    for k, it in enumerate(items):
+        where = f"{source}: mission.items[{k}]"
+        if not isinstance(it, dict):
+            raise MissionError(f"{where}: must be an object")
+        typ = it.get("type")
+        if typ == "ComplexItem":
+            raise MissionError(f"{where}: complex item ({it.get('complexItemType', '?')}) is not supported; use simple waypoints")
+        if typ != "SimpleItem":
+            raise MissionError(f"{where}: unknown item type {typ!r}")
+        cmd = it.get("command")
+        if isinstance(cmd, bool) or not isinstance(cmd, int):
+            raise MissionError(f"{where}.command: expected an integer MAV_CMD, got {cmd!r}")
+        if cmd not in POSITION_COMMANDS:
+            continue
+        params = it.get("params")
+        if not isinstance(params, list) or len(params) != 7:
+            raise MissionError(f"{where}.params: expected 7 numbers")
+        frame = it.get("frame")
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise MissionError(f"{where}.frame: expected an integer MAV_FRAME, got {frame!r}")
+        x, y, z = (_num(f"{where}.params[{j}]", params[j]) for j in (4, 5, 6))
+        if ref is None and frame not in _LOCAL_FRAMES:
+            raise MissionError(f"{source}: global waypoints need mission.plannedHomePosition")
+        landmarks.append(_to_ned(where, frame, x, y, z, ref or (0.0, 0.0, 0.0)))
+    rally = doc.get("rallyPoints")
+    if isinstance(rally, dict):
+        pts = rally.get("points", [])
+        if not isinstance(pts, list):
+            raise MissionError(f"{source}: rallyPoints.points must be a list")
+        for k, p in enumerate(pts):
+            where = f"{source}: rallyPoints.points[{k}]"
+            if not isinstance(p, list) or len(p) != 3:
+                raise MissionError(f"{where}: expected [lat, lon, alt]")
+            if ref is None:
+                raise MissionError(f"{source}: rally points need mission.plannedHomePosition")
+            lat, lon, alt = (_num(where, v) for v in p)
+            landmarks.append(_to_ned(where, 3, lat, lon, alt, ref))
+    return SitlMission(source, home, tuple(landmarks))
+
+
+def parse_waypoints(text: str, source: str = "<waypoints>", default_home: tuple[float, float, float] | None = None) -> SitlMission:
+    """Parse a ``QGC WPL 110`` ``.waypoints`` document."""
+    lines = text.splitlines()
+    if not lines or not lines[0].strip().startswith("QGC WPL"):
+        raise MissionError(f"{source}:1: missing 'QGC WPL 110' header")
+    ver = lines[0].split()
+    if len(ver) != 3 or ver[2] != "110":
+        raise MissionError(f"{source}:1: unsupported header {lines[0].strip()!r} (expected 'QGC WPL 110')")
+    rows = []
+    for ln, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        f = line.split("\t") if "\t" in line else line.split()
+        if len(f) != 12:
+            raise MissionError(f"{source}:{ln}: expected 12 fields, got {len(f)}")
+        try:
+            idx, cur, frame, cmd = (int(v) for v in f[:4])
+            vals = [float(v) for v in f[4:11]]
+            int(f[11])
+        except ValueError:
+            raise MissionError(f"{source}:{ln}: malformed number in {line.strip()!r}") from None
+        if not all(math.isfinite(v) for v in vals[4:7]):
+            raise MissionError(f"{source}:{ln}: non-finite coordinate")
+        rows.append((ln, idx, frame, cmd, vals))
+    home: tuple[float, float, float] | None = None
+    body = rows
+    if rows and rows[0][1] == 0:
+        ln, _, frame, _, vals = rows[0]
+        if frame not in _AMSL_FRAMES:
+            raise MissionError(f"{source}:{ln}: home (index 0) must be in frame 0 (AMSL), got {frame}")
+        _latlon(f"{source}:{ln}", vals[4], vals[5])
+        home = (vals[4], vals[5], vals[6])
+        body = rows[1:]
+    ref = home or default_home
+    landmarks = []
+    for ln, _, frame, cmd, vals in body:
+        if cmd not in POSITION_COMMANDS:
+            continue
+        if ref is None and frame not in _LOCAL_FRAMES:
+            raise MissionError(f"{source}:{ln}: global waypoints need a home line (index 0)")
+        landmarks.append(_to_ned(f"{source}:{ln}", frame, vals[4], vals[5], vals[6], ref or (0.0, 0.0, 0.0)))
+    return SitlMission(source, home, tuple(landmarks))
+
+
+def _load_toml(path: Path, world_scale_m: float, landmark_alt_m: float) -> SitlMission:
+    try:
+        from sim import mission as sim_mission  # the project's scenario files (simulation core)
+    except ImportError as exc:
+        raise MissionError(f"{path}: .toml scenario files need sim.mission ({exc})") from None
+    try:
+        sc = sim_mission.load_mission(path)  # type: ignore[attr-defined]
+    except (ValueError, OSError) as exc:
+        raise MissionError(f"{path}: {exc}") from None
+    return _from_scenario(sc, str(path), world_scale_m, landmark_alt_m)
+
+
+def _from_scenario(sc: Any, source: str, world_scale_m: float, landmark_alt_m: float) -> SitlMission:
+    """Landmarks from a ``sim.mission`` scenario object (``landmarks``: (x, y) scenario units)."""
+    lms = getattr(sc, "landmarks", None)
+    if lms is None:
+        lms = getattr(sc, "landmark_positions", None)
+    pts = []
+    for k, p in enumerate(lms or ()):
+        try:
+            x, y = float(p[0]), float(p[1])
+        except (TypeError, ValueError, IndexError):
+            raise MissionError(f"{source}: landmark {k} is not an (x, y) point") from None
+        pts.append((y * world_scale_m, x * world_scale_m, -landmark_alt_m))
+    n = getattr(sc, "n_agents", None)
+    return SitlMission(source, None, tuple(pts), n if isinstance(n, int) else None)
+
+
+def load_mission(path: str | Path, *, default_home: tuple[float, float, float] | None = None, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5) -> SitlMission:
+    """Load a ``.plan``, ``.waypoints`` or ``.toml`` mission file (see the module docstring)."""
+    p = Path(path)
+    if not p.is_file():
+        raise MissionError(f"{p}: no such mission file")
+    suffix = p.suffix.lower()
+    if suffix == ".toml":
+        return _load_toml(p, world_scale_m, landmark_alt_m)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionError(f"{p}: cannot read ({exc})") from None
+    if suffix == ".plan":
+        return parse_plan(text, str(p), default_home)
+    if suffix == ".waypoints":
+        return parse_waypoints(text, str(p), default_home)
+    raise MissionError(f"{p}: unknown mission format {suffix!r} (use .plan, .waypoints or .toml)")
