@@ -62,6 +62,7 @@ class VecEnv:
         generator: torch.Generator | None,
         device: torch.device | str,
         dtype: torch.dtype,
+        landmarks: Tensor | None = None,
     ) -> None:
         if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
@@ -113,8 +114,16 @@ class VecEnv:
         self._single_team = len(s.teams) == 1 and s.teams[0].numel() == self.n_agents
         self._done = torch.zeros(n_envs, dtype=torch.bool, device=self.device)
         self._done_true = torch.ones(n_envs, dtype=torch.bool, device=self.device)
+        self.fixed_landmarks: Tensor | None = None
+        if landmarks is not None:
+            lm = torch.as_tensor(landmarks, device=self.device, dtype=dtype)
+            if lm.shape != (self.n_landmarks, 2) or not torch.isfinite(lm).all():
+                raise ValueError(f"landmarks must be {self.n_landmarks} finite (x, y) points for {s.name}, got shape {tuple(lm.shape)}")
+            self.fixed_landmarks = lm
         self.t = 0
         self.agent_pos, self.landmark_pos = s.sample_state(n_envs, self.generator, dtype)
+        if self.fixed_landmarks is not None:
+            self.landmark_pos = self.fixed_landmarks.expand(n_envs, -1, -1).clone()
         self.agent_vel = torch.zeros_like(self.agent_pos)
         self.malicious = torch.zeros(n_envs, self.n_agents, dtype=torch.bool, device=self.device)
         self._needs_reset = True
@@ -129,6 +138,8 @@ class VecEnv:
         if seed is not None:
             self.generator.manual_seed(int(seed))
         agent_pos, landmark_pos = self.scenario.sample_state(self.n_envs, self.generator, self.dtype)
+        if self.fixed_landmarks is not None:  # same draws either way, so seeds give the same agents
+            landmark_pos = self.fixed_landmarks.expand(self.n_envs, -1, -1)
         return self.set_state(agent_pos, None, landmark_pos)
 
     def set_state(self, agent_pos: Tensor, agent_vel: Tensor | None = None, landmark_pos: Tensor | None = None) -> Tensor:
@@ -265,6 +276,7 @@ def make_env(
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
+    landmarks: Any = None,
     **scenario_kwargs: Any,
 ) -> VecEnv:
     """Build a batched environment.
@@ -285,6 +297,8 @@ def make_env(
         generator: torch RNG for initial states, liar draws, noise and attacks (default: a fresh one).
         device: torch device for all tensors.
         dtype: float dtype of the state (float32 default; float64 for exact comparisons).
+        landmarks: optional fixed ``(L, 2)`` landmark (predator-prey: obstacle) positions used at
+            every reset instead of random ones (scenario files' ``[world] landmarks``).
         **scenario_kwargs: cooperative navigation: ``local_ratio``; predator-prey:
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
@@ -327,4 +341,5 @@ def make_env(
         generator=generator,
         device=device,
         dtype=dtype,
+        landmarks=landmarks,
     )
