@@ -59,20 +59,47 @@ class AgentMLP(nn.Module):
             self.weights.append(nn.Parameter(w.to(device)))
             self.biases.append(nn.Parameter(b.to(device)))
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x ``(..., N, in_dim)`` -> ``(..., N, out_dim)``."""
-        if x.shape[-2:] != (self.n_agents, self.in_dim):
+    def forward(self, x: Tensor, *, shared: Tensor | None = None, shared_proj: Tensor | None = None) -> Tensor:
+        """x ``(..., N, in_dim)`` -> ``(..., N, out_dim)``.
+
+        With ``shared (..., Ds)`` — input features common to every agent's net
+        (e.g. the joint observation of centralised critics) — the net's input is
+        ``cat([shared, x], -1)`` with ``x (..., N, in_dim - Ds)``, but the shared
+        part goes through the first layer as one GEMM for all N nets instead of
+        being copied N times.  ``shared_proj`` (from :meth:`project_shared`)
+        reuses an already computed first-layer product.
+        """
+        n = self.n_agents
+        if shared is not None and shared_proj is None:
+            shared_proj = self.project_shared(shared)
+        ds = 0 if shared_proj is None else self.in_dim - x.shape[-1]
+        if x.shape[-2] != n or x.shape[-1] != self.in_dim - ds or (shared_proj is not None and ds <= 0):
             raise ValueError(
-                f"AgentMLP expects input (..., {self.n_agents}, {self.in_dim}), got {tuple(x.shape)}"
+                f"AgentMLP expects input (..., {n}, {self.in_dim}) (minus any shared features), got {tuple(x.shape)}"
             )
         lead = x.shape[:-2]
-        h = x.reshape(-1, self.n_agents, self.in_dim).transpose(0, 1)  # (N, S, in)
+        h = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # (N, S, in)
         last = len(self.weights) - 1
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b.unsqueeze(1), h, w)  # (N, S, out): one batched matmul
+            if k == 0 and shared_proj is not None:
+                sp = shared_proj.reshape(-1, n, shared_proj.shape[-1]).transpose(0, 1)  # (N, S, h)
+                h = torch.baddbmm(sp + b.unsqueeze(1), h, w[:, ds:, :])
+            else:
+                h = torch.baddbmm(b.unsqueeze(1), h, w)  # (N, S, out): one batched matmul
             if k < last:
                 h = torch.relu(h)
-        return h.transpose(0, 1).reshape(*lead, self.n_agents, self.out_dim)
+        return h.transpose(0, 1).reshape(*lead, n, self.out_dim)
+
+    def project_shared(self, shared: Tensor) -> Tensor:
+        """First-layer product of features common to all agents: ``(..., Ds)`` -> ``(..., N, h1)``
+        (no bias), computed as one ``(S, Ds) @ (Ds, N*h1)`` GEMM."""
+        w = self.weights[0]
+        ds = shared.shape[-1]
+        if ds >= self.in_dim:
+            raise ValueError(f"AgentMLP.project_shared: {ds} shared features, but the input has only {self.in_dim}")
+        n, h1 = self.n_agents, w.shape[-1]
+        w_shared = w[:, :ds, :].permute(1, 0, 2).reshape(ds, n * h1)
+        return (shared @ w_shared).reshape(*shared.shape[:-1], n, h1)
 
     def arch(self) -> dict:
         """The constructor arguments that define the shapes (stored in checkpoints)."""

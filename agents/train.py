@@ -120,8 +120,12 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be a dict, got {type(getattr(self, name)).__name__}")
         # validate learner hyper-parameters now, not after the env is built
         config_from_dict(config_class(self.algo), self.algo_params, what=f"TrainConfig.algo_params ({self.algo})")
-        if self.algo == "resilient" and self.defense in ("none", "mean"):
+        if self.algo == "resilient" and self.defense == "none":
             object.__setattr__(self, "defense", RESILIENT_DEFAULT_DEFENSE)
+        from agents.consensus import DEFENSES
+
+        if self.defense != "none" and self.defense not in DEFENSES:
+            raise ValueError(f"TrainConfig.defense must be 'none' or one of {sorted(DEFENSES)}, got {self.defense!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
@@ -158,15 +162,16 @@ def build_attack(cfg: TrainConfig, team_size: int):
 
 
 def build_defense(cfg: TrainConfig, team_size: int):
-    """The Fusion object for ``cfg.defense`` (None = the env's default mean fusion)."""
+    """``(fusion, beta_estimator)`` for ``cfg.defense``; fusion None = the env's default mean fusion."""
     if cfg.defense == "none":
-        return None
+        return None, None
+    if cfg.algo == "resilient":
+        from agents.learners.resilient import make_resilient_defense
+
+        return make_resilient_defense(cfg.defense, cfg.defense_params, cfg.n_envs, team_size, cfg.device)
     from agents.consensus import make_defense
 
-    try:
-        return make_defense(cfg.defense, n_agents=team_size, **cfg.defense_params)
-    except TypeError as exc:
-        raise ValueError(f"TrainConfig.defense_params: {exc}") from None
+    return make_defense(cfg.defense, **cfg.defense_params), None
 
 
 def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | None = None, fusion=None, attack=None):
@@ -174,10 +179,13 @@ def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | Non
     import sim
 
     kw = dict(cfg.scenario_params)
+    n_agents: int | None = cfg.agents
+    if cfg.scenario == "predator_prey":  # cfg.agents counts the predators (the swarm)
+        kw["num_adversaries"], n_agents = cfg.agents, None
     env = sim.make_env(
         cfg.scenario,
         n_envs=n_envs or cfg.n_envs,
-        n_agents=cfg.agents,
+        n_agents=n_agents,
         max_cycles=cfg.max_cycles,
         continuous_actions=False,
         attack=attack,
@@ -216,15 +224,16 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
 
     env_gen = torch.Generator().manual_seed(cfg.seed)
     learn_gen = torch.Generator().manual_seed(cfg.seed + 1_000_003)
-    defense = build_defense(cfg, team_size(cfg))
+    defense, estimator = build_defense(cfg, team_size(cfg))
     if env is None:
         env, team = build_env(cfg, env_gen, fusion=defense, attack=build_attack(cfg, team_size(cfg)))
     else:
         team = team_index(env)
     B, N = env.n_envs, env.n_agents
     learner = make_learner(cfg.algo, N, env.obs_dim, cfg.algo_params, n_envs=B, generator=learn_gen, device=cfg.device)
-    if hasattr(learner, "attach_defense") and defense is not None:
-        learner.attach_defense(defense, _beta_estimator(defense, cfg))
+    after_step = getattr(learner, "after_step", None)
+    if hasattr(learner, "attach_defense"):
+        learner.attach_defense(defense, estimator)
 
     resolved = {"train": cfg.to_dict(), "algo_config": dataclasses.asdict(learner.cfg),
                 "env": {"obs_dim": env.obs_dim, "n_agents": N, "agent_names": list(env.agent_names), "team": team.tolist()}}
@@ -255,8 +264,10 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     if step_logs:
                         logs.update(step_logs)
                     ep_ret += reward
-                    if "collisions" in info:
-                        ep_col += info["collisions"].float()
+                    col = info["collisions"].float() if "collisions" in info else torch.zeros_like(reward)
+                    ep_col += col
+                    if after_step is not None:
+                        after_step(reward[:, team], col[:, team])
                     obs = next_obs
                     env_steps += B
                     if bool(done.all()):
@@ -331,20 +342,6 @@ def _ckpt_meta(cfg: TrainConfig, env, learner) -> dict[str, Any]:
             "train_config": cfg.to_dict()}
 
 
-def _beta_estimator(defense, cfg: TrainConfig):
-    """The consensus library's Byzantine estimate (Alg. 1 lines 10-13) bound to this run, if it offers one."""
-    try:
-        from agents.consensus import estimate_beta  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    n = team_size(cfg)
-
-    def est(episode_rewards: Tensor, penalties: Tensor):
-        return estimate_beta(episode_rewards, penalties, n_agents=n)
-
-    return est if hasattr(defense, "set_beta") else None
-
-
 def _tensorboard(run: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -404,3 +401,77 @@ def plot_curve(rows: list[dict[str, Any]], path: Path, *, title: str = "") -> No
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+# --- evaluation ---------------------------------------------------------------------------------
+def load_run_config(run: str | Path) -> TrainConfig:
+    """The TrainConfig stored in a run folder's ``config.json``."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{run}: not a run folder (no config.json)")
+    return TrainConfig.from_dict(json.loads(path.read_text())["train"])
+
+
+@torch.no_grad()
+def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpoint: str | Path | None = None,
+             overrides: dict[str, Any] | None = None, n_envs: int | None = None) -> dict[str, Any]:
+    """Greedy evaluation of a run's final policy (or ``checkpoint``) beside a random policy.
+
+    ``overrides`` changes the run's setting (e.g. ``{"attack": "bias", "malicious": 2}``
+    or ``{"defense": "geomed_su"}``) to test the policy elsewhere.  Returns the
+    team's mean per-agent episode return ``reward`` (± ``reward_std`` over
+    episodes), ``collisions`` per agent per episode, and the same for a uniform
+    random policy on identical episodes (``random_reward``).
+    """
+    from agents.checkpoint import load_policy
+    from agents.policies import RandomPolicy
+
+    cfg = load_run_config(run)
+    if overrides:
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), **overrides})
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    policy = load_policy(checkpoint or (Path(run) / "checkpoints" / "policy.pt"), device=cfg.device)
+    B = n_envs or min(episodes, 64)
+    out: dict[str, Any] = {"run": str(run), "episodes": 0}
+    makers = {"policy": lambda: policy.act,
+              "random": lambda: RandomPolicy(policy.n_agents, generator=torch.Generator().manual_seed(seed)).act}
+    for name, make in makers.items():
+        defense, estimator = build_defense(replace_n_envs(cfg, B), team_size(cfg))
+        env, team = build_env(cfg, torch.Generator().manual_seed(seed), n_envs=B, fusion=defense,
+                              attack=build_attack(cfg, team_size(cfg)))
+        if env.n_agents != policy.n_agents or env.obs_dim != policy.obs_dim:
+            raise ValueError(f"policy is for {policy.n_agents} agents / obs_dim {policy.obs_dim}; "
+                             f"the env has {env.n_agents} / {env.obs_dim}")
+        act = make()
+        rets, cols = [], []
+        n_batches = math.ceil(episodes / B)
+        obs = env.reset(seed=seed)
+        for _ in range(n_batches):
+            ep_ret = torch.zeros(B, env.n_agents)
+            ep_col = torch.zeros(B, env.n_agents)
+            for _t in range(env.max_cycles):
+                obs, reward, done, info = env.step(act(obs))
+                ep_ret += reward
+                col = info.get("collisions", torch.zeros_like(reward)).float()
+                ep_col += col
+                if estimator is not None:
+                    estimator.update(reward[:, team], col[:, team])
+                if bool(done.all()):
+                    break
+            rets.append(ep_ret[:, team].mean(-1))
+            cols.append(ep_col[:, team].mean(-1))
+            obs = env.reset()
+        r = torch.cat(rets)[:episodes]
+        c = torch.cat(cols)[:episodes]
+        key = "" if name == "policy" else "random_"
+        out[f"{key}reward"] = float(r.mean())
+        out[f"{key}reward_std"] = float(r.std()) if r.numel() > 1 else 0.0
+        out[f"{key}collisions"] = float(c.mean())
+        out["episodes"] = int(r.numel())
+    out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents")}
+    return out
+
+
+def replace_n_envs(cfg: TrainConfig, n_envs: int) -> TrainConfig:
+    return dataclasses.replace(cfg, n_envs=n_envs)

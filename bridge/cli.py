@@ -36,6 +36,7 @@ def _root(
 
 # --- sub-command registration (one line per subsystem) ---------------------
 # e.g. from agents.cli import register as _register_agents; _register_agents(app)
+from agents.cli import register as _register_agents; _register_agents(app)  # noqa: E402,E702
 from sim.sitl.cli import register as _register_sitl; _register_sitl(app)  # noqa: E402,E702
 
 

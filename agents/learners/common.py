@@ -135,16 +135,29 @@ def polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
 def guarded_step(opt: torch.optim.Optimizer, loss: Tensor, params: list[Tensor], max_grad_norm: float) -> bool:
     """Backpropagate ``loss`` and step ``opt`` unless the loss or gradients are
     non-finite (then the step is skipped). Returns whether it stepped."""
-    opt.zero_grad(set_to_none=True)
-    if not torch.isfinite(loss):
-        return False
-    loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm if max_grad_norm > 0 else float("inf"))
-    if not torch.isfinite(norm):
+    return guarded_steps([(opt, loss, params)], max_grad_norm)[0]
+
+
+def guarded_steps(jobs: list[tuple[torch.optim.Optimizer, Tensor, list[Tensor]]], max_grad_norm: float) -> list[bool]:
+    """Several (optimizer, loss, params) steps computed from the *same* weights:
+    all backward passes run before any parameter changes.  A job whose loss or
+    gradient norm is non-finite is skipped. Returns which jobs stepped."""
+    for opt, _, _ in jobs:
         opt.zero_grad(set_to_none=True)
-        return False
-    opt.step()
-    return True
+    ok = [bool(torch.isfinite(loss)) for _, loss, _ in jobs]
+    for (_, loss, _), good in zip(jobs, ok):
+        if good:
+            loss.backward()
+    limit = max_grad_norm if max_grad_norm > 0 else float("inf")
+    for i, (opt, _, params) in enumerate(jobs):
+        if ok[i]:
+            norm = torch.nn.utils.clip_grad_norm_(params, limit)
+            ok[i] = bool(torch.isfinite(norm))
+    for (opt, _, _), good in zip(jobs, ok):
+        if good:
+            opt.step()
+        opt.zero_grad(set_to_none=True)
+    return ok
 
 
 class Learner:

@@ -29,7 +29,7 @@ from agents.learners.common import (
     Learner,
     check_positive,
     gumbel_softmax,
-    guarded_step,
+    guarded_steps,
     polyak,
     sample_actions,
 )
@@ -48,13 +48,13 @@ class DDPGConfig:
     """Discount factor."""
     tau: float = 0.01
     """Polyak rate of the target networks."""
-    batch_size: int = 1024
+    batch_size: int = 256
     """Minibatch size S of each update."""
     buffer_size: int = 100_000
     """Replay capacity in transitions (one transition = one env step of one env)."""
     learning_starts: int = 2_500
     """Transitions collected before the first update."""
-    update_every: int = 100
+    update_every: int = 25
     """One gradient update per this many collected transitions (independent of the env batch B)."""
     hidden: int = 64
     """Units per hidden layer (the paper: 2 x 64, ReLU)."""
@@ -93,6 +93,7 @@ class DDPG(Learner):
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self._actor_params, self._critic_params = list(self.actor.parameters()), list(self.critic.parameters())
         self.buffer = ReplayBuffer(cfg.buffer_size, N, obs_dim, device=dev)
         self._since_update = 0
         self._eye = torch.eye(N, device=dev)
@@ -101,13 +102,14 @@ class DDPG(Learner):
     def critic_in_dim(self) -> int:
         return self.obs_dim + self.n_actions
 
-    def critic_input(self, obs: Tensor, own: Tensor, others: Tensor) -> Tensor:
-        """Critic input ``(S, N, critic_in_dim)``: critic i scores action ``own[:, i]``.
+    def critic_input(self, obs: Tensor, own: Tensor, others: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Critic input: ``(per_agent (S, N, F), shared (S, Fs) | None)``; critic i scores ``own[:, i]``.
 
         obs ``(S, N, D)``; own/others ``(S, N, A)`` action vectors (``others``
-        are the actions of the other agents, unused by the independent critic).
+        are the other agents' actions, unused by the independent critic).  The
+        independent critic sees ``cat(o_i, a_i)`` and nothing shared.
         """
-        return torch.cat([obs, own], dim=-1)
+        return torch.cat([obs, own], dim=-1), None
 
     # --- acting -----------------------------------------------------------------
     @torch.no_grad()
@@ -130,26 +132,33 @@ class DDPG(Learner):
         return logs
 
     def update(self) -> dict[str, float]:
-        """One gradient step on the critics, then the actors, then the targets."""
+        """One gradient step on critics and actors (both losses from the current
+        weights), then the Polyak step of the targets."""
         cfg, A = self.cfg, self.n_actions
         b = self.buffer.sample(cfg.batch_size, self.generator)
         act = torch.nn.functional.one_hot(b.actions, A).float()  # (S, N, A)
         with torch.no_grad():
             next_a = torch.nn.functional.one_hot(self.target_actor(b.next_obs).argmax(-1), A).float()
-            q_next = self.target_critic(self.critic_input(b.next_obs, next_a, next_a)).squeeze(-1)  # (S, N)
+            x, sh = self.critic_input(b.next_obs, next_a, next_a)
+            q_next = self.target_critic(x, shared=sh).squeeze(-1)  # (S, N)
             y = b.rewards + cfg.gamma * (1.0 - b.dones).unsqueeze(-1) * q_next
-        q = self.critic(self.critic_input(b.obs, act, act)).squeeze(-1)
+        x, sh = self.critic_input(b.obs, act, act)
+        proj = None if sh is None else self.critic.project_shared(sh)  # shared by both losses
+        q = self.critic(x, shared_proj=proj).squeeze(-1)
         critic_loss = torch.mean((q - y) ** 2)
-        ok_c = guarded_step(self.critic_opt, critic_loss, list(self.critic.parameters()), cfg.max_grad_norm)
 
         logits = self.actor(b.obs)  # (S, N, A)
         pi = gumbel_softmax(logits, tau=cfg.gumbel_tau, hard=True, generator=self.generator)
+        x_pi, _ = self.critic_input(b.obs, pi, act)
         self.critic.requires_grad_(False)  # the actor loss needs gradients w.r.t. actions only
-        q_pi = self.critic(self.critic_input(b.obs, pi, act)).squeeze(-1)
+        q_pi = self.critic(x_pi, shared_proj=None if proj is None else proj.detach()).squeeze(-1)
         self.critic.requires_grad_(True)
         actor_loss = -q_pi.mean() + cfg.actor_reg * (logits**2).mean()
-        ok_a = guarded_step(self.actor_opt, actor_loss, list(self.actor.parameters()), cfg.max_grad_norm)
 
+        ok_c, ok_a = guarded_steps(
+            [(self.critic_opt, critic_loss, self._critic_params), (self.actor_opt, actor_loss, self._actor_params)],
+            cfg.max_grad_norm,
+        )
         polyak(self.target_critic, self.critic, cfg.tau)
         polyak(self.target_actor, self.actor, cfg.tau)
         self.n_updates += 1

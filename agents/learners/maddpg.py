@@ -10,7 +10,8 @@ different joint-action vectors are built at once with a mask:
     joint[s, i, j] = own[s, j]    if i == j      (critic i, agent j)
                      others[s, j] otherwise
 
-giving a ``(S, N, N*D + N*A)`` critic input and one batched forward pass.
+giving a ``(S, N, N*A)`` per-critic input; the joint observation ``(S, N*D)``
+is common to all critics and goes through their first layers as one GEMM.
 """
 
 from __future__ import annotations
@@ -32,10 +33,13 @@ class MADDPG(DDPG):
     def critic_in_dim(self) -> int:
         return self.n_agents * (self.obs_dim + self.n_actions)
 
-    def critic_input(self, obs: Tensor, own: Tensor, others: Tensor) -> Tensor:
-        """obs ``(S, N, D)``, own/others ``(S, N, A)`` -> ``(S, N, N*(D+A))``; row i is critic i's input."""
+    def critic_input(self, obs: Tensor, own: Tensor, others: Tensor) -> tuple[Tensor, Tensor]:
+        """obs ``(S, N, D)``, own/others ``(S, N, A)`` -> ``(joint actions (S, N, N*A), joint obs (S, N*D))``.
+
+        Row i of the joint actions is critic i's; the joint observation is the
+        same for every critic and enters the first layer as one shared GEMM.
+        """
         s, n, _ = obs.shape
         eye = self._eye.view(1, n, n, 1)
         joint = others.unsqueeze(1) + eye * (own - others).unsqueeze(1)  # (S, N_critic, N_agent, A)
-        all_obs = obs.reshape(s, 1, -1).expand(s, n, -1)
-        return torch.cat([all_obs, joint.reshape(s, n, -1)], dim=-1)
+        return joint.reshape(s, n, -1), obs.reshape(s, -1)

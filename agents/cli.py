@@ -1,0 +1,143 @@
+"""``swarmguard train | eval | experiment``: thin typer commands over agents.train / agents.experiments.
+
+Bad flags exit with status 2 and a message naming the flag/field; heavy
+imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _kv(items: list[str] | None, flag: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=flag)
+        k, v = item.split("=", 1)
+        out[k.strip()] = _num(v.strip())
+    return out
+
+
+def _num(v: str):
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    if v.lower() in ("true", "false"):
+        return v.lower() == "true"
+    return v
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"Error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the learning commands to the ``swarmguard`` app."""
+
+    @app.command("train")
+    def train_cmd(
+        scenario: str = typer.Option("cooperative_navigation", help="cooperative_navigation | predator_prey"),
+        algo: str = typer.Option("maddpg", help="a2c | ddpg | maddpg | resilient"),
+        defense: str = typer.Option("none", help="none (mean) | geomed | geomed_su | geomed_su_excl | coord_median | "
+                                                 "trimmed_mean | krum | multikrum | wmsr (resilient default: geomed_su)"),
+        attack: str = typer.Option("none", help="none | bias | replacement | colluding | stealthy | on_off | self_position"),
+        malicious: int = typer.Option(0, help="number of liars in the swarm"),
+        agents: int = typer.Option(3, help="N (coop-nav agents; predator-prey predators)"),
+        episodes: int = typer.Option(5000, help="training episodes (summed over parallel envs)"),
+        n_envs: int = typer.Option(32, "--n-envs", help="environments stepped together"),
+        seed: int = typer.Option(0),
+        max_cycles: int = typer.Option(25, help="episode length"),
+        sensor_noise: float = typer.Option(0.0, help="perception noise std (world units)"),
+        hp: list[str] = typer.Option(None, "--hp", help="learner hyper-parameter KEY=VALUE (repeatable)"),
+        attack_param: list[str] = typer.Option(None, "--attack-param", help="attack model field KEY=VALUE, e.g. mu=500"),
+        defense_param: list[str] = typer.Option(None, "--defense-param", help="make_defense option KEY=VALUE"),
+        out: Path = typer.Option(Path("runs"), help="parent folder of the run folder"),
+        name: str = typer.Option(None, help="run folder name (default: derived from the setting)"),
+        checkpoint_every: int = typer.Option(1000, help="checkpoint every this many episodes (0 = final only)"),
+        device: str = typer.Option("cpu"),
+        threads: int = typer.Option(1, help="torch threads"),
+        tensorboard: bool = typer.Option(False, help="also write TensorBoard events (if installed)"),
+        progress: bool = typer.Option(True, help="show a progress bar"),
+    ) -> None:
+        """Train one learner; prints the run folder and its summary."""
+        import torch
+
+        from agents.train import TrainConfig, train
+
+        try:
+            cfg = TrainConfig(
+                scenario=scenario, algo=algo, defense=defense, attack=attack, malicious=malicious, agents=agents,
+                episodes=episodes, n_envs=n_envs, seed=seed, max_cycles=max_cycles, sensor_noise=sensor_noise,
+                algo_params=_kv(hp, "--hp"), attack_params=_kv(attack_param, "--attack-param"),
+                defense_params=_kv(defense_param, "--defense-param"), out_dir=str(out), run_name=name,
+                checkpoint_every=checkpoint_every, device=device, tensorboard=tensorboard, progress=progress,
+            )
+            if threads < 1:
+                raise ValueError(f"--threads must be >= 1, got {threads}")
+        except ValueError as exc:
+            _fail(str(exc))
+        torch.set_num_threads(threads)
+        try:
+            run = train(cfg)
+        except ValueError as exc:
+            _fail(str(exc))
+        typer.echo(str(run))
+        typer.echo((run / "summary.json").read_text())
+
+    @app.command("eval")
+    def eval_cmd(
+        run: Path = typer.Argument(..., help="a run folder written by `swarmguard train`"),
+        episodes: int = typer.Option(100),
+        seed: int = typer.Option(12345),
+        checkpoint: Path = typer.Option(None, help="a checkpoint file (default: the run's final policy.pt)"),
+        attack: str = typer.Option(None, help="evaluate under this attack instead of the run's"),
+        malicious: int = typer.Option(None),
+        defense: str = typer.Option(None, help="evaluate with this defense instead of the run's"),
+    ) -> None:
+        """Evaluate a trained policy greedily beside a random policy; prints one JSON line."""
+        import torch
+
+        from agents.checkpoint import CheckpointError
+        from agents.train import evaluate
+
+        torch.set_num_threads(1)
+        over = {k: v for k, v in (("attack", attack), ("malicious", malicious), ("defense", defense)) if v is not None}
+        if over.get("attack") == "none" and "malicious" not in over:
+            over["malicious"] = 0
+        try:
+            res = evaluate(run, episodes=episodes, seed=seed, checkpoint=checkpoint, overrides=over)
+        except (ValueError, CheckpointError) as exc:
+            _fail(str(exc))
+        typer.echo(json.dumps(res))
+
+    @app.command("experiment")
+    def experiment_cmd(
+        name: str = typer.Argument(..., help="fig4a | fig4b | fig5 | fig6 | fig7 | list"),
+        quick: bool = typer.Option(False, help="CI size (few episodes, 2 seeds)"),
+        seeds: int = typer.Option(None, help="seeds per setting (default 3, quick 2)"),
+        episodes: int = typer.Option(None, help="override the episodes per run"),
+        workers: int = typer.Option(None, help="parallel processes (default: CPU count)"),
+        backend: str = typer.Option("local", help="local | ray"),
+        out: Path = typer.Option(Path("runs/experiments")),
+    ) -> None:
+        """Run one of the paper's experiments; writes curves.png, table.md, results.json."""
+        from agents.experiments import list_experiments, run_experiment
+
+        if name == "list":
+            for n, title, k in list_experiments():
+                typer.echo(f"{n:6s} {k:2d} settings  {title}")
+            return
+        try:
+            folder = run_experiment(name, quick=quick, seeds=seeds, episodes=episodes, workers=workers,
+                                    backend=backend, out_dir=out)
+        except (ValueError, RuntimeError) as exc:
+            _fail(str(exc))
+        typer.echo(str(folder))
+        typer.echo((folder / "table.md").read_text())
