@@ -54,7 +54,7 @@ class Experiment:
     base: dict
     settings: tuple[Setting, ...]
     episodes: int = 5000
-    quick_episodes: int = 192
+    quick_episodes: int = 128
     note: str = ""
     quick_overrides: dict = field(default_factory=dict)
 

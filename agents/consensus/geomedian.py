@@ -41,6 +41,11 @@ __all__ = [
 
 #: test every data point up front when n is at most this (cost O(n^2 d) per problem)
 ALL_POINTS_MAX_N = 12
+#: Newton step lengths tried at once (batched backtracking)
+STEPS = (1.0, 0.5, 0.25, 0.1)
+#: relative error the quadratic-convergence stopping rule aims at (one-pair estimates of
+#: the rate are noisy, so this is far below the accuracy we promise)
+QUAD_TOL = 1e-10
 
 
 @dataclass(frozen=True)
@@ -160,90 +165,99 @@ def coordinate_median(points, weights=None, mask=None, *, device=None):
     return out.cpu().numpy() if is_np else out
 
 
-def _delta_f(Z: Tensor, w: Tensor, y: Tensor, D: Tensor, dist: Tensor, y_new: Tensor) -> Tensor:
-    """F(y_new) - F(y) computed without cancellation. D = Z - y (M, n, d), dist = ||D|| (M, n)."""
-    Dn = Z - y_new[:, None, :]
-    dn = torch.linalg.vector_norm(Dn, dim=-1)
-    den = dist + dn
-    num = ((y_new - y)[:, None, :] * (D + Dn)).sum(-1)
-    term = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
-    return -(w * term).sum(-1)
+def _first_true(ok: Tensor) -> tuple[Tensor, Tensor]:
+    """ok (M, K) -> (any (M,), index of the first True (M,))."""
+    K = ok.shape[-1]
+    ar = torch.arange(K, 0, -1, device=ok.device)
+    return ok.any(-1), torch.argmax(ok.to(torch.int64) * ar, dim=-1)
 
 
-def _datapoint_test(Z: Tensor, w: Tensor, cand: Tensor, delta: Tensor) -> Tensor:
-    """Sub-gradient optimality test at candidate data points.
+def _norm0(Dt: Tensor) -> Tensor:
+    """Euclidean norm over the leading (coordinate) dim: (d, ...) -> (...)."""
+    if Dt.shape[0] == 2:
+        return torch.hypot(Dt[0], Dt[1])
+    return (Dt * Dt).sum(0).sqrt()
 
-    Z (M, n, d), w (M, n), cand (M, K) indices, delta (M,) coincidence distance.
-    Returns ok (M, K) bool: True where ``Z[cand]`` minimises F (and has weight > 0).
+
+def _test_points(Zt: Tensor, w: Tensor, idx: Tensor, delta: Tensor, slack: float) -> Tensor:
+    """Exact sub-gradient optimality test at data points.
+
+    A data point x_k minimises F iff ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i``.
+    Zt (d, M, n) centred points, w (M, n), idx (M, K) candidate indices, delta (M,)
+    coincidence distance -> ok (M, K) bool.
     """
-    M, n, d = Z.shape
-    K = cand.shape[1]
-    zc = torch.gather(Z, 1, cand[..., None].expand(M, K, d))  # (M, K, d)
-    D = Z[:, None, :, :] - zc[:, :, None, :]  # (M, K, n, d): x_i - x_k
-    dist = torch.linalg.vector_norm(D, dim=-1)  # (M, K, n)
+    d, M, n = Zt.shape
+    K = idx.shape[1]
+    zk = torch.gather(Zt, 2, idx[None].expand(d, M, K))  # (d, M, K)
+    D = Zt[:, :, None, :] - zk[..., None]  # (d, M, K, n)
+    dist = _norm0(D)  # (M, K, n)
     coinc = dist <= delta[:, None, None]
     wi = w[:, None, :]
-    mult = torch.where(coinc, wi, torch.zeros_like(wi)).sum(-1)  # (M, K)
-    inv = torch.where(coinc, torch.zeros_like(dist), wi / torch.where(coinc, torch.ones_like(dist), dist))
-    G = (inv[..., None] * D).sum(-2)  # (M, K, d)
-    g = torch.linalg.vector_norm(G, dim=-1)
-    wk = torch.gather(w, 1, cand)
-    slack = 1e-9 if Z.dtype == torch.float64 else 2e-5
+    mult = (wi * coinc).sum(-1)  # (M, K)
+    inv = torch.where(coinc, 0.0, wi / dist.clamp_min(torch.finfo(Zt.dtype).tiny))
+    G = (inv * D).sum(-1)  # (d, M, K)
+    g = _norm0(G)
+    wk = torch.gather(w, 1, idx)
     return (wk > 0) & (g <= mult * (1 + slack))
 
 
-def _first_true(ok: Tensor) -> tuple[Tensor, Tensor]:
-    """ok (M, K) -> (any (M,), index of first True (M,))."""
-    anyok = ok.any(-1)
-    K = ok.shape[-1]
-    ar = torch.arange(K, 0, -1, device=ok.device)
-    first = torch.argmax(ok.to(torch.int64) * ar, dim=-1)
-    return anyok, first
+def _delta_f(Zt: Tensor, w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """F(y + p) - F(y) without cancellation, with D = Z - y.
+
+    Uses ``||x - y'|| - ||x - y|| = -(y' - y).(D + D') / (||D|| + ||D'||)``, which stays
+    accurate in float32 even when far points dominate F.
+    Zt, D (d, M, n), dist (M, n), p (d, M) -> (dF (M,), D' (d, M, n), ||D'|| (M, n)).
+    """
+    Dn = D - p[..., None]
+    dn = _norm0(Dn)
+    num = (p[..., None] * (D + Dn)).sum(0)  # (M, n)
+    den = (dist + dn).clamp_min(torch.finfo(D.dtype).tiny)
+    return -(w * num / den).sum(-1), Dn, dn
 
 
-def _iterate(Z: Tensor, w: Tensor, y: Tensor, delta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """One safeguarded Newton / Vardi-Zhang step. Returns (y_new, step_norm (M,), nearest (M,))."""
-    M, n, d = Z.shape
-    D = Z - y[:, None, :]  # (M, n, d): x_i - y
-    dist = torch.linalg.vector_norm(D, dim=-1)  # (M, n)
-    nearest = torch.argmin(torch.where(w > 0, dist, torch.full_like(dist, float("inf"))), dim=-1)
+def _newton_vz(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Newton direction (Vardi-Zhang step where Newton is undefined) and the VZ step.
+
+    D = Z - y (d, M, n), dist (M, n), w (M, n), delta (M,) ->
+    (p (d, M), vz (d, M), newton_ok (M,)).
+    """
+    d, M, n = D.shape
     coinc = dist <= delta[:, None]
-    safe = torch.where(coinc, torch.ones_like(dist), dist)
-    inv = torch.where(coinc, torch.zeros_like(dist), w / safe)  # (M, n)
-    eta = torch.where(coinc, w, torch.zeros_like(w)).sum(-1)  # (M,)
-    R = (inv[..., None] * D).sum(1)  # (M, d) = -grad of the smooth part
-    S = inv.sum(-1).clamp_min(torch.finfo(Z.dtype).tiny)
-    r = torch.linalg.vector_norm(R, dim=-1)
-    # Vardi-Zhang: y + max(0, 1 - eta/r) * R / S
-    fac = torch.where(r > 0, (1 - eta / torch.where(r > 0, r, torch.ones_like(r))).clamp_min(0), torch.zeros_like(r))
-    y_vz = y + (fac / S)[:, None] * R
-    # Newton: H = S I - sum_i (w_i/d_i^3) D_i D_i^T ; p = H^-1 R
-    c3 = inv / (safe * safe)
-    H = -torch.einsum("mn,mni,mnj->mij", c3, D, D)
-    H.diagonal(dim1=-2, dim2=-1).add_(S[:, None] * (1 + 1e-9))
-    if d == 2:
-        a, b, cc = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
-        det = a * cc - b * b
-        ok = det > (S * S) * 1e-12
-        det = torch.where(ok, det, torch.ones_like(det))
-        p = torch.stack([cc * R[:, 0] - b * R[:, 1], a * R[:, 1] - b * R[:, 0]], dim=-1) / det[:, None]
+    any_coinc = bool(coinc.any())
+    ds = torch.maximum(dist, delta[:, None])
+    inv = w / ds
+    if any_coinc:
+        eta = (w * coinc).sum(-1)
+        inv = torch.where(coinc, 0.0, inv)
+    R = (inv * D).sum(-1)  # (d, M): minus the gradient of the smooth part
+    S = inv.sum(-1).clamp_min(torch.finfo(D.dtype).tiny)
+    if any_coinc:
+        r = _norm0(R)
+        fac = (1 - eta / r.clamp_min(torch.finfo(D.dtype).tiny)).clamp_min(0)
+        vz = R * (fac / S)
     else:
-        sol, info = torch.linalg.solve_ex(H, R[..., None])
-        p = sol[..., 0]
+        vz = R / S
+    c3 = inv / (ds * ds)
+    if d == 2:
+        cD0 = c3 * D[0]
+        h00 = S - (cD0 * D[0]).sum(-1)
+        h01 = -(cD0 * D[1]).sum(-1)
+        h11 = S - (c3 * D[1] * D[1]).sum(-1)
+        det = h00 * h11 - h01 * h01
+        ok = det > (S * S) * 1e-12
+        det = torch.where(ok, det, 1.0)
+        p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
+    else:
+        H = -torch.einsum("mn,imn,jmn->mij", c3, D, D)
+        H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
+        sol, info = torch.linalg.solve_ex(H, R.T[..., None])
+        p = sol[..., 0].T
         ok = info == 0
-    ok = ok & (eta == 0) & torch.isfinite(p).all(-1)
-    y_nt = torch.where(ok[:, None], y + p, y_vz)
-    # exact change of F (accurate in float32 even when far points dominate F):
-    # ||x - y'|| - ||x - y|| = -(y' - y).(D + D') / (||D|| + ||D'||)
-    df_nt = _delta_f(Z, w, y, D, dist, y_nt)
-    df_vz = _delta_f(Z, w, y, D, dist, y_vz)
-    use_nt = df_nt <= df_vz
-    best = torch.where(use_nt, df_nt, df_vz)
-    y_new = torch.where(use_nt[:, None], y_nt, y_vz)
-    improved = best < 0
-    y_new = torch.where(improved[:, None], y_new, y)
-    step = torch.where(improved, torch.linalg.vector_norm(y_new - y, dim=-1), torch.zeros_like(best))
-    return y_new, step, nearest
+    ok = ok & torch.isfinite(p).all(0)
+    if any_coinc:
+        ok = ok & (eta == 0)
+    p = torch.where(ok, p, vz)
+    return p, vz, ok
 
 
 def geometric_median(
@@ -295,60 +309,130 @@ def _init(init, X: Tensor, bshape, d: int) -> Tensor:
     return t
 
 
+def _median_uniform(v: Tensor, valid: Tensor, nv: Tensor) -> Tensor:
+    """Unweighted median along the last dim over ``valid`` entries (middle two averaged).
+    v, valid (..., n), nv (...) the count of valid entries (>= 1) -> (...)."""
+    big = torch.finfo(v.dtype).max
+    vs = torch.sort(torch.where(valid, v, big), dim=-1).values
+    shp = (*vs.shape[:-1], 1)
+    lo = torch.div(nv - 1, 2, rounding_mode="floor")[..., None].expand(shp)
+    hi = torch.div(nv, 2, rounding_mode="floor")[..., None].expand(shp)
+    return (0.5 * (torch.gather(vs, -1, lo) + torch.gather(vs, -1, hi))).squeeze(-1)
+
+
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
-    """X (M, n, d), w (M, n) (masked = 0) -> (M, d)."""
+    """X (M, n, d), w (M, n) (masked = 0, every row has a positive weight) -> (M, d)."""
     M, n, d = X.shape
-    dtype = X.dtype
+    dtype, dev = X.dtype, X.device
     eps = torch.finfo(dtype).eps
     if tol is None:
         tol = 1e-10 if dtype == torch.float64 else 1e-6
-    c = weighted_median_1d(X.transpose(1, 2), w[:, None, :].expand(M, d, n))  # (M, d)
-    Z = X - c[:, None, :]
-    dist0 = torch.linalg.vector_norm(Z, dim=-1)
-    scale = weighted_median_1d(dist0, w)
-    far = torch.where(w > 0, dist0, torch.zeros_like(dist0)).amax(-1)
-    scale = torch.where(scale > 0, scale, far)
-    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    cmag = c.abs().amax(-1)
-    # points closer than this are the same point (rounding of the centring included)
-    delta = 64 * eps * (cmag + scale)
-    y = torch.zeros_like(c) if init is None else (init - c)
-    result = torch.empty_like(c)
-    done = torch.zeros(M, dtype=torch.bool, device=X.device)
-    n_dp = 0
+    slack = 1e-9 if dtype == torch.float64 else 2e-5
     if n == 1:
         return X[:, 0, :].clone(), GeoMedInfo(0, M, 0)
-    # 1. data-point certificate
-    if n <= ALL_POINTS_MAX_N:
-        cand = torch.arange(n, device=X.device).expand(M, n)
-        ok = _datapoint_test(Z, w, cand, delta)
-        anyok, first = _first_true(ok)
-        if bool(anyok.any()):
-            result[anyok] = X[anyok, first[anyok], :]
-            done |= anyok
-            n_dp += int(anyok.sum())
-    active = torch.nonzero(~done).squeeze(-1)
-    Za, wa, ya, da, sa = Z[active], w[active], y[active], delta[active], scale[active]
+    valid = w > 0
+    uniform = bool((~valid | (w == w.amax(-1, keepdim=True))).all())
+    Xt = X.permute(2, 0, 1)  # (d, M, n) view
+    if uniform:
+        nv = valid.sum(-1)
+        c = _median_uniform(Xt, valid, nv).T  # (M, d)
+    else:
+        c = weighted_median_1d(Xt, w.expand(d, M, n)).T
+    Zt = (Xt - c.T[..., None]).contiguous()  # (d, M, n) centred
+    dist0 = _norm0(Zt)
+    scale = _median_uniform(dist0, valid, nv) if uniform else weighted_median_1d(dist0, w)
+    far = torch.where(valid, dist0, 0.0).amax(-1)
+    scale = torch.where(scale > 0, scale, far)
+    scale = torch.where(scale > 0, scale, 1.0)
+    # points closer than this are the same point (rounding of the centring included)
+    delta = 64 * eps * (c.abs().amax(-1) + scale)
+    pen = torch.where(valid, 0.0, float("inf")).to(dtype)  # excludes masked points from "nearest"
+    if init is None:
+        yt = torch.zeros(d, M, dtype=dtype, device=dev)
+        D, dist = Zt, dist0
+    else:
+        yt = (init - c).T.contiguous()
+        D = Zt - yt[..., None]
+        dist = _norm0(D)
+    result = torch.empty(M, d, dtype=dtype, device=dev)
+    n_dp = 0
+    # 1. the data points nearest the start are tested first (they hold most data-point medians)
+    K0 = min(n, 2)
+    idx0 = torch.topk(dist + pen, K0, dim=-1, largest=False).indices  # (M, K0)
+    ok = _test_points(Zt, w, idx0, delta, slack)
+    anyok, first = _first_true(ok)
+    if bool(anyok.any()):
+        hit = torch.nonzero(anyok).squeeze(-1)
+        result[hit] = X[hit, idx0[hit, first[hit]], :]
+        n_dp += int(hit.numel())
+    active = torch.nonzero(~anyok).squeeze(-1)
+    if active.numel() < M:
+        Zt, D, dist, yt = Zt[:, active], D[:, active], dist[active], yt[:, active]
+        w, pen, delta, scale = w[active], pen[active], delta[active], scale[active]
+    done = torch.zeros(active.numel(), dtype=torch.bool, device=dev)
+    prev = torch.zeros(active.numel(), dtype=dtype, device=dev)
+    prev_full = torch.zeros(active.numel(), dtype=torch.bool, device=dev)
     it = 0
-    check_every = 4
     while active.numel() > 0 and it < max_iter:
-        ya, step, nearest = _iterate(Za, wa, ya, da)
         it += 1
-        conv = step <= tol * sa
-        if n > ALL_POINTS_MAX_N and (it % check_every == 0 or bool(conv.any())):
-            # test the data point nearest to the iterate
-            okp = _datapoint_test(Za, wa, nearest[:, None], da)[:, 0]
+        p, vz, _ = _newton_vz(D, dist, w, delta)
+        dF, Dn, dn = _delta_f(Zt, w, D, dist, p)
+        acc = (dF < 0) & ~done
+        rej = ~acc & ~done
+        if not bool(rej.any()):
+            step_v = torch.where(done, 0.0, p)
+            D = torch.where(done[:, None], D, Dn)
+            dist = torch.where(done[:, None], dist, dn)
+        else:
+            # batched backtracking along the Newton direction, VZ as the last resort
+            ri = torch.nonzero(rej).squeeze(-1)
+            Zr, wr, Dr, dr = Zt[:, ri], w[ri], D[:, ri], dist[ri]
+            pr, vzr = p[:, ri], vz[:, ri]
+            best = torch.zeros(ri.numel(), dtype=dtype, device=dev)
+            best_s = torch.zeros_like(pr)
+            for cand in [t * pr for t in STEPS[1:]] + [vzr]:
+                f, _, _ = _delta_f(Zr, wr, Dr, dr, cand)
+                better = f < best
+                best = torch.where(better, f, best)
+                best_s = torch.where(better, cand, best_s)
+            step_v = torch.where(acc, p, 0.0)
+            step_v[:, ri] = best_s
+            D = torch.where(acc[:, None], Dn, D)
+            dist = torch.where(acc[:, None], dn, dist)
+            Dnr = Dr - best_s[..., None]
+            D[:, ri] = Dnr
+            dist[ri] = _norm0(Dnr)
+        yt = yt + step_v
+        step = _norm0(step_v)
+        # converged: a step below tol, or observed quadratic convergence (two full Newton
+        # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
+        L = step / prev.square().clamp_min(torch.finfo(dtype).tiny)
+        quad = acc & prev_full & (L * step <= 0.25) & (L * step.square() <= QUAD_TOL * scale)
+        conv = ((step <= tol * scale) | quad) & ~done
+        prev, prev_full = step, acc
+        # 2. test the data point nearest to the iterate: now and then for all, always for the converged
+        test = ~done if it % 4 == 3 else conv
+        if bool(test.any()):
+            ti = torch.nonzero(test).squeeze(-1)
+            near = torch.argmin(dist[ti] + pen[ti], dim=-1)  # (T,)
+            okp = _test_points(Zt[:, ti], w[ti], near[:, None], delta[ti], slack)[:, 0]
             if bool(okp.any()):
-                ya = torch.where(okp[:, None], Za[torch.arange(len(nearest), device=X.device), nearest], ya)
-                n_dp += int(okp.sum())
-            conv = conv | okp
-        if bool(conv.any()) or it % check_every == 0:
-            fin = conv if it < max_iter else torch.ones_like(conv)
-            idx = active[fin]
-            result[idx] = ya[fin] + c[idx]
-            keep = ~fin
-            active, Za, wa, ya, da, sa = active[keep], Za[keep], wa[keep], ya[keep], da[keep], sa[keep]
-    n_unconv = int(active.numel())
-    if n_unconv:
-        result[active] = ya + c[active]
+                hit = ti[okp]
+                zk = torch.gather(Zt[:, hit], 2, near[okp][None, :, None].expand(d, -1, 1))[..., 0]
+                yt[:, hit] = zk
+                conv[hit] = True
+                n_dp += int(hit.numel())
+        done |= conv
+        nd = int(done.sum())
+        if nd and (nd >= 0.25 * done.numel() or nd == done.numel() or it == max_iter):
+            gi = active[done]
+            result[gi] = yt[:, done].T + c[gi]
+            keep = torch.nonzero(~done).squeeze(-1)
+            active = active[keep]
+            Zt, D, dist, yt = Zt[:, keep], D[:, keep], dist[keep], yt[:, keep]
+            w, pen, delta, scale = w[keep], pen[keep], delta[keep], scale[keep]
+            done, prev, prev_full = done[keep], prev[keep], prev_full[keep]
+    n_unconv = int((~done).sum()) if active.numel() else 0
+    if active.numel():
+        result[active] = yt.T + c[active]
     return result, GeoMedInfo(it, n_dp, n_unconv)

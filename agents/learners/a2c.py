@@ -2,8 +2,8 @@
 
 Each agent i has a stochastic policy ``pi_i(a | o_i)`` (categorical over the 5
 actions) and a state-value critic ``V_i(o_i)``; all N of each are evaluated
-together.  The B batched environments are rolled out for ``n_steps`` (default:
-one whole episode), then one synchronous update::
+together.  The B batched environments are rolled out for ``n_steps`` (default 5,
+so five updates per 25-step episode), then one synchronous update::
 
     A_t   = GAE(lambda) of r + gamma V(o') - V(o)     (per agent, per env)
     L     = -mean(log pi(a|o) A) + vf_coef mean((V - R)^2) - ent_coef mean(H[pi])
@@ -34,8 +34,8 @@ class A2CConfig:
     """Discount factor."""
     gae_lambda: float = 0.95
     """GAE lambda (1 = Monte-Carlo returns)."""
-    n_steps: int = 25
-    """Rollout length per update (25 = one mpe episode)."""
+    n_steps: int = 5
+    """Rollout length per update (bootstrapped from V at the cut; 25 = one whole mpe episode)."""
     ent_coef: float = 0.01
     """Entropy bonus weight."""
     vf_coef: float = 0.5
