@@ -109,7 +109,7 @@ def register(app: typer.Typer) -> None:
         from sim.sitl.missions import MissionError, load_mission
         from sim.sitl.net import serve
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True, highlight=False)
         try:
             kw: dict[str, Any] = {}
             if mission:

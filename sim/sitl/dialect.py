@@ -14,9 +14,10 @@ turned into a pymavlink Python module with pymavlink's own generator
   (parallel test runs) never see half a module.
 
 ``load()`` returns the module (it is also registered as
-``pymavlink.dialects.v20.swarmguard``, so
-``mavutil.mavlink_connection(url, dialect="swarmguard")`` works once it has
-been called in the process).
+``pymavlink.dialects.v20.swarmguard`` and, since mavutil picks the v10 package
+unless ``MAVLINK20`` is set, as ``pymavlink.dialects.v10.swarmguard``; so
+``mavutil.mavlink_connection(url, dialect="swarmguard")`` works, speaking
+MAVLink 2, once ``load()`` has been called in the process).
 """
 
 from __future__ import annotations
@@ -141,5 +142,13 @@ def load() -> ModuleType:
         except Exception:
             del sys.modules[full]
             raise
+        # mavutil.set_dialect imports pymavlink.dialects.<v10|v20>.<name> (v10 unless MAVLINK20 is set)
+        # and walks the package attributes: register the (MAVLink 2) module under both names.
+        import pymavlink.dialects.v10 as v10
+        import pymavlink.dialects.v20 as v20
+
+        sys.modules[f"pymavlink.dialects.v10.{DIALECT_NAME}"] = mod
+        setattr(v20, DIALECT_NAME, mod)
+        setattr(v10, DIALECT_NAME, mod)
         _module = mod
         return mod

@@ -96,8 +96,11 @@ class _Link:
         c["tx_packets"] += 1
         c["tx_bytes"] += len(data)
 
-    def feed(self, parser: Any, data: bytes, datagram: bool) -> None:
-        """Parse received bytes and let the vehicle handle each message."""
+    def feed(self, parser: Any, data: bytes, datagram: bool, addr: tuple[str, int] | None = None) -> None:
+        """Parse received bytes and let the vehicle handle each message.
+
+        ``addr`` (UDP): the sender; it becomes the vehicle's remote once a valid packet came from it.
+        """
         srv = self.server
         c = srv.counters
         c["rx_bytes"] += len(data)
@@ -113,6 +116,8 @@ class _Link:
             parser.buf, parser.buf_index = bytearray(), 0
             parser.expected_length = m.HEADER_LEN_V1 + 2
         now = srv.sim_now()
+        if addr is not None and addr != self.remote and any(x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN") for x in msgs):
+            self.remote = addr  # answer where (valid) traffic came from, as PX4 does
         for msg in msgs:
             t = msg.get_type()
             if t == "BAD_DATA":
@@ -138,8 +143,7 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:  # noqa: D401
         self.link.server.counters["rx_datagrams"] += 1
-        self.link.remote = (addr[0], addr[1])  # answer where traffic came from
-        self.link.feed(self.link.udp_parser, data, datagram=True)
+        self.link.feed(self.link.udp_parser, data, datagram=True, addr=(addr[0], addr[1]))
 
     def error_received(self, exc: Exception) -> None:
         # ICMP "port unreachable" while nobody listens on the remote port yet: harmless, not counted
