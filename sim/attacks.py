@@ -308,42 +308,51 @@ def _active(model: OnOffAttack, t: Tensor | int, n_envs: int, device: torch.devi
     return (tt + model.phase) % (model.on_steps + model.off_steps) < model.on_steps
 
 
-def _corrupt(reports: Tensor, malicious: Tensor, model: _Inner, g: torch.Generator | None, self_entity: Tensor | None) -> Tensor:
-    """The corrupted version of *all* rows (B, R, E, d); caller keeps honest rows."""
+def _corrupt(
+    reports: Tensor, malicious: Tensor, model: _Inner, g: torch.Generator | None, self_entity: Tensor | None
+) -> Tensor:
+    """Corrupted reports: honest rows copied unchanged, liar rows rewritten (only liar rows draw noise)."""
     B, R, E, d = reports.shape
     dev, dt = reports.device, reports.dtype
+    bi, ri = torch.nonzero(malicious, as_tuple=True)  # (K,), (K,): the liar rows
+    K = bi.numel()
+    out = reports.clone()
+    if K == 0:
+        return out
+    rows = reports[bi, ri]  # (K, E, d)
     if isinstance(model, BiasAttack):
-        return reports + (torch.randn(reports.shape, generator=g, device=dev, dtype=dt) * model.sigma + model.mu)
-    if isinstance(model, ReplacementAttack):
+        new = rows + (torch.randn((K, E, d), generator=g, device=dev, dtype=dt) * model.sigma + model.mu)
+    elif isinstance(model, ReplacementAttack):
         if model.value is not None:
             if len(model.value) != d:
                 raise ValueError(f"ReplacementAttack.value has {len(model.value)} coordinates, reports have d={d}")
-            return torch.tensor(model.value, device=dev, dtype=dt).expand(B, R, E, d)
-        u = torch.rand(reports.shape, generator=g, device=dev, dtype=dt)
-        return model.low + (model.high - model.low) * u
-    if isinstance(model, CollusionAttack):
+            new = torch.tensor(model.value, device=dev, dtype=dt).expand(K, E, d)
+        else:
+            u = torch.rand((K, E, d), generator=g, device=dev, dtype=dt)
+            new = model.low + (model.high - model.low) * u
+    elif isinstance(model, CollusionAttack):
         if model.direction is not None:
             if len(model.direction) != d:
                 raise ValueError(f"CollusionAttack.direction has {len(model.direction)} coordinates, reports have d={d}")
             shift = torch.tensor(model.direction, device=dev, dtype=dt).expand(B, d)
         else:
-            v = torch.randn(B, d, generator=g, device=dev, dtype=dt)
+            v = torch.randn(B, d, generator=g, device=dev, dtype=dt)  # one direction per env, shared by its liars
             shift = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp(min=1e-12)
-        return reports + (model.magnitude * shift)[:, None, None, :]
-    if isinstance(model, StealthyAttack):
+        new = rows + (model.magnitude * shift)[bi, None, :]
+    elif isinstance(model, StealthyAttack):
         honest = (~malicious).to(dt)  # (B, R)
         n_h = honest.sum(1)  # (B,)
         # envs with no honest reporter: use everyone's (true) reports as the reference
         w = torch.where((n_h > 0)[:, None], honest, torch.ones_like(honest))
         w = (w / w.sum(1, keepdim=True))[:, :, None, None]
-        mean = (w * reports).sum(1, keepdim=True)  # (B, 1, E, d)
-        std = ((w * (reports - mean) ** 2).sum(1, keepdim=True)).sqrt().clamp(min=model.spread_floor)
+        mean = (w * reports).sum(1)  # (B, E, d)
+        std = ((w * (reports - mean.unsqueeze(1)) ** 2).sum(1)).sqrt().clamp(min=model.spread_floor)
         if model.z is None:
-            z = alie_z(R, malicious.sum(1)).to(device=dev, dtype=dt)[:, None, None, None]
+            z = alie_z(R, malicious.sum(1)).to(device=dev, dtype=dt)[bi, None, None]
         else:
             z = model.z
-        return (mean + z * std).expand(B, R, E, d)
-    if isinstance(model, SelfPositionLie):
+        new = mean[bi] + z * std[bi]
+    elif isinstance(model, SelfPositionLie):
         if len(model.offset) != d:
             raise ValueError(f"SelfPositionLie.offset has {len(model.offset)} coordinates, reports have d={d}")
         if self_entity is None:
@@ -353,13 +362,16 @@ def _corrupt(reports: Tensor, malicious: Tensor, model: _Inner, g: torch.Generat
         self_entity = torch.as_tensor(self_entity, device=dev, dtype=torch.int64)
         if self_entity.shape != (R,) or (self_entity < 0).any() or (self_entity >= E).any():
             raise ValueError(f"self_entity must be (R,)={R} indices in [0, {E}), got {tuple(self_entity.shape)}")
-        sel = torch.zeros(R, E, device=dev, dtype=dt)
-        sel[torch.arange(R, device=dev), self_entity] = 1.0
-        shift = torch.tensor(model.offset, device=dev, dtype=dt).expand(B, R, d)
+        shift = torch.tensor(model.offset, device=dev, dtype=dt).expand(K, d)
         if model.sigma > 0:
-            shift = shift + model.sigma * torch.randn(B, R, d, generator=g, device=dev, dtype=dt)
-        return reports + sel[None, :, :, None] * shift[:, :, None, :]
-    raise TypeError(f"unknown attack model {type(model).__name__}")
+            shift = shift + model.sigma * torch.randn((K, d), generator=g, device=dev, dtype=dt)
+        new = rows.clone()
+        k = torch.arange(K, device=dev)
+        new[k, self_entity[ri]] = rows[k, self_entity[ri]] + shift
+    else:
+        raise TypeError(f"unknown attack model {type(model).__name__}")
+    out[bi, ri] = new
+    return out
 
 
 def apply_attack(
@@ -405,8 +417,7 @@ def apply_attack(
     if isinstance(model, OnOffAttack):
         mal = mal & _active(model, t, B, rep.device)[:, None]
         model = model.inner
-    corrupted = _corrupt(rep, mal, model, g, self_entity)
-    out = torch.where(mal[:, :, None, None], corrupted, rep)
+    out = _corrupt(rep, mal, model, g, self_entity)
     return out.numpy() if as_numpy else out
 
 

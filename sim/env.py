@@ -239,12 +239,11 @@ class VecEnv:
         """``(obs, true_obs)``, each ``(B, N, obs_dim)``; the same tensor when comm is off."""
         s = self.scenario
         B, N = self.n_envs, self.n_agents
-        ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
-        E = ent.shape[1]
-        truth = ent.unsqueeze(1).expand(B, N, E, 2)
-        true_obs = s.observation(self.agent_pos, self.agent_vel, truth)
+        true_obs = s.observation(self.agent_pos, self.agent_vel, self.landmark_pos)
         if not self.comm_active:
             return true_obs, true_obs
+        ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
+        E = ent.shape[1]
         own = perceive(ent, N, self.sensor_noise, self.generator)  # (B, N, E, 2)
         if self.attack is not None:
             reports = apply_attack(own, self.malicious, self.attack, self.generator, self.t, self_entity=self._self_entity)
@@ -259,7 +258,7 @@ class VecEnv:
                 est[:, team] = fuse(own[:, team], reports[:, team], None)
         if est.shape != (B, N, E, 2):
             raise ValueError(f"fusion returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
-        obs = s.observation(self.agent_pos, self.agent_vel, est)
+        obs = s.observation(self.agent_pos, self.agent_vel, self.landmark_pos, est)
         return obs, true_obs
 
 

@@ -173,7 +173,8 @@ def mission_from_dict(data: Mapping[str, Any], source: str = "") -> Mission:
         else:
             good = cfg_kwargs.get("num_good", 1)
             if "num_adversaries" in cfg_kwargs and isinstance(good, int) and cfg_kwargs["num_adversaries"] + good != n:
-                raise _err(source, f"mission.n_agents = {n} but scenario.num_adversaries + num_good = {cfg_kwargs['num_adversaries']} + {good}")
+                adv = cfg_kwargs["num_adversaries"]
+                raise _err(source, f"mission.n_agents = {n} but scenario.num_adversaries + num_good = {adv} + {good}")
             if isinstance(good, int):
                 cfg_kwargs["num_adversaries"] = n - good
     try:

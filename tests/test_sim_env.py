@@ -142,7 +142,7 @@ def test_sensor_noise_without_attack_and_custom_fusion():
             calls.append("reset")
 
     env = make_env("predator_prey", n_envs=2, sensor_noise=0.1, fusion=OwnOnly())
-    obs = env.reset(seed=0)
+    env.reset(seed=0)
     _, _, _, info = env.step(torch.zeros(2, 4, dtype=torch.int64))
     assert "reset" in calls and (2, 3, 6, 2) in calls  # fusion serves the 3 predators
     diff = (info["true_obs"] - env._observe()[0]).abs()

@@ -13,6 +13,8 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+from sim.physics import pairwise_delta
+
 __all__ = ["DISCRETE_DIRECTIONS", "Scenario", "others_index"]
 
 DISCRETE_DIRECTIONS = ((0.0, 0.0), (-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0))
@@ -71,12 +73,14 @@ class Scenario(ABC):
         """Initial ``agent_pos (B, N, 2)`` and ``landmark_pos (B, L, 2)`` (velocities start at 0)."""
 
     @abstractmethod
-    def observation(self, agent_pos: Tensor, agent_vel: Tensor, est: Tensor) -> Tensor:
+    def observation(self, agent_pos: Tensor, agent_vel: Tensor, landmark_pos: Tensor, est: Tensor | None = None) -> Tensor:
         """``(B, N, obs_dim)`` observations, zero-padded past each agent's ``obs_dims[i]``.
 
         Args:
             agent_pos, agent_vel: ``(B, N, 2)`` true own state.
-            est: ``(B, N, N + L, 2)``: receiver i's estimate of every entity's absolute position.
+            landmark_pos: ``(B, L, 2)`` true landmark positions.
+            est: ``(B, N, N + L, 2)``: receiver i's estimate of every entity's absolute position
+                (agents first); None = the true positions.
         """
 
     @abstractmethod
@@ -85,4 +89,29 @@ class Scenario(ABC):
 
     def _agent_distances(self, agent_pos: Tensor) -> Tensor:
         """``(B, N, N)`` pairwise agent distances."""
-        return torch.linalg.vector_norm(agent_pos.unsqueeze(2) - agent_pos.unsqueeze(1), dim=-1)
+        return pairwise_delta(agent_pos, agent_pos)[1]
+
+    @staticmethod
+    def _relative(agent_pos: Tensor, landmark_pos: Tensor, est: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Complex ``(B, N, N)`` agent and ``(B, N, L)`` landmark positions relative to each receiver.
+
+        ``[b, i, e] = estimate_i(e) - own_pos_i``. Complex numbers keep the broadcast
+        contiguous, which is ~10x faster on CPU than a trailing dimension of 2.
+        """
+        n = agent_pos.shape[1]
+        pc = torch.view_as_complex(agent_pos.contiguous())  # (B, N)
+        if est is None:
+            lc = torch.view_as_complex(landmark_pos.contiguous())
+            return pc.unsqueeze(1) - pc.unsqueeze(2), lc.unsqueeze(1) - pc.unsqueeze(2)
+        try:
+            ec = torch.view_as_complex(est)
+        except RuntimeError:
+            ec = torch.view_as_complex(est.contiguous())
+        rel = ec - pc.unsqueeze(-1)  # (B, N, E)
+        return rel[:, :, :n], rel[:, :, n:]
+
+    @staticmethod
+    def _off_diagonal(x: Tensor) -> Tensor:
+        """``(B, N, N) -> (B, N, N-1)``: row i without its element i, order kept (mpe2's "others")."""
+        B, n, _ = x.shape
+        return x.reshape(B, n * n)[:, 1:].reshape(B, n - 1, n + 1)[:, :, :n].reshape(B, n, n - 1)

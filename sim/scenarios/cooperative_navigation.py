@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from sim.scenarios.base import Scenario, others_index
+from sim.physics import pairwise_delta
+from sim.scenarios.base import Scenario
 
 __all__ = ["CooperativeNavigation", "CooperativeNavigationConfig"]
 
@@ -65,8 +66,6 @@ class CooperativeNavigation(Scenario):
         self.collide_index = torch.arange(n, device=self.device)  # agents only
         self.swarm = torch.ones(n, dtype=torch.bool, device=self.device)
         self.teams = (torch.arange(n, device=self.device),)
-        self._others = others_index(n, self.device)
-        self._rows = torch.arange(n, device=self.device)[:, None]
         self._not_eye = ~torch.eye(n, dtype=torch.bool, device=self.device)
         self._coll_dist = 0.3  # 0.15 + 0.15
 
@@ -75,18 +74,18 @@ class CooperativeNavigation(Scenario):
         u = torch.rand(n_envs, 2 * n, 2, generator=generator, device=self.device, dtype=dtype) * 2.0 - 1.0
         return u[:, :n].contiguous(), u[:, n:].contiguous()
 
-    def observation(self, agent_pos: Tensor, agent_vel: Tensor, est: Tensor) -> Tensor:
+    def observation(self, agent_pos: Tensor, agent_vel: Tensor, landmark_pos: Tensor, est: Tensor | None = None) -> Tensor:
         n = self.n_agents
-        rel = est - agent_pos.unsqueeze(2)  # (B, N, E, 2)
-        B = rel.shape[0]
-        lm = rel[:, :, n:].reshape(B, n, 2 * n)
-        other = rel[:, self._rows, self._others].reshape(B, n, 2 * (n - 1))  # (B, N, N-1, 2) -> flat
+        rel_a, rel_l = self._relative(agent_pos, landmark_pos, est)  # complex (B, N, N), (B, N, L)
+        B = rel_a.shape[0]
+        lm = torch.view_as_real(rel_l).reshape(B, n, 2 * n)
+        other = torch.view_as_real(self._off_diagonal(rel_a)).reshape(B, n, 2 * (n - 1))
         comm = agent_pos.new_zeros(B, n, 2 * (n - 1))
         return torch.cat([agent_vel, agent_pos, lm, other, comm], dim=-1)
 
     def reward(self, agent_pos: Tensor, landmark_pos: Tensor):
-        d_al = torch.linalg.vector_norm(agent_pos.unsqueeze(2) - landmark_pos.unsqueeze(1), dim=-1)  # (B, N, L)
-        min_d = d_al.min(dim=1).values  # (B, L)
+        d_la = pairwise_delta(landmark_pos, agent_pos)[1]  # (B, L, N)
+        min_d = d_la.min(dim=2).values  # (B, L)
         min_dists = min_d.sum(dim=1)  # (B,)
         d_aa = self._agent_distances(agent_pos)
         collisions = ((d_aa < self._coll_dist) & self._not_eye).sum(dim=-1)  # (B, N)

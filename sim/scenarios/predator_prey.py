@@ -19,13 +19,12 @@ Agents are ordered as in mpe2: the ``num_adversaries`` predators first
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from sim.scenarios.base import Scenario, others_index
+from sim.scenarios.base import Scenario
 
 __all__ = ["PredatorPrey", "PredatorPreyConfig"]
 
@@ -91,8 +90,6 @@ class PredatorPrey(Scenario):
         self.collide_index = torch.arange(n + nl, device=self.device)  # everything collides
         self.swarm = adv.clone()
         self.teams = (torch.arange(na, device=self.device), torch.arange(na, n, device=self.device))
-        self._others = others_index(n, self.device)
-        self._rows = torch.arange(n, device=self.device)[:, None]
         # velocity slots: other prey of each agent, padded with index n (a zero row)
         good = list(range(na, n))
         idx = [[g for g in good if g != i] for i in range(n)]
@@ -107,12 +104,12 @@ class PredatorPrey(Scenario):
         u = torch.rand(n_envs, n + nl, 2, generator=generator, device=self.device, dtype=dtype) * 2.0 - 1.0
         return u[:, :n].contiguous(), (u[:, n:] * 0.9).contiguous()
 
-    def observation(self, agent_pos: Tensor, agent_vel: Tensor, est: Tensor) -> Tensor:
+    def observation(self, agent_pos: Tensor, agent_vel: Tensor, landmark_pos: Tensor, est: Tensor | None = None) -> Tensor:
         n, nl, ng = self.n_agents, self.n_landmarks, self.n_good
-        rel = est - agent_pos.unsqueeze(2)  # (B, N, E, 2)
-        B = rel.shape[0]
-        lm = rel[:, :, n:].reshape(B, n, 2 * nl)
-        other = rel[:, self._rows, self._others].reshape(B, n, 2 * (n - 1))
+        rel_a, rel_l = self._relative(agent_pos, landmark_pos, est)  # complex (B, N, N), (B, N, L)
+        B = rel_a.shape[0]
+        lm = torch.view_as_real(rel_l).reshape(B, n, 2 * nl)
+        other = torch.view_as_real(self._off_diagonal(rel_a)).reshape(B, n, 2 * (n - 1))
         vel_ext = torch.cat([agent_vel, agent_vel.new_zeros(B, 1, 2)], dim=1)  # (B, N+1, 2)
         prey_vel = vel_ext[:, self._vel_index].reshape(B, n, 2 * ng)
         return torch.cat([agent_vel, agent_pos, lm, other, prey_vel], dim=-1)
