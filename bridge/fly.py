@@ -1,0 +1,449 @@
+"""Policy in the loop: fly the swarm from the gateway's fused estimates.
+
+:class:`FlightController` is socket-free (``handle(msg, now)`` / ``tick(now)``,
+each returning ``[(sysid, msg), ...]`` to send; :class:`bridge.gateway.Edge`
+runs it on live links). Per vehicle it
+
+1. waits for a HEARTBEAT and reads the autopilot flavour from it;
+2. ArduPilot: sets GUIDED (custom mode 4); then arms and takes off
+   (COMMAND_LONG, each retried until a COMMAND_ACK accepts it, bounded by
+   ``command_timeout_s`` x ``command_retries``), and waits for the altitude;
+3. PX4: streams zero-velocity setpoints for ``prestream_s`` and switches to
+   OFFBOARD (DO_SET_MODE, custom main mode 6);
+4. streams SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, velocity-only
+   type_mask 0x0DC7 = 3527) at ``setpoint_rate_hz`` with the policy's
+   velocity, re-computed at ``policy_rate_hz`` (mpe2's step is 0.1 s).
+
+Policies map the latest :class:`bridge.gateway.CycleResult` + telemetry to a
+horizontal velocity per vehicle (north, east m/s):
+
+- :class:`CheckpointPolicy` loads ``agents.checkpoint.load_policy``; the
+  observation of every vehicle is built **exactly as the batched env builds
+  it** (``sim.scenarios.cooperative_navigation``'s ``observation`` on the
+  fused estimates, own position/velocity from telemetry), in scenario units
+  (metres / ``world_scale_m``, x = east, y = north, origin = the gateway's
+  swarm frame origin); the discrete action becomes the velocity the mpe2 step
+  would give (``v' = (1 - damping) v + accel dt dir``), in m/s;
+- :class:`ScriptedPolicy`: go to the assigned landmark, the assignment greedy
+  (nearest vehicle-landmark pair first) on each vehicle's fused view.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from bridge.gateway import CycleResult, Gateway
+from bridge.links import dialect
+
+__all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "greedy_assignment", "mpe2_velocity"]
+
+_m = dialect()
+VELOCITY_TYPE_MASK = 0x0DC7
+"""SET_POSITION_TARGET_*: ignore position, acceleration, yaw and yaw rate (3527)."""
+PX4_OFFBOARD = 6
+AP_GUIDED = 4
+
+# vehicle phases
+WAIT, SET_GUIDED, ARM, TAKEOFF, CLIMB, PRESTREAM, OFFBOARD, FLY, FAILED = range(9)
+PHASE_NAMES = ("wait", "set_guided", "arm", "takeoff", "climb", "prestream", "offboard", "fly", "failed")
+
+
+def _num(name: str, v: Any, *, low: float = 0.0, strict: bool = True) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < low or (strict and v == low):
+        raise ValueError(f"FlyConfig.{name} must be a finite number {'>' if strict else '>='} {low}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class FlyConfig:
+    """Settings of the policy loop. Bad values raise ``ValueError`` naming the field."""
+
+    world_scale_m: float = 10.0
+    """Metres per scenario unit (the SITL's ``world_scale_m``)."""
+    takeoff_alt_m: float = 2.5
+    """Takeoff and cruise altitude above home, metres."""
+    policy_rate_hz: float = 10.0
+    """Policy evaluations per second of vehicle time (mpe2's step is 0.1 s)."""
+    setpoint_rate_hz: float = 20.0
+    """Setpoint stream rate (PX4 needs > 2 Hz, ArduPilot re-sends within 3 s)."""
+    time_scale: float = 1.0
+    """Vehicle seconds per wall second (the SITL's speedup); rates are in vehicle time."""
+    max_speed_m_s: float = 5.0
+    """Horizontal speed limit of the commanded velocity."""
+    alt_gain_1_s: float = 1.0
+    """Vertical velocity = gain x altitude error."""
+    scripted_gain_1_s: float = 1.0
+    """ScriptedPolicy: velocity = gain x distance to the target (then speed-limited)."""
+    command_timeout_s: float = 0.5
+    """Resend a COMMAND_LONG when no COMMAND_ACK came within this (wall s)."""
+    command_retries: int = 40
+    """Give a vehicle up (phase failed) after this many sends of one command."""
+    retry_delay_s: float = 0.5
+    """Wait this long after a rejected command before retrying (e.g. ArduPilot 'need position')."""
+    climb_timeout_s: float = 30.0
+    """Give up when the takeoff altitude is not reached in this long (vehicle s)."""
+    prestream_s: float = 0.3
+    """PX4: stream setpoints this long before switching to OFFBOARD (vehicle s)."""
+    gcs_heartbeat_hz: float = 1.0
+    """Rate of the bridge's own HEARTBEAT."""
+
+    def __post_init__(self) -> None:
+        for name in ("world_scale_m", "takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
+                     "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz"):
+            _num(name, getattr(self, name))
+        _num("retry_delay_s", self.retry_delay_s, strict=False)
+        _num("prestream_s", self.prestream_s, strict=False)
+        if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or self.command_retries < 1:
+            raise ValueError(f"FlyConfig.command_retries must be an int >= 1, got {self.command_retries!r}")
+
+
+# ==== policies ================================================================================
+
+
+class FlyPolicy(Protocol):
+    def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """cycle: the latest fusion; pos/vel ``(R, 3)`` NED telemetry of ``cycle.sysids``
+        -> ``(R, 2)`` commanded (north, east) m/s (NaN = hover)."""
+        ...
+
+
+def _entity_views(cycle: CycleResult, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each receiver's view: vehicles ``(R, R, 3)`` (own row = telemetry) and landmarks ``(R, L, 3)``."""
+    ei = cycle.entity_index()
+    R = len(cycle.sysids)
+    vcols = [ei.get((0, s), -1) for s in cycle.sysids]
+    lcols = [i for i, e in enumerate(cycle.entities) if e[0] == 1]
+    fused = cycle.fused
+    veh = np.full((R, R, 3), np.nan)
+    ok = [k for k, c in enumerate(vcols) if c >= 0]
+    if ok:
+        veh[:, ok] = fused[:, [vcols[k] for k in ok]]
+    idx = np.arange(R)
+    veh[idx, idx] = pos
+    lms = fused[:, lcols] if lcols else np.zeros((R, 0, 3))
+    return veh, lms
+
+
+def greedy_assignment(dist: torch.Tensor) -> torch.Tensor:
+    """Greedy assignment, batched: ``dist (B, N, L)`` -> ``(B, N)`` landmark per agent (-1 = none).
+
+    Repeatedly takes the closest unassigned (agent, landmark) pair; NaN distances never match.
+    """
+    B, N, L = dist.shape
+    d = torch.nan_to_num(dist.clone(), nan=math.inf)
+    out = torch.full((B, N), -1, dtype=torch.int64)
+    ar = torch.arange(B)
+    for _ in range(min(N, L)):  # a loop over assignments, batched over B
+        flat = d.reshape(B, -1)
+        best = flat.argmin(-1)
+        okb = torch.isfinite(flat[ar, best])
+        a, lm = best // L, best % L
+        out[ar[okb], a[okb]] = lm[okb]
+        d[ar[okb], a[okb], :] = math.inf
+        d[ar[okb], :, lm[okb]] = math.inf
+    return out
+
+
+class ScriptedPolicy:
+    """Go to the assigned landmark (greedy assignment on each vehicle's fused view)."""
+
+    def __init__(self, cfg: FlyConfig | None = None) -> None:
+        self.cfg = cfg or FlyConfig()
+        self.assigned: dict[int, int] = {}
+        """sysid -> landmark id it is flying to (last evaluation)."""
+
+    def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        veh, lms = _entity_views(cycle, pos)  # (R, R, 3), (R, L, 3)
+        R, L = veh.shape[0], lms.shape[1]
+        out = np.full((R, 2), np.nan)
+        if L == 0:
+            return out
+        d = np.linalg.norm(veh[:, :, None, :2] - lms[:, None, :, :2], axis=-1)  # (R, R, L)
+        assign = greedy_assignment(torch.as_tensor(d)).numpy()  # (R, R)
+        mine = assign[np.arange(R), np.arange(R)]  # (R,)
+        lm_ids = [e[1] for e in cycle.entities if e[0] == 1]
+        has = mine >= 0
+        tgt = lms[np.arange(R), np.clip(mine, 0, None), :2]
+        err = tgt - pos[:, :2]
+        v = self.cfg.scripted_gain_1_s * err
+        sp = np.linalg.norm(v, axis=-1, keepdims=True)
+        v = v * np.minimum(1.0, self.cfg.max_speed_m_s / np.maximum(sp, 1e-9))
+        ok = has & np.isfinite(v).all(-1)
+        out[ok] = v[ok]
+        self.assigned = {s: lm_ids[int(mine[k])] for k, s in enumerate(cycle.sysids) if has[k]}
+        return out
+
+
+class CheckpointPolicy:
+    """A trained checkpoint (``agents.checkpoint``) flying cooperative navigation.
+
+    Agent i is the i-th vehicle by sysid; the checkpoint's ``n_agents`` must equal
+    the number of vehicles and of landmarks in the cycle (else the vehicles hover
+    and ``mismatches`` counts it).
+    """
+
+    def __init__(self, path: str, cfg: FlyConfig | None = None, device: str = "cpu") -> None:
+        from agents.checkpoint import load_policy
+        from sim import physics
+        from sim.scenarios import DISCRETE_DIRECTIONS
+        from sim.scenarios.cooperative_navigation import CooperativeNavigation, CooperativeNavigationConfig
+
+        self.cfg = cfg or FlyConfig()
+        self.policy = load_policy(path, device=device)
+        n = self.policy.n_agents
+        scen = self.policy.meta.get("scenario", "cooperative_navigation")
+        if scen != "cooperative_navigation":
+            raise ValueError(f"{path}: checkpoint was trained on {scen!r}; the bridge flies cooperative_navigation")
+        if n < 2:
+            raise ValueError(f"{path}: checkpoint has {n} agents; cooperative navigation needs >= 2")
+        self.n_agents = n
+        self.scenario = CooperativeNavigation(CooperativeNavigationConfig(n_agents=n))
+        self._dirs = torch.tensor(DISCRETE_DIRECTIONS, dtype=torch.float64)  # (5, 2) x=east, y=north
+        accel = float(self.scenario.agent_accel[0])
+        self._dv = accel * physics.DT / physics.MASS  # units/s per step
+        self._keep = 1.0 - physics.DAMPING
+        self.mismatches = 0
+        self.last_obs: torch.Tensor | None = None
+        self.last_actions: torch.Tensor | None = None
+
+    def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
+        """``(1, N, obs_dim)`` float32 observations in scenario units, or None if the swarm does not match."""
+        n, s = self.n_agents, self.cfg.world_scale_m
+        ei = cycle.entity_index()
+        if len(cycle.sysids) != n:
+            return None
+        vcols = [ei.get((0, sid), -1) for sid in cycle.sysids]
+        lcols = [i for i, e in enumerate(cycle.entities) if e[0] == 1]
+        if min(vcols) < 0 or len(lcols) != n:
+            return None
+        est = cycle.fused[:, vcols + lcols]  # (N, E, 3) NED
+        xy = lambda a: np.stack([a[..., 1], a[..., 0]], axis=-1) / s  # noqa: E731  NED -> (east, north) units
+        agent_pos = torch.as_tensor(xy(pos), dtype=torch.float32)[None]
+        agent_vel = torch.as_tensor(xy(vel), dtype=torch.float32)[None]
+        est_t = torch.as_tensor(xy(est), dtype=torch.float32)[None]
+        return self.scenario.observation(agent_pos, agent_vel, est_t)
+
+    def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        R = len(cycle.sysids)
+        obs = self.observation(cycle, pos, vel)
+        if obs is None:
+            self.mismatches += 1
+            return np.full((R, 2), np.nan)
+        a = self.policy.act(obs)[0]  # (N,)
+        self.last_obs, self.last_actions = obs, a
+        return self.action_velocity(a, vel)
+
+    def action_velocity(self, actions: torch.Tensor, vel_ned: np.ndarray) -> np.ndarray:
+        """Discrete actions ``(N,)`` + current NED velocity ``(N, 3)`` -> commanded (north, east) m/s ``(N, 2)``."""
+        s = self.cfg.world_scale_m
+        v_units = torch.as_tensor(np.stack([vel_ned[:, 1], vel_ned[:, 0]], -1) / s, dtype=torch.float64)  # (N, 2) east, north
+        nxt = mpe2_velocity(v_units, self._dirs[actions], self._keep, self._dv) * s  # m/s east, north
+        out = torch.stack([nxt[:, 1], nxt[:, 0]], -1).numpy()
+        sp = np.linalg.norm(out, axis=-1, keepdims=True)
+        return out * np.minimum(1.0, self.cfg.max_speed_m_s / np.maximum(sp, 1e-9))
+
+
+def mpe2_velocity(vel: torch.Tensor, direction: torch.Tensor, keep: float, dv: float) -> torch.Tensor:
+    """The velocity after one mpe2 step: ``keep * vel + dv * direction`` (``(..., 2)``)."""
+    return keep * vel + dv * direction
+
+
+# ==== the controller ==========================================================================
+
+
+@dataclass
+class _Veh:
+    sysid: int
+    phase: int = WAIT
+    autopilot: int | None = None
+    custom_mode: int = 0
+    base_mode: int = 0
+    rel_alt_m: float = math.nan
+    home_alt_amsl_m: float | None = None
+    cmd: tuple | None = None  # (command, params, next_send_t, sends)
+    phase_t: float = 0.0
+    vel_cmd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    setpoints: int = 0
+    failure: str = ""
+
+
+class FlightController:
+    """Arms, takes off and flies every vehicle the gateway knows with ``policy`` (see module docstring).
+
+    ``sysids``: the vehicles to fly (None = every vehicle that sends a HEARTBEAT).
+    Counters in ``counters``; per-vehicle phase in ``phase(sysid)``.
+    """
+
+    def __init__(self, gateway: Gateway, policy: FlyPolicy | None = None, cfg: FlyConfig | None = None,
+                 sysids: tuple[int, ...] | None = None) -> None:
+        self.gateway = gateway
+        self.cfg = cfg or FlyConfig()
+        self.policy = policy if policy is not None else ScriptedPolicy(self.cfg)
+        self.sysids = None if sysids is None else frozenset(sysids)
+        self.vehicles: dict[int, _Veh] = {}
+        self.counters = {"commands_sent": 0, "commands_acked": 0, "commands_rejected": 0, "setpoints_sent": 0,
+                         "policy_steps": 0, "vehicles_failed": 0}
+        self._next_policy = 0.0
+        self._next_setpoint = 0.0
+        self._next_hb = 0.0
+        self.t0: float | None = None
+
+    def phase(self, sysid: int) -> str:
+        v = self.vehicles.get(sysid)
+        return PHASE_NAMES[v.phase] if v else "unknown"
+
+    # ---- inbound ---------------------------------------------------------------------------
+    def handle(self, msg: Any, now: float) -> list[tuple[int, Any]]:
+        sysid = msg.get_srcSystem()
+        if sysid == 255 or (self.sysids is not None and sysid not in self.sysids):
+            return []
+        mid = msg.get_msgId()
+        if mid == _m.MAVLINK_MSG_ID_HEARTBEAT:
+            if msg.type in (_m.MAV_TYPE_GCS,) or msg.get_srcComponent() != 1:
+                return []
+            v = self.vehicles.get(sysid)
+            if v is None:
+                v = self.vehicles[sysid] = _Veh(sysid, phase_t=now)
+            v.autopilot, v.custom_mode, v.base_mode = msg.autopilot, msg.custom_mode, msg.base_mode
+            if v.phase == WAIT:
+                self._start(v, now)
+            return []
+        v = self.vehicles.get(sysid)
+        if v is None:
+            return []
+        if mid == _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            v.rel_alt_m = msg.relative_alt * 1e-3
+        elif mid == _m.MAVLINK_MSG_ID_HOME_POSITION:
+            v.home_alt_amsl_m = msg.altitude * 1e-3
+        elif mid == _m.MAVLINK_MSG_ID_COMMAND_ACK and v.cmd is not None and msg.command == v.cmd[0]:
+            if msg.result == _m.MAV_RESULT_ACCEPTED:
+                self.counters["commands_acked"] += 1
+                v.cmd = None
+                self._advance(v, now)
+            elif msg.result != _m.MAV_RESULT_IN_PROGRESS:
+                self.counters["commands_rejected"] += 1
+                cmd, params, _, sends = v.cmd
+                v.cmd = (cmd, params, now + self.cfg.retry_delay_s, sends)
+        return []
+
+    def _px4(self, v: _Veh) -> bool:
+        return v.autopilot != _m.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+    def _start(self, v: _Veh, now: float) -> None:
+        if self._px4(v):
+            self._set_phase(v, ARM, now)
+        else:
+            self._set_phase(v, SET_GUIDED, now)
+
+    def _set_phase(self, v: _Veh, phase: int, now: float) -> None:
+        v.phase, v.phase_t = phase, now
+        mf = float(_m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        if phase == SET_GUIDED:
+            v.cmd = (_m.MAV_CMD_DO_SET_MODE, (mf, float(AP_GUIDED), 0, 0, 0, 0, 0), now, 0)
+        elif phase == ARM:
+            v.cmd = (_m.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), now, 0)
+        elif phase == TAKEOFF:
+            alt = self.cfg.takeoff_alt_m
+            if self._px4(v):  # PX4: param7 AMSL (NaN = MIS_TAKEOFF_ALT)
+                p7 = (v.home_alt_amsl_m + alt) if v.home_alt_amsl_m is not None else math.nan
+            else:  # ArduPilot: param7 above home
+                p7 = alt
+            v.cmd = (_m.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, p7), now, 0)
+        elif phase == OFFBOARD:
+            v.cmd = (_m.MAV_CMD_DO_SET_MODE, (mf, float(PX4_OFFBOARD), 0, 0, 0, 0, 0), now, 0)
+        elif phase == FAILED:
+            v.cmd = None
+            self.counters["vehicles_failed"] += 1
+
+    def _advance(self, v: _Veh, now: float) -> None:
+        nxt = {SET_GUIDED: ARM, ARM: TAKEOFF, TAKEOFF: CLIMB, OFFBOARD: FLY}.get(v.phase)
+        if nxt is not None:
+            self._set_phase(v, nxt, now)
+
+    # ---- outbound ----------------------------------------------------------------------------
+    def _command(self, v: _Veh, now: float) -> list[tuple[int, Any]]:
+        cmd, params, due, sends = v.cmd
+        if now < due:
+            return []
+        if sends >= self.cfg.command_retries:
+            v.failure = f"command {cmd} not accepted after {sends} tries"
+            self._set_phase(v, FAILED, now)
+            return []
+        v.cmd = (cmd, params, now + self.cfg.command_timeout_s, sends + 1)
+        self.counters["commands_sent"] += 1
+        msg = _m.MAVLink_command_long_message(v.sysid, 1, cmd, min(sends, 255), *params)
+        return [(v.sysid, msg)]
+
+    def _setpoint(self, v: _Veh, now: float) -> tuple[int, Any]:
+        vn, ve, vd = v.vel_cmd
+        self.counters["setpoints_sent"] += 1
+        v.setpoints += 1
+        tb = int((now - (self.t0 or now)) * 1000) & 0xFFFFFFFF
+        return (v.sysid, _m.MAVLink_set_position_target_local_ned_message(
+            tb, v.sysid, 1, _m.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def _policy_step(self, now: float) -> None:
+        cyc = self.gateway.last
+        if cyc is None:
+            return
+        gvs = self.gateway.vehicles
+        if any(gvs.get(s) is None or gvs[s].pos_ned_m is None for s in cyc.sysids):
+            return
+        pos = np.stack([gvs[s].pos_ned_m for s in cyc.sysids])
+        vel = np.stack([gvs[s].vel_ned_m_s for s in cyc.sysids])
+        vne = self.policy.velocities(cyc, pos, vel)  # (R, 2)
+        self.counters["policy_steps"] += 1
+        for k, s in enumerate(cyc.sysids):
+            v = self.vehicles.get(s)
+            if v is None:
+                continue
+            alt_err = v.rel_alt_m - self.cfg.takeoff_alt_m if math.isfinite(v.rel_alt_m) else 0.0
+            vd = float(np.clip(self.cfg.alt_gain_1_s * alt_err, -2.0, 2.0))
+            n_, e_ = vne[k]
+            if not (math.isfinite(n_) and math.isfinite(e_)):
+                n_, e_ = 0.0, 0.0
+            v.vel_cmd = (float(n_), float(e_), vd)
+
+    def tick(self, now: float) -> list[tuple[int, Any]]:
+        """Commands, setpoints and the GCS heartbeat due at wall time ``now``."""
+        c = self.cfg
+        if self.t0 is None:
+            self.t0 = now
+        out: list[tuple[int, Any]] = []
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0 / c.gcs_heartbeat_hz
+            out.append((0, _m.MAVLink_heartbeat_message(_m.MAV_TYPE_GCS, _m.MAV_AUTOPILOT_INVALID, 0, 0, _m.MAV_STATE_ACTIVE, 3)))
+        if now >= self._next_policy:
+            self._next_policy = now + 1.0 / (c.policy_rate_hz * c.time_scale)
+            self._policy_step(now)
+        send_sp = now >= self._next_setpoint
+        if send_sp:
+            self._next_setpoint = now + 1.0 / (c.setpoint_rate_hz * c.time_scale)
+        for v in self.vehicles.values():
+            if v.cmd is not None and v.phase not in (FLY, FAILED):
+                out.extend(self._command(v, now))
+            if v.phase == CLIMB:
+                if math.isfinite(v.rel_alt_m) and v.rel_alt_m >= 0.9 * c.takeoff_alt_m:
+                    if self._px4(v):
+                        self._set_phase(v, PRESTREAM, now)
+                        v.vel_cmd = (0.0, 0.0, 0.0)
+                    else:
+                        self._set_phase(v, FLY, now)
+                elif (now - v.phase_t) * c.time_scale > c.climb_timeout_s:
+                    v.failure = "takeoff altitude not reached"
+                    self._set_phase(v, FAILED, now)
+            if v.phase == PRESTREAM and (now - v.phase_t) * c.time_scale >= c.prestream_s:
+                self._set_phase(v, OFFBOARD, now)
+            if send_sp and v.phase in (PRESTREAM, OFFBOARD, FLY):
+                if v.phase != FLY:
+                    v.vel_cmd = (0.0, 0.0, 0.0) if v.phase == PRESTREAM else v.vel_cmd
+                out.append(self._setpoint(v, now))
+        return out
+
+    def flying(self) -> list[int]:
+        """Sysids in the FLY phase."""
+        return sorted(s for s, v in self.vehicles.items() if v.phase == FLY)

@@ -1,0 +1,427 @@
+"""MAVLink endpoints by URL, on pymavlink with the swarmguard dialect.
+
+URLs (MAVSDK-style; one link can carry one vehicle or a whole swarm):
+
+==========================  ===================================================
+``udpin://HOST:PORT``       bind and listen (PX4 SITL sends to 14540+i); replies
+                            go to the address each sysid was last heard from
+``udpout://HOST:PORT``      send to a fixed address (and read its replies)
+``tcp://HOST:PORT``         connect as a client (ArduPilot SITL: 5760+10 i)
+``tcpin://HOST:PORT``       listen for TCP clients
+``file.tlog``               a telemetry log (read with :mod:`bridge.replay`)
+==========================  ===================================================
+
+Port 0 in ``udpin``/``tcpin`` binds an ephemeral port (:attr:`Link.local_port`).
+
+:class:`Decoder` is the robust parser every link uses: bytes in, decoded
+messages out; malformed bytes, bad CRCs, truncated datagrams, unknown message
+ids, unknown sysids, our own echo and messages with NaN/inf float fields are
+dropped and counted per reason in :attr:`Decoder.counters` -- never raised.
+
+Links are asyncio objects (``await link.open()``; ``link.close()``); each
+decoded message is handed to ``on_message(msg, t_us, link)`` with its arrival
+time in microseconds since the Unix epoch (the tlog timestamp), and can be
+recorded with a :class:`bridge.replay.TlogWriter` (``link.recorder``), which
+logs what is received *and* what is sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import urlsplit
+
+__all__ = [
+    "COUNTER_NAMES",
+    "GCS_COMPID",
+    "GCS_SYSID",
+    "Decoder",
+    "Endpoint",
+    "Link",
+    "LinkError",
+    "dialect",
+    "open_link",
+    "parse_url",
+]
+
+GCS_SYSID = 255
+"""System id the bridge sends with (a ground station)."""
+GCS_COMPID = 190
+"""Component id the bridge sends with (MAV_COMP_ID_MISSIONPLANNER)."""
+
+COUNTER_NAMES = (
+    "rx_bytes",
+    "rx_packets",
+    "rx_ok",
+    "drop_malformed",
+    "drop_bad_crc",
+    "drop_truncated",
+    "drop_unknown_msg",
+    "drop_unknown_sysid",
+    "drop_own_echo",
+    "drop_nan",
+    "tx_packets",
+    "tx_bytes",
+    "tx_errors",
+    "tx_no_route",
+)
+"""Per-link counters: ``drop_*`` name why a packet was dropped."""
+
+
+class LinkError(ValueError):
+    """A bad link URL or an endpoint that cannot be opened; the message names it."""
+
+
+def dialect() -> Any:
+    """The swarmguard pymavlink dialect module (``common`` + ``SWARM_PEER_REPORT``)."""
+    from sim.sitl import dialect as _d
+
+    return _d.load()
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A parsed link URL."""
+
+    kind: str
+    """``udpin``, ``udpout``, ``tcp``, ``tcpin`` or ``tlog``."""
+    host: str = ""
+    """Address (empty for ``tlog``)."""
+    port: int = 0
+    """Port (0 = ephemeral for the listening kinds)."""
+    path: str = ""
+    """File path for ``tlog``."""
+
+    @property
+    def url(self) -> str:
+        return self.path if self.kind == "tlog" else f"{self.kind}://{self.host}:{self.port}"
+
+
+_KINDS = ("udpin", "udpout", "tcp", "tcpin")
+
+
+def parse_url(url: str) -> Endpoint:
+    """``"udpin://127.0.0.1:14540"`` -> :class:`Endpoint`; raises :class:`LinkError` naming the problem.
+
+    ``udp://`` is accepted as ``udpin://`` (MAVSDK's meaning); a path ending in
+    ``.tlog`` is a log file.
+    """
+    if not isinstance(url, str) or not url.strip():
+        raise LinkError(f"link URL must be a non-empty string, got {url!r}")
+    url = url.strip()
+    if "://" not in url:
+        if url.endswith(".tlog"):
+            return Endpoint("tlog", path=url)
+        raise LinkError(f"link {url!r}: expected udpin://HOST:PORT, udpout://, tcp://, tcpin:// or a .tlog file")
+    parts = urlsplit(url)
+    kind = parts.scheme.lower()
+    if kind == "udp":
+        kind = "udpin"
+    if kind == "file":
+        return Endpoint("tlog", path=parts.path)
+    if kind not in _KINDS:
+        raise LinkError(f"link {url!r}: unknown scheme {parts.scheme!r}; use one of {', '.join(_KINDS)} or a .tlog path")
+    try:
+        port = parts.port
+    except ValueError:
+        raise LinkError(f"link {url!r}: port is not a number in 0..65535") from None
+    host = parts.hostname or ""
+    if not host:
+        host = "0.0.0.0" if kind in ("udpin", "tcpin") else ""
+    if not host:
+        raise LinkError(f"link {url!r}: {kind} needs a host")
+    if port is None:
+        raise LinkError(f"link {url!r}: missing :PORT")
+    if port == 0 and kind in ("udpout", "tcp"):
+        raise LinkError(f"link {url!r}: {kind} needs a non-zero port to reach")
+    return Endpoint(kind, host, port)
+
+
+class Decoder:
+    """Robust MAVLink 2 decoding of one byte stream (one per TCP connection / UDP peer set).
+
+    ``feed(data, datagram=...)`` -> the good messages; everything else is counted.
+
+    Args:
+        allowed_sysids: sysids whose messages are accepted (None = any but our own).
+        own_sysid: our own sysid; its messages (an echo of what we sent) are dropped.
+        counters: dict to count into (shared by a link's decoders); a fresh one if None.
+    """
+
+    def __init__(self, allowed_sysids: Iterable[int] | None = None, own_sysid: int = GCS_SYSID, counters: dict[str, int] | None = None) -> None:
+        m = dialect()
+        self._m = m
+        self.parser = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
+        self.parser.robust_parsing = True
+        self.allowed = None if allowed_sysids is None else frozenset(int(s) for s in allowed_sysids)
+        self.own_sysid = own_sysid
+        self.counters = counters if counters is not None else dict.fromkeys(COUNTER_NAMES, 0)
+        self._float_fields: dict[type, tuple[str, ...]] = {}
+
+    def _finite(self, msg: Any) -> bool:
+        try:
+            for name in self._floats(type(msg)):
+                v = getattr(msg, name)
+                if not math.isfinite(sum(v) if isinstance(v, (list, tuple)) else v):
+                    return False
+        except (TypeError, ValueError, OverflowError):
+            return False
+        return True
+
+    def _floats(self, cls: type) -> tuple[str, ...]:
+        ff = self._float_fields.get(cls)
+        if ff is None:
+            ff = tuple(name for name, ftype in zip(cls.fieldnames, cls.fieldtypes) if ftype in ("float", "double"))
+            self._float_fields[cls] = ff
+        return ff
+
+    def _reset(self) -> None:
+        p = self.parser
+        p.buf, p.buf_index = bytearray(), 0
+        p.expected_length = self._m.HEADER_LEN_V1 + 2
+
+    def feed(self, data: bytes, datagram: bool = False) -> list[Any]:
+        """Parse ``data``; returns the accepted messages. ``datagram=True`` drops a partial packet at the end."""
+        c = self.counters
+        c["rx_bytes"] += len(data)
+        try:
+            msgs = self.parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raising despite robust parsing: resync, count
+            c["drop_malformed"] += 1
+            self._reset()
+            msgs = []
+        if datagram and self.parser.buf_len() > 0:
+            c["drop_truncated"] += 1
+            self._reset()
+        out = []
+        for msg in msgs:
+            c["rx_packets"] += 1
+            t = msg._type
+            if t == "BAD_DATA":
+                reason = str(getattr(msg, "reason", "")).upper()
+                c["drop_bad_crc" if "CRC" in reason else "drop_malformed"] += 1
+                continue
+            if t.startswith("UNKNOWN"):
+                c["drop_unknown_msg"] += 1
+                continue
+            sysid = msg._header.srcSystem
+            if sysid == self.own_sysid:
+                c["drop_own_echo"] += 1
+                continue
+            if self.allowed is not None and sysid not in self.allowed:
+                c["drop_unknown_sysid"] += 1
+                continue
+            if not self._finite(msg):
+                c["drop_nan"] += 1
+                continue
+            c["rx_ok"] += 1
+            out.append(msg)
+        return out
+
+
+def now_us() -> int:
+    """Microseconds since the Unix epoch (the tlog clock)."""
+    return time.time_ns() // 1000
+
+
+OnMessage = Callable[[Any, int, "Link"], None]
+
+
+class Link:
+    """One MAVLink endpoint (see module docstring). Create with :func:`open_link`.
+
+    Attributes: ``endpoint``, ``counters`` (see :data:`COUNTER_NAMES`), ``recorder``
+    (a :class:`bridge.replay.TlogWriter` or None), ``routes`` (sysid -> peer address,
+    UDP), ``local_port`` (after ``open``).
+    """
+
+    def __init__(self, endpoint: Endpoint, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
+                 own_sysid: int = GCS_SYSID, recorder: Any = None) -> None:
+        if endpoint.kind == "tlog":
+            raise LinkError(f"{endpoint.path}: a .tlog is read with bridge.replay, not opened as a live link")
+        self.endpoint = endpoint
+        self.on_message = on_message
+        self.allowed_sysids = None if allowed_sysids is None else tuple(allowed_sysids)
+        self.own_sysid = own_sysid
+        self.recorder = recorder
+        self.counters = dict.fromkeys(COUNTER_NAMES, 0)
+        m = dialect()
+        self.encoder = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
+        self.routes: dict[int, Any] = {}
+        self.local_port = 0
+        self._udp: asyncio.DatagramTransport | None = None
+        self._udp_decoders: dict[Any, Decoder] = {}
+        self._writers: dict[asyncio.StreamWriter, Decoder] = {}
+        self._route_writer: dict[int, asyncio.StreamWriter] = {}
+        self._server: asyncio.base_events.Server | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._closed = False
+
+    def _decoder(self) -> Decoder:
+        return Decoder(self.allowed_sysids, self.own_sysid, self.counters)
+
+    # ---- receive -----------------------------------------------------------------
+    def _deliver(self, dec: Decoder, data: bytes, datagram: bool, peer: Any) -> None:
+        t_us = now_us()
+        for msg in dec.feed(data, datagram=datagram):
+            sysid = msg._header.srcSystem
+            self.routes[sysid] = peer
+            if self.recorder is not None:
+                self.recorder.write(t_us, msg.get_msgbuf())
+            if self.on_message is not None:
+                self.on_message(msg, t_us, self)
+
+    # ---- open / close ---------------------------------------------------------------
+    async def open(self, timeout_s: float = 5.0) -> "Link":
+        """Bind / connect (bounded by ``timeout_s``); raises :class:`LinkError` on failure."""
+        loop = asyncio.get_running_loop()
+        ep = self.endpoint
+        link = self
+
+        class _Udp(asyncio.DatagramProtocol):
+            def datagram_received(self, data: bytes, addr: Any) -> None:
+                dec = link._udp_decoders.get(addr)
+                if dec is None:
+                    if len(link._udp_decoders) > 1024:  # bound memory against address floods
+                        link._udp_decoders.clear()
+                    dec = link._udp_decoders[addr] = link._decoder()
+                link._deliver(dec, data, True, addr)
+
+            def error_received(self, exc: Exception) -> None:  # ICMP unreachable: peer not up yet
+                pass
+
+        try:
+            if ep.kind == "udpin":
+                tr, _ = await asyncio.wait_for(loop.create_datagram_endpoint(_Udp, local_addr=(ep.host, ep.port)), timeout_s)
+                self._udp = tr  # type: ignore[assignment]
+                self.local_port = tr.get_extra_info("sockname")[1]
+            elif ep.kind == "udpout":
+                tr, _ = await asyncio.wait_for(loop.create_datagram_endpoint(_Udp, remote_addr=(ep.host, ep.port)), timeout_s)
+                self._udp = tr  # type: ignore[assignment]
+                self.local_port = tr.get_extra_info("sockname")[1]
+            elif ep.kind == "tcp":
+                reader, writer = await asyncio.wait_for(asyncio.open_connection(ep.host, ep.port), timeout_s)
+                self._start_reader(reader, writer)
+                self.local_port = writer.get_extra_info("sockname")[1]
+            elif ep.kind == "tcpin":
+                self._server = await asyncio.wait_for(asyncio.start_server(self._start_reader, ep.host, ep.port), timeout_s)
+                self.local_port = self._server.sockets[0].getsockname()[1]
+        except (OSError, asyncio.TimeoutError) as exc:
+            raise LinkError(f"cannot open {ep.url}: {type(exc).__name__}: {exc}") from None
+        return self
+
+    def _start_reader(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        dec = self._decoder()
+        self._writers[writer] = dec
+
+        async def pump() -> None:
+            try:
+                while True:
+                    data = await reader.read(65536)
+                    if not data:
+                        break
+                    self._deliver_tcp(dec, data, writer)
+            except (ConnectionError, OSError):
+                pass
+            finally:
+                self._writers.pop(writer, None)
+                writer.close()
+
+        task = asyncio.get_running_loop().create_task(pump())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def _deliver_tcp(self, dec: Decoder, data: bytes, writer: asyncio.StreamWriter) -> None:
+        t_us = now_us()
+        for msg in dec.feed(data, datagram=False):
+            sysid = msg._header.srcSystem
+            self._route_writer[sysid] = writer
+            self.routes[sysid] = writer.get_extra_info("peername")
+            if self.recorder is not None:
+                self.recorder.write(t_us, msg.get_msgbuf())
+            if self.on_message is not None:
+                self.on_message(msg, t_us, self)
+
+    def close(self) -> None:
+        """Close sockets (idempotent)."""
+        self._closed = True
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
+        for w in list(self._writers):
+            w.close()
+        self._writers.clear()
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        for t in list(self._tasks):
+            t.cancel()
+
+    # ---- send ------------------------------------------------------------------------
+    def pack(self, msg: Any) -> bytes:
+        """Encode ``msg`` with this link's sysid/compid and sequence number."""
+        data = bytes(msg.pack(self.encoder))
+        self.encoder.seq = (self.encoder.seq + 1) % 256
+        return data
+
+    def send(self, msg: Any, sysid: int | None = None) -> bool:
+        """Send ``msg`` toward vehicle ``sysid`` (None/0 = every known peer); False if there is no route.
+
+        Never raises: encoding errors and socket errors are counted.
+        """
+        c = self.counters
+        try:
+            data = self.pack(msg)
+        except Exception:
+            c["tx_errors"] += 1
+            return False
+        return self.send_bytes(data, sysid)
+
+    def send_bytes(self, data: bytes, sysid: int | None = None) -> bool:
+        c = self.counters
+        sent = False
+        try:
+            if self._udp is not None:
+                if self.endpoint.kind == "udpout":
+                    self._udp.sendto(data)
+                    sent = True
+                else:
+                    if sysid:
+                        addr = self.routes.get(sysid)
+                        addrs = [addr] if addr is not None else []
+                    else:
+                        addrs = list(dict.fromkeys(self.routes.values()))
+                    for a in addrs:
+                        self._udp.sendto(data, a)
+                    sent = bool(addrs)
+            elif self._writers:
+                if sysid and sysid in self._route_writer and self._route_writer[sysid] in self._writers:
+                    writers = [self._route_writer[sysid]]
+                else:
+                    writers = list(self._writers)
+                for w in writers:
+                    if not w.transport.is_closing():
+                        w.write(data)
+                        sent = True
+        except OSError:
+            c["tx_errors"] += 1
+            return False
+        if not sent:
+            c["tx_no_route"] += 1
+            return False
+        c["tx_packets"] += 1
+        c["tx_bytes"] += len(data)
+        if self.recorder is not None:
+            self.recorder.write(now_us(), data)
+        return True
+
+
+async def open_link(url: str, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
+                    recorder: Any = None, timeout_s: float = 5.0) -> Link:
+    """Parse ``url`` and open it (see :class:`Link`)."""
+    link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder)
+    return await link.open(timeout_s)
