@@ -222,6 +222,13 @@ class ResidualConfig:
     """CUSUM level (nats) above which a reporter is a suspect (6.9 = log 1000)."""
     max_exclude_fraction: float = 0.49
     """At most floor(this * n_valid) reporters are excluded per env (keep < 1/2)."""
+    drift: bool = True
+    """Also run the drift test: a reporter whose residuals, summed over time per entity,
+    stay offset from the other reporters' (a consistent small shift, e.g. ALIE) is a suspect."""
+    drift_false_alarm: float = 1e-6
+    """Per-reporter, per-step false-alarm probability of the drift test's chi-square threshold."""
+    drift_min_steps: int = 3
+    """Steps of evidence a reporter needs before the drift test may flag it."""
 
     def __post_init__(self) -> None:
         _finite("ResidualConfig.sensor_noise", self.sensor_noise, 0.0)
@@ -234,6 +241,11 @@ class ResidualConfig:
             raise ValueError(f"ResidualConfig.p_liar ({self.p_liar}) must exceed p_honest ({self.p_honest})")
         _finite("ResidualConfig.alarm", self.alarm, 0.0, lo_open=True)
         _finite("ResidualConfig.max_exclude_fraction", self.max_exclude_fraction, 0.0, 0.5, hi_open=True)
+        if not isinstance(self.drift, bool):
+            raise ValueError(f"ResidualConfig.drift must be a bool, got {self.drift!r}")
+        _finite("ResidualConfig.drift_false_alarm", self.drift_false_alarm, 0.0, 1.0, lo_open=True, hi_open=True)
+        if isinstance(self.drift_min_steps, bool) or not isinstance(self.drift_min_steps, int) or self.drift_min_steps < 1:
+            raise ValueError(f"ResidualConfig.drift_min_steps must be an int >= 1, got {self.drift_min_steps!r}")
 
     def threshold(self, d: int) -> float:
         """``(1 + C_alpha) * max(r, r_min)`` for d-dimensional reports."""
@@ -241,11 +253,24 @@ class ResidualConfig:
 
 
 class ResidualScorer:
-    """Per-env, per-reporter CUSUM of Lemma-1 residual flags.
+    """Per-env, per-reporter evidence against each reporter, from residuals to the median.
 
-    State (lazily sized on the first ``update``): ``llr (B, R)`` the CUSUM in nats,
-    ``flags (B, R)`` and ``checks (B, R)`` cumulative counts of flagged / tested
-    (reporter, entity) pairs since the env's last reset.
+    Two tests, both accumulated over entities and time since the env's last reset:
+
+    - *Lemma-1 CUSUM*: per (reporter, entity) a flag when the residual exceeds
+      ``(1 + C_alpha) r``; ``llr (B, R)`` is the CUSUM of the Bernoulli log-likelihood
+      ratio (flag rate ``p_liar`` vs ``p_honest``); alarm above ``alarm`` nats.
+    - *drift* (optional): per (reporter, entity) the mean residual vector over time,
+      minus the coordinate-wise median of all reporters' means (removes the median's own
+      error), scaled by ``sqrt(count) / sigma``; its squared norm summed over entities is
+      chi-square with E*d degrees of freedom for an honest reporter with Gaussian noise
+      ``sigma = max(sensor_noise, r_min)``.  ``drift_stat (B, R)``; alarm above the
+      chi-square ``1 - drift_false_alarm`` quantile.  This catches small consistent shifts
+      (ALIE-style) that never cross the per-entity threshold.
+
+    State (sized on the first ``update``): ``llr``, ``flags``/``checks`` (cumulative counts
+    of flagged / tested (reporter, entity) pairs), ``rsum (B, R, E, d)``, ``rcnt (B, R, E)``,
+    ``steps (B, R)``.
     """
 
     def __init__(self, cfg: ResidualConfig | None = None):
@@ -253,15 +278,22 @@ class ResidualScorer:
         c = self.cfg
         self._a = math.log(c.p_liar / c.p_honest)  # per flagged entity
         self._b = math.log((1 - c.p_liar) / (1 - c.p_honest))  # per clean entity (< 0)
+        self._zq = float(torch.special.ndtri(torch.tensor(1.0 - c.drift_false_alarm, dtype=torch.float64)))
         self.llr: Tensor | None = None
         self.flags: Tensor | None = None
         self.checks: Tensor | None = None
+        self.rsum: Tensor | None = None
+        self.rcnt: Tensor | None = None
+        self.steps: Tensor | None = None
 
-    def _ensure(self, B: int, R: int, device) -> None:
-        if self.llr is None or self.llr.shape != (B, R) or self.llr.device != torch.device(device):
+    def _ensure(self, B: int, R: int, E: int, d: int, device) -> None:
+        if self.rsum is None or self.rsum.shape != (B, R, E, d) or self.rsum.device != torch.device(device):
             self.llr = torch.zeros(B, R, dtype=torch.float32, device=device)
             self.flags = torch.zeros(B, R, dtype=torch.int64, device=device)
             self.checks = torch.zeros(B, R, dtype=torch.int64, device=device)
+            self.rsum = torch.zeros(B, R, E, d, dtype=torch.float64, device=device)
+            self.rcnt = torch.zeros(B, R, E, dtype=torch.float64, device=device)
+            self.steps = torch.zeros(B, R, dtype=torch.int64, device=device)
 
     def update(self, reports: Tensor, median: Tensor, valid: Tensor) -> Tensor:
         """Score one step.
@@ -274,9 +306,10 @@ class ResidualScorer:
             ``(B, R, E)`` bool flags of this step.
         """
         B, R, E, d = reports.shape
-        self._ensure(B, R, reports.device)
+        self._ensure(B, R, E, d, reports.device)
         thr = self.cfg.threshold(d)
-        res = torch.linalg.vector_norm(reports - median[:, None], dim=-1)  # (B, R, E)
+        diff = reports - median[:, None]
+        res = torch.linalg.vector_norm(diff, dim=-1)  # (B, R, E)
         flag = (res > thr) & valid
         nf = flag.sum(-1)
         nc = valid.sum(-1)
@@ -284,20 +317,62 @@ class ResidualScorer:
         self.llr = (self.llr + step).clamp_min(0)
         self.flags += nf
         self.checks += nc
+        if self.cfg.drift:
+            # only residuals that passed the per-entity test feed the drift statistic (big
+            # liars are already caught, and their huge residuals would swamp the sums)
+            ok = valid & ~flag
+            self.rsum += torch.where(ok[..., None], diff, 0.0).to(torch.float64)
+            self.rcnt += ok.to(torch.float64)
+            self.steps += (nc > 0).to(torch.int64)
         return flag
 
+    def drift_stat(self) -> tuple[Tensor, Tensor]:
+        """``(stat (B, R), threshold (B, R))`` of the drift test (see class doc)."""
+        if self.rsum is None:
+            raise RuntimeError("ResidualScorer.drift_stat: call update() first")
+        from .geomedian import weighted_median_1d
+
+        B, R, E, d = self.rsum.shape
+        sigma = max(self.cfg.sensor_noise, self.cfg.r_min)
+        cnt = self.rcnt
+        has = cnt > 0
+        mean = self.rsum / cnt.clamp_min(1)[..., None]  # (B, R, E, d)
+        # robust centre over reporters per (env, entity, coord)
+        wts = has.to(mean.dtype).transpose(1, 2)[:, :, None, :].expand(B, E, d, R)
+        any_has = has.any(1)  # (B, E)
+        wts = torch.where(any_has[:, :, None, None], wts, torch.ones_like(wts))
+        centre = weighted_median_1d(mean.permute(0, 2, 3, 1), wts)  # (B, E, d)
+        dev = (mean - centre[:, None]) * (cnt.sqrt()[..., None] / sigma)
+        stat = torch.where(has[..., None], dev.square(), 0.0).sum((-1, -2))  # (B, R)
+        k = (has.sum(-1) * d).to(torch.float64).clamp_min(1)
+        # Wilson-Hilferty chi-square quantile
+        thr = k * (1 - 2 / (9 * k) + self._zq * torch.sqrt(2 / (9 * k))) ** 3
+        return stat, thr
+
     def suspects(self) -> Tensor:
-        """``(B, R)`` bool, True = CUSUM above the alarm level."""
+        """``(B, R)`` bool, True = an alarm of either test."""
         if self.llr is None:
             raise RuntimeError("ResidualScorer.suspects: call update() first")
-        return self.llr > self.cfg.alarm
+        sus = self.llr > self.cfg.alarm
+        if self.cfg.drift:
+            stat, thr = self.drift_stat()
+            sus = sus | ((stat > thr) & (self.steps >= self.cfg.drift_min_steps))
+        return sus
+
+    def score(self) -> Tensor:
+        """``(B, R)`` how suspicious (used to rank suspects): CUSUM nats + drift excess."""
+        s = self.llr.to(torch.float64)
+        if self.cfg.drift:
+            stat, thr = self.drift_stat()
+            s = s + (stat / thr - 1).clamp_min(0)
+        return s
 
     def exclusion(self, arrived: Tensor) -> Tensor:
         """``(B, R)`` bool reporters to exclude: suspects, most suspicious first, at most
         ``floor(max_exclude_fraction * n_arrived)`` per env."""
         sus = self.suspects() & arrived
         cap = torch.floor(self.cfg.max_exclude_fraction * arrived.sum(-1).to(torch.float32)).to(torch.int64)
-        score = torch.where(sus, self.llr, torch.full_like(self.llr, -1.0))
+        score = torch.where(sus, self.score(), torch.full_like(self.llr, -1.0, dtype=torch.float64))
         order = torch.argsort(score, dim=-1, descending=True)
         rank = torch.empty_like(order)
         rank.scatter_(-1, order, torch.arange(score.shape[-1], device=score.device).expand_as(order).contiguous())
@@ -306,10 +381,11 @@ class ResidualScorer:
     def reset(self, env_mask: Tensor | None = None) -> None:
         if self.llr is None:
             return
+        tensors = (self.llr, self.flags, self.checks, self.rsum, self.rcnt, self.steps)
         if env_mask is None:
-            self.llr.zero_(), self.flags.zero_(), self.checks.zero_()
+            for t in tensors:
+                t.zero_()
             return
-        m = env_mask.to(self.llr.device)[:, None]
-        self.llr.masked_fill_(m, 0.0)
-        self.flags.masked_fill_(m, 0)
-        self.checks.masked_fill_(m, 0)
+        m = env_mask.to(self.llr.device)
+        for t in tensors:
+            t.masked_fill_(m.reshape(-1, *([1] * (t.ndim - 1))), 0)

@@ -1,0 +1,202 @@
+"""Geometric median: exactness vs the scipy reference, edge cases, dtype/IO, and properties (hypothesis)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from agents.consensus import c_alpha, coordinate_median, geometric_median
+from agents.consensus.reference import scipy_geometric_median
+
+
+def workload(B, N, d, rng, frac=0.4):
+    """Issue-3 workload: honest truth + N(0, 1), round(frac N) liars with bias N(500, 1000)."""
+    E = 2 * N
+    truth = rng.uniform(-1, 1, (B, E, 1, d))
+    X = truth + rng.normal(0, 1, (B, E, N, d))
+    k = int(round(frac * N))
+    X[:, :, :k] += rng.normal(500, 1000, (B, E, k, d))
+    return X.reshape(-1, N, d)
+
+
+def rel_err(y, ref, X):
+    spread = np.median(np.linalg.norm(X - ref[:, None], axis=-1), axis=-1)
+    return np.linalg.norm(y - ref, axis=-1) / np.maximum(np.linalg.norm(ref, axis=-1), spread)
+
+
+def objective(X, y):
+    return np.linalg.norm(X - y, axis=-1).sum(-1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("N,d", [(3, 2), (5, 4), (9, 2), (17, 2), (33, 4)])
+def test_matches_scipy_reference_on_benchmark_workload(N, d, dtype):
+    rng = np.random.default_rng(N * 10 + d)
+    X = workload(3, N, d, rng)[:40]
+    Xt = torch.tensor(X, dtype=dtype)
+    y, info = geometric_median(Xt, return_info=True)
+    assert y.dtype == dtype and y.shape == (len(X), d)
+    assert info.n_unconverged == 0
+    Xr = Xt.double().numpy()  # the exact minimiser of the (rounded) input
+    ref = np.stack([scipy_geometric_median(x) for x in Xr])
+    err = rel_err(y.double().numpy(), ref, Xr)
+    assert err.max() <= 1e-5, err.max()
+    # and it is a minimiser: F no larger than the reference's (up to rounding)
+    f_ours, f_ref = objective(Xr, y.double().numpy()[:, None]), objective(Xr, ref[:, None])
+    assert np.all(f_ours <= f_ref * (1 + 1e-6))
+
+
+def test_median_on_a_data_point_is_exact():
+    # 5 honest points at the same place + 4 liars: the median is that point, bit-exact
+    X = torch.tensor([[[0.3, -0.7]] * 5 + [[500.0, 20.0], [-800.0, 3.0], [1.0, 900.0], [40.0, 40.0]]], dtype=torch.float64)
+    y = geometric_median(X)
+    assert torch.equal(y[0], X[0, 0])
+    # the optimality test also certifies a strict data-point median (3 points, wide angle)
+    X = torch.tensor([[[0.0, 0.0], [1.0, 0.05], [-1.0, 0.05]]], dtype=torch.float64)
+    assert torch.equal(geometric_median(X)[0], X[0, 0])
+
+
+def test_small_and_degenerate_sets_are_finite():
+    assert torch.equal(geometric_median(torch.tensor([[1.5, -2.0]])), torch.tensor([1.5, -2.0]))
+    two = torch.tensor([[0.0, 0.0], [2.0, 2.0]], dtype=torch.float64)
+    y = geometric_median(two)  # any point of the segment minimises; we get a finite one on it
+    assert torch.isfinite(y).all() and math.isclose(objective(two.numpy(), y.numpy()), math.sqrt(8), rel_tol=1e-12)
+    same = torch.ones(4, 3)
+    assert torch.equal(geometric_median(same), torch.ones(3))
+    line = torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [10.0, 10.0]], dtype=torch.float64)
+    y = geometric_median(line)
+    f_best = objective(line.numpy(), np.array([1.5, 1.5]))
+    assert torch.isfinite(y).all() and objective(line.numpy(), y.numpy()) <= f_best * (1 + 1e-12)
+    huge = torch.tensor([[1e6, 1e6], [1e6 + 1, 1e6], [1e6, 1e6 + 1]], dtype=torch.float32)
+    y = geometric_median(huge)
+    assert torch.isfinite(y).all() and (y - 1e6).abs().max() < 1.0
+
+
+def test_mask_weights_and_batch_dims():
+    rng = np.random.default_rng(0)
+    X = torch.tensor(rng.normal(size=(2, 3, 7, 2)))
+    mask = torch.tensor(rng.random((2, 3, 7)) > 0.3)
+    mask[..., 0] = True
+    y = geometric_median(X, mask=mask)
+    assert y.shape == (2, 3, 2)
+    for i in range(2):
+        for j in range(3):
+            sub = X[i, j][mask[i, j]].numpy()
+            np.testing.assert_allclose(y[i, j].numpy(), scipy_geometric_median(sub), atol=1e-7)
+    # integer weights == repeating points
+    w = torch.tensor(rng.integers(1, 4, (7,)), dtype=torch.float64)
+    rep = torch.repeat_interleave(X[0, 0], w.long(), dim=0)
+    np.testing.assert_allclose(geometric_median(X[0, 0], weights=w).numpy(), geometric_median(rep).numpy(), atol=1e-8)
+    # masked-out NaNs are ignored; numpy in -> numpy out
+    Xn = X.numpy().copy()
+    Xn[0, 0, 1] = np.nan
+    m = mask.numpy().copy()
+    m[0, 0, 1] = False
+    out = geometric_median(Xn, mask=m)
+    assert isinstance(out, np.ndarray) and np.isfinite(out).all()
+
+
+def test_bad_input_gives_clear_errors():
+    with pytest.raises(ValueError, match="every reporter masked"):
+        geometric_median(torch.zeros(2, 3, 2), mask=torch.zeros(2, 3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="NaN"):
+        geometric_median(torch.tensor([[0.0, float("nan")], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="weights"):
+        geometric_median(torch.zeros(3, 2), weights=torch.tensor([1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match=r"\(\.\.\., n, d\)"):
+        geometric_median(torch.zeros(3))
+    with pytest.raises(ValueError, match="mask must be boolean"):
+        geometric_median(torch.zeros(3, 2), mask=torch.ones(3))
+
+
+def test_coordinate_median_matches_numpy():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(50, 6, 3))
+    np.testing.assert_allclose(coordinate_median(X), np.median(X, axis=1))
+    np.testing.assert_allclose(coordinate_median(X[:, :5]), np.median(X[:, :5], axis=1))
+
+
+# ----------------------------------------------------------------------------- properties
+
+coords = st.floats(-100, 100, allow_nan=False, width=64)
+
+
+def point_sets(min_n=1, max_n=9, d=2):
+    return st.integers(min_n, max_n).flatmap(lambda n: arrays(np.float64, (n, d), elements=coords))
+
+
+def _close(a, b, X, tol=1e-6):
+    scale = 1.0 + np.abs(X).max()
+    return np.linalg.norm(np.asarray(a) - np.asarray(b)) <= tol * scale
+
+
+def _unique(X):
+    """Skip collinear sets (their median may be a whole segment)."""
+    if len(X) < 3:
+        return False
+    Y = X - X.mean(0)
+    s = np.linalg.svd(Y, compute_uv=False)
+    return s[-1] > 1e-3 * max(s[0], 1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(point_sets(3, 9), st.randoms(use_true_random=False))
+def test_permutation_invariance(X, rnd):
+    perm = list(range(len(X)))
+    rnd.shuffle(perm)
+    a = geometric_median(X)
+    b = geometric_median(X[perm])
+    if _unique(X):
+        assert _close(a, b, X)
+    else:
+        assert abs(objective(X, a) - objective(X, b)) <= 1e-9 * (1 + objective(X, a))
+
+
+@settings(max_examples=40, deadline=None)
+@given(point_sets(3, 9), arrays(np.float64, (2,), elements=coords), st.floats(0, 2 * math.pi))
+def test_translation_and_rotation_equivariance(X, t, theta):
+    Rm = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    a = geometric_median(X)
+    b = geometric_median(X @ Rm.T + t)
+    if _unique(X):
+        assert _close(a @ Rm.T + t, b, X + t)
+    assert abs(objective(X @ Rm.T + t, b) - objective(X, a)) <= 1e-8 * (1 + objective(X, a))
+
+
+@settings(max_examples=40, deadline=None)
+@given(point_sets(3, 12))
+def test_agrees_with_scipy_reference(X):
+    y = geometric_median(X)
+    ref = scipy_geometric_median(X)
+    assert objective(X, y) <= objective(X, ref) * (1 + 1e-9) + 1e-9
+    if _unique(X):
+        assert _close(y, ref, X, tol=1e-5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(5, 15),
+    st.floats(0.05, 0.45),
+    st.integers(0, 2**31 - 1),
+    st.floats(1.0, 1e4),
+)
+def test_lemma1_breakdown(n, alpha, seed, far):
+    """Fewer than alpha*n arbitrary outliers: the median stays within C_alpha * r of a ball
+    B(z, r) holding the rest (Lemma 1, contrapositive)."""
+    rng = np.random.default_rng(seed)
+    k = int(math.ceil(alpha * n)) - 1  # strictly fewer than alpha * n outliers
+    r = 1.0
+    z = rng.uniform(-5, 5, 2)
+    ang = rng.uniform(0, 2 * np.pi, n - k)
+    rad = r * np.sqrt(rng.uniform(0, 1, n - k))
+    inliers = z + np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+    outliers = rng.normal(0, far, (k, 2)) + far  # arbitrary, possibly colluding far away
+    X = np.concatenate([inliers, outliers])
+    y = geometric_median(X)
+    assert np.linalg.norm(y - z) <= c_alpha(alpha) * r * (1 + 1e-9)
