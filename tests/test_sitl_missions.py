@@ -114,3 +114,27 @@ def test_dialect_generates_from_xml_and_round_trips(tmp_path):
     import sys
 
     assert "pymavlink.dialects.v20.swarmguard" in sys.modules
+
+
+def test_toml_scenario_file_gives_landmarks_vehicles_and_liars():
+    from sim.sitl.cli import mission_liars
+
+    ms = load_mission(MISSIONS / "coop_nav_n3_fixed_landmarks_onoff.toml", world_scale_m=10.0, landmark_alt_m=2.5)
+    # scenario (x=east, y=north) units x 10 m -> NED
+    assert ms.landmarks_ned_m == ((5.0, 5.0, -2.5), (5.0, -5.0, -2.5), (-5.0, 0.0, -2.5))
+    assert ms.n_agents == 3 and ms.attack is not None
+    assert mission_liars(ms.attack, 3, seed=0) == (3,)  # liar index 2 = sysid 3
+    frac = load_mission(MISSIONS / "coop_nav_n5_replacement_40pct.toml")
+    liars = mission_liars(frac.attack, 5, seed=0)
+    assert len(liars) == 2 and liars == mission_liars(frac.attack, 5, seed=0)
+    bad = ROOT / "mission_files" / "coop_nav_n3.toml"
+    with pytest.raises(ValueError, match="not one of the 1 vehicles"):
+        mission_liars(ms.attack, 1, seed=0)
+    assert load_mission(bad).n_agents == 3
+
+
+def test_bad_toml_is_a_clear_error(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text('[mission]\nscenario = "cooperative_navigation"\nn_agents = "nine"\n')
+    with pytest.raises(MissionError, match="n_agents"):
+        load_mission(p)

@@ -8,7 +8,7 @@ from typing import Any, Optional
 
 import typer
 
-__all__ = ["register", "parse_attack", "parse_ids"]
+__all__ = ["register", "mission_liars", "parse_attack", "parse_ids"]
 
 
 def parse_ids(text: str) -> tuple[int, ...]:
@@ -76,12 +76,28 @@ def _split_top(text: str) -> list[str]:
     return [p for p in parts if p.strip()]
 
 
+def mission_liars(attack_cfg: Any, n_vehicles: int, seed: int) -> tuple[int, ...]:
+    """Sysids of a scenario file's liars: its ``malicious`` indices + 1, or ``fraction`` of the swarm drawn with ``seed``."""
+    import torch
+
+    from sim.attacks import n_liars
+
+    if attack_cfg.malicious is not None:
+        bad = [i for i in attack_cfg.malicious if i >= n_vehicles]
+        if bad:
+            raise ValueError(f"--mission: attack.malicious index {bad[0]} is not one of the {n_vehicles} vehicles")
+        return tuple(sorted(i + 1 for i in attack_cfg.malicious))
+    k = n_liars(attack_cfg.fraction, n_vehicles)
+    g = torch.Generator().manual_seed(seed)
+    return tuple(sorted(int(i) + 1 for i in torch.randperm(n_vehicles, generator=g)[:k]))
+
+
 def register(app: typer.Typer) -> None:
     """Add ``swarmguard sitl`` to the CLI."""
 
     @app.command("sitl")
     def sitl(
-        vehicles: int = typer.Option(3, "--vehicles", "-n", help="Number of vehicles (sysid 1..N)."),
+        vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N) [default: the .toml mission's n_agents, else 3]."),
         autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
         speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second."),
         mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/)."),
@@ -112,11 +128,13 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True, soft_wrap=True, highlight=False)
         try:
             kw: dict[str, Any] = {}
+            ms = None
             if mission:
                 ms = load_mission(mission, world_scale_m=world_scale)
                 kw["landmarks_ned_m"] = ms.landmarks_ned_m
                 if ms.home is not None:
                     kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
+            n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
             byz = parse_ids(byzantine)
             attack_cfg = None
             if byz:
@@ -124,8 +142,12 @@ def register(app: typer.Typer) -> None:
 
                 d = parse_attack(attack)
                 attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
+            elif ms is not None and ms.attack is not None:
+                attack_cfg = ms.attack
+                byz = mission_liars(ms.attack, n_vehicles, seed)
+                attack = f"{type(ms.attack.model).__name__} from {mission}"
             cfg = SitlConfig(
-                n_vehicles=vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
+                n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
                 udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
                 tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
                 peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,

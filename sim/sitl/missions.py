@@ -16,7 +16,9 @@ Formats (chosen by suffix):
   position commands become landmarks.
 - ``.toml`` — the project's own scenario files, loaded with ``sim.mission``;
   their landmark positions (scenario units, x = east, y = north) are scaled by
-  ``world_scale_m`` (landmarks at ``landmark_alt_m`` above home).
+  ``world_scale_m`` (landmarks at ``landmark_alt_m`` above home); the file's
+  ``n_agents`` and ``[attack]`` are passed on (the CLI uses them unless
+  ``--vehicles`` / ``--byzantine`` are given).
 
 Latitude/longitude are degrees in both formats, whatever the frame. Altitude frames: 0 (GLOBAL, AMSL), 3 (GLOBAL_RELATIVE_ALT) and 10
 (GLOBAL_TERRAIN_ALT, flat terrain = relative), plus their ``_INT`` variants
@@ -60,6 +62,8 @@ class SitlMission:
     """Landmarks relative to home, NED metres."""
     n_agents: int | None = None
     """Number of vehicles the file asks for (``.toml`` scenarios), if any."""
+    attack: Any = None
+    """The file's ``sim.attacks.AttackConfig`` (``.toml`` scenarios), if any: liar indices i are sysids i + 1."""
 
 
 def _num(where: str, v: Any) -> float:
@@ -220,7 +224,7 @@ def _from_scenario(sc: Any, source: str, world_scale_m: float, landmark_alt_m: f
             raise MissionError(f"{source}: landmark {k} is not an (x, y) point") from None
         pts.append((y * world_scale_m, x * world_scale_m, -landmark_alt_m))
     n = getattr(sc, "n_agents", None)
-    return SitlMission(source, None, tuple(pts), n if isinstance(n, int) else None)
+    return SitlMission(source, None, tuple(pts), n if isinstance(n, int) else None, getattr(sc, "attack", None))
 
 
 def load_mission(path: str | Path, *, default_home: tuple[float, float, float] | None = None, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5) -> SitlMission:
