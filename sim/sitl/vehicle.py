@@ -120,6 +120,8 @@ class Vehicle:
         self.yaw_rad = 0.0
         self.takeoff_alt_m = self.cfg.takeoff_alt_m
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self.unhandled_types: dict[str, int] = {}
+        """Message types received but not acted on, with counts (diagnostics)."""
         self.intervals: dict[int, float] = {}
         for mid, rate_name in _STREAMS.items():
             rate = getattr(self.cfg, rate_name)
@@ -259,6 +261,10 @@ class Vehicle:
             if msg.tc1 == 0:
                 return [m.MAVLink_timesync_message(int(now * 1e9), msg.ts1)]
             return []
+        if mid == m.MAVLINK_MSG_ID_PING:
+            if msg.target_system == 0 and msg.target_component == 0:  # a ping request: answer it
+                return [m.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())]
+            return []
         if mid == m.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
             return [self._param_value(k) for k in range(len(self.params))]
         if mid == m.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
@@ -278,6 +284,8 @@ class Vehicle:
                 return self._request_data_stream(msg)
             return []
         self.counters["rx_unhandled"] += 1
+        t = msg.get_type()
+        self.unhandled_types[t] = self.unhandled_types.get(t, 0) + 1
         return []
 
     def _ack(self, msg: Any, command: int, result: int) -> Any:
