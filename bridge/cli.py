@@ -38,6 +38,7 @@ def _root(
 # e.g. from agents.cli import register as _register_agents; _register_agents(app)
 from agents.cli import register as _register_agents; _register_agents(app)  # noqa: E402,E702
 from sim.sitl.cli import register as _register_sitl; _register_sitl(app)  # noqa: E402,E702
+from bridge.commands import register as _register_bridge; _register_bridge(app)  # noqa: E402,E702
 
 
 def main() -> None:

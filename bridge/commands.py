@@ -1,0 +1,314 @@
+"""``swarmguard gateway | fly | replay | demo``: thin typer commands over :mod:`bridge`.
+
+Flags are validated before anything starts; errors print one line naming the
+flag and exit with status 2. Heavy imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from typing import Any, Optional
+
+import typer
+
+__all__ = ["register", "parse_origin", "parse_params"]
+
+
+def _fail(console: Any, msg: str) -> None:
+    console.print(f"[red]error:[/red] {msg}")
+    raise typer.Exit(2)
+
+
+def parse_origin(text: str | None) -> tuple[float, float, float] | None:
+    """``"47.39,8.54,488"`` -> ``(47.39, 8.54, 488.0)``; raises ``ValueError`` naming ``--origin``."""
+    if text is None or not text.strip():
+        return None
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--origin: {text!r} is not lat,lon,alt") from None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"--origin: {text!r} is not three finite numbers lat,lon,alt")
+    return vals  # type: ignore[return-value]
+
+
+def parse_params(text: str, flag: str) -> dict[str, Any]:
+    """``"beta=1,tol=1e-6"`` -> ``{"beta": 1, "tol": 1e-6}`` (values are Python literals)."""
+    out: dict[str, Any] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        if "=" not in part:
+            raise ValueError(f"{flag}: {part!r} is not key=value")
+        k, v = (s.strip() for s in part.split("=", 1))
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    return out
+
+
+def _gateway_cfg(defense: str, defense_params: str, max_age: float, sysids: str, origin: str | None, baseline: str):
+    from bridge.gateway import GatewayConfig
+    from sim.sitl.cli import parse_ids
+
+    ids = parse_ids(sysids) if sysids else None
+    try:
+        return GatewayConfig(defense=defense, defense_params=parse_params(defense_params, "--defense-params"), max_report_age_s=max_age,
+                             sysids=ids or None, origin=parse_origin(origin), baseline=None if baseline in ("", "none") else baseline)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("GatewayConfig.", "--").replace("_", "-")) from None
+
+
+def _suspect_table(gw: Any, counters: dict[str, int], title: str):
+    from rich.table import Table
+
+    from bridge.gateway import entity_name
+
+    tab = Table(title=title)
+    for col in ("sysid", "position N,E,D (m)", "suspect", "score"):
+        tab.add_column(col, justify="right")
+    last = gw.last
+    for s, v in sorted(gw.vehicles.items()):
+        pos = "-" if v.pos_ned_m is None else ", ".join(f"{x:.1f}" for x in v.pos_ned_m)
+        sus, sc = "-", "-"
+        if last is not None and s in last.sysids:
+            r = last.sysids.index(s)
+            sus = "[red]yes[/red]" if last.suspects[r] else "no"
+            sc = f"{last.scores[r]:.1f}"
+        tab.add_row(str(s), pos, sus, sc)
+    if last is not None:
+        lms = [entity_name(e) for e in last.entities if e[0] == 1]
+        tab.caption = f"cycles {counters.get('gateway_cycles', 0)}, landmarks {len(lms)}, rx {counters.get('rx_ok', 0)}, " + \
+            ", ".join(f"{k}={v}" for k, v in counters.items() if k.startswith("drop_") and v)
+    return tab
+
+
+def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
+              on_cycle: Any = None) -> dict:
+    import asyncio
+
+    from rich.live import Live
+
+    from bridge.gateway import Edge
+    from bridge.replay import TlogWriter
+
+    rec = TlogWriter(tlog) if tlog else None
+    edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+        await edge.start()
+        console.print(f"listening on {', '.join(f'{link.endpoint.url} (port {link.local_port})' for link in edge.links)}; Ctrl-C to stop")
+
+        async def view() -> None:
+            with Live(console=console, refresh_per_second=2) as live:
+                while True:
+                    live.update(_suspect_table(gw, edge.counters(), title))
+                    await asyncio.sleep(0.5)
+
+        task = asyncio.ensure_future(view())
+        try:
+            await edge.run(stop, duration_s=duration)
+        finally:
+            task.cancel()
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+
+    try:
+        asyncio.run(main())
+    finally:
+        edge.close()
+        if rec is not None:
+            rec.close()
+    return edge.counters()
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``gateway``, ``fly``, ``replay`` and ``demo`` to the CLI."""
+
+    @app.command("gateway")
+    def gateway(
+        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared)."),
+        defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
+        defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense (e.g. beta=1)."),
+        baseline: str = typer.Option("mean", "--baseline", help="Comparison fusion of the same reports ('none' = off)."),
+        max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
+        sysids: str = typer.Option("", "--sysids", help="Accept only these vehicle sysids, e.g. 1-5 (default: any)."),
+        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (default: first home heard)."),
+        tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
+        csv_out: Optional[str] = typer.Option(None, "--csv", help="Write every fused cycle to this CSV at the end."),
+        duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+    ) -> None:
+        """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
+        from rich.console import Console
+
+        from bridge.gateway import Gateway
+        from bridge.links import LinkError, parse_url
+
+        console = Console(stderr=True)
+        try:
+            for u in urls:
+                if parse_url(u).kind == "tlog":
+                    raise ValueError(f"{u}: use 'swarmguard replay' for .tlog files")
+            if duration is not None and not (math.isfinite(duration) and duration > 0):
+                raise ValueError(f"--duration must be > 0, got {duration}")
+            gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline))
+        except (ValueError, LinkError) as exc:
+            _fail(console, str(exc))
+        cycles: list = []
+        keep = csv_out is not None
+        try:
+            counters = _run_edge(urls, gw, [], tlog, duration, f"swarmguard gateway ({defense})", console,
+                                 on_cycle=cycles.append if keep else None)
+        except LinkError as exc:
+            _fail(console, str(exc))
+            return
+        if keep:
+            from bridge.replay import write_cycles_csv
+
+            write_cycles_csv(cycles, csv_out)
+            console.print(f"wrote {len(cycles)} cycles to {csv_out}")
+        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in counters.items() if v))
+
+    @app.command("fly")
+    def fly(
+        urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://)."),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint (agents.checkpoint); default: scripted go-to-landmark."),
+        defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
+        world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit."),
+        alt: float = typer.Option(2.5, "--alt", help="Takeoff / cruise altitude above home (m)."),
+        max_speed: float = typer.Option(5.0, "--max-speed", help="Horizontal speed limit (m/s)."),
+        rate: float = typer.Option(10.0, "--rate", help="Policy steps per second (vehicle time)."),
+        time_scale: float = typer.Option(1.0, "--time-scale", help="Vehicle seconds per wall second (SITL speedup)."),
+        sysids: str = typer.Option("", "--sysids", help="Fly only these sysids (default: every vehicle heard)."),
+        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (scenario (0,0))."),
+        tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
+        duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+    ) -> None:
+        """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED)."""
+        from rich.console import Console
+
+        from agents.checkpoint import CheckpointError
+        from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
+        from bridge.gateway import Gateway
+        from bridge.links import LinkError, parse_url
+        from sim.sitl.cli import parse_ids
+
+        console = Console(stderr=True)
+        try:
+            for u in urls:
+                parse_url(u)
+            fcfg = FlyConfig(world_scale_m=world_scale, takeoff_alt_m=alt, max_speed_m_s=max_speed, policy_rate_hz=rate, time_scale=time_scale)
+            gw = Gateway(_gateway_cfg(defense, "", 0.5, sysids, origin, "none"))
+            pol = CheckpointPolicy(checkpoint, fcfg) if checkpoint else ScriptedPolicy(fcfg)
+            ids = parse_ids(sysids) if sysids else None
+            ctl = FlightController(gw, pol, fcfg, sysids=ids or None)
+        except (ValueError, LinkError, CheckpointError) as exc:
+            _fail(console, str(exc).replace("FlyConfig.", "--"))
+            return
+        try:
+            counters = _run_edge(urls, gw, [ctl], tlog, duration, "swarmguard fly", console)
+        except LinkError as exc:
+            _fail(console, str(exc))
+            return
+        console.print("phases: " + ", ".join(f"{s}={ctl.phase(s)}" for s in sorted(ctl.vehicles)))
+        console.print("controller: " + ", ".join(f"{k}={v}" for k, v in ctl.counters.items()))
+        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in counters.items() if v))
+
+    @app.command("replay")
+    def replay_cmd(
+        log: str = typer.Argument(..., help="A .tlog (e.g. a demo's traffic.tlog)."),
+        out: str = typer.Option("replay_out", "--out", help="Folder for replay.csv and replay.png."),
+        defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
+        defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense."),
+        max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
+        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt."),
+        speed: float = typer.Option(0.0, "--speed", help="1 = real time, 2 = twice as fast, 0 = as fast as possible."),
+    ) -> None:
+        """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
+        from pathlib import Path
+
+        from rich.console import Console
+        from rich.progress import Progress
+
+        from bridge.replay import TlogError, iter_tlog, plot_cycles, replay, write_cycles_csv
+
+        console = Console(stderr=True)
+        try:
+            if not Path(log).is_file():
+                raise ValueError(f"{log}: no such file")
+            cfg = _gateway_cfg(defense, defense_params, max_age, "", origin, "mean")
+            n = sum(1 for _ in iter_tlog(log, strict=False))
+            with Progress(console=console, transient=True) as prog:
+                task = prog.add_task("replay", total=max(1, n))
+                count = [0]
+
+                def tick(_c: Any) -> None:
+                    count[0] += 1
+                    if count[0] % 10 == 0:
+                        prog.update(task, advance=10)
+
+                res = replay(log, cfg, speed=speed, on_cycle=tick, strict=False)
+        except (ValueError, TlogError) as exc:
+            _fail(console, str(exc))
+            return
+        o = Path(out)
+        write_cycles_csv(res.cycles, o / "replay.csv")
+        plot_cycles(res.cycles, o / "replay.png", title=f"{Path(log).name}: {defense}")
+        last = res.gateway.last
+        sus = sorted(s for s, f in zip(last.sysids, last.suspects) if f) if last else []
+        console.print(f"{res.counters['records']} records, {len(res.cycles)} cycles in {res.wall_s:.2f} s; suspects {sus}")
+        console.print(f"wrote {o / 'replay.csv'} and {o / 'replay.png'}")
+
+    @app.command("demo")
+    def demo(
+        vehicles: int = typer.Option(5, "--vehicles", "-n", help="Vehicles (and landmarks)."),
+        byzantine: str = typer.Option("", "--byzantine", help="Liar sysids, e.g. 2,4 (default: --malicious of them at random)."),
+        malicious: int = typer.Option(2, "--malicious", help="Number of liars when --byzantine is not given."),
+        attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...], e.g. bias,mu=500,sigma=1000 or replacement,low=-50,high=50 (scenario units)."),
+        defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion (geomed, geomed_su, geomed_su_excl, mean, krum, ...)."),
+        duration: float = typer.Option(30.0, "--duration", help="Seconds to fly."),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint; default: scripted go-to-landmark."),
+        out: Optional[str] = typer.Option(None, "--out", help="Run folder (default runs/demo__<time>)."),
+        speedup: float = typer.Option(1.0, "--speedup", help="SITL simulated seconds per wall second."),
+        seed: int = typer.Option(0, "--seed", help="Landmarks, liar draw and attack noise."),
+        live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
+    ) -> None:
+        """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
+        from rich.console import Console
+
+        from agents.checkpoint import CheckpointError
+        from bridge.demo import DemoConfig, run_demo
+        from sim.sitl.cli import parse_attack, parse_ids
+
+        console = Console()
+        try:
+            byz = parse_ids(byzantine) if byzantine else None
+            d = parse_attack(attack)
+            model = d.pop("model", "bias")
+            if model == "bias":
+                d = {"mu": 500.0, "sigma": 1000.0, **d}
+            cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
+                             defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live)
+            from sim.attacks import attack_from_dict
+
+            attack_from_dict({"model": model, **d, "malicious": (0,)}, where="--attack")
+        except ValueError as exc:
+            _fail(console, str(exc).replace("DemoConfig.", "--").replace("duration_s", "duration"))
+            return
+        try:
+            run_demo(cfg, console)
+        except (ValueError, CheckpointError) as exc:
+            _fail(console, str(exc))
