@@ -209,6 +209,7 @@ class VecEnv:
             done = self._done
         info: dict[str, Any] = {
             "malicious": self.malicious,
+            "attack": self.attack,
             "true_obs": true_obs,
             "collisions": collisions,
             "t": self.t,
@@ -302,7 +303,8 @@ def make_env(
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
     Returns:
-        a :class:`VecEnv`. ``info`` from ``step``: ``malicious (B, N)`` bool (evaluation only),
+        a :class:`VecEnv`. ``info`` from ``step``: ``malicious (B, N)`` bool and ``attack`` (the
+        :class:`AttackConfig` or None), both for evaluation only and never in the observations,
         ``true_obs (B, N, obs_dim)``, ``collisions (B, N)``, ``t`` and scenario extras
         (cooperative navigation: ``occupied_landmarks``, ``min_dists``; predator-prey: ``captures``).
     """

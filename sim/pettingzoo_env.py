@@ -5,8 +5,8 @@ with mpe2's agent names, per-agent observation spaces (prey in predator-prey
 get their own, shorter, observation as in mpe2), Discrete(5) or
 Box(0, 1, (5,)) actions, and truncation of every agent after ``max_cycles``.
 
-``infos[agent]`` holds ``malicious`` (bool; for evaluation only, never in the
-observation) and ``collisions`` (int), plus ``true_obs`` (float32 array) when
+``infos[agent]`` holds ``malicious`` (bool) and ``attack`` (the AttackConfig or
+None) — for evaluation only, never in the observation — and ``collisions`` (int), plus ``true_obs`` (float32 array) when
 the communication path is active (an attack or sensor noise is configured).
 """
 
@@ -107,7 +107,10 @@ class SwarmParallelEnv(ParallelEnv):
     def _infos(self, info: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
         mal = self._env.malicious[0].tolist()
         coll = info["collisions"][0].tolist() if info is not None else [0] * len(self.possible_agents)
-        out = {a: {"malicious": bool(mal[i]), "collisions": int(coll[i])} for i, a in enumerate(self.possible_agents)}
+        attack = self._env.attack
+        out = {
+            a: {"malicious": bool(mal[i]), "attack": attack, "collisions": int(coll[i])} for i, a in enumerate(self.possible_agents)
+        }
         if info is not None and self._env.comm_active:
             true_obs = info["true_obs"][0].detach().to("cpu", torch.float32).numpy()
             for i, a in enumerate(self.possible_agents):

@@ -118,6 +118,7 @@ def test_attack_corrupts_obs_liars_only_in_info():
     # comm slots stay zero; liars visible in info only
     assert (obs[..., 14:] == 0).all()
     assert info["malicious"][:, 1].all() and not info["malicious"][:, [0, 2]].any()
+    assert info["attack"] is cfg
 
 
 def test_fraction_draws_liars_per_env_from_the_swarm():

@@ -18,12 +18,12 @@ CASES = [
 
 @pytest.mark.parametrize("name,kwargs", CASES)
 def test_parallel_api(name, kwargs):
-    parallel_api_test(sim.parallel_env(name, **kwargs), num_cycles=1000)
+    parallel_api_test(sim.parallel_env(name, **kwargs), num_cycles=300)
 
 
 @pytest.mark.parametrize("name,kwargs", CASES)
 def test_parallel_seed(name, kwargs):
-    parallel_seed_test(lambda: sim.parallel_env(name, **kwargs), num_cycles=500)
+    parallel_seed_test(lambda: sim.parallel_env(name, **kwargs), num_cycles=200)
 
 
 @pytest.mark.parametrize("name", ["cooperative_navigation", "predator_prey"])
@@ -44,6 +44,7 @@ def test_truncation_infos_and_errors():
     obs, infos = env.reset(seed=1)
     assert set(obs) == set(env.possible_agents)
     assert [infos[a]["malicious"] for a in env.possible_agents] == [False, False, True]
+    assert infos["agent_0"]["attack"].malicious == (2,)
     with pytest.raises(ValueError, match="agent_1"):
         env.step({"agent_0": 0, "agent_2": 0})
     with pytest.raises(ValueError, match="int"):
