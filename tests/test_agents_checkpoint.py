@@ -1,0 +1,114 @@
+"""Checkpoints round-trip into load_policy; the CLI and experiment plumbing on tiny real runs."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from agents.checkpoint import CheckpointError, load_policy, read_checkpoint, save_checkpoint
+from agents.experiments import plan, run_experiment
+from agents.learners import make_learner
+from agents.train import TrainConfig, train
+from bridge.cli import app
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    cfg = TrainConfig(scenario="cooperative_navigation", algo="resilient", agents=3, attack="bias", malicious=1,
+                      episodes=48, n_envs=8, seed=0, out_dir=str(out), run_name="tiny", progress=False,
+                      checkpoint_every=16, algo_params={"batch_size": 32, "learning_starts": 100})
+    return train(cfg)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    L = make_learner("maddpg", 3, 18, generator=torch.Generator().manual_seed(0))
+    path = save_checkpoint(tmp_path / "p.pt", L, {"algo": "maddpg", "note": "x"})
+    raw = torch.load(path, weights_only=True)  # readable without swarmguard code
+    assert raw["format"] == "swarmguard.policy" and raw["version"] == 1 and raw["arch"]["n_agents"] == 3
+    assert raw["actor"]["weights.0"].shape == (3, 18, 64)
+    pol = load_policy(path)
+    obs = torch.randn(16, 3, 18, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(pol.act(obs), L.greedy(obs))
+    torch.testing.assert_close(pol.logits(obs), L.actor(obs).detach())
+    assert pol.meta["note"] == "x"
+    # numpy in, (N, D) single observation in
+    assert pol.act(obs.numpy()).shape == (16, 3)
+    assert pol.act(obs[0]).shape == (1, 3)
+
+
+def test_policy_guards_bad_observations(tmp_path):
+    L = make_learner("ddpg", 2, 12, generator=torch.Generator().manual_seed(0))
+    pol = load_policy(save_checkpoint(tmp_path / "p.pt", L))
+    obs = torch.randn(4, 2, 12)
+    obs[1, 0, 3] = float("nan")
+    a = pol.act(obs)
+    assert a[1, 0] == 0 and pol.nonfinite_rows == 1  # no-op (hover), counted
+    with pytest.raises(ValueError, match="expects obs"):
+        pol.act(torch.zeros(4, 3, 12))
+    # shorter observations are zero-padded like the env pads them
+    torch.testing.assert_close(pol.logits(obs[..., :10].nan_to_num()), pol.logits(torch.nn.functional.pad(obs[..., :10].nan_to_num(), (0, 2))))
+
+
+def test_bad_checkpoints_are_clear_errors(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_policy(tmp_path / "junk.pt")
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a swarmguard"):
+        load_policy(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_policy(tmp_path / "missing.pt")
+
+
+def test_run_folder_contents(tiny_run):
+    cfg = json.loads((tiny_run / "config.json").read_text())
+    assert cfg["train"]["defense"] == "geomed_su" and cfg["algo_config"]["batch_size"] == 32
+    header = (tiny_run / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[:6] == ["episode", "env_steps", "reward", "reward_std", "collisions", "wall_s"]
+    assert "consensus/beta" in header
+    names = sorted(p.name for p in (tiny_run / "checkpoints").iterdir())
+    assert names == ["policy.pt", "policy_ep16.pt", "policy_ep32.pt", "policy_ep48.pt"]
+    ck = read_checkpoint(tiny_run)  # a run folder resolves to its final policy
+    assert ck["meta"]["algo"] == "resilient" and ck["meta"]["agent_names"] == ["agent_0", "agent_1", "agent_2"]
+    assert load_policy(tiny_run).act(np.zeros((2, 3, 18), dtype=np.float32)).shape == (2, 3)
+
+
+def test_cli_eval_and_errors(tiny_run):
+    r = CliRunner().invoke(app, ["eval", str(tiny_run), "--episodes", "16", "--attack", "none"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["episodes"] == 16 and res["setting"]["attack"] == "none" and "random_reward" in res
+    for args, msg in ((["train", "--algo", "ppo"], "algo"), (["train", "--attack", "bias"], "malicious"),
+                      (["train", "--hp", "lr"], "KEY=VALUE"), (["train", "--hp", "nope=1"], "nope"),
+                      (["train", "--malicious", "5", "--agents", "3", "--attack", "bias"], "exceed"),
+                      (["experiment", "fig9"], "unknown experiment"), (["eval", "/no/such/run"], "not a run folder")):
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code != 0, args
+        assert msg in r.output, (args, r.output)
+
+
+def test_cli_train_writes_run(tmp_path):
+    r = CliRunner().invoke(app, ["train", "--agents", "2", "--episodes", "16", "--n-envs", "8", "--out", str(tmp_path),
+                                 "--name", "cli", "--no-progress", "--algo", "a2c", "--hp", "n_steps=5"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "cli" / "checkpoints" / "policy.pt").exists()
+
+
+def test_experiment_grid_and_report(tmp_path):
+    folder, jobs = plan("fig5", quick=True, out_dir=tmp_path)
+    assert len(jobs) == 12 * 2 and {c.agents for _, _, c in jobs} == {3, 5, 7, 9}
+    assert {c.malicious for _, _, c in jobs if c.agents == 5 and c.attack == "bias"} == {2}
+    with pytest.raises(ValueError, match="unknown experiment"):
+        plan("nope")
+    folder = run_experiment("fig7", quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False,
+                            extra={"n_envs": 8})
+    table = (folder / "table.md").read_text()
+    assert "| resilient, 40% liars | 1 | 16 |" in table and "-85" in table
+    res = json.loads((folder / "results.json").read_text())["results"]
+    assert set(res) == {"clean", "MADDPG, 20% liars", "resilient, 20% liars", "MADDPG, 40% liars",
+                        "resilient, 40% liars", "MADDPG, 60% liars", "resilient, 60% liars"}
+    assert "gap_vs_clean_mean" in res["resilient, 20% liars"]
+    assert (folder / "curves.png").stat().st_size > 1000
