@@ -81,3 +81,18 @@ def test_integrate_order_and_speed_clip():
         integrate(pos, vel, force, damping=2.0)
     with pytest.raises(ValueError, match="same shape"):
         integrate(pos, vel, force[:, :1])
+
+
+def test_3d_general_path_matches_2d_fast_path():
+    # the SITL calls contact_forces with 3-D (north, east, down) positions
+    g = torch.Generator().manual_seed(1)
+    pos2 = torch.rand(8, 6, 2, generator=g, dtype=torch.float64) * 0.5
+    size = torch.rand(6, generator=g, dtype=torch.float64) * 0.2 + 0.05
+    pos3 = torch.cat([pos2, torch.zeros(8, 6, 1, dtype=torch.float64)], dim=-1)
+    f2 = contact_forces(pos2, size, True)
+    f3 = contact_forces(pos3, size, True)
+    torch.testing.assert_close(f3[..., :2], f2, atol=1e-12, rtol=0)
+    assert (f3[..., 2] == 0).all() and f2.abs().max() > 1e-3
+    collide = torch.tensor([True, False, True, True, False, True])
+    torch.testing.assert_close(contact_forces(pos3, size, collide)[..., :2], contact_forces(pos2, size, collide), atol=1e-12, rtol=0)
+    assert (contact_forces(pos2, size, collide)[:, [1, 4]] == 0).all()
