@@ -121,7 +121,9 @@ class VecEnv:
                 raise ValueError(f"landmarks must be {self.n_landmarks} finite (x, y) points for {s.name}, got shape {tuple(lm.shape)}")
             self.fixed_landmarks = lm
         self.t = 0
-        self.agent_pos, self.landmark_pos = s.sample_state(n_envs, self.generator, dtype)
+        # placeholder state until reset()/set_state() (no RNG draw at construction)
+        self.agent_pos = torch.zeros(n_envs, self.n_agents, 2, device=self.device, dtype=dtype)
+        self.landmark_pos = torch.zeros(n_envs, self.n_landmarks, 2, device=self.device, dtype=dtype)
         if self.fixed_landmarks is not None:
             self.landmark_pos = self.fixed_landmarks.expand(n_envs, -1, -1).clone()
         self.agent_vel = torch.zeros_like(self.agent_pos)

@@ -107,11 +107,10 @@ class Mission:
         return make_env(self.scenario, n_envs=n_envs, **kw)
 
     def parallel_env(self, **overrides: Any):
-        """``sim.parallel_env`` for this mission (fixed landmarks are not passed: PettingZoo adapter uses random ones)."""
+        """``sim.parallel_env`` for this mission; ``overrides`` replace file values."""
         from sim.pettingzoo_env import parallel_env
 
         kw = self.env_kwargs()
-        kw.pop("landmarks")
         kw.update(overrides)
         return parallel_env(self.scenario, **kw)
 

@@ -177,6 +177,7 @@ def parallel_env(name: str, **kwargs: Any) -> SwarmParallelEnv:
 
     kwargs: ``n_agents``, ``max_cycles`` (25), ``continuous_actions``, ``attack``
     (:class:`sim.attacks.AttackConfig` or a mapping as in scenario files), ``fusion``,
-    ``sensor_noise``, ``device``, and the scenario's own arguments (see ``sim.make_env``).
+    ``sensor_noise``, ``device``, ``landmarks`` (fixed positions) and the scenario's own
+    arguments (see ``sim.make_env``).
     """
     return SwarmParallelEnv(name, **kwargs)

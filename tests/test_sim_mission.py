@@ -39,6 +39,9 @@ def test_paper_file_contents():
     env = m.make_env(n_envs=3)
     env.reset(seed=1)
     torch.testing.assert_close(env.landmark_pos, torch.tensor(m.landmarks).expand(3, 3, 2))
+    pz = m.parallel_env()
+    pz.reset(seed=2)
+    torch.testing.assert_close(pz.vec_env.landmark_pos[0], torch.tensor(m.landmarks))
 
 
 def _write(tmp_path, text):
