@@ -248,21 +248,26 @@ class VecEnv:
         ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
         E = ent.shape[1]
         own = perceive(ent, N, self.sensor_noise, self.generator)  # (B, N, E, 2)
-        if self.attack is not None:
-            reports = apply_attack(own, self.malicious, self.attack, self.generator, self.t, self_entity=self._self_entity)
-        else:
-            reports = own
         if self._single_team:
+            reports = self._attack(own, self.malicious, self._self_entity)
             est = self.fusion(own, reports, None)
         else:
             est = torch.empty(B, N, E, 2, device=self.device, dtype=self.dtype)
-            for team in s.teams:  # at most 2 teams: predators, prey
+            for team in s.teams:  # at most 2 teams (predators, prey); attacks and fusion act within a team
+                own_t = own[:, team]
+                reports_t = self._attack(own_t, self.malicious[:, team], team)
                 fuse = self.fusion if bool(s.swarm[team[0]]) else self._team_fusion
-                est[:, team] = fuse(own[:, team], reports[:, team], None)
+                est[:, team] = fuse(own_t, reports_t, None)
         if est.shape != (B, N, E, 2):
             raise ValueError(f"fusion returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
         obs = s.observation(self.agent_pos, self.agent_vel, self.landmark_pos, est)
         return obs, true_obs
+
+    def _attack(self, own: Tensor, malicious: Tensor, self_entity: Tensor) -> Tensor:
+        """Reports ``(B, R, E, 2)`` of one team: liars' corrupted, honest ones = own perception."""
+        if self.attack is None:
+            return own
+        return apply_attack(own, malicious, self.attack, self.generator, self.t, self_entity=self_entity)
 
 
 def make_env(

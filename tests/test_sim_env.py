@@ -161,3 +161,18 @@ def test_device_and_dtype_honoured():
 def test_exports():
     assert callable(sim.make_env) and callable(sim.apply_attack)
     assert set(sim.SCENARIO_NAMES) == {"cooperative_navigation", "predator_prey"}
+
+
+def test_predator_prey_reports_stay_within_teams():
+    # a lying predator corrupts the predators' estimates only; the prey hears only prey
+    cfg = AttackConfig(ReplacementAttack(value=(5.0, 5.0)), malicious=(0,))
+    env = make_env("predator_prey", n_envs=3, attack=cfg)
+    env.reset(seed=0)
+    obs, _, _, info = env.step(torch.zeros(3, 4, dtype=torch.int64))
+    true_obs = info["true_obs"]
+    torch.testing.assert_close(obs[:, 3], true_obs[:, 3])  # prey: exact
+    # predators: every entity estimate is the mean of 3 reports, one of them (5, 5)
+    ent = torch.cat([env.agent_pos, env.landmark_pos], dim=1)  # (B, E, 2)
+    expect = (2 * ent + 5.0) / 3  # (B, E, 2)
+    rel_obstacles = obs[:, :3, 4:8].reshape(3, 3, 2, 2)
+    torch.testing.assert_close(rel_obstacles, expect[:, None, 4:] - env.agent_pos[:, :3, None], atol=1e-5, rtol=0)
