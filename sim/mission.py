@@ -1,7 +1,8 @@
 """Scenario files (``mission_files/*.toml``): format, loading and validation.
 
-TOML (read with the standard library's ``tomllib``: no extra dependency,
-comments allowed, typed values, and errors with line numbers). Layout::
+TOML (read with the standard library's ``tomllib``, ``tomli`` on Python 3.10: no
+extra dependency on 3.11+, comments allowed, typed values, and errors with line
+numbers). Layout::
 
     [mission]                      # required
     name = "coop-nav N=9, paper bias attack"   # optional, free text
@@ -36,7 +37,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
+    import tomli as tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
