@@ -166,7 +166,8 @@ def test_malformed_bytes_are_dropped_and_counted_never_crash():
             rx.close()
 
 
-def test_cli_prints_endpoints_and_stops_cleanly_on_sigint(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cli_prints_endpoints_and_stops_cleanly_on_signal(tmp_path, sig):
     base = free_port_block(2, kind="udp")
     truth = tmp_path / "truth.jsonl"
     cmd = [sys.executable, "-m", "bridge.cli", "sitl", "-n", "2", "--udp-remote-base", str(base), "--udp-local-base", "0",
@@ -186,7 +187,7 @@ def test_cli_prints_endpoints_and_stops_cleanly_on_sigint(tmp_path):
         text = "".join(lines)
         assert f"-> 127.0.0.1:{base}" in text and f"-> 127.0.0.1:{base + 1}" in text and "3 landmarks" in text
         time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         out, _ = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:

@@ -99,6 +99,15 @@ _STREAMS = {
 }
 
 
+_STREAM_IDS = tuple(_STREAMS)
+_STREAM_COL = {mid: k for k, mid in enumerate(_STREAM_IDS)}
+
+
+def _default_interval(cfg: SitlConfig, mid: int) -> float:
+    rate = getattr(cfg, _STREAMS[mid])
+    return 1.0 / rate if rate > 0 else math.inf
+
+
 def _is_finite(*vals: float) -> bool:
     return all(math.isfinite(v) for v in vals)
 
@@ -122,11 +131,6 @@ class Vehicle:
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
         self.unhandled_types: dict[str, int] = {}
         """Message types received but not acted on, with counts (diagnostics)."""
-        self.intervals: dict[int, float] = {}
-        for mid, rate_name in _STREAMS.items():
-            rate = getattr(self.cfg, rate_name)
-            self.intervals[mid] = 1.0 / rate if rate > 0 else math.inf
-        self.next_due: dict[int, float] = dict.fromkeys(self.intervals, 0.0)
         self.params = self._default_params()
 
     # ---- mode helpers ---------------------------------------------------------
@@ -364,21 +368,29 @@ class Vehicle:
                 self.counters["rx_nan"] += 1
                 return [self._ack(msg, cmd, _DENIED)]
             mid, us = int(p[0]), float(p[1])
-            if mid not in self.intervals:
+            if mid not in _STREAM_COL:
                 return [self._ack(msg, cmd, _UNSUPPORTED)]
             if us < 0:
-                self.intervals[mid] = math.inf
+                self.set_interval(mid, math.inf, now)
             elif us == 0:
-                rate = getattr(self.cfg, _STREAMS[mid])
-                self.intervals[mid] = 1.0 / rate if rate > 0 else math.inf
+                self.set_interval(mid, _default_interval(self.cfg, mid), now)
             else:
-                self.intervals[mid] = max(us * 1e-6, 1e-3)
-            self.next_due[mid] = now
+                self.set_interval(mid, max(us * 1e-6, 1e-3), now)
             return [self._ack(msg, cmd, _ACK)]
         if cmd == m.MAV_CMD_DO_CHANGE_SPEED:
             return [self._ack(msg, cmd, _ACK)]
         self.counters["commands_unsupported"] += 1
         return [self._ack(msg, cmd, _UNSUPPORTED)]
+
+    def set_interval(self, mid: int, interval_s: float, now: float) -> None:
+        """Send stream ``mid`` every ``interval_s`` simulated seconds from ``now`` (inf = off)."""
+        col = _STREAM_COL[mid]
+        self.swarm.intervals[self.index, col] = interval_s
+        self.swarm.next_due[self.index, col] = now
+
+    def interval(self, mid: int) -> float:
+        """Current interval of stream ``mid`` in seconds (inf = off)."""
+        return float(self.swarm.intervals[self.index, _STREAM_COL[mid]])
 
     def _disarm(self) -> None:
         s, i = self.swarm, self.index
@@ -394,7 +406,7 @@ class Vehicle:
         rate = float(msg.req_message_rate)
         interval = (1.0 / rate if rate > 0 else math.inf) if msg.start_stop else math.inf
         for mid in (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, m.MAVLINK_MSG_ID_ATTITUDE):
-            self.intervals[mid] = interval
+            self.set_interval(mid, interval, self.swarm.sim_time)
         return []
 
     # ---- setpoints --------------------------------------------------------------
@@ -466,6 +478,7 @@ class Vehicle:
         if self.px4:
             self.pending = sp  # PX4 keeps the latest setpoint even outside offboard
             self.last_setpoint_t = now
+            self.swarm.last_setpoint_t[self.index] = now
             if self.offboard:
                 self._apply_setpoint(*sp)
             return []
@@ -473,6 +486,7 @@ class Vehicle:
             self.counters["rx_setpoint_ignored"] += 1  # ArduPilot ignores them outside GUIDED
             return []
         self.last_setpoint_t = now
+        self.swarm.last_setpoint_t[self.index] = now
         self.pending = sp
         self._apply_setpoint(*sp)
         return []
@@ -575,7 +589,7 @@ class Vehicle:
             )
             ver = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (6 << 16) | (0 << 8) | 255
             return m.MAVLink_autopilot_version_message(caps, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5347000000000000 + self.sysid)
-        if mid in self.intervals:
+        if mid in _STREAM_COL:
             snap = self.swarm.snapshot()
             return self.swarm._telemetry(self.index, mid, now, snap)
         return None
@@ -594,7 +608,10 @@ class Swarm:
     ``pos``/``vel`` ``(N, 3)`` NED metres / m/s in the swarm frame (origin = home);
     ``spawn`` ``(N, 3)`` each vehicle's local-frame origin; ``target``/``vel_ff``/
     ``gain`` ``(N, 3)`` the control law; ``armed`` ``(N,)`` bool; ``phase`` ``(N,)`` int;
-    ``landmarks`` ``(M, 3)``.
+    ``last_setpoint_t`` ``(N,)``; ``intervals``/``next_due`` ``(N, S)`` the telemetry
+    schedule of S streams (seconds, inf = off); ``landmarks`` ``(M, 3)``.
+    Per-tick work (control, physics, events, the schedule, peer sensing and attacks)
+    is batched; Python runs per message built and per event that fires.
     """
 
     dtype = torch.float64
@@ -636,6 +653,10 @@ class Swarm:
         self.report_cycles = 0
         self.next_report = 0.0
         self.time_skipped_s = 0.0
+        # stream schedule (N, S): interval (s, inf = off) and next due time of every vehicle's streams
+        self.intervals = torch.tensor([[_default_interval(cfg, mid) for mid in _STREAM_IDS]] * n, dtype=self.dtype)
+        self.next_due = torch.zeros(n, len(_STREAM_IDS), dtype=self.dtype)
+        self.last_setpoint_t = torch.full((n,), -math.inf, dtype=self.dtype)
         self.vehicles = [Vehicle(self, i) for i in range(n)]
         self.truth_log = truth_log
         if truth_log is not None:
@@ -699,10 +720,10 @@ class Swarm:
             self.vehicles[i].on_rtl_home()
         for i in landed.nonzero().flatten().tolist():
             self.vehicles[i].on_landed()
-        timeout = self.cfg.offboard_timeout
-        for v in self.vehicles:
-            if v.offboard and v.phase == SETPOINT and now - v.last_setpoint_t > timeout:
-                v.on_offboard_loss()
+        lost = (self.phase == SETPOINT) & (now - self.last_setpoint_t > self.cfg.offboard_timeout)
+        for i in lost.nonzero().flatten().tolist():
+            if self.vehicles[i].offboard:
+                self.vehicles[i].on_offboard_loss()
 
     def advance(self, now: float, max_steps: int = 1000) -> None:
         """Step physics until the swarm's time reaches ``now`` (at most ``max_steps``; the rest is skipped and counted)."""
@@ -802,7 +823,7 @@ class Swarm:
 
             absn = sensed + self.pos[:, None, :]  # absolute NED perception
             xy = torch.stack([absn[..., 1], absn[..., 0]], dim=-1) / c.world_scale_m  # (N, E, 2) scenario units
-            lied = apply_attack(xy[None].float(), self.malicious, self.attack, self.generator, self.report_cycles, self_entity=torch.arange(n))[0].to(self.dtype)
+            lied = apply_attack(xy[None], self.malicious, self.attack, self.generator, self.report_cycles, self_entity=torch.arange(n))[0]
             absn = absn.clone()
             absn[..., 1] = lied[..., 0] * c.world_scale_m
             absn[..., 0] = lied[..., 1] * c.world_scale_m
@@ -842,20 +863,18 @@ class Swarm:
         """Advance to simulated time ``now`` and return the messages due, as ``(vehicle index, msg)``."""
         self.advance(now)
         self._events(now)
+        due = (self.next_due <= now) & torch.isfinite(self.intervals)  # (N, S)
         out: list[tuple[int, Any]] = []
-        snap: dict[str, list] | None = None
-        for v in self.vehicles:
-            for mid, interval in v.intervals.items():
-                due = v.next_due[mid]
-                if now >= due and interval != math.inf:
-                    if snap is None:
-                        snap = self.snapshot()
-                    msg = self._telemetry(v.index, mid, now, snap)
-                    if msg is not None:
-                        out.append((v.index, msg))
-                    # keep the phase; if we fell behind by more than one interval, resync
-                    nd = due + interval
-                    v.next_due[mid] = nd if nd > now else now + interval
+        pairs = due.nonzero().tolist()
+        if pairs:
+            snap = self.snapshot()
+            for i, k in pairs:
+                msg = self._telemetry(i, _STREAM_IDS[k], now, snap)
+                if msg is not None:
+                    out.append((i, msg))
+            # keep the phase; if we fell behind by more than one interval, resync
+            nd = self.next_due + self.intervals
+            self.next_due = torch.where(due, torch.where(nd > now, nd, now + self.intervals), self.next_due)
         if self.cfg.peer_report_rate_hz > 0 and now >= self.next_report:
             out.extend(self.peer_reports(now))
             iv = 1.0 / self.cfg.peer_report_rate_hz
