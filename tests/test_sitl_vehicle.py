@@ -315,3 +315,46 @@ def test_config_errors_name_the_field():
         config_from_dict({"telemetry_hz": 5})
     cfg = config_from_dict({"n_vehicles": 4, "byzantine": [3], "attack": {"model": "bias", "mu": 1.0, "sigma": 0.0, "malicious": [2]}})
     assert cfg.byzantine == (3,) and isinstance(cfg.attack, AttackConfig)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 1.0, 4.0, 6.0, 21196.0, -1.0]))
+_commands = st.sampled_from([400, 22, 21, 20, 176, 512, 511, 520, 410, 178, 185, 246, 0, 65535])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ops=st.lists(
+        st.one_of(
+            st.tuples(st.just("cmd"), _commands, st.lists(_floats, min_size=7, max_size=7), st.integers(0, 3)),
+            st.tuples(st.just("sp"), st.integers(0, 4095), st.lists(_floats, min_size=7, max_size=7), st.sampled_from([1, 7, 8, 9, 12, 0])),
+        ),
+        max_size=25,
+    ),
+    autopilot=st.sampled_from(["px4", "ardupilot"]),
+)
+def test_random_commands_and_setpoints_never_crash_or_corrupt_state(ops, autopilot):
+    sw = Swarm(SitlConfig(n_vehicles=2, autopilot=autopilot))
+    t = 0.0
+    for op in ops:
+        t += 0.1
+        if op[0] == "cmd":
+            _, command, params, target = op
+            replies = _cmd(sw, 0, command, *params, now=t, target=target)
+            assert len(replies) <= 2
+            if target in (0, 1):
+                assert [r.get_type() for r in replies][0] == "COMMAND_ACK"
+        else:
+            _, mask, vals, frame = op
+            msg = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *vals[:3], *vals[3:6], 0, 0, 0, vals[6], 0)
+            assert sw.handle(0, msg, t) == []
+        out = sw.tick(t)
+        assert all(isinstance(i, int) and 0 <= i < 2 for i, _ in out)
+    assert torch.isfinite(sw.pos).all() and torch.isfinite(sw.vel).all()
+    assert float(sw.pos[:, 2].max()) <= 0.0  # never below ground
+    assert torch.linalg.vector_norm(sw.vel, dim=-1).max().item() <= sw.cfg.max_speed_m_s + 1e-6 + 9.81 * sw.cfg.physics_dt_s
+    enc = m.MAVLink(None, 1, 1)
+    for _, msg in sw.tick(t + 1.0):
+        msg.pack(enc)  # whatever happened, the telemetry still encodes
