@@ -50,7 +50,7 @@ def bench_mpe2(scenario: str, n: int, steps: int, seed: int = 0) -> float:
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     names = list(env.possible_agents)
-    acts = [dict(zip(names, (int(a) for a in row))) for row in rng.integers(0, 5, (steps, len(names)))]
+    acts = [dict(zip(names, (int(a) for a in row), strict=True)) for row in rng.integers(0, 5, (steps, len(names)))]
     t0 = time.perf_counter()
     for a in acts:
         _, _, _, trunc, _ = env.step(a)
@@ -82,7 +82,7 @@ def bench_pettingzoo(scenario: str, n: int, steps: int, seed: int = 0) -> float:
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     names = list(env.possible_agents)
-    acts = [dict(zip(names, (int(a) for a in row))) for row in rng.integers(0, 5, (steps, len(names)))]
+    acts = [dict(zip(names, (int(a) for a in row), strict=True)) for row in rng.integers(0, 5, (steps, len(names)))]
     t0 = time.perf_counter()
     for a in acts:
         env.step(a)
