@@ -320,119 +320,244 @@ def _median_uniform(v: Tensor, valid: Tensor, nv: Tensor) -> Tensor:
     return (0.5 * (torch.gather(vs, -1, lo) + torch.gather(vs, -1, hi))).squeeze(-1)
 
 
+# The solver works in a "batch-last" layout: points (d, n, A), weights (n, A). Reductions
+# over the n reporters then add contiguous planes (20x faster in torch on CPU than reducing
+# a short last dim), and selections are done with arithmetic masks instead of torch.where.
+
+
+def _sq_norm_planes(D: Tensor) -> Tensor:
+    """(d, ...) -> (...) sum of squares over the leading dim."""
+    out = D[0] * D[0]
+    for i in range(1, D.shape[0]):
+        out = out + D[i] * D[i]
+    return out
+
+
+def _test_at(Z: Tensor, w: Tensor, xk: Tensor, delta: Tensor, slack: float) -> Tensor:
+    """Is the data point ``xk (d, A)`` the minimiser? Z (d, n, A), w (n, A), delta (A,) -> (A,) bool.
+
+    Exact sub-gradient test: ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i``.
+    """
+    D = Z - xk[:, None, :]
+    dist = _sq_norm_planes(D).sqrt()  # (n, A)
+    co = dist <= delta
+    mult = (w * co).sum(0)
+    inv = (w / torch.maximum(dist, delta)) * ~co
+    G = (inv * D).sum(1)  # (d, A)
+    g = _sq_norm_planes(G).sqrt()
+    return g <= mult * (1 + slack)
+
+
+def _onehot_min(v: Tensor) -> Tensor:
+    """(n, A) -> (n, A) float one-hot of the first minimum along dim 0 (no argmin: slow on dim 0)."""
+    is_min = v == v.amin(0)
+    return (is_min & (torch.cumsum(is_min, 0) == 1)).to(v.dtype)
+
+
+def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor]:
+    """Newton direction (VZ step where Newton is undefined) and the Vardi-Zhang step.
+
+    D = Z - y (d, n, A), dist (n, A), w (n, A), delta (A,) -> (p (d, A), vz (d, A)).
+    """
+    d = D.shape[0]
+    tiny = torch.finfo(D.dtype).tiny
+    co = dist <= delta
+    any_co = bool(co.any())
+    ds = torch.maximum(dist, delta)
+    inv = w / ds
+    if any_co:
+        eta = (w * co).sum(0)
+        inv = inv * ~co
+    u = D / ds  # (d, n, A) unit vectors (garbage where coincident, but inv = 0 there)
+    pR = inv * u  # (d, n, A): w u / ds, for the Hessian
+    R = (inv * D).sum(1)  # (d, A): sum w u = minus the gradient of the smooth part
+    S = inv.sum(0).clamp_min(tiny)
+    if any_co:
+        fac = (1 - eta / _sq_norm_planes(R).sqrt().clamp_min(tiny)).clamp_min(0)
+        vz = R * (fac / S)
+    else:
+        vz = R / S
+    if d == 2:
+        # H = sum inv (I - u u^T); for unit u in 2-D: I - u u^T = [[u1^2, -u0 u1], [-u0 u1, u0^2]]
+        h00 = (pR[1] * u[1]).sum(0)
+        h11 = (pR[0] * u[0]).sum(0)
+        h01 = -(pR[0] * u[1]).sum(0)
+        det = h00 * h11 - h01 * h01
+        ok = det > (S * S) * 1e-12
+        det = torch.where(ok, det, 1.0)
+        p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
+    else:
+        H = -torch.einsum("ina,jna->aij", pR, u)
+        H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
+        sol, info = torch.linalg.solve_ex(H, R.T[..., None])
+        p = sol[..., 0].T
+        ok = info == 0
+    ok = ok & torch.isfinite(p).all(0)
+    if any_co:
+        ok = ok & (eta == 0)
+    p = torch.where(ok, p, vz)
+    return p, vz
+
+
+def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """F(y + p) - F(y) without cancellation, with D = Z - y.
+
+    Uses ``||x - y'|| - ||x - y|| = -(y' - y).(D + D') / (||D|| + ||D'||)``, which stays
+    accurate in float32 even when far points dominate F.
+    w (n, A), D (d, n, A), dist (n, A), p (d, A) -> (dF (A,), D' (d, n, A), ||D'|| (n, A)).
+    """
+    Dn = D - p[:, None, :]
+    dn = _sq_norm_planes(Dn).sqrt()
+    num = (p[:, None, :] * (D + Dn)).sum(0)  # (n, A)
+    den = (dist + dn).clamp_min(torch.finfo(D.dtype).tiny)
+    return -(w * num / den).sum(0), Dn, dn
+
+
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
     """X (M, n, d), w (M, n) (masked = 0, every row has a positive weight) -> (M, d)."""
     M, n, d = X.shape
     dtype, dev = X.dtype, X.device
     eps = torch.finfo(dtype).eps
+    big = torch.finfo(dtype).max
     if tol is None:
         tol = 1e-10 if dtype == torch.float64 else 1e-6
     slack = 1e-9 if dtype == torch.float64 else 2e-5
     if n == 1:
         return X[:, 0, :].clone(), GeoMedInfo(0, M, 0)
-    valid = w > 0
-    uniform = bool((~valid | (w == w.amax(-1, keepdim=True))).all())
-    Xt = X.permute(2, 0, 1)  # (d, M, n) view
-    if uniform:
-        nv = valid.sum(-1)
-        c = _median_uniform(Xt, valid, nv).T  # (M, d)
+    Xt = X.permute(2, 1, 0).contiguous()  # (d, n, M)
+    wt = w.T.contiguous()  # (n, M)
+    valid = wt > 0
+    invalid_pen = (~valid).to(dtype) * big
+    all_points = n <= ALL_POINTS_MAX_N
+    if all_points:
+        # medoid (data point of least F): if the median is a data point, it is the medoid
+        sq = 0
+        for i in range(d):
+            diff = Xt[i][:, None, :] - Xt[i][None, :, :]  # (n, n, M)
+            sq = sq + diff * diff
+        P = sq.sqrt()
+        Fk = (P * wt[:, None, :]).sum(0)  # (n, M): F at each data point
+        oh = _onehot_min(Fk + invalid_pen)
+        c = (Xt * oh).sum(1)  # (d, M) the medoid
+        dc = (P * oh[None, :, :]).sum(1)  # (n, M) distances to the medoid
+        # scale: weighted lower median of the distances to the medoid (count-based, no sort)
+        le = dc[:, None, :] <= dc[None, :, :]  # [i, j]: dist_i <= dist_j
+        cw = (wt[:, None, :] * le).sum(0)  # (n, M) weight within dist_j
+        half = 0.5 * wt.sum(0)
+        cand = (cw >= half) & valid
+        scale = (dc + (~cand).to(dtype) * big).amin(0)
     else:
-        c = weighted_median_1d(Xt, w.expand(d, M, n)).T
-    Zt = (Xt - c.T[..., None]).contiguous()  # (d, M, n) centred
-    dist0 = _norm0(Zt)
-    scale = _median_uniform(dist0, valid, nv) if uniform else weighted_median_1d(dist0, w)
-    far = torch.where(valid, dist0, 0.0).amax(-1)
+        nv = valid.sum(0)
+        uniform = bool((~valid | (wt == wt.amax(0))).all())
+        Xb = X.transpose(1, 2)  # (M, d, n)
+        cb = _median_uniform(Xb, valid.T[:, None, :], nv[:, None]) if uniform else weighted_median_1d(Xb, w[:, None, :].expand(M, d, n))
+        c = cb.T.contiguous()  # (d, M)
+        dc = _sq_norm_planes(Xt - c[:, None, :]).sqrt()
+        scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
+    Z = Xt - c[:, None, :]  # (d, n, M) centred
+    far = (dc * valid).amax(0)
     scale = torch.where(scale > 0, scale, far)
     scale = torch.where(scale > 0, scale, 1.0)
     # points closer than this are the same point (rounding of the centring included)
-    delta = 64 * eps * (c.abs().amax(-1) + scale)
-    pen = torch.where(valid, 0.0, float("inf")).to(dtype)  # excludes masked points from "nearest"
-    if init is None:
-        yt = torch.zeros(d, M, dtype=dtype, device=dev)
-        D, dist = Zt, dist0
-    else:
-        yt = (init - c).T.contiguous()
-        D = Zt - yt[..., None]
-        dist = _norm0(D)
-    result = torch.empty(M, d, dtype=dtype, device=dev)
+    delta = 64 * eps * (c.abs().amax(0) + scale)
+    result = torch.empty(d, M, dtype=dtype, device=dev)
     n_dp = 0
-    # 1. the data points nearest the start are tested first (they hold most data-point medians)
-    K0 = min(n, 2)
-    idx0 = torch.topk(dist + pen, K0, dim=-1, largest=False).indices  # (M, K0)
-    ok = _test_points(Zt, w, idx0, delta, slack)
-    anyok, first = _first_true(ok)
-    if bool(anyok.any()):
-        hit = torch.nonzero(anyok).squeeze(-1)
-        result[hit] = X[hit, idx0[hit, first[hit]], :]
-        n_dp += int(hit.numel())
-    active = torch.nonzero(~anyok).squeeze(-1)
-    if active.numel() < M:
-        Zt, D, dist, yt = Zt[:, active], D[:, active], dist[active], yt[:, active]
-        w, pen, delta, scale = w[active], pen[active], delta[active], scale[active]
-    done = torch.zeros(active.numel(), dtype=torch.bool, device=dev)
-    prev = torch.zeros(active.numel(), dtype=dtype, device=dev)
-    prev_full = torch.zeros(active.numel(), dtype=torch.bool, device=dev)
+    # 1. data-point certificate at the start candidate (medoid, or the point nearest the coordinate median)
+    if all_points:
+        xk = torch.zeros(d, M, dtype=dtype, device=dev)
+    else:
+        ohn = _onehot_min(dc + invalid_pen)
+        xk = (Z * ohn).sum(1)
+    ok = _test_at(Z, wt, xk, delta, slack)
+    hit = ok
+    if bool(hit.any()):
+        result[:, hit] = xk[:, hit] + c[:, hit]
+        n_dp += int(hit.sum())
+    active = torch.nonzero(~hit).squeeze(-1)
+    A = active.numel()
+    if A < M:
+        Z, wt, delta, scale, invalid_pen = Z[..., active], wt[:, active], delta[active], scale[active], invalid_pen[:, active]
+    if init is not None:
+        y = (init.T - c)[:, active]
+        D = Z - y[:, None, :]
+        dist = _sq_norm_planes(D).sqrt()
+    else:
+        y = torch.zeros(d, A, dtype=dtype, device=dev)
+        D = Z
+        dist = _sq_norm_planes(D).sqrt()
+        if all_points:  # leave the medoid by its Vardi-Zhang step (it failed the test: a descent step)
+            _, vz = _step_blm(D, dist, wt, delta)
+            y = vz
+            D = Z - y[:, None, :]
+            dist = _sq_norm_planes(D).sqrt()
+    done = torch.zeros(A, dtype=torch.bool, device=dev)
+    prev = torch.zeros(A, dtype=dtype, device=dev)
+    prev_full = torch.zeros(A, dtype=torch.bool, device=dev)
     it = 0
     while active.numel() > 0 and it < max_iter:
         it += 1
-        p, vz, _ = _newton_vz(D, dist, w, delta)
-        dF, Dn, dn = _delta_f(Zt, w, D, dist, p)
+        p, vz = _step_blm(D, dist, wt, delta)
+        dF, Dn, dn = _delta_f(wt, D, dist, p)
         acc = (dF < 0) & ~done
         rej = ~acc & ~done
         if not bool(rej.any()):
-            step_v = torch.where(done, 0.0, p)
-            D = torch.where(done[:, None], D, Dn)
-            dist = torch.where(done[:, None], dist, dn)
+            keepf = done.to(dtype)
+            step_v = p * (1 - keepf)
+            D = Dn + (D - Dn) * keepf
+            dist = dn + (dist - dn) * keepf
         else:
             # batched backtracking along the Newton direction, VZ as the last resort
             ri = torch.nonzero(rej).squeeze(-1)
-            Zr, wr, Dr, dr = Zt[:, ri], w[ri], D[:, ri], dist[ri]
+            Dr, dr, wr = D[..., ri], dist[:, ri], wt[:, ri]
             pr, vzr = p[:, ri], vz[:, ri]
             best = torch.zeros(ri.numel(), dtype=dtype, device=dev)
             best_s = torch.zeros_like(pr)
             for cand in [t * pr for t in STEPS[1:]] + [vzr]:
-                f, _, _ = _delta_f(Zr, wr, Dr, dr, cand)
+                f, _, _ = _delta_f(wr, Dr, dr, cand)
                 better = f < best
                 best = torch.where(better, f, best)
                 best_s = torch.where(better, cand, best_s)
-            step_v = torch.where(acc, p, 0.0)
+            accf = acc.to(dtype)
+            step_v = p * accf
             step_v[:, ri] = best_s
-            D = torch.where(acc[:, None], Dn, D)
-            dist = torch.where(acc[:, None], dn, dist)
-            Dnr = Dr - best_s[..., None]
-            D[:, ri] = Dnr
-            dist[ri] = _norm0(Dnr)
-        yt = yt + step_v
-        step = _norm0(step_v)
+            D = D + (Dn - D) * accf
+            dist = dist + (dn - dist) * accf
+            Dnr = Dr - best_s[:, None, :]
+            D[..., ri] = Dnr
+            dist[:, ri] = _sq_norm_planes(Dnr).sqrt()
+        y = y + step_v
+        step = _sq_norm_planes(step_v).sqrt()
         # converged: a step below tol, or observed quadratic convergence (two full Newton
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         L = step / prev.square().clamp_min(torch.finfo(dtype).tiny)
         quad = acc & prev_full & (L * step <= 0.25) & (L * step.square() <= QUAD_TOL * scale)
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
-        # 2. test the data point nearest to the iterate: now and then for all, always for the converged
-        test = ~done if it % 4 == 3 else conv
-        if bool(test.any()):
-            ti = torch.nonzero(test).squeeze(-1)
-            near = torch.argmin(dist[ti] + pen[ti], dim=-1)  # (T,)
-            okp = _test_points(Zt[:, ti], w[ti], near[:, None], delta[ti], slack)[:, 0]
-            if bool(okp.any()):
-                hit = ti[okp]
-                zk = torch.gather(Zt[:, hit], 2, near[okp][None, :, None].expand(d, -1, 1))[..., 0]
-                yt[:, hit] = zk
-                conv[hit] = True
-                n_dp += int(hit.numel())
+        if not all_points:
+            # 2. test the data point nearest to the iterate: now and then for all, always for the converged
+            test = ~done if it % 4 == 3 else conv
+            if bool(test.any()):
+                ti = torch.nonzero(test).squeeze(-1)
+                ohn = _onehot_min(dist[:, ti] + invalid_pen[:, ti])
+                zt = Z[..., ti]
+                xn = (zt * ohn).sum(1)
+                okp = _test_at(zt, wt[:, ti], xn, delta[ti], slack)
+                if bool(okp.any()):
+                    hi = ti[okp]
+                    y[:, hi] = xn[:, okp]
+                    conv[hi] = True
+                    n_dp += int(okp.sum())
         done |= conv
         nd = int(done.sum())
         if nd and (nd >= 0.25 * done.numel() or nd == done.numel() or it == max_iter):
             gi = active[done]
-            result[gi] = yt[:, done].T + c[gi]
+            result[:, gi] = y[:, done] + c[:, gi]
             keep = torch.nonzero(~done).squeeze(-1)
             active = active[keep]
-            Zt, D, dist, yt = Zt[:, keep], D[:, keep], dist[keep], yt[:, keep]
-            w, pen, delta, scale = w[keep], pen[keep], delta[keep], scale[keep]
+            Z, D, dist, y = Z[..., keep], D[..., keep], dist[:, keep], y[:, keep]
+            wt, delta, scale, invalid_pen = wt[:, keep], delta[keep], scale[keep], invalid_pen[:, keep]
             done, prev, prev_full = done[keep], prev[keep], prev_full[keep]
-    n_unconv = int((~done).sum()) if active.numel() else 0
-    if active.numel():
-        result[active] = yt.T + c[active]
-    return result, GeoMedInfo(it, n_dp, n_unconv)
+    n_unconv = int(active.numel())
+    if n_unconv:
+        result[:, active] = y + c[:, active]
+    return result.T, GeoMedInfo(it, n_dp, n_unconv)
