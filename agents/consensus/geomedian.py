@@ -247,6 +247,9 @@ def _newton_vz(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tenso
         ok = det > (S * S) * 1e-12
         det = torch.where(ok, det, 1.0)
         p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
+        if any_co:
+            ok = ok & (eta == 0)
+        return torch.where(ok, p, vz), vz
     else:
         H = -torch.einsum("mn,imn,jmn->mij", c3, D, D)
         H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
@@ -325,6 +328,12 @@ def _median_uniform(v: Tensor, valid: Tensor, nv: Tensor) -> Tensor:
 # a short last dim), and selections are done with arithmetic masks instead of torch.where.
 
 
+def _le_f(a: Tensor, b: Tensor) -> Tensor:
+    """Float mask of ``a <= b`` (1.0 / 0.0). Comparisons that make bool tensors, and
+    arithmetic with them, are ~25x slower than float arithmetic in CPU torch here."""
+    return ((b - a).sign() + 1).clamp(max=1)
+
+
 def _sq_norm_planes(D: Tensor) -> Tensor:
     """(d, ...) -> (...) sum of squares over the leading dim."""
     out = D[0] * D[0]
@@ -340,18 +349,19 @@ def _test_at(Z: Tensor, w: Tensor, xk: Tensor, delta: Tensor, slack: float) -> T
     """
     D = Z - xk[:, None, :]
     dist = _sq_norm_planes(D).sqrt()  # (n, A)
-    co = dist <= delta
-    mult = (w * co).sum(0)
-    inv = (w / torch.maximum(dist, delta)) * ~co
+    co = _le_f(dist, delta)
+    wco = w * co
+    mult = wco.sum(0)
+    inv = (w - wco) / torch.maximum(dist, delta)
     G = (inv * D).sum(1)  # (d, A)
     g = _sq_norm_planes(G).sqrt()
     return g <= mult * (1 + slack)
 
 
 def _onehot_min(v: Tensor) -> Tensor:
-    """(n, A) -> (n, A) float one-hot of the first minimum along dim 0 (no argmin: slow on dim 0)."""
-    is_min = v == v.amin(0)
-    return (is_min & (torch.cumsum(is_min, 0) == 1)).to(v.dtype)
+    """(n, A) -> (n, A) float one-hot of the first minimum along dim 0 (float ops only)."""
+    m = 1 - (v - v.amin(0)).sign()  # 1 at minima, 0 elsewhere
+    return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
 
 
 def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor]:
@@ -361,13 +371,13 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     """
     d = D.shape[0]
     tiny = torch.finfo(D.dtype).tiny
-    co = dist <= delta
-    any_co = bool(co.any())
+    any_co = bool((dist.amin(0) <= delta).any())
     ds = torch.maximum(dist, delta)
     inv = w / ds
     if any_co:
-        eta = (w * co).sum(0)
-        inv = inv * ~co
+        wco = w * _le_f(dist, delta)
+        eta = wco.sum(0)
+        inv = (w - wco) / ds
     u = D / ds  # (d, n, A) unit vectors (garbage where coincident, but inv = 0 there)
     pR = inv * u  # (d, n, A): w u / ds, for the Hessian
     R = (inv * D).sum(1)  # (d, A): sum w u = minus the gradient of the smooth part
@@ -386,6 +396,9 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
         ok = det > (S * S) * 1e-12
         det = torch.where(ok, det, 1.0)
         p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
+        if any_co:
+            ok = ok & (eta == 0)
+        return torch.where(ok, p, vz), vz
     else:
         H = -torch.einsum("ina,jna->aij", pR, u)
         H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
@@ -427,7 +440,9 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     Xt = X.permute(2, 1, 0).contiguous()  # (d, n, M)
     wt = w.T.contiguous()  # (n, M)
     valid = wt > 0
-    invalid_pen = (~valid).to(dtype) * big
+    valid_f = valid.to(dtype)
+    big = 0.25 * big  # a penalty that cannot overflow when added to a distance
+    invalid_pen = (1 - valid_f) * big
     all_points = n <= ALL_POINTS_MAX_N
     if all_points:
         # medoid (data point of least F): if the median is a data point, it is the medoid
@@ -441,11 +456,11 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         c = (Xt * oh).sum(1)  # (d, M) the medoid
         dc = (P * oh[None, :, :]).sum(1)  # (n, M) distances to the medoid
         # scale: weighted lower median of the distances to the medoid (count-based, no sort)
-        le = dc[:, None, :] <= dc[None, :, :]  # [i, j]: dist_i <= dist_j
+        le = _le_f(dc[:, None, :], dc[None, :, :])  # [i, j]: dist_i <= dist_j
         cw = (wt[:, None, :] * le).sum(0)  # (n, M) weight within dist_j
         half = 0.5 * wt.sum(0)
-        cand = (cw >= half) & valid
-        scale = (dc + (~cand).to(dtype) * big).amin(0)
+        cand = _le_f(half, cw) * valid_f
+        scale = (dc + (1 - cand) * big).amin(0)
     else:
         nv = valid.sum(0)
         uniform = bool((~valid | (wt == wt.amax(0))).all())
@@ -455,7 +470,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         dc = _sq_norm_planes(Xt - c[:, None, :]).sqrt()
         scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
     Z = Xt - c[:, None, :]  # (d, n, M) centred
-    far = (dc * valid).amax(0)
+    far = (dc * valid_f).amax(0)
     scale = torch.where(scale > 0, scale, far)
     scale = torch.where(scale > 0, scale, 1.0)
     # points closer than this are the same point (rounding of the centring included)
