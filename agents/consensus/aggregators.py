@@ -166,19 +166,25 @@ def wmsr(points, mask=None, f: int | None = None, reference=None):
         except RuntimeError:
             raise ValueError(f"wmsr: reference shape {tuple(ref.shape)} does not match {(*X.shape[:-2], X.shape[-1])}") from None
     nv = valid.sum(-1)
-    ft = _f_tensor(f, nv, nv)[..., None, None]  # (..., 1, 1)
-    v = valid[..., None]
-    above = v & (X > ref[..., None, :])
-    below = v & (X < ref[..., None, :])
-    # rank of each value among those above (descending) / below (ascending)
+    ft = _f_tensor(f, nv, nv)[..., None]  # (..., 1)
+    r = ref[..., None]  # (..., d, 1)
+    Xc = X.transpose(-1, -2)  # (..., d, n)
+    v = valid[..., None, :]
+    n = X.shape[-2]
+    n_below = (v & (Xc < r)).sum(-1, keepdim=True)  # (..., d, 1)
+    n_above = (v & (Xc > r)).sum(-1, keepdim=True)
+    n_valid = nv[..., None, None]
+    # one sort per coordinate; invalid values go last. Sorted ranks [0, n_below) are below
+    # the reference, [n_valid - n_above, n_valid) above it.
     big = torch.finfo(X.dtype).max
-    xa = torch.where(above, X, torch.full((), -big, dtype=X.dtype, device=X.device))
-    ra = torch.argsort(torch.argsort(xa, dim=-2, descending=True, stable=True), dim=-2, stable=True)
-    xb = torch.where(below, X, torch.full((), big, dtype=X.dtype, device=X.device))
-    rb = torch.argsort(torch.argsort(xb, dim=-2, stable=True), dim=-2, stable=True)
-    drop = (above & (ra < ft)) | (below & (rb < ft))
-    keep = (v & ~drop).to(X.dtype)
-    out = ((keep * X).sum(-2) + ref) / (keep.sum(-2) + 1)
+    xs = torch.sort(torch.where(v, Xc, big), dim=-1).values
+    rank = torch.arange(n, device=X.device)
+    ftt = ft[..., None]
+    lo = torch.minimum(ftt, n_below)  # dropped from the bottom
+    hi = n_valid - torch.minimum(ftt, n_above)  # ranks >= hi dropped from the top
+    keep = (rank >= lo) & (rank < hi)
+    kept = torch.where(keep, xs, 0.0)
+    out = (kept.sum(-1) + ref) / (keep.sum(-1) + 1)
     return _out(out, is_np)
 
 
