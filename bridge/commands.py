@@ -15,6 +15,15 @@ import typer
 __all__ = ["register", "parse_origin", "parse_params"]
 
 
+def _one_thread() -> None:
+    """The gateway's problems are tiny (a few hundred points): torch's intra-op threads only
+    add synchronisation (measured: a batched 3x3 solve takes ~5 ms with 2 threads on a loaded
+    2-core machine vs ~25 us with 1), so the bridge's commands run torch single-threaded."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _fail(console: Any, msg: str) -> None:
     console.print(f"[red]error:[/red] {msg}")
     raise typer.Exit(2)
@@ -152,6 +161,7 @@ def register(app: typer.Typer) -> None:
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
+        _one_thread()
         from rich.console import Console
 
         from bridge.gateway import Gateway
@@ -198,6 +208,7 @@ def register(app: typer.Typer) -> None:
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
     ) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED)."""
+        _one_thread()
         from rich.console import Console
 
         from agents.checkpoint import CheckpointError
@@ -238,6 +249,7 @@ def register(app: typer.Typer) -> None:
         speed: float = typer.Option(0.0, "--speed", help="1 = real time, 2 = twice as fast, 0 = as fast as possible."),
     ) -> None:
         """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
+        _one_thread()
         from pathlib import Path
 
         from rich.console import Console
@@ -287,6 +299,7 @@ def register(app: typer.Typer) -> None:
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
+        _one_thread()
         from rich.console import Console
 
         from agents.checkpoint import CheckpointError

@@ -459,12 +459,36 @@ class Gateway:
         scores = self.scorer.llr[0].to(torch.float64)
         own = torch.where(valid[..., None], rep, ref[None].expand_as(rep))
         own_b = own[None]
-        before = self.defense.n_dropped
-        fused = self.defense(own_b, rep[None], mask[None])[0]
-        self.counters["defense_dropped"] += self.defense.n_dropped - before
+        fused = self._shortcut(own, ref, valid, has)
+        if fused is None:
+            before = self.defense.n_dropped
+            fused = self.defense(own_b, rep[None], mask[None])[0]
+            self.counters["defense_dropped"] += self.defense.n_dropped - before
         base = self.baseline(own_b, rep[None], mask[None])[0].cpu().numpy() if self.baseline is not None else None
         return (fused.cpu().numpy(), base, ref.cpu().numpy(), suspects.cpu().numpy(), scores.cpu().numpy(),
                 flags.sum(-1).cpu().numpy(), mask.cpu().numpy())
+
+    def _shortcut(self, own: torch.Tensor, ref: torch.Tensor, valid: torch.Tensor, has: torch.Tensor) -> torch.Tensor | None:
+        """The geometric-median defenses reuse the reference median instead of solving it again.
+
+        ``geomed`` is the median itself; ``geomed_su`` is the paper's state update
+        ``agents.consensus.state_update(own, median, beta, n)`` with ``n`` the claims that
+        arrived per entity (what ``GeoMedStateUpdate`` computes; equality is tested).
+        Other defenses (or non-default solver options) return None and run as they are.
+        """
+        from agents.consensus import AggregatorDefense, GeoMedStateUpdate, state_update
+
+        d = self.defense
+        if isinstance(d, AggregatorDefense) and d.name == "geomed" and not d.options:
+            return torch.where(has[None, :, None], ref[None].expand_as(own), own)
+        if isinstance(d, GeoMedStateUpdate) and not d.geomed_options and d.estimator is None:
+            n = valid.sum(0).to(own.dtype)[None, None, :, None]  # (1, 1, E, 1)
+            beta = d.current_beta()
+            if isinstance(beta, torch.Tensor):
+                beta = beta.to(device=own.device, dtype=own.dtype).reshape(-1, 1, 1, 1)
+            out = state_update(own[None], ref[None, None], beta, n)[0]
+            return torch.where(has[None, :, None], out, own)
+        return None
 
     # ---- views ----------------------------------------------------------------------------
     def suspects(self) -> dict[int, float]:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -240,7 +241,7 @@ class Link:
     """
 
     def __init__(self, endpoint: Endpoint, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
-                 own_sysid: int = GCS_SYSID, recorder: Any = None) -> None:
+                 own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20) -> None:
         if endpoint.kind == "tlog":
             raise LinkError(f"{endpoint.path}: a .tlog is read with bridge.replay, not opened as a live link")
         self.endpoint = endpoint
@@ -248,6 +249,7 @@ class Link:
         self.allowed_sysids = None if allowed_sysids is None else tuple(allowed_sysids)
         self.own_sysid = own_sysid
         self.recorder = recorder
+        self.rcvbuf_bytes = rcvbuf_bytes
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
         m = dialect()
         self.encoder = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
@@ -299,10 +301,12 @@ class Link:
                 tr, _ = await asyncio.wait_for(loop.create_datagram_endpoint(_Udp, local_addr=(ep.host, ep.port)), timeout_s)
                 self._udp = tr  # type: ignore[assignment]
                 self.local_port = tr.get_extra_info("sockname")[1]
+                self._grow_rcvbuf(tr)
             elif ep.kind == "udpout":
                 tr, _ = await asyncio.wait_for(loop.create_datagram_endpoint(_Udp, remote_addr=(ep.host, ep.port)), timeout_s)
                 self._udp = tr  # type: ignore[assignment]
                 self.local_port = tr.get_extra_info("sockname")[1]
+                self._grow_rcvbuf(tr)
             elif ep.kind == "tcp":
                 reader, writer = await asyncio.wait_for(asyncio.open_connection(ep.host, ep.port), timeout_s)
                 self._start_reader(reader, writer)
@@ -313,6 +317,17 @@ class Link:
         except (OSError, asyncio.TimeoutError) as exc:
             raise LinkError(f"cannot open {ep.url}: {type(exc).__name__}: {exc}") from None
         return self
+
+    def _grow_rcvbuf(self, tr: Any) -> None:
+        """Ask for a large UDP receive buffer (capped by the kernel's rmem_max): a swarm's bursts
+        must not overflow it while the loop is busy fusing."""
+        sock = tr.get_extra_info("socket")
+        if sock is None or not self.rcvbuf_bytes:
+            return
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf_bytes)
+        except OSError:
+            pass
 
     def _start_reader(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         dec = self._decoder()

@@ -153,18 +153,20 @@ class ReplayResult:
 
 def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: float = 0.0,
            on_cycle: Callable[[CycleResult], None] | None = None, strict: bool = True,
-           max_records: int | None = None) -> ReplayResult:
+           max_records: int | None = None, clock: Callable[[], float] = time.perf_counter,
+           sleep: Callable[[float], None] = time.sleep) -> ReplayResult:
     """Feed a .tlog through a fresh gateway; see the module docstring.
 
     ``speed``: 0 = as fast as possible, 1 = real time, 2 = twice as fast, ...
     Packets the bridge sent (sysid 255) are skipped and counted (``own_packets``).
+    ``clock``/``sleep`` are the pacing clock (seconds) and sleep function.
     """
     if not isinstance(speed, (int, float)) or isinstance(speed, bool) or not speed >= 0 or speed == float("inf"):
         raise ValueError(f"replay: speed must be a finite number >= 0 (0 = as fast as possible), got {speed!r}")
     gw = Gateway(cfg)
     dec = Decoder(allowed_sysids=gw.cfg.sysids, own_sysid=GCS_SYSID)
     cycles: list[CycleResult] = []
-    t0_wall = time.perf_counter()
+    t0_wall = clock()
     t0_log: int | None = None
     records = 0
     for t_us, pkt in iter_tlog(path, strict=strict):
@@ -175,9 +177,9 @@ def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: 
             if t0_log is None:
                 t0_log = t_us
             due = (t_us - t0_log) / 1e6 / speed
-            lag = due - (time.perf_counter() - t0_wall)
+            lag = due - (clock() - t0_wall)
             if lag > 0:
-                time.sleep(min(lag, 5.0))
+                sleep(min(lag, 5.0))
         for msg in dec.feed(pkt, datagram=True):
             for r in gw.handle(msg, t_us / 1e6):
                 cycles.append(r)
@@ -186,7 +188,7 @@ def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: 
     counters = dict(dec.counters)
     counters["records"] = records
     counters["own_packets"] = counters.get("drop_own_echo", 0)
-    return ReplayResult(cycles, gw, counters, time.perf_counter() - t0_wall)
+    return ReplayResult(cycles, gw, counters, clock() - t0_wall)
 
 
 # ---- outputs -------------------------------------------------------------------------------
