@@ -4,11 +4,11 @@ For each (vehicles, rate) the real :class:`sim.sitl.net.SitlServer` runs on
 this process's event loop, pinned to one CPU, PX4 flavour, every vehicle
 sending to one UDP sink in a separate process (pinned to another CPU when
 there is one) that counts what arrives. Tick rate = telemetry rate, so every
-tick sends GLOBAL_POSITION_INT + LOCAL_POSITION_NED + ATTITUDE per vehicle,
+tick sends (coalesced into datagrams <= 1400 bytes, as PX4 does) GLOBAL_POSITION_INT + LOCAL_POSITION_NED + ATTITUDE per vehicle,
 plus heartbeats/status at their rates and SWARM_PEER_REPORTs at 10 Hz.
 
 Figures: late ticks (a tick is late when it starts more than half a period
-after its scheduled time), the share of one core spent in ticks, messages
+after its scheduled time; ticks skipped to catch up count as late too), the share of one core spent in ticks, messages
 sent and received per second; and the baseline: the cost per message of
 encoding the very same messages with pymavlink alone (``msg.pack(mav)``),
 beside the SITL's whole cost per message (physics, state machines,
@@ -55,10 +55,25 @@ def _sink(port_q: "mp.Queue", stop: "mp.Event", out_q: "mp.Queue", cpu: int | No
             counting, n, nbytes, t0 = True, 0, 0, time.monotonic()
             continue
         if counting:
-            n += 1
+            n += _count_packets(data)
             nbytes += len(data)
             t1 = time.monotonic()
     out_q.put((n, nbytes, max(t1 - t0, 1e-9)))
+
+
+def _count_packets(data: bytes) -> int:
+    """MAVLink packets in one datagram (the SITL coalesces several per datagram), by walking headers."""
+    i, n, size = 0, 0, len(data)
+    while i + 1 < size:
+        if data[i] == 0xFD:  # MAVLink 2: 10-byte header + payload + 2 CRC (+13 signature)
+            step = 12 + data[i + 1] + (13 if i + 2 < size and data[i + 2] & 1 else 0)
+        elif data[i] == 0xFE:  # MAVLink 1
+            step = 8 + data[i + 1]
+        else:
+            break
+        i += step
+        n += 1
+    return n
 
 
 def run_case(n_vehicles: int, rate_hz: float, seconds: float, sink_port: int) -> dict:
@@ -87,10 +102,11 @@ def run_case(n_vehicles: int, rate_hz: float, seconds: float, sink_port: int) ->
         "rate_hz": rate_hz,
         "ticks": c["ticks"],
         "expected_ticks": int(seconds * rate_hz),
-        "late_pct": round(100.0 * c["late_ticks"] / ticks, 2),
+        "late_pct": round(100.0 * (c["late_ticks"] + c["skipped_ticks"]) / (ticks + c["skipped_ticks"]), 2),  # skipped = missed = late
         "skipped_ticks": c["skipped_ticks"],
         "busy_pct_of_core": round(100.0 * srv.busy_s / wall, 1),
         "tx_msgs_per_s": round(c["tx_packets"] / wall, 1),
+        "tx_datagrams_per_s": round(c["tx_datagrams"] / wall, 1),
         "tx_errors": c["tx_errors"],
         "sitl_us_per_msg": round(1e6 * srv.busy_s / max(c["tx_packets"], 1), 2),
         "p99_lag_ms": round(1e3 * sorted(srv.tick_lag_s)[int(0.99 * (len(srv.tick_lag_s) - 1))], 2) if srv.tick_lag_s else None,
@@ -159,9 +175,9 @@ def main() -> None:
             proc.join(10)
             r["rx_msgs_per_s_at_sink"] = round(n_rx / seconds, 1)
             results.append(r)
+            if (nv, rate) == (32, 50.0):
+                enc = encode_only(32, 50.0)  # the baseline, measured right after the target case
             prog.advance(task)
-
-    enc = encode_only(32, 50.0)
     target = next(r for r in results if r["vehicles"] == 32 and r["rate_hz"] == 50.0)
 
     table = Table(title="SITL real-time rate (one core)")

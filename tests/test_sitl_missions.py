@@ -138,3 +138,22 @@ def test_bad_toml_is_a_clear_error(tmp_path):
     p.write_text('[mission]\nscenario = "cooperative_navigation"\nn_agents = "nine"\n')
     with pytest.raises(MissionError, match="n_agents"):
         load_mission(p)
+
+
+def test_dialect_load_on_a_fresh_cache(tmp_path):
+    """First use on a machine with an empty cache: load() generates, caches and registers the module."""
+    import subprocess
+    import sys
+
+    code = (
+        "from sim.sitl import dialect; mod = dialect.load(); "
+        "from pymavlink import mavutil; c = mavutil.mavlink_connection('udpin:127.0.0.1:0', dialect='swarmguard'); "
+        "print(mod.__file__, c.mav.__class__.__module__, hasattr(mavutil.mavlink, 'MAVLink_swarm_peer_report_message'))"
+    )
+    env = {**__import__("os").environ, "SWARMGUARD_CACHE": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    path, module, has = r.stdout.split()
+    assert path.startswith(str(tmp_path / "mavlink")) and module.endswith("swarmguard") and has == "True"
+    assert len(list((tmp_path / "mavlink").glob("swarmguard_*.py"))) == 1
+    assert not list((tmp_path / "mavlink").glob("*.part"))

@@ -38,6 +38,7 @@ EDGE_COUNTER_NAMES = (
     "rx_unknown_msg",
     "rx_errors",
     "tx_packets",
+    "tx_datagrams",
     "tx_bytes",
     "tx_errors",
     "tx_dropped_slow_client",
@@ -48,6 +49,8 @@ EDGE_COUNTER_NAMES = (
 """Counters of the network edge (summed over vehicles)."""
 
 _MAX_CLIENT_BUFFER = 1 << 20
+MAX_DATAGRAM = 1400
+"""Largest UDP datagram the SITL sends (several MAVLink packets each, below a 1500-byte MTU)."""
 
 
 def _new_parser(sysid: int) -> Any:
@@ -68,33 +71,65 @@ class _Link:
         self.udp_parser = _new_parser(self.sysid)
         self.remote: tuple[str, int] | None = None
         self.tcp_server: asyncio.base_events.Server | None = None
+        self.out: list[bytes] = []
         self.clients: set[asyncio.StreamWriter] = set()
         self.endpoint = ""
 
-    def send(self, msg: Any) -> None:
-        c = self.server.counters
+    def queue(self, msg: Any) -> None:
+        """Encode ``msg`` into the outgoing buffer (sent by :meth:`flush`)."""
         try:
             data = msg.pack(self.encoder)
         except Exception:  # a value out of its field's range: drop, count, go on
+            self.server.counters["tx_errors"] += 1
+            return
+        self.out.append(data)
+
+    def flush(self) -> None:
+        """Send the buffered packets: UDP coalesced into datagrams of at most ``MAX_DATAGRAM`` bytes
+        (as PX4's mavlink module does), TCP as one write."""
+        if not self.out:
+            return
+        c = self.server.counters
+        pkts, self.out = self.out, []
+        c["tx_packets"] += len(pkts)
+        if self.udp is not None and self.remote is not None:
+            batch: list[bytes] = []
+            size = 0
+            for p in pkts:
+                if batch and size + len(p) > MAX_DATAGRAM:
+                    self._sendto(b"".join(batch))
+                    batch, size = [], 0
+                batch.append(p)
+                size += len(p)
+            if batch:
+                self._sendto(b"".join(batch))
+        if self.clients:
+            data = b"".join(pkts)
+            for w in list(self.clients):
+                tr = w.transport
+                if tr.is_closing():
+                    self.clients.discard(w)
+                    continue
+                if tr.get_write_buffer_size() > _MAX_CLIENT_BUFFER:
+                    c["tx_dropped_slow_client"] += 1
+                    continue
+                w.write(data)
+                c["tx_bytes"] += len(data)
+
+    def _sendto(self, data: bytes) -> None:
+        c = self.server.counters
+        try:
+            self.udp.sendto(data, self.remote)  # type: ignore[union-attr]
+        except OSError:
             c["tx_errors"] += 1
             return
-        if self.udp is not None and self.remote is not None:
-            try:
-                self.udp.sendto(data, self.remote)
-            except OSError:
-                c["tx_errors"] += 1
-                return
-        for w in list(self.clients):
-            tr = w.transport
-            if tr.is_closing():
-                self.clients.discard(w)
-                continue
-            if tr.get_write_buffer_size() > _MAX_CLIENT_BUFFER:
-                c["tx_dropped_slow_client"] += 1
-                continue
-            w.write(data)
-        c["tx_packets"] += 1
+        c["tx_datagrams"] += 1
         c["tx_bytes"] += len(data)
+
+    def send(self, msg: Any) -> None:
+        """Encode and send one message now."""
+        self.queue(msg)
+        self.flush()
 
     def feed(self, parser: Any, data: bytes, datagram: bool, addr: tuple[str, int] | None = None) -> None:
         """Parse received bytes and let the vehicle handle each message.
@@ -134,7 +169,8 @@ class _Link:
                 c["rx_errors"] += 1
                 continue
             for r in replies:
-                self.send(r)
+                self.queue(r)
+        self.flush()
 
 
 class _UdpProtocol(asyncio.DatagramProtocol):
@@ -241,7 +277,9 @@ class SitlServer:
         out = self.swarm.tick(self.sim_now())
         links = self.links
         for i, msg in out:
-            links[i].send(msg)
+            links[i].queue(msg)
+        for link in links:
+            link.flush()
         self.counters["ticks"] += 1
         self.busy_s += time.perf_counter() - t
 
