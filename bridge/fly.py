@@ -207,6 +207,9 @@ class CheckpointPolicy:
         self._dv = accel * physics.DT / physics.MASS  # units/s per step
         self._keep = 1.0 - physics.DAMPING
         self.mismatches = 0
+        """Evaluations skipped because the cycle's swarm did not match the checkpoint (e.g. the first, partial cycles)."""
+        self.steps = 0
+        """Evaluations that produced actions."""
         self.last_obs: torch.Tensor | None = None
         self.last_actions: torch.Tensor | None = None
 
@@ -225,7 +228,9 @@ class CheckpointPolicy:
         agent_pos = torch.as_tensor(xy(pos), dtype=torch.float32)[None]
         agent_vel = torch.as_tensor(xy(vel), dtype=torch.float32)[None]
         est_t = torch.as_tensor(xy(est), dtype=torch.float32)[None]
-        return self.scenario.observation(agent_pos, agent_vel, est_t)
+        # the scenario's observation from receiver i's estimates est (B, N, N + L, 2) (landmark_pos is
+        # only used when est is None; pass receiver 0's view to satisfy the signature)
+        return self.scenario.observation(agent_pos, agent_vel, est_t[:, 0, n:], est_t)
 
     def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         R = len(cycle.sysids)
@@ -234,6 +239,7 @@ class CheckpointPolicy:
             self.mismatches += 1
             return np.full((R, 2), np.nan)
         a = self.policy.act(obs)[0]  # (N,)
+        self.steps += 1
         self.last_obs, self.last_actions = obs, a
         return self.action_velocity(a, vel)
 

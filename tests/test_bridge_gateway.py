@@ -1,0 +1,143 @@
+"""The socket-free gateway, driven with real MAVLink bytes from the SITL's own state machines
+(``sim.sitl.Swarm``: encoded per vehicle, decoded by :class:`bridge.links.Decoder`)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agents.consensus import make_defense
+from bridge.gateway import Gateway, GatewayConfig, gateway_config_from_dict
+from bridge.links import Decoder, dialect
+from sim.attacks import AttackConfig, BiasAttack
+from sim.sitl import SitlConfig, Swarm
+
+m = dialect()
+
+
+def _wire(cfg: SitlConfig, cycles: int, drop=lambda t, i, msg: False):
+    """Run the SITL swarm socket-free for ``cycles`` report cycles; yield (t, decoded msg) as the gateway would get them."""
+    sw = Swarm(cfg)
+    encs = [m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(cfg.n_vehicles)]
+    dec = Decoder()
+    out, truth = [], []
+    dt = 1.0 / cfg.peer_report_rate_hz / 2
+    for k in range(2 * cycles):
+        t = k * dt
+        for i, msg in sw.tick(t):
+            if drop(t, i, msg):
+                continue
+            data = bytes(msg.pack(encs[i]))
+            encs[i].seq = (encs[i].seq + 1) % 256
+            out.extend((t, d) for d in dec.feed(data, datagram=True))
+        truth.append((int(t * 1000), torch.cat([sw.pos, sw.landmarks]).numpy().copy()))
+    return out, dict(truth), sw
+
+
+def _origin(cfg):
+    return (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
+
+
+def _run(gw, msgs):
+    cycles = []
+    for t, msg in msgs:
+        cycles.extend(gw.handle(msg, t))
+    return cycles
+
+
+def test_many_vehicles_chunked_reports_fuse_to_truth():
+    n = 20  # > 16 entities per kind: every vehicle report comes in 2 chunks
+    lms = tuple((float(3 * k), float(-2 * k), -2.0) for k in range(3))
+    cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=lms, byzantine=(3, 7, 11), attack=AttackConfig(BiasAttack(5.0, 2.0), malicious=(2, 6, 10)))
+    msgs, truth, _ = _wire(cfg, 8)
+    gw = Gateway(GatewayConfig(origin=_origin(cfg)))
+    cycles = _run(gw, msgs)
+    assert len(cycles) >= 6 and gw.counters["report_chunks"] > gw.counters["reports_complete"]
+    last = cycles[-1]
+    assert len(last.entities) == n + 3 and last.sysids == tuple(range(1, n + 1))
+    tr = truth[last.time_boot_ms]
+    honest = [i for i, s in enumerate(last.sysids) if s not in (3, 7, 11)]
+    err = np.linalg.norm(last.fused[honest] - tr[None], axis=-1)
+    assert err.max() < 0.05, err.max()
+    assert np.linalg.norm(last.baseline[honest] - tr[None], axis=-1).mean() > 5.0
+    assert tuple(s for s, f in zip(last.sysids, last.suspects) if f) == (3, 7, 11)
+
+
+@pytest.mark.parametrize("name", ["geomed", "geomed_su"])
+def test_geomedian_shortcut_equals_the_defense_itself(name):
+    g = torch.Generator().manual_seed(0)
+    R, E = 6, 9
+    rep = torch.randn(R, E, 3, generator=g, dtype=torch.float64)
+    rep[1] += 400.0
+    rep[4, :3] = math.nan  # entities not reported by one reporter
+    rep[:, 8] = math.nan  # an entity nobody reported
+    gw = Gateway(GatewayConfig(defense=name, defense_params={"beta": 1.0} if name == "geomed_su" else {}, baseline=None))
+    gw._layout = ((), (), tuple(range(R)))
+    fused = gw._fuse_arrays(rep.numpy())[0]
+    valid = torch.isfinite(rep).all(-1)
+    from agents.consensus import geometric_median
+
+    ref = torch.full((E, 3), math.nan, dtype=torch.float64)
+    ref[:8] = geometric_median(torch.where(valid[..., None], rep, 0.0).transpose(0, 1)[:8], mask=valid.T[:8])
+    own = torch.where(valid[..., None], rep, ref[None])
+    direct = make_defense(name, **({"beta": 1.0} if name == "geomed_su" else {}))(own[None], rep[None], valid.any(-1)[None])[0]
+    np.testing.assert_allclose(fused[:, :8], direct[:, :8].numpy(), rtol=0, atol=1e-9)
+    assert np.isnan(fused[:, 8]).all()
+
+
+@pytest.mark.parametrize("defense", ["mean", "krum", "geomed_su_excl", "coord_median", "wmsr"])
+def test_any_defense_plugs_in(defense):
+    cfg = SitlConfig(n_vehicles=5, landmarks_ned_m=((5.0, 5.0, -1.0),), byzantine=(1,), attack=AttackConfig(BiasAttack(50.0, 10.0), malicious=(0,)))
+    msgs, truth, _ = _wire(cfg, 6)
+    gw = Gateway(GatewayConfig(defense=defense, origin=_origin(cfg)))
+    last = _run(gw, msgs)[-1]
+    err = np.linalg.norm(last.fused[1:] - truth[last.time_boot_ms][None], axis=-1).mean()
+    if defense == "mean":
+        assert err > 50.0
+    else:
+        assert err < 5.0, (defense, err)
+
+
+def test_stale_reporter_is_masked_and_missing_positions_counted():
+    cfg = SitlConfig(n_vehicles=4, landmarks_ned_m=((5.0, 0.0, -1.0),))
+    # vehicle 3 stops reporting at t = 1 s; vehicle 4 never sends its position
+    msgs, _, _ = _wire(cfg, 30, drop=lambda t, i, msg: (i == 2 and t > 1.0 and msg.get_msgId() == m.MAVLINK_MSG_ID_SWARM_PEER_REPORT)
+                       or (i == 3 and msg.get_msgId() in (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED)))
+    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_report_age_s=0.5))
+    cycles = _run(gw, msgs)
+    last = cycles[-1]
+    assert 4 not in last.sysids and gw.counters["reports_no_own_position"] > 0
+    r3 = last.sysids.index(3)
+    assert not last.mask[r3] and np.isnan(last.reports[r3]).all()
+    assert gw.counters["stale_reports_masked"] > 0
+    assert last.mask[[last.sysids.index(s) for s in (1, 2)]].all()
+
+
+def test_bad_reports_are_counted():
+    cfg = SitlConfig(n_vehicles=2, landmarks_ned_m=((1.0, 0.0, 0.0),))
+    msgs, _, _ = _wire(cfg, 3)
+    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_landmarks=8))
+    _run(gw, msgs)
+    z = [0.0] * 16
+    bad_chunk = m.MAVLink_swarm_peer_report_message(100, 1, 3, 2, 1, [0] * 16, z, z, z)
+    far_ids = m.MAVLink_swarm_peer_report_message(100, 1, 0, 1, 2, [9, 500] + [0] * 14, z, z, z)
+    for msg in (bad_chunk, far_ids):
+        data = bytes(msg.pack(m.MAVLink(None, srcSystem=1, srcComponent=1)))
+        for d in Decoder().feed(data, datagram=True):
+            gw.handle(d, 0.31)
+    assert gw.poll(0.4)  # overdue: fused without another message
+    assert gw.counters["reports_bad_chunk"] == 1
+    assert gw.counters["report_entries_unknown_entity"] >= 2
+
+
+def test_config_errors_name_the_field():
+    for kw, word in [({"defense": "nope"}, "defense"), ({"max_report_age_s": 0}, "max_report_age_s"),
+                     ({"sysids": (0,)}, "sysids"), ({"origin": (1, 2)}, "origin"), ({"origin": (100.0, 0, 0)}, "origin"),
+                     ({"residual_alarm": math.nan}, "residual_alarm"), ({"max_landmarks": -1}, "max_landmarks")]:
+        with pytest.raises(ValueError, match=word):
+            GatewayConfig(**kw)
+    with pytest.raises(ValueError, match="gateway.colour"):
+        gateway_config_from_dict({"colour": 1})
+    with pytest.raises(ValueError, match="beta"):
+        Gateway(GatewayConfig(defense="geomed_su", defense_params={"beta": -1}))
