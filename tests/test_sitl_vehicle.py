@@ -358,3 +358,14 @@ def test_random_commands_and_setpoints_never_crash_or_corrupt_state(ops, autopil
     enc = m.MAVLink(None, 1, 1)
     for _, msg in sw.tick(t + 1.0):
         msg.pack(enc)  # whatever happened, the telemetry still encodes
+
+
+def test_px4_arm_in_offboard_follows_the_setpoint_and_climbs():
+    sw = Swarm(SitlConfig(n_vehicles=1))
+    up = _vel_sp(0, 0.0, 0.0, -1.0, mask=3527)
+    sw.handle(0, up, 0.0)
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_SET_MODE, 1, 6, 0)) == m.MAV_RESULT_ACCEPTED
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_ACCEPTED
+    assert sw.phase[0] == SETPOINT
+    _run(sw, 0.0, 2.0, feed=[(0, up)])
+    assert float(sw.pos[0, 2]) == pytest.approx(-2.0 + 0.125 / 2, abs=0.1)  # 1 m/s up after a 0.125 s ramp

@@ -310,7 +310,10 @@ class Vehicle:
                         return [self._ack(msg, cmd, _DENIED)]
                     self.armed = True
                     s.armed[i] = True
-                    self._hold_here()
+                    if self.offboard and self.pending is not None:
+                        self._apply_setpoint(*self.pending)  # armed in OFFBOARD/GUIDED: follow the live setpoint
+                    else:
+                        self._hold_here()
                     out.append(self.home_position(now))
             else:
                 if self.armed:
