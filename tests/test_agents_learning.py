@@ -6,7 +6,10 @@ Margins: cooperative navigation with N=2 (random policy ≈ -21 per agent per
 episode, a hand-written go-to-your-landmark policy ≈ -10).  A learner passes
 when its greedy policy's mean return over 128 evaluation episodes exceeds the
 random policy's on the same episodes by ``MARGIN`` (3 reward units, ~1/4 of
-the gap to the heuristic); seeds are fixed.  The attack test uses N=3 with one
+the gap to the heuristic); seeds are fixed.  Measured margins at these
+settings: a2c 6.2, ddpg 5.8, maddpg 5.2, resilient 5.2 (same as MADDPG: with
+no liars and exact perception the median is the truth); under attack the
+resilient policy scored -29.1 against the undefended MADDPG's -48.6.  The attack test uses N=3 with one
 liar (bias N(500, 1000)), where the geometric median still has an honest majority.
 """
 
@@ -21,7 +24,7 @@ MARGIN = 3.0
 FAST_OFFPOLICY = {"batch_size": 128, "update_every": 8, "learning_starts": 400}
 CASES = {
     "a2c": ({"algo": "a2c", "episodes": 768, "n_envs": 16}, {}),
-    "ddpg": ({"algo": "ddpg", "episodes": 320, "n_envs": 16}, FAST_OFFPOLICY),
+    "ddpg": ({"algo": "ddpg", "episodes": 640, "n_envs": 16}, FAST_OFFPOLICY),  # independent critics learn slower
     "maddpg": ({"algo": "maddpg", "episodes": 320, "n_envs": 16}, FAST_OFFPOLICY),
     # the resilient learner with its default defense (geomed_su + beta estimate), no liars
     "resilient": ({"algo": "resilient", "episodes": 320, "n_envs": 16}, FAST_OFFPOLICY),
