@@ -52,6 +52,21 @@ def test_matches_scipy_reference_on_benchmark_workload(N, d, dtype):
     assert np.all(f_ours <= f_ref * (1 + 1e-6))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_matches_scipy_with_small_sensor_noise(dtype):
+    """The simulator's case: honest spread 0.01 (not 1) next to liars ~1e3 away. float32 F
+    cannot tell close data points apart there; the solver must still land on the exact one."""
+    g = torch.Generator().manual_seed(0)
+    truth = torch.rand(64, 1, 18, 2, generator=g) * 2 - 1
+    X = truth + 0.01 * torch.randn(64, 9, 18, 2, generator=g)
+    X[:, :4] += 500 + 1000 * torch.randn(64, 4, 18, 2, generator=g)
+    X = X.transpose(1, 2).reshape(-1, 9, 2).to(dtype)[:300]
+    y = geometric_median(X)
+    Xr = X.double().numpy()
+    ref = np.stack([scipy_geometric_median(x) for x in Xr])
+    assert rel_err(y.double().numpy(), ref, Xr).max() <= 1e-5
+
+
 def test_median_on_a_data_point_is_exact():
     # 5 honest points at the same place + 4 liars: the median is that point, bit-exact
     X = torch.tensor([[[0.3, -0.7]] * 5 + [[500.0, 20.0], [-800.0, 3.0], [1.0, 900.0], [40.0, 40.0]]], dtype=torch.float64)

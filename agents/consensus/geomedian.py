@@ -455,12 +455,10 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         oh = _onehot_min(Fk + invalid_pen)
         c = (Xt * oh).sum(1)  # (d, M) the medoid
         dc = (P * oh[None, :, :]).sum(1)  # (n, M) distances to the medoid
-        # scale: weighted lower median of the distances to the medoid (count-based, no sort)
-        le = _le_f(dc[:, None, :], dc[None, :, :])  # [i, j]: dist_i <= dist_j
-        cw = (wt[:, None, :] * le).sum(0)  # (n, M) weight within dist_j
-        half = 0.5 * wt.sum(0)
-        cand = _le_f(half, cw) * valid_f
-        scale = (dc + (1 - cand) * big).amin(0)
+        # scale: the (weighted) median distance to the medoid; the honest spread
+        nv = valid.sum(0)
+        uniform = bool((~valid | (wt == wt.amax(0))).all())
+        scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
     else:
         nv = valid.sum(0)
         uniform = bool((~valid | (wt == wt.amax(0))).all())
@@ -548,20 +546,21 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         quad = acc & prev_full & (L * step <= 0.25) & (L * step.square() <= QUAD_TOL * scale)
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
-        if not all_points:
-            # 2. test the data point nearest to the iterate: now and then for all, always for the converged
-            test = ~done if it % 4 == 3 else conv
-            if bool(test.any()):
-                ti = torch.nonzero(test).squeeze(-1)
-                ohn = _onehot_min(dist[:, ti] + invalid_pen[:, ti])
-                zt = Z[..., ti]
-                xn = (zt * ohn).sum(1)
-                okp = _test_at(zt, wt[:, ti], xn, delta[ti], slack)
-                if bool(okp.any()):
-                    hi = ti[okp]
-                    y[:, hi] = xn[:, okp]
-                    conv[hi] = True
-                    n_dp += int(okp.sum())
+        # 2. test the data point nearest to the iterate: now and then for all, always for
+        # the converged (also catches a medoid mis-picked because float32 F cannot tell
+        # close data points apart when far liars dominate F)
+        test = ~done if it % 3 == 2 else conv
+        if bool(test.any()):
+            ti = torch.nonzero(test).squeeze(-1)
+            ohn = _onehot_min(dist[:, ti] + invalid_pen[:, ti])
+            zt = Z[..., ti]
+            xn = (zt * ohn).sum(1)
+            okp = _test_at(zt, wt[:, ti], xn, delta[ti], slack)
+            if bool(okp.any()):
+                hi = ti[okp]
+                y[:, hi] = xn[:, okp]
+                conv[hi] = True
+                n_dp += int(okp.sum())
         done |= conv
         nd = int(done.sum())
         if nd and (nd >= 0.25 * done.numel() or nd == done.numel() or it == max_iter):
