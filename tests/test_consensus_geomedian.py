@@ -91,6 +91,9 @@ def test_small_and_degenerate_sets_are_finite():
     huge = torch.tensor([[1e6, 1e6], [1e6 + 1, 1e6], [1e6, 1e6 + 1]], dtype=torch.float32)
     y = geometric_median(huge)
     assert torch.isfinite(y).all() and (y - 1e6).abs().max() < 1.0
+    # squared distances would overflow float32 here; the solver rescales by a power of two
+    vast = torch.tensor([[1e38, 0.0], [3e38, 0.0], [3e38, 1e38]], dtype=torch.float32)
+    torch.testing.assert_close(geometric_median(vast) / 1e38, geometric_median(vast.double() / 1e38).float())
 
 
 def test_mask_weights_and_batch_dims():

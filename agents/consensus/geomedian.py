@@ -110,8 +110,15 @@ def prepare_inputs(points, weights=None, mask=None, *, device=None, name="geomet
         except RuntimeError:
             raise ValueError(f"{name}: mask shape {tuple(m.shape)} does not broadcast to {tuple(bshape)}") from None
         w = torch.where(m, w, torch.zeros((), dtype=w.dtype, device=w.device))
+    # fast path (the common case): everything finite, no mask, no weights -> nothing to check
+    all_finite = bool(torch.isfinite(X.sum()))  # one reduction; NaN/inf anywhere make it non-finite
+    if all_finite and weights is None and mask is None:
+        return X, w, is_np
     used = w > 0
-    finite = torch.isfinite(X).all(dim=-1)
+    if all_finite:
+        finite = torch.ones(bshape, dtype=torch.bool, device=X.device)
+    else:
+        finite = torch.isfinite(X).all(dim=-1)
     if bool((used & ~finite).any()):
         raise ValueError(
             f"{name}: {int((used & ~finite).sum())} unmasked points are NaN/inf; mask them out "
@@ -298,8 +305,19 @@ def geometric_median(
     n, d = X.shape[-2], X.shape[-1]
     Xf = X.reshape(-1, n, d)
     wf = w.reshape(-1, n)
+    init_t = None if init is None else _init(init, X, bshape, d)
+    # keep squared distances inside the float range: rescale by a power of two if needed
+    amax = float(Xf.abs().amax()) if Xf.numel() else 0.0
+    lim = 1e15 if Xf.dtype == torch.float32 else 1e150
+    k = 0
+    if amax > lim or 0.0 < amax < 1.0 / lim:
+        k = int(np.floor(np.log2(amax)))
+        Xf = torch.ldexp(Xf, torch.tensor(-k, device=Xf.device))
+        init_t = None if init_t is None else torch.ldexp(init_t, torch.tensor(-k, device=Xf.device))
     with torch.no_grad():
-        y, info = _solve(Xf, wf, tol=tol, max_iter=max_iter, init=None if init is None else _init(init, X, bshape, d))
+        y, info = _solve(Xf, wf, tol=tol, max_iter=max_iter, init=init_t)
+    if k:
+        y = torch.ldexp(y, torch.tensor(k, device=y.device))
     out = y.reshape(*bshape, d)
     if is_np:
         out = out.cpu().numpy()
@@ -412,6 +430,57 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     return p, vz
 
 
+def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_iters: int = 6) -> Tensor:
+    """First step away from a data point that failed the certificate (2-D only).
+
+    Minimises the local model ``eta ||s|| - R.s + 1/2 s^T H s`` (eta: weight sitting at
+    the point, R, H: gradient and Hessian of the other terms): ``s = (H + lam I)^-1 R``
+    with ``||s|| = eta / lam``, solved for lam by Newton on ``1/||s(lam)|| - lam/eta``
+    (as in trust-region subproblems). Much closer to the median than the Vardi-Zhang
+    step, which is the first-order version of the same model.
+    D = Z - x_k (2, n, A), dist (n, A), w (n, A), delta (A,) -> s (2, A) (the VZ step
+    where the model is degenerate or does not decrease F).
+    """
+    tiny = torch.finfo(D.dtype).tiny
+    ds = torch.maximum(dist, delta)
+    wco = w * _le_f(dist, delta)
+    eta = wco.sum(0)
+    inv = (w - wco) / ds
+    u = D / ds
+    pR = inv * u
+    R = (inv * D).sum(1)
+    S = inv.sum(0).clamp_min(tiny)
+    a = (pR[1] * u[1]).sum(0)
+    c = (pR[0] * u[0]).sum(0)
+    b = -(pR[0] * u[1]).sum(0)
+    r = _sq_norm_planes(R).sqrt()
+    vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min(0) / S)
+    lam = torch.zeros_like(S) + 1e-12 * S
+    etac = eta.clamp_min(tiny)
+    for _ in range(newton_iters):
+        ap, cp = a + lam, c + lam
+        det = (ap * cp - b * b).clamp_min(tiny)
+        s0 = (cp * R[0] - b * R[1]) / det
+        s1 = (ap * R[1] - b * R[0]) / det
+        ns2 = (s0 * s0 + s1 * s1).clamp_min(tiny)
+        ns = ns2.sqrt()
+        q0 = (cp * s0 - b * s1) / det
+        q1 = (ap * s1 - b * s0) / det
+        sMs = s0 * q0 + s1 * q1
+        psi = 1 / ns - lam / etac
+        dpsi = sMs / (ns2 * ns) - 1 / etac
+        lam = (lam - psi / dpsi).clamp_min(0)
+    ap, cp = a + lam, c + lam
+    det = ap * cp - b * b
+    ok = (det > (S * S) * 1e-12) & (eta > 0) & (r > eta)
+    det = torch.where(ok, det, 1.0)
+    s = torch.stack([(cp * R[0] - b * R[1]) / det, (ap * R[1] - b * R[0]) / det])
+    ok = ok & torch.isfinite(s).all(0)
+    s = torch.where(ok, s, vz)
+    dF, _, _ = _delta_f(w, D, dist, s)
+    return torch.where(dF < 0, s, vz)
+
+
 def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """F(y + p) - F(y) without cancellation, with D = Z - y.
 
@@ -498,9 +567,11 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         y = torch.zeros(d, A, dtype=dtype, device=dev)
         D = Z
         dist = _sq_norm_planes(D).sqrt()
-        if all_points:  # leave the medoid by its Vardi-Zhang step (it failed the test: a descent step)
-            _, vz = _step_blm(D, dist, wt, delta)
-            y = vz
+        if all_points:  # leave the medoid (it failed the test, so there is a descent step)
+            if d == 2:
+                y = _leave_datapoint(D, dist, wt, delta)
+            else:
+                _, y = _step_blm(D, dist, wt, delta)
             D = Z - y[:, None, :]
             dist = _sq_norm_planes(D).sqrt()
     done = torch.zeros(A, dtype=torch.bool, device=dev)
