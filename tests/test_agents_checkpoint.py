@@ -112,3 +112,13 @@ def test_experiment_grid_and_report(tmp_path):
                         "resilient, 40% liars", "MADDPG, 60% liars", "resilient, 60% liars"}
     assert "gap_vs_clean_mean" in res["resilient, 20% liars"]
     assert (folder / "curves.png").stat().st_size > 1000
+
+
+def test_experiment_backend_errors(tmp_path):
+    with pytest.raises(ValueError, match="backend"):
+        run_experiment("fig7", backend="slurm", out_dir=tmp_path)
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        with pytest.raises(RuntimeError, match=r"swarmguard\[ray\]"):
+            run_experiment("fig7", quick=True, seeds=1, episodes=16, backend="ray", out_dir=tmp_path, progress=False)
