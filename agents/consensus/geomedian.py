@@ -382,6 +382,23 @@ def _onehot_min(v: Tensor) -> Tensor:
     return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
 
 
+def _lower_median0(v: Tensor, nv: Tensor) -> Tensor:
+    """Lower median along dim 0 without sorting (repeatedly extract the minimum; n <= 12).
+
+    v (n, A) with invalid entries already +big, nv (A,) count of valid -> (A,) the
+    ``(nv - 1) // 2``-th smallest value."""
+    target = torch.div(nv - 1, 2, rounding_mode="floor").to(v.dtype)
+    big = 0.25 * torch.finfo(v.dtype).max
+    out = torch.zeros(v.shape[1:], dtype=v.dtype, device=v.device)
+    v = v.clone()
+    for j in range(int(target.max()) + 1):
+        m = v.amin(0)
+        sel = 1 - (target - j).abs().clamp(max=1)  # 1 where j == target
+        out = out + sel * m
+        v = v + _onehot_min(v) * big
+    return out
+
+
 def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor]:
     """Newton direction (VZ step where Newton is undefined) and the Vardi-Zhang step.
 
@@ -515,19 +532,20 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     all_points = n <= ALL_POINTS_MAX_N
     if all_points:
         # medoid (data point of least F): if the median is a data point, it is the medoid
-        sq = 0
-        for i in range(d):
-            diff = Xt[i][:, None, :] - Xt[i][None, :, :]  # (n, n, M)
-            sq = sq + diff * diff
-        P = sq.sqrt()
-        Fk = (P * wt[:, None, :]).sum(0)  # (n, M): F at each data point
+        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])  # (n, n, M), in place from here
+        P.mul_(P)
+        for i in range(1, d):
+            diff = torch.sub(Xt[i][:, None, :], Xt[i][None, :, :])
+            P.addcmul_(diff, diff)
+        P.sqrt_()
+        uniform = bool((~valid | (wt == wt.amax(0))).all())
+        Fk = P.sum(0) if uniform else (P * wt[:, None, :]).sum(0)  # (n, M): F at each data point (/ w)
         oh = _onehot_min(Fk + invalid_pen)
         c = (Xt * oh).sum(1)  # (d, M) the medoid
         dc = (P * oh[None, :, :]).sum(1)  # (n, M) distances to the medoid
         # scale: the (weighted) median distance to the medoid; the honest spread
         nv = valid.sum(0)
-        uniform = bool((~valid | (wt == wt.amax(0))).all())
-        scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
+        scale = _lower_median0(dc + invalid_pen, nv) if uniform else weighted_median_1d(dc.T, w)
     else:
         nv = valid.sum(0)
         uniform = bool((~valid | (wt == wt.amax(0))).all())
