@@ -14,22 +14,34 @@ stepped together with the batched physics of :mod:`sim.physics`. See
 - :func:`dialect.load` — the pymavlink module with ``SWARM_PEER_REPORT``.
 """
 
-from sim.sitl import dialect
-from sim.sitl.config import SitlConfig, config_from_dict
-from sim.sitl.missions import MissionError, SitlMission, load_mission
-from sim.sitl.net import SitlServer, SitlThread, serve
-from sim.sitl.vehicle import Swarm, Vehicle
+from __future__ import annotations
 
-__all__ = [
-    "MissionError",
-    "SitlConfig",
-    "SitlMission",
-    "SitlServer",
-    "SitlThread",
-    "Swarm",
-    "Vehicle",
-    "config_from_dict",
-    "dialect",
-    "load_mission",
-    "serve",
-]
+import importlib
+from typing import Any
+
+# Lazy: ``import sim.sitl.cli`` (done by ``swarmguard --help``) must not load the
+# 3 MB generated dialect module or torch-heavy code.
+_EXPORTS = {
+    "MissionError": "sim.sitl.missions",
+    "SitlConfig": "sim.sitl.config",
+    "SitlMission": "sim.sitl.missions",
+    "SitlServer": "sim.sitl.net",
+    "SitlThread": "sim.sitl.net",
+    "Swarm": "sim.sitl.vehicle",
+    "Vehicle": "sim.sitl.vehicle",
+    "config_from_dict": "sim.sitl.config",
+    "load_mission": "sim.sitl.missions",
+    "serve": "sim.sitl.net",
+}
+
+__all__ = sorted([*_EXPORTS, "dialect"])
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    if name in ("dialect", "config", "missions", "net", "vehicle", "geo", "cli"):
+        return importlib.import_module(f"sim.sitl.{name}")
+    raise AttributeError(f"module 'sim.sitl' has no attribute {name!r}")
