@@ -13,6 +13,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from sim.attacks import BiasAttack
 from sim.sitl import dialect
 from sim.sitl.config import SitlConfig
 from sim.sitl.net import SitlThread, free_port_block
@@ -205,3 +206,39 @@ def test_cli_bad_mission_is_a_clear_error(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", "--mission", str(bad)], cwd=root, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "bad.waypoints:2: expected 12 fields" in (r.stderr + r.stdout)
+
+
+def test_byzantine_reports_on_the_wire_differ_from_truth_honest_ones_match():
+    base = free_port_block(1, kind="udp")
+    cfg = SitlConfig(n_vehicles=3, udp_remote_base=base, udp_remote_stride=0, udp_local_base=0, byzantine=(3,),
+                     attack=BiasAttack(mu=1.0, sigma=0.1),
+                     landmarks_ned_m=((8.0, 0.0, -2.0),))
+    with SitlThread(cfg) as sitl:
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base}", source_system=255, dialect="swarmguard")
+        try:
+            reports: dict[int, object] = {}
+            end = time.monotonic() + TIMEOUT
+            while time.monotonic() < end and len(reports) < 3:
+                r = conn.recv_match(type="SWARM_PEER_REPORT", blocking=True, timeout=0.5)
+                if r is not None and r.entity_kind == 1:
+                    reports[r.get_srcSystem()] = r
+            assert sorted(reports) == [1, 2, 3]
+            pos = sitl.call(lambda s: s.swarm.pos.numpy().copy())  # vehicles are still on the ground: static truth
+        finally:
+            conn.close()
+    for sid, r in reports.items():
+        assert r.count == 1 and r.ids[0] == 0
+        true = (8.0 - pos[sid - 1, 0], 0.0 - pos[sid - 1, 1], -2.0 - pos[sid - 1, 2])
+        err = max(abs(a - b) for a, b in zip((r.north_m[0], r.east_m[0], r.down_m[0]), true))
+        assert (err > 5.0) if sid == 3 else (err < 1e-4), (sid, err)  # bias 1 unit = 10 m
+
+
+def test_port_in_use_is_an_oserror_at_start():
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 0))
+    try:
+        port = blocker.getsockname()[1]
+        with pytest.raises(OSError):
+            SitlThread(SitlConfig(n_vehicles=1, udp_local_base=port, udp_remote_base=port + 1)).start()
+    finally:
+        blocker.close()
