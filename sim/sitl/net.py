@@ -200,7 +200,7 @@ class SitlServer:
         self.cfg = cfg
         self._truth_file: TextIO | None = None
         if truth_log is None and cfg.truth_log:
-            self._truth_file = open(cfg.truth_log, "w", encoding="utf-8")
+            self._truth_file = open(cfg.truth_log, "w", encoding="utf-8", buffering=1)  # line-buffered: tail -f works
             truth_log = self._truth_file
         self.swarm = swarm if swarm is not None else Swarm(cfg, truth_log=truth_log)
         self.counters = dict.fromkeys(EDGE_COUNTER_NAMES, 0)
