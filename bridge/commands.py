@@ -288,7 +288,7 @@ def register(app: typer.Typer) -> None:
     def demo(
         vehicles: int = typer.Option(5, "--vehicles", "-n", help="Vehicles (and landmarks)."),
         byzantine: str = typer.Option("", "--byzantine", help="Liar sysids, e.g. 2,4 (default: --malicious of them at random)."),
-        malicious: int = typer.Option(2, "--malicious", help="Number of liars when --byzantine is not given."),
+        malicious: Optional[int] = typer.Option(None, "--malicious", help="Number of liars when --byzantine is not given (default 40 %, rounded down)."),
         attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...], e.g. bias,mu=500,sigma=1000 or replacement,low=-50,high=50 (scenario units)."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion (geomed, geomed_su, geomed_su_excl, mean, krum, ...)."),
         duration: float = typer.Option(30.0, "--duration", help="Seconds to fly."),

@@ -51,8 +51,8 @@ class DemoConfig:
     """Number of vehicles (sysid 1..N) and of landmarks."""
     byzantine: tuple[int, ...] | None = None
     """Sysids of the liars; None = ``malicious`` of them drawn with ``seed``."""
-    malicious: int = 2
-    """Number of liars when ``byzantine`` is None."""
+    malicious: int | None = None
+    """Number of liars when ``byzantine`` is None; None = floor(0.4 N) (40 % of the swarm at N = 5)."""
     attack: str = "bias"
     """Attack model name (``sim.attacks``: bias, replacement, colluding, stealthy, on_off, self_position)."""
     attack_params: dict = field(default_factory=lambda: {"mu": 500.0, "sigma": 1000.0})
@@ -84,6 +84,8 @@ class DemoConfig:
             if any(isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= self.vehicles for s in b) or len(set(b)) != len(b):
                 raise ValueError(f"DemoConfig.byzantine must be distinct sysids in 1..{self.vehicles}, got {self.byzantine!r}")
             object.__setattr__(self, "byzantine", tuple(sorted(b)))
+        if self.malicious is None:
+            object.__setattr__(self, "malicious", int(0.4 * self.vehicles))
         if isinstance(self.malicious, bool) or not isinstance(self.malicious, int) or not 0 <= self.malicious < self.vehicles:
             raise ValueError(f"DemoConfig.malicious must be an int in 0..{self.vehicles - 1}, got {self.malicious!r}")
         if self.attack not in ATTACK_MODELS:
@@ -392,7 +394,9 @@ def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
     fin = s["final_dist_to_nearest_landmark_m"]
     st = s["start_dist_to_nearest_landmark_m"]
     if fin:
-        tab.add_row("dist to nearest landmark, start -> end (m)", ", ".join(f"{k}: {st[k]:.1f}->{fin[k]:.2f}" for k in fin))
+        byz = set(s["byzantine_sysids"])
+        tab.add_row("dist to nearest landmark, start -> end (m)",
+                    ", ".join(f"{k}{' (byz)' if k in byz else ''}: {st[k]:.1f}->{fin[k]:.2f}" for k in fin))
     tab.add_row("packets rx / tx / tlog records", f"{s['packets_rx']} / {s['packets_tx']} / {s['tlog_records']}")
     if s["dropped"]:
         tab.add_row("dropped", str(s["dropped"]))

@@ -260,7 +260,10 @@ def plot_cycles(cycles: list[CycleResult], path: str | os.PathLike, *, title: st
         ok = np.isfinite(R).all(-1)
         ax.scatter(R[ok, 1], R[ok, 0], s=3, c="0.7", alpha=0.4)
     for j, e in enumerate(ents):
-        ax.plot(F[:, j, 1], F[:, j, 0], lw=1.5, label=entity_name(e))
+        if e[0] == 1:  # landmarks: where the swarm puts them (static), as markers
+            ax.scatter(F[-1:, j, 1], F[-1:, j, 0], marker="x", s=70, label=entity_name(e))
+        else:
+            ax.plot(F[:, j, 1], F[:, j, 0], lw=1.5, label=entity_name(e))
     ax.set_xlim(lo[1] - pad, hi[1] + pad)
     ax.set_ylim(lo[0] - pad, hi[0] + pad)
     ax.set_xlabel("east (m)")
