@@ -369,3 +369,13 @@ def test_px4_arm_in_offboard_follows_the_setpoint_and_climbs():
     assert sw.phase[0] == SETPOINT
     _run(sw, 0.0, 2.0, feed=[(0, up)])
     assert float(sw.pos[0, 2]) == pytest.approx(-2.0 + 0.125 / 2, abs=0.1)  # 1 m/s up after a 0.125 s ramp
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"))])
+def test_device_is_honoured(device):
+    sw = Swarm(SitlConfig(n_vehicles=3, peer_noise_std_m=0.1, byzantine=(2,), landmarks_ned_m=((5.0, 0.0, -1.0),)), device=device)
+    assert sw.pos.device.type == device and sw.intervals.device.type == device
+    t = _fly_px4(sw, 0)
+    out = sw.tick(t + 0.1)
+    assert any(x.get_type() == "SWARM_PEER_REPORT" for _, x in out)
+    assert float(sw.pos[0, 2]) == pytest.approx(-2.5, abs=0.1)

@@ -163,8 +163,8 @@ class Vehicle:
     def _enter_land(self) -> None:
         s, i = self.swarm, self.index
         s.target[i] = s.pos[i]
-        s.gain[i] = torch.tensor([self.cfg.position_gain_1_s, self.cfg.position_gain_1_s, 0.0], dtype=s.dtype)
-        s.vel_ff[i] = torch.tensor([0.0, 0.0, self.cfg.land_speed_m_s], dtype=s.dtype)
+        s.gain[i] = torch.tensor([self.cfg.position_gain_1_s, self.cfg.position_gain_1_s, 0.0], dtype=s.dtype, device=s.device)
+        s.vel_ff[i] = torch.tensor([0.0, 0.0, self.cfg.land_speed_m_s], dtype=s.dtype, device=s.device)
         self._set_phase(LAND)
 
     def _enter_rtl(self) -> None:
@@ -506,9 +506,9 @@ class Vehicle:
                 target.append(cur[k])
                 gain.append(0.0 if use_vel[k] else kp)  # neither: hold this axis
             ff.append(vel[k] if use_vel[k] else 0.0)
-        s.target[i] = torch.tensor(target, dtype=s.dtype)
-        s.vel_ff[i] = torch.tensor(ff, dtype=s.dtype)
-        s.gain[i] = torch.tensor(gain, dtype=s.dtype)
+        s.target[i] = torch.tensor(target, dtype=s.dtype, device=s.device)
+        s.vel_ff[i] = torch.tensor(ff, dtype=s.dtype, device=s.device)
+        s.gain[i] = torch.tensor(gain, dtype=s.dtype, device=s.device)
         if yaw is not None:
             self.yaw_rad = math.remainder(float(yaw), 2 * math.pi)
         self._set_phase(SETPOINT)
@@ -619,30 +619,33 @@ class Swarm:
 
     dtype = torch.float64
 
-    def __init__(self, cfg: SitlConfig, *, generator: torch.Generator | None = None, truth_log: Any = None) -> None:
+    def __init__(self, cfg: SitlConfig, *, generator: torch.Generator | None = None, truth_log: Any = None, device: torch.device | str = "cpu") -> None:
+        """``generator``: the swarm's RNG (sensor noise, attacks; default seeded with ``cfg.seed``, on ``device``);
+        ``truth_log``: a text stream for the JSON-lines truth log; ``device``: where the state tensors live."""
         self.cfg = cfg
+        self.device = torch.device(device)
         n = cfg.n_vehicles
         self.n = n
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
+        self.generator = generator if generator is not None else torch.Generator(device=self.device).manual_seed(cfg.seed)
         if cfg.spawn_ned_m is not None:
-            spawn = torch.tensor(cfg.spawn_ned_m, dtype=self.dtype)
+            spawn = torch.tensor(cfg.spawn_ned_m, dtype=self.dtype, device=self.device)
         else:
             cols = math.ceil(math.sqrt(n))
-            idx = torch.arange(n)
+            idx = torch.arange(n, device=self.device)
             rows, colsi = idx // cols, idx % cols
             off = (cols - 1) / 2.0
-            spawn = torch.stack([(rows.to(self.dtype) - off) * cfg.spawn_spacing_m, (colsi.to(self.dtype) - off) * cfg.spawn_spacing_m, torch.zeros(n, dtype=self.dtype)], dim=-1)
+            spawn = torch.stack([(rows.to(self.dtype) - off) * cfg.spawn_spacing_m, (colsi.to(self.dtype) - off) * cfg.spawn_spacing_m, torch.zeros(n, dtype=self.dtype, device=self.device)], dim=-1)
         self.spawn = spawn
         self.pos = spawn.clone()
-        self.vel = torch.zeros(n, 3, dtype=self.dtype)
+        self.vel = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
         self.target = spawn.clone()
-        self.vel_ff = torch.zeros(n, 3, dtype=self.dtype)
-        self.gain = torch.zeros(n, 3, dtype=self.dtype)
-        self.accel = torch.zeros(n, 3, dtype=self.dtype)
-        self.armed = torch.zeros(n, dtype=torch.bool)
-        self.phase = torch.zeros(n, dtype=torch.int64)
-        self.landmarks = torch.tensor(cfg.landmarks_ned_m, dtype=self.dtype).reshape(-1, 3)
-        self.malicious = torch.zeros(1, n, dtype=torch.bool)
+        self.vel_ff = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
+        self.gain = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
+        self.accel = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
+        self.armed = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self.phase = torch.zeros(n, dtype=torch.int64, device=self.device)
+        self.landmarks = torch.tensor(cfg.landmarks_ned_m, dtype=self.dtype, device=self.device).reshape(-1, 3)
+        self.malicious = torch.zeros(1, n, dtype=torch.bool, device=self.device)
         for sid in cfg.byzantine:
             self.malicious[0, sid - 1] = True
         self.attack = cfg.attack
@@ -657,9 +660,9 @@ class Swarm:
         self.next_report = 0.0
         self.time_skipped_s = 0.0
         # stream schedule (N, S): interval (s, inf = off) and next due time of every vehicle's streams
-        self.intervals = torch.tensor([[_default_interval(cfg, mid) for mid in _STREAM_IDS]] * n, dtype=self.dtype)
-        self.next_due = torch.zeros(n, len(_STREAM_IDS), dtype=self.dtype)
-        self.last_setpoint_t = torch.full((n,), -math.inf, dtype=self.dtype)
+        self.intervals = torch.tensor([[_default_interval(cfg, mid) for mid in _STREAM_IDS]] * n, dtype=self.dtype, device=self.device)
+        self.next_due = torch.zeros(n, len(_STREAM_IDS), dtype=self.dtype, device=self.device)
+        self.last_setpoint_t = torch.full((n,), -math.inf, dtype=self.dtype, device=self.device)
         self.vehicles = [Vehicle(self, i) for i in range(n)]
         self.truth_log = truth_log
         if truth_log is not None:
@@ -696,7 +699,7 @@ class Swarm:
         anorm = torch.linalg.vector_norm(acc, dim=-1, keepdim=True)
         acc = acc * torch.clamp(c.max_accel_m_s2 / torch.clamp(anorm, min=1e-9), max=1.0)
         grounded = self.pos[:, 2] >= -1e-6
-        gravity = torch.tensor([0.0, 0.0, 9.81], dtype=self.dtype)
+        gravity = torch.tensor([0.0, 0.0, 9.81], dtype=self.dtype, device=self.device)
         # disarmed: motors off -> fall (the ground stops it); grounded & disarmed: nothing
         acc = torch.where(self.armed[:, None], acc, torch.where(grounded[:, None], torch.zeros_like(acc), gravity.expand_as(acc)))
         force = acc * c.mass_kg + physics.contact_forces(self.pos, c.vehicle_radius_m, True, contact_force=c.contact_force, contact_margin=c.contact_margin_m)
@@ -748,7 +751,7 @@ class Swarm:
         local = self.pos - self.spawn
         g = 9.81
         a = self.accel
-        yaw = torch.tensor([v.yaw_rad for v in self.vehicles], dtype=self.dtype)
+        yaw = torch.tensor([v.yaw_rad for v in self.vehicles], dtype=self.dtype, device=self.device)
         cy, sy = torch.cos(yaw), torch.sin(yaw)
         a_fwd = a[:, 0] * cy + a[:, 1] * sy
         a_right = -a[:, 0] * sy + a[:, 1] * cy
@@ -817,8 +820,8 @@ class Swarm:
         true_rel = ents[None, :, :] - self.pos[:, None, :]  # (N, E, 3)
         sensed = true_rel
         if c.peer_noise_std_m > 0:
-            sensed = sensed + c.peer_noise_std_m * torch.randn(sensed.shape, generator=self.generator, dtype=self.dtype)
-            idx = torch.arange(n)
+            sensed = sensed + c.peer_noise_std_m * torch.randn(sensed.shape, generator=self.generator, dtype=self.dtype, device=self.device)
+            idx = torch.arange(n, device=self.device)
             sensed[idx, idx] = 0.0  # a vehicle knows it is where it is
         sent = sensed
         if self.attack is not None and bool(self.malicious.any()):
@@ -826,7 +829,7 @@ class Swarm:
 
             absn = sensed + self.pos[:, None, :]  # absolute NED perception
             xy = torch.stack([absn[..., 1], absn[..., 0]], dim=-1) / c.world_scale_m  # (N, E, 2) scenario units
-            lied = apply_attack(xy[None], self.malicious, self.attack, self.generator, self.report_cycles, self_entity=torch.arange(n))[0]
+            lied = apply_attack(xy[None], self.malicious, self.attack, self.generator, self.report_cycles, self_entity=torch.arange(n, device=self.device))[0]
             absn = absn.clone()
             absn[..., 1] = lied[..., 0] * c.world_scale_m
             absn[..., 0] = lied[..., 1] * c.world_scale_m
