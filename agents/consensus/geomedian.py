@@ -612,13 +612,16 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             ri = torch.nonzero(rej).squeeze(-1)
             Dr, dr, wr = D[..., ri], dist[:, ri], wt[:, ri]
             pr, vzr = p[:, ri], vz[:, ri]
-            best = torch.zeros(ri.numel(), dtype=dtype, device=dev)
-            best_s = torch.zeros_like(pr)
-            for cand in [t * pr for t in STEPS[1:]] + [vzr]:
-                f, _, _ = _delta_f(wr, Dr, dr, cand)
-                better = f < best
-                best = torch.where(better, f, best)
-                best_s = torch.where(better, cand, best_s)
+            # all candidates in one batched evaluation: (d, K, Ar)
+            cands = torch.stack([t * pr for t in STEPS[1:]] + [vzr], dim=1)
+            Dnk = Dr[:, :, None, :] - cands[:, None]  # (d, n, K, Ar)
+            dnk = _sq_norm_planes(Dnk).sqrt()
+            numk = (cands[:, None] * (Dr[:, :, None, :] + Dnk)).sum(0)
+            denk = (dr[:, None, :] + dnk).clamp_min(torch.finfo(dtype).tiny)
+            fk = -(wr[:, None, :] * numk / denk).sum(0)  # (K, Ar)
+            best, kbest = fk.min(0)
+            best_s = torch.gather(cands, 1, kbest[None, None, :].expand(d, 1, -1))[:, 0]
+            best_s = best_s * (best < 0).to(dtype)
             accf = acc.to(dtype)
             step_v = p * accf
             step_v[:, ri] = best_s
@@ -635,6 +638,31 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         quad = acc & prev_full & (L * step <= 0.25) & (L * step.square() <= QUAD_TOL * scale)
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
+        if bool(conv.any()):
+            # 3. a tiny step may mean "stuck beside a cluster of near-coincident points"
+            # (Weiszfeld/VZ steps shrink like the distance to them). Test the iterate with
+            # the nearby points merged (radius 4x the nearest distance): at a true optimum
+            # this passes trivially (the full gradient is ~0); if it fails, leave the
+            # cluster by the merged Vardi-Zhang step and keep iterating.
+            ci = torch.nonzero(conv).squeeze(-1)
+            Dc, dcc, wc = D[..., ci], dist[:, ci], wt[:, ci]
+            dl = torch.maximum(delta[ci], 4 * (dcc + invalid_pen[:, ci]).amin(0))
+            wco = wc * _le_f(dcc, dl)
+            eta_c = wco.sum(0)
+            inv_c = (wc - wco) / torch.maximum(dcc, dl)
+            Rc = (inv_c * Dc).sum(1)
+            rc = _sq_norm_planes(Rc).sqrt()
+            stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * wc.sum(0)
+            if bool(stuck.any()):
+                si = ci[stuck]
+                Sc = inv_c[:, stuck].sum(0).clamp_min(torch.finfo(dtype).tiny)
+                jump = Rc[:, stuck] * ((1 - eta_c[stuck] / rc[stuck]) / Sc)
+                y[:, si] = y[:, si] + jump
+                Dn_s = D[..., si] - jump[:, None, :]
+                D[..., si] = Dn_s
+                dist[:, si] = _sq_norm_planes(Dn_s).sqrt()
+                conv[si] = False
+                prev[si] = 0.0
         # 2. test the data point nearest to the iterate: now and then for all, always for
         # the converged (also catches a medoid mis-picked because float32 F cannot tell
         # close data points apart when far liars dominate F)

@@ -28,6 +28,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -73,6 +74,7 @@ def c_alpha(alpha: float) -> float:
     return (1.0 - alpha) / math.sqrt(1.0 - 2.0 * alpha)
 
 
+@functools.lru_cache(maxsize=256)
 def noise_radius(sigma: float, d: int, quantile: float = 0.999) -> float:
     """Radius r holding an isotropic N(0, sigma^2 I_d) report with probability ``quantile``:
     ``sigma * sqrt(chi2_d.ppf(quantile))`` (3.72 sigma for d=2, q=0.999)."""
@@ -285,6 +287,7 @@ class ResidualScorer:
         self.rsum: Tensor | None = None
         self.rcnt: Tensor | None = None
         self.steps: Tensor | None = None
+        self._drift_cache: tuple[Tensor, Tensor] | None = None
 
     def _ensure(self, B: int, R: int, E: int, d: int, device) -> None:
         if self.rsum is None or self.rsum.shape != (B, R, E, d) or self.rsum.device != torch.device(device):
@@ -307,6 +310,7 @@ class ResidualScorer:
         """
         B, R, E, d = reports.shape
         self._ensure(B, R, E, d, reports.device)
+        self._drift_cache = None
         thr = self.cfg.threshold(d)
         diff = reports - median[:, None]
         res = torch.linalg.vector_norm(diff, dim=-1)  # (B, R, E)
@@ -327,9 +331,14 @@ class ResidualScorer:
         return flag
 
     def drift_stat(self) -> tuple[Tensor, Tensor]:
-        """``(stat (B, R), threshold (B, R))`` of the drift test (see class doc)."""
+        """``(stat (B, R), threshold (B, R))`` of the drift test (see class doc); cached per update."""
         if self.rsum is None:
             raise RuntimeError("ResidualScorer.drift_stat: call update() first")
+        if self._drift_cache is None:
+            self._drift_cache = self._drift_stat()
+        return self._drift_cache
+
+    def _drift_stat(self) -> tuple[Tensor, Tensor]:
         from .geomedian import weighted_median_1d
 
         B, R, E, d = self.rsum.shape
@@ -338,10 +347,14 @@ class ResidualScorer:
         has = cnt > 0
         mean = self.rsum / cnt.clamp_min(1)[..., None]  # (B, R, E, d)
         # robust centre over reporters per (env, entity, coord)
-        wts = has.to(mean.dtype).transpose(1, 2)[:, :, None, :].expand(B, E, d, R)
-        any_has = has.any(1)  # (B, E)
-        wts = torch.where(any_has[:, :, None, None], wts, torch.ones_like(wts))
-        centre = weighted_median_1d(mean.permute(0, 2, 3, 1), wts)  # (B, E, d)
+        if bool(has.all()):
+            vs = torch.sort(mean, dim=1).values
+            centre = 0.5 * (vs[:, (R - 1) // 2] + vs[:, R // 2])
+        else:
+            wts = has.to(mean.dtype).transpose(1, 2)[:, :, None, :].expand(B, E, d, R)
+            any_has = has.any(1)  # (B, E)
+            wts = torch.where(any_has[:, :, None, None], wts, torch.ones_like(wts))
+            centre = weighted_median_1d(mean.permute(0, 2, 3, 1), wts)  # (B, E, d)
         dev = (mean - centre[:, None]) * (cnt.sqrt()[..., None] / sigma)
         stat = torch.where(has[..., None], dev.square(), 0.0).sum((-1, -2))  # (B, R)
         k = (has.sum(-1) * d).to(torch.float64).clamp_min(1)
@@ -381,6 +394,7 @@ class ResidualScorer:
     def reset(self, env_mask: Tensor | None = None) -> None:
         if self.llr is None:
             return
+        self._drift_cache = None
         tensors = (self.llr, self.flags, self.checks, self.rsum, self.rcnt, self.steps)
         if env_mask is None:
             for t in tensors:
