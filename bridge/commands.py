@@ -95,7 +95,7 @@ def _suspect_table(gw: Any, counters: dict[str, int], title: str):
 
 
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
-              on_cycle: Any = None) -> dict:
+              on_cycle: Any = None, tlog_speed: float = 1.0) -> dict:
     import asyncio
 
     from rich.live import Live
@@ -104,7 +104,7 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
     from bridge.replay import TlogWriter
 
     rec = TlogWriter(tlog) if tlog else None
-    edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle)
+    edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle, tlog_speed=tlog_speed)
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
@@ -149,7 +149,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("gateway")
     def gateway(
-        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared)."),
+        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared), or .tlog files."),
         defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense (e.g. beta=1)."),
         baseline: str = typer.Option("mean", "--baseline", help="Comparison fusion of the same reports ('none' = off)."),
@@ -159,6 +159,7 @@ def register(app: typer.Typer) -> None:
         tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
         csv_out: Optional[str] = typer.Option(None, "--csv", help="Write every fused cycle to this CSV at the end."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+        tlog_speed: float = typer.Option(1.0, "--tlog-speed", help=".tlog links: 1 = as recorded, 0 = as fast as possible."),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
         _one_thread()
@@ -170,8 +171,9 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         try:
             for u in urls:
-                if parse_url(u).kind == "tlog":
-                    raise ValueError(f"{u}: use 'swarmguard replay' for .tlog files")
+                parse_url(u)
+            if not (math.isfinite(tlog_speed) and tlog_speed >= 0):
+                raise ValueError(f"--tlog-speed must be a finite number >= 0, got {tlog_speed}")
             if duration is not None and not (math.isfinite(duration) and duration > 0):
                 raise ValueError(f"--duration must be > 0, got {duration}")
             gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline))
@@ -181,7 +183,7 @@ def register(app: typer.Typer) -> None:
         keep = csv_out is not None
         try:
             counters = _run_edge(urls, gw, [], tlog, duration, f"swarmguard gateway ({defense})", console,
-                                 on_cycle=cycles.append if keep else None)
+                                 on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed)
         except LinkError as exc:
             _fail(console, str(exc))
             return
@@ -220,7 +222,8 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         try:
             for u in urls:
-                parse_url(u)
+                if parse_url(u).kind == "tlog":
+                    raise ValueError(f"{u}: fly needs live links (a .tlog is read-only; see 'swarmguard gateway' / 'replay')")
             fcfg = FlyConfig(world_scale_m=world_scale, takeoff_alt_m=alt, max_speed_m_s=max_speed, policy_rate_hz=rate, time_scale=time_scale)
             gw = Gateway(_gateway_cfg(defense, "", 0.5, sysids, origin, "none"))
             pol = CheckpointPolicy(checkpoint, fcfg) if checkpoint else ScriptedPolicy(fcfg)

@@ -507,7 +507,8 @@ class Edge:
 
     ``Edge(urls, gateway, controllers=[...], recorder=TlogWriter | None, on_cycle=fn)``;
     ``await edge.start()`` opens the links; ``await edge.run(stop, duration_s=...)``
-    runs until ``stop`` is set or the duration passes (then closes). Each received
+    runs until ``stop`` is set, the duration passes or every link is a finished .tlog
+    (then closes). Each received
     message goes to ``gateway.handle(msg, t_us / 1e6)`` (the tlog timestamp, so a
     replay reproduces the estimates exactly) and to every controller's
     ``handle(msg, now)``; controllers' ``tick(now)`` run at ``tick_hz``; what they
@@ -515,7 +516,7 @@ class Edge:
     """
 
     def __init__(self, urls: Iterable[str], gateway: Gateway, *, controllers: Iterable[Any] = (), recorder: Any = None,
-                 on_cycle: Callable[[CycleResult], None] | None = None, tick_hz: float = 50.0) -> None:
+                 on_cycle: Callable[[CycleResult], None] | None = None, tick_hz: float = 50.0, tlog_speed: float = 1.0) -> None:
         self.urls = list(urls)
         if not self.urls:
             raise LinkError("at least one link URL is needed")
@@ -526,6 +527,10 @@ class Edge:
         self.recorder = recorder
         self.on_cycle = on_cycle
         self.tick_hz = float(tick_hz)
+        self.tlog_speed = tlog_speed
+        self.poll_fusion = False
+        """Also fuse overdue cycles from the timer (off: a cycle is fused by the messages themselves,
+        so a replay of the tlog reproduces the live estimates exactly; telemetry never stops for long)."""
         self.links: list[Link] = []
         self.cycles: list[CycleResult] = []
         self.keep_cycles = False
@@ -535,7 +540,8 @@ class Edge:
         allowed = self.gateway.cfg.sysids
         try:
             for u in self.urls:
-                self.links.append(await open_link(u, self._on_message, allowed_sysids=allowed, recorder=self.recorder))
+                self.links.append(await open_link(u, self._on_message, allowed_sysids=allowed, recorder=self.recorder,
+                                                  tlog_speed=self.tlog_speed))
         except LinkError:
             self.close()
             raise
@@ -584,13 +590,16 @@ class Edge:
             while not stop.is_set():
                 if t_end is not None and time.monotonic() >= t_end:
                     break
+                if all(link.finished for link in self.links):  # only logs, all played
+                    break
                 try:
                     await asyncio.wait_for(stop.wait(), timeout=period)
                     break
                 except asyncio.TimeoutError:
                     pass
                 now = now_us() / 1e6
-                self._emit(self.gateway.poll(now))
+                if self.poll_fusion:
+                    self._emit(self.gateway.poll(now))
                 for ctl in self.controllers:
                     tick = getattr(ctl, "tick", None)
                     if tick is not None:

@@ -8,7 +8,9 @@ URLs (MAVSDK-style; one link can carry one vehicle or a whole swarm):
 ``udpout://HOST:PORT``      send to a fixed address (and read its replies)
 ``tcp://HOST:PORT``         connect as a client (ArduPilot SITL: 5760+10 i)
 ``tcpin://HOST:PORT``       listen for TCP clients
-``file.tlog``               a telemetry log (read with :mod:`bridge.replay`)
+``file.tlog``               a telemetry log played back as a read-only link, each
+                            message delivered with its *recorded* timestamp, paced
+                            at ``tlog_speed`` (1 = as recorded, 0 = at once)
 ==========================  ===================================================
 
 Port 0 in ``udpin``/``tcpin`` binds an ephemeral port (:attr:`Link.local_port`).
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import socket
 import time
 from collections.abc import Callable, Iterable
@@ -241,15 +244,18 @@ class Link:
     """
 
     def __init__(self, endpoint: Endpoint, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
-                 own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20) -> None:
-        if endpoint.kind == "tlog":
-            raise LinkError(f"{endpoint.path}: a .tlog is read with bridge.replay, not opened as a live link")
+                 own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20, tlog_speed: float = 1.0) -> None:
+        if not isinstance(tlog_speed, (int, float)) or isinstance(tlog_speed, bool) or not (0 <= tlog_speed < math.inf):
+            raise LinkError(f"tlog_speed must be a finite number >= 0, got {tlog_speed!r}")
         self.endpoint = endpoint
         self.on_message = on_message
         self.allowed_sysids = None if allowed_sysids is None else tuple(allowed_sysids)
         self.own_sysid = own_sysid
         self.recorder = recorder
         self.rcvbuf_bytes = rcvbuf_bytes
+        self.tlog_speed = float(tlog_speed)
+        self.finished = False
+        """True once a .tlog link has delivered its last record (live links: never)."""
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
         m = dialect()
         self.encoder = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
@@ -311,12 +317,46 @@ class Link:
                 reader, writer = await asyncio.wait_for(asyncio.open_connection(ep.host, ep.port), timeout_s)
                 self._start_reader(reader, writer)
                 self.local_port = writer.get_extra_info("sockname")[1]
+            elif ep.kind == "tlog":
+                from bridge.replay import iter_tlog
+
+                if not os.path.isfile(ep.path):
+                    raise OSError(f"no such file: {ep.path}")
+                records = iter_tlog(ep.path, strict=False)
+                task = loop.create_task(self._play(records))
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
             elif ep.kind == "tcpin":
                 self._server = await asyncio.wait_for(asyncio.start_server(self._start_reader, ep.host, ep.port), timeout_s)
                 self.local_port = self._server.sockets[0].getsockname()[1]
         except (OSError, asyncio.TimeoutError) as exc:
             raise LinkError(f"cannot open {ep.url}: {type(exc).__name__}: {exc}") from None
         return self
+
+    async def _play(self, records: Any) -> None:
+        """Deliver a log's records with their recorded timestamps, paced at ``tlog_speed``."""
+        dec = self._decoder()
+        t0_log = None
+        t0 = time.monotonic()
+        try:
+            for k, (t_us, pkt) in enumerate(records):
+                if self._closed:
+                    break
+                if self.tlog_speed > 0:
+                    t0_log = t_us if t0_log is None else t0_log
+                    lag = (t_us - t0_log) / 1e6 / self.tlog_speed - (time.monotonic() - t0)
+                    if lag > 0:
+                        await asyncio.sleep(min(lag, 5.0))
+                elif k % 256 == 0:
+                    await asyncio.sleep(0)
+                for msg in dec.feed(pkt, datagram=True):
+                    self.routes.setdefault(msg._header.srcSystem, None)
+                    if self.recorder is not None:
+                        self.recorder.write(t_us, msg.get_msgbuf())
+                    if self.on_message is not None:
+                        self.on_message(msg, t_us, self)
+        finally:
+            self.finished = True
 
     def _grow_rcvbuf(self, tr: Any) -> None:
         """Ask for a large UDP receive buffer (capped by the kernel's rmem_max): a swarm's bursts
@@ -399,6 +439,9 @@ class Link:
     def send_bytes(self, data: bytes, sysid: int | None = None) -> bool:
         c = self.counters
         sent = False
+        if self.endpoint.kind == "tlog":
+            c["tx_no_route"] += 1  # a log is read-only
+            return False
         try:
             if self._udp is not None:
                 if self.endpoint.kind == "udpout":
@@ -436,7 +479,7 @@ class Link:
 
 
 async def open_link(url: str, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
-                    recorder: Any = None, timeout_s: float = 5.0) -> Link:
+                    recorder: Any = None, timeout_s: float = 5.0, tlog_speed: float = 1.0) -> Link:
     """Parse ``url`` and open it (see :class:`Link`)."""
-    link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder)
+    link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder, tlog_speed=tlog_speed)
     return await link.open(timeout_s)

@@ -155,6 +155,18 @@ def test_replay_of_the_tlog_reproduces_the_live_estimates(flight, tmp_path):
     assert plot_cycles(res.cycles, tmp_path / "r.png").stat().st_size > 10_000
 
 
+def test_a_tlog_link_through_the_edge_gives_the_same_estimates(flight):
+    """A .tlog opened as a link (played at once) drives the Edge like the live sockets did."""
+    gw = Gateway(_gw_cfg())
+    edge = Edge([str(flight["out"] / "live.tlog")], gw, tlog_speed=0.0)
+    edge.keep_cycles = True
+    asyncio.run(asyncio.wait_for(edge.run(duration_s=60.0), 90))
+    live = flight["edge"].cycles
+    assert edge.links[0].finished and len(edge.cycles) == len(live)
+    np.testing.assert_array_equal(edge.cycles[-1].fused, live[-1].fused)
+    assert not edge.send(1, m.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # read-only
+
+
 def test_replay_pacing_follows_the_log_clock(flight):
     """With a fake clock: the replay sleeps until each record is due at log time / speed."""
     from bridge.replay import read_tlog
