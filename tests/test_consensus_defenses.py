@@ -29,6 +29,7 @@ from sim.attacks import (
     CollusionAttack,
     OnOffAttack,
     ReplacementAttack,
+    SelfPositionLie,
     StealthyAttack,
     apply_attack,
 )
@@ -153,6 +154,7 @@ ATTACKS = {
     "colluding": CollusionAttack(magnitude=0.5),
     "stealthy": StealthyAttack(z=3.0),
     "on_off": OnOffAttack(inner=BiasAttack(), on_steps=3, off_steps=5, phase=2),
+    "self_position": SelfPositionLie(offset=(0.5, 0.5)),
 }
 
 

@@ -1,7 +1,7 @@
 """Measure how well ``geomed_su_excl`` names liars, against the simulator's attack models.
 
 :func:`detection_rates` runs a defense over ``steps`` synthetic steps: B envs, R
-reporters, E entities moving slowly in [-1, 1]^d, honest perception = truth +
+reporters, E entities (the first R are the reporters themselves) moving slowly in [-1, 1]^d, honest perception = truth +
 N(0, sensor_noise), liars chosen per env by :func:`sim.attacks.sample_malicious`
 and corrupted by :func:`sim.attacks.apply_attack` (the same code the envs use).
 Per (env, reporter):
@@ -48,6 +48,8 @@ def detection_rates(
     if defense is None:
         defense = make_defense("geomed_su_excl", sensor_noise=sensor_noise, **defense_kw)
     defense.reset()
+    # entity r (< R) is reporter r itself (for SelfPositionLie), the rest are landmarks
+    self_entity = torch.arange(R) if E >= R else None
     truth = torch.rand(B, 1, E, d, generator=g) * 2 - 1
     vel = 0.05 * torch.randn(B, 1, E, d, generator=g)
     ever = torch.zeros(B, R, dtype=torch.bool)
@@ -58,7 +60,7 @@ def detection_rates(
     for t in range(steps):
         truth = (truth + vel).clamp(-1, 1)
         own = truth + sensor_noise * torch.randn(B, R, E, d, generator=g)
-        rep = apply_attack(own, mal, cfg, g, t)
+        rep = apply_attack(own, mal, cfg, g, t, self_entity=self_entity)
         out = defense(own, rep, None)
         sus = defense.suspects()
         newly = sus & (first < 0)

@@ -261,7 +261,9 @@ class ResidualScorer:
 
     - *Lemma-1 CUSUM*: per (reporter, entity) a flag when the residual exceeds
       ``(1 + C_alpha) r``; ``llr (B, R)`` is the CUSUM of the Bernoulli log-likelihood
-      ratio (flag rate ``p_liar`` vs ``p_honest``); alarm above ``alarm`` nats.
+      ratio (flag rate ``p_liar`` vs ``p_honest``); alarm above ``alarm`` nats. The same
+      CUSUM is also kept per (reporter, entity), ``llr_entity (B, R, E)``, so a liar that
+      corrupts a single entity (its own position) is caught too.
     - *drift* (optional): per (reporter, entity) the mean residual vector over time,
       minus the coordinate-wise median of all reporters' means (removes the median's own
       error), scaled by ``sqrt(count) / sigma``; its squared norm summed over entities is
@@ -282,6 +284,7 @@ class ResidualScorer:
         self._b = math.log((1 - c.p_liar) / (1 - c.p_honest))  # per clean entity (< 0)
         self._zq = float(torch.special.ndtri(torch.tensor(1.0 - c.drift_false_alarm, dtype=torch.float64)))
         self.llr: Tensor | None = None
+        self.llr_entity: Tensor | None = None
         self.flags: Tensor | None = None
         self.checks: Tensor | None = None
         self.rsum: Tensor | None = None
@@ -292,6 +295,7 @@ class ResidualScorer:
     def _ensure(self, B: int, R: int, E: int, d: int, device) -> None:
         if self.rsum is None or self.rsum.shape != (B, R, E, d) or self.rsum.device != torch.device(device):
             self.llr = torch.zeros(B, R, dtype=torch.float32, device=device)
+            self.llr_entity = torch.zeros(B, R, E, dtype=torch.float32, device=device)
             self.flags = torch.zeros(B, R, dtype=torch.int64, device=device)
             self.checks = torch.zeros(B, R, dtype=torch.int64, device=device)
             self.rsum = torch.zeros(B, R, E, d, dtype=torch.float64, device=device)
@@ -319,6 +323,11 @@ class ResidualScorer:
         nc = valid.sum(-1)
         step = self._a * nf.to(torch.float32) + self._b * (nc - nf).to(torch.float32)
         self.llr = (self.llr + step).clamp_min(0)
+        # the same CUSUM per (reporter, entity): a liar corrupting one entity (e.g. its own
+        # position) is drowned in the per-reporter sum by its honest entries
+        fe = flag.to(torch.float32)
+        step_e = self._a * fe + self._b * (valid.to(torch.float32) - fe)
+        self.llr_entity = (self.llr_entity + step_e).clamp_min(0)
         self.flags += nf
         self.checks += nc
         if self.cfg.drift:
@@ -339,22 +348,18 @@ class ResidualScorer:
         return self._drift_cache
 
     def _drift_stat(self) -> tuple[Tensor, Tensor]:
-        from .geomedian import weighted_median_1d
-
         B, R, E, d = self.rsum.shape
         sigma = max(self.cfg.sensor_noise, self.cfg.r_min)
         cnt = self.rcnt
         has = cnt > 0
         mean = self.rsum / cnt.clamp_min(1)[..., None]  # (B, R, E, d)
         # robust centre over reporters per (env, entity, coord)
-        if bool(has.all()):
-            vs = torch.sort(mean, dim=1).values
-            centre = 0.5 * (vs[:, (R - 1) // 2] + vs[:, R // 2])
-        else:
-            wts = has.to(mean.dtype).transpose(1, 2)[:, :, None, :].expand(B, E, d, R)
-            any_has = has.any(1)  # (B, E)
-            wts = torch.where(any_has[:, :, None, None], wts, torch.ones_like(wts))
-            centre = weighted_median_1d(mean.permute(0, 2, 3, 1), wts)  # (B, E, d)
+        # robust centre over reporters per (env, entity, coord): median of those with evidence
+        from .geomedian import _median_uniform
+
+        valid = has.transpose(1, 2)[:, :, None, :].expand(B, E, d, R)
+        nv = has.sum(1).clamp_min(1)[:, :, None].expand(B, E, d)
+        centre = _median_uniform(mean.permute(0, 2, 3, 1), valid, nv)  # (B, E, d)
         dev = (mean - centre[:, None]) * (cnt.sqrt()[..., None] / sigma)
         stat = torch.where(has[..., None], dev.square(), 0.0).sum((-1, -2))  # (B, R)
         k = (has.sum(-1) * d).to(torch.float64).clamp_min(1)
@@ -366,7 +371,7 @@ class ResidualScorer:
         """``(B, R)`` bool, True = an alarm of either test."""
         if self.llr is None:
             raise RuntimeError("ResidualScorer.suspects: call update() first")
-        sus = self.llr > self.cfg.alarm
+        sus = (self.llr > self.cfg.alarm) | (self.llr_entity.amax(-1) > self.cfg.alarm)
         if self.cfg.drift:
             stat, thr = self.drift_stat()
             sus = sus | ((stat > thr) & (self.steps >= self.cfg.drift_min_steps))
@@ -374,7 +379,7 @@ class ResidualScorer:
 
     def score(self) -> Tensor:
         """``(B, R)`` how suspicious (used to rank suspects): CUSUM nats + drift excess."""
-        s = self.llr.to(torch.float64)
+        s = torch.maximum(self.llr, self.llr_entity.amax(-1)).to(torch.float64)
         if self.cfg.drift:
             stat, thr = self.drift_stat()
             s = s + (stat / thr - 1).clamp_min(0)
@@ -395,7 +400,7 @@ class ResidualScorer:
         if self.llr is None:
             return
         self._drift_cache = None
-        tensors = (self.llr, self.flags, self.checks, self.rsum, self.rcnt, self.steps)
+        tensors = (self.llr, self.llr_entity, self.flags, self.checks, self.rsum, self.rcnt, self.steps)
         if env_mask is None:
             for t in tensors:
                 t.zero_()
