@@ -12,7 +12,9 @@ runs it on live links). Per vehicle it
    OFFBOARD (DO_SET_MODE, custom main mode 6);
 4. streams SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, velocity-only
    type_mask 0x0DC7 = 3527) at ``setpoint_rate_hz`` with the policy's
-   velocity, re-computed at ``policy_rate_hz`` (mpe2's step is 0.1 s).
+   velocity, re-computed at ``policy_rate_hz`` (mpe2's step is 0.1 s);
+5. switches OFFBOARD / GUIDED back on when a heartbeat shows the vehicle left it
+   for ``mode_grace_s`` (e.g. PX4's offboard-loss failsafe).
 
 Policies map the latest :class:`bridge.gateway.CycleResult` + telemetry to a
 horizontal velocity per vehicle (north, east m/s):
@@ -90,10 +92,12 @@ class FlyConfig:
     """PX4: stream setpoints this long before switching to OFFBOARD (vehicle s)."""
     gcs_heartbeat_hz: float = 1.0
     """Rate of the bridge's own HEARTBEAT."""
+    mode_grace_s: float = 1.5
+    """Flying, a heartbeat outside OFFBOARD/GUIDED for this long (wall s) makes the loop switch it back."""
 
     def __post_init__(self) -> None:
         for name in ("world_scale_m", "takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
-                     "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz"):
+                     "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz", "mode_grace_s"):
             _num(name, getattr(self, name))
         _num("retry_delay_s", self.retry_delay_s, strict=False)
         _num("prestream_s", self.prestream_s, strict=False)
@@ -275,6 +279,7 @@ class _Veh:
     vel_cmd: tuple[float, float, float] = (0.0, 0.0, 0.0)
     setpoints: int = 0
     failure: str = ""
+    mode_lost_t: float | None = None
 
 
 class FlightController:
@@ -292,7 +297,7 @@ class FlightController:
         self.sysids = None if sysids is None else frozenset(sysids)
         self.vehicles: dict[int, _Veh] = {}
         self.counters = {"commands_sent": 0, "commands_acked": 0, "commands_rejected": 0, "setpoints_sent": 0,
-                         "policy_steps": 0, "vehicles_failed": 0}
+                         "policy_steps": 0, "vehicles_failed": 0, "reengaged": 0}
         self._next_policy = 0.0
         self._next_setpoint = 0.0
         self._next_hb = 0.0
@@ -317,6 +322,8 @@ class FlightController:
             v.autopilot, v.custom_mode, v.base_mode = msg.autopilot, msg.custom_mode, msg.base_mode
             if v.phase == WAIT:
                 self._start(v, now)
+            elif v.phase == FLY:
+                self._check_mode(v, now)
             return []
         v = self.vehicles.get(sysid)
         if v is None:
@@ -335,6 +342,24 @@ class FlightController:
                 cmd, params, _, sends = v.cmd
                 v.cmd = (cmd, params, now + self.cfg.retry_delay_s, sends)
         return []
+
+    def _in_setpoint_mode(self, v: _Veh) -> bool:
+        if self._px4(v):
+            return (v.custom_mode >> 16) & 0xFF == PX4_OFFBOARD
+        return v.custom_mode == AP_GUIDED
+
+    def _check_mode(self, v: _Veh, now: float) -> None:
+        """Re-engage OFFBOARD / GUIDED when the vehicle's heartbeat shows it left it (failsafe, pilot)
+        for ``mode_grace_s``; the setpoint stream goes on meanwhile."""
+        if self._in_setpoint_mode(v):
+            v.mode_lost_t = None
+            return
+        if v.mode_lost_t is None:
+            v.mode_lost_t = now
+        elif now - v.mode_lost_t >= self.cfg.mode_grace_s:
+            v.mode_lost_t = None
+            self.counters["reengaged"] += 1
+            self._set_phase(v, OFFBOARD, now)
 
     def _px4(self, v: _Veh) -> bool:
         return v.autopilot != _m.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -359,8 +384,9 @@ class FlightController:
             else:  # ArduPilot: param7 above home
                 p7 = alt
             v.cmd = (_m.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, p7), now, 0)
-        elif phase == OFFBOARD:
-            v.cmd = (_m.MAV_CMD_DO_SET_MODE, (mf, float(PX4_OFFBOARD), 0, 0, 0, 0, 0), now, 0)
+        elif phase == OFFBOARD:  # PX4 OFFBOARD, or ArduPilot GUIDED when re-engaging
+            mode = PX4_OFFBOARD if self._px4(v) else AP_GUIDED
+            v.cmd = (_m.MAV_CMD_DO_SET_MODE, (mf, float(mode), 0, 0, 0, 0, 0), now, 0)
         elif phase == FAILED:
             v.cmd = None
             self.counters["vehicles_failed"] += 1

@@ -122,6 +122,22 @@ def test_commands_are_retried_until_acked_then_given_up():
     assert (tk.command, tk.param7) == (m.MAV_CMD_NAV_TAKEOFF, 2.5)
 
 
+def test_lost_offboard_mode_is_reengaged():
+    ctl = FlightController(Gateway(GatewayConfig()), cfg=FlyConfig(mode_grace_s=1.0))
+    px4_off = (6 << 16)
+    ctl.handle(_from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
+    ctl.vehicles[1].phase, ctl.vehicles[1].cmd = 7, None  # flying
+    hb = lambda mode: m.MAVLink_heartbeat_message(2, m.MAV_AUTOPILOT_PX4, 1, mode, 4, 3)  # noqa: E731
+    ctl.handle(_from(hb(px4_off), 1), 1.0)
+    ctl.handle(_from(hb(4 << 16 | 3 << 24), 1), 2.0)  # AUTO_LOITER: the failsafe took over
+    assert ctl.phase(1) == "fly"
+    ctl.handle(_from(hb(4 << 16 | 3 << 24), 1), 3.1)
+    assert ctl.phase(1) == "offboard" and ctl.counters["reengaged"] == 1
+    out = [x for _, x in ctl.tick(3.2)]
+    assert any(x.get_type() == "COMMAND_LONG" and x.command == m.MAV_CMD_DO_SET_MODE and x.param2 == 6.0 for x in out)
+    assert any(x.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for x in out)  # setpoints keep streaming
+
+
 def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0):
     async def main():
         gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=tuple(range(1, n + 1))))

@@ -128,7 +128,7 @@ def test_junk_packets_are_counted_not_crashing(flight):
 def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
     ctl, pos = flight["ctl"], flight["pos"]
     assert all(ctl.phase(s) == "fly" for s in range(1, N + 1)), {s: ctl.phase(s) for s in range(1, N + 1)}
-    assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0
+    assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0 and ctl.counters["reengaged"] == 0
     lm = np.asarray(LANDMARKS)
     for s in range(1, N + 1):
         if s in LIARS:
