@@ -332,7 +332,8 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
             start[s] = float(np.linalg.norm(lm[:, :2] - pos[0, s - 1, None, :2], axis=-1).min())
     named = sorted(s for s, r in zip(cycles[-1].sysids, cycles[-1].suspects) if r) if cycles else []
     return {
-        "vehicles": cfg.vehicles, "byzantine_sysids": list(liars), "attack": cfg.attack, "attack_params": cfg.attack_params,
+        "vehicles": cfg.vehicles, "byzantine_sysids": list(liars), "attack": cfg.attack if liars else "none",
+        "attack_params": cfg.attack_params if liars else {},
         "defense": cfg.defense, "duration_s": cfg.duration_s, "cycles": len(cycles),
         "consensus_err_defense_median_m": med("err_defense_m", half), "consensus_err_mean_median_m": med("err_mean_m", half),
         "suspects_named": named, "suspects_match_liars": named == sorted(liars),

@@ -46,7 +46,7 @@ import torch
 
 from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link
 
-__all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "VehicleState", "gateway_config_from_dict", "entity_name"]
+__all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "VehicleState", "config_from_dict", "gateway_config_from_dict", "entity_name"]
 
 _m = dialect()
 _PEER = _m.MAVLINK_MSG_ID_SWARM_PEER_REPORT
@@ -151,13 +151,21 @@ class GatewayConfig:
             raise ValueError(f"GatewayConfig.device is not a torch device: {self.device!r}") from None
 
 
-def gateway_config_from_dict(data: Mapping[str, Any], where: str = "gateway") -> GatewayConfig:
-    """A :class:`GatewayConfig` from a mapping; unknown keys raise ``ValueError`` naming them."""
-    names = {f.name for f in dataclasses.fields(GatewayConfig)}
+def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    """Build the frozen config dataclass ``cls`` from a mapping; unknown keys raise ``ValueError`` naming them."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where} must be a table/mapping, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
     bad = sorted(set(data) - names)
     if bad:
         raise ValueError(f"{where}.{bad[0]}: unknown field (known: {', '.join(sorted(names))})")
-    return GatewayConfig(**dict(data))
+    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+    return cls(**d)
+
+
+def gateway_config_from_dict(data: Mapping[str, Any], where: str = "gateway") -> GatewayConfig:
+    """A :class:`GatewayConfig` from a mapping; unknown keys raise ``ValueError`` naming them."""
+    return config_from_dict(GatewayConfig, data, where)
 
 
 def entity_name(key: tuple[int, int]) -> str:

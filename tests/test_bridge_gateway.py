@@ -139,5 +139,17 @@ def test_config_errors_name_the_field():
             GatewayConfig(**kw)
     with pytest.raises(ValueError, match="gateway.colour"):
         gateway_config_from_dict({"colour": 1})
+    assert gateway_config_from_dict({"sysids": [2, 1], "defense": "krum"}).sysids == (1, 2)
+    from bridge.demo import DemoConfig
+    from bridge.fly import FlyConfig
+    from bridge.gateway import config_from_dict
+
+    with pytest.raises(ValueError, match="fly.speed"):
+        config_from_dict(FlyConfig, {"speed": 3}, "fly")
+    with pytest.raises(ValueError, match="FlyConfig.command_retries"):
+        FlyConfig(command_retries=0)
+    with pytest.raises(ValueError, match="DemoConfig.malicious"):
+        DemoConfig(vehicles=3, malicious=3)
+    assert DemoConfig(vehicles=5).malicious == 2 and len(DemoConfig(vehicles=5, seed=4).liars()) == 2
     with pytest.raises(ValueError, match="beta"):
         Gateway(GatewayConfig(defense="geomed_su", defense_params={"beta": -1}))
