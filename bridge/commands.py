@@ -299,6 +299,7 @@ def register(app: typer.Typer) -> None:
         out: Optional[str] = typer.Option(None, "--out", help="Run folder (default runs/demo__<time>)."),
         speedup: float = typer.Option(1.0, "--speedup", help="SITL simulated seconds per wall second."),
         seed: int = typer.Option(0, "--seed", help="Landmarks, liar draw and attack noise."),
+        world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (about 2 lets a checkpoint see mpe2's dynamics)."),
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
@@ -317,12 +318,13 @@ def register(app: typer.Typer) -> None:
             if model == "bias":
                 d = {"mu": 500.0, "sigma": 1000.0, **d}
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
-                             defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live)
+                             defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live,
+                             world_scale_m=world_scale)
             from sim.attacks import attack_from_dict
 
             attack_from_dict({"model": model, **d, "malicious": (0,)}, where="--attack")
         except ValueError as exc:
-            _fail(console, str(exc).replace("DemoConfig.", "--").replace("duration_s", "duration"))
+            _fail(console, str(exc).replace("DemoConfig.", "--").replace("duration_s", "duration").replace("world_scale_m", "world-scale"))
             return
         try:
             run_demo(cfg, console)

@@ -23,10 +23,12 @@ SCALE = 10.0
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    """A real checkpoint: A2C on cooperative navigation, N = 2, 32 episodes (brief: it need not be good)."""
+    """A real, briefly trained checkpoint: A2C on cooperative navigation, N = 2, 512 episodes in 64 envs
+    (~10 s). Measured on 256 random starts of the batched env: the landmarks' summed nearest-agent
+    distance goes 1.54 -> 1.01 in 40 greedy steps, lower in 80 % of them."""
     out = tmp_path_factory.mktemp("ckpt")
-    cfg = TrainConfig(scenario="cooperative_navigation", algo="a2c", agents=2, episodes=32, n_envs=16, seed=0,
-                      out_dir=str(out), run_name="a2c", progress=False, checkpoint_every=0)
+    cfg = TrainConfig(scenario="cooperative_navigation", algo="a2c", agents=2, episodes=512, n_envs=64, seed=0,
+                      out_dir=str(out), run_name="a2c", progress=False, checkpoint_every=0, algo_params={"lr": 0.01})
     return train(cfg) / "checkpoints" / "policy.pt"
 
 
@@ -138,10 +140,10 @@ def test_lost_offboard_mode_is_reengaged():
     assert any(x.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for x in out)  # setpoints keep streaming
 
 
-def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0):
+def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE):
     async def main():
         gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=tuple(range(1, n + 1))))
-        fcfg = FlyConfig(world_scale_m=SCALE, time_scale=speedup)
+        fcfg = FlyConfig(world_scale_m=scale, time_scale=speedup)
         ctl = FlightController(gw, policy_factory(fcfg), fcfg)
         urls = ["udpin://127.0.0.1:0"]
         edge = Edge(urls, gw, controllers=[ctl]) if sitl_kw["autopilot"] == "px4" else None
@@ -175,20 +177,25 @@ def test_ardupilot_over_tcp_scripted_policy_reaches_landmarks():
 
 
 def test_px4_flies_a_trained_checkpoint(checkpoint):
-    lms = ((5.0, 3.0, -2.5), (-4.0, -6.0, -2.5))
+    # 2 m per scenario unit: mpe2's speeds (~1-2 units/s) and accelerations (5 units/s^2) are then
+    # within what the SITL multirotor does (8 m/s^2), so the policy sees the dynamics it was trained on
+    lms = ((1.0, 0.6, -2.5), (-0.8, -1.2, -2.5))
     pol_box = {}
 
     def make(fcfg):
         pol_box["p"] = CheckpointPolicy(str(checkpoint), fcfg)
         return pol_box["p"]
 
-    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 6.0, 2, lms)
+    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 6.0, 2, lms, scale=2.0)
     pol = pol_box["p"]
     assert [ctl.phase(s) for s in (1, 2)] == ["fly", "fly"], ctl.counters
     assert pol.steps > 10 and pol.mismatches < 5 and pol.last_actions is not None  # only the first, partial cycles mismatch
     assert ctl.counters["setpoints_sent"] > 20
-    # the checkpoint's actions move the vehicles (horizontally) once they fly
-    assert np.linalg.norm(p1[:, :2] - p0[:, :2], axis=-1).max() > 0.3
+    # the checkpoint's actions bring the swarm nearer the landmarks (mpe2's coverage: summed nearest distance)
+    lm = np.asarray(lms)
+    d0 = np.linalg.norm(p0[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
+    d1 = np.linalg.norm(p1[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
+    assert d1 < 0.8 * d0, (d0, d1)  # measured 3.42 -> 1.96..2.20 m over 3 runs
 
 
 @pytest.mark.slow
@@ -197,8 +204,8 @@ def test_px4_trained_checkpoint_covers_the_landmarks(tmp_path):
     cfg = TrainConfig(scenario="cooperative_navigation", algo="a2c", agents=2, episodes=768, n_envs=16, seed=0,
                       out_dir=str(tmp_path), run_name="a2c", progress=False, checkpoint_every=0)
     path = train(cfg) / "checkpoints" / "policy.pt"
-    lms = ((5.0, 3.0, -2.5), (-4.0, -6.0, -2.5))
-    ctl, p0, p1 = _fly({"autopilot": "px4"}, lambda f: CheckpointPolicy(str(path), f), 12.0, 2, lms)
+    lms = ((1.0, 0.6, -2.5), (-0.8, -1.2, -2.5))
+    ctl, p0, p1 = _fly({"autopilot": "px4"}, lambda f: CheckpointPolicy(str(path), f), 12.0, 2, lms, scale=2.0)
     lm = np.asarray(lms)
     d0 = np.linalg.norm(p0[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
     d1 = np.linalg.norm(p1[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
