@@ -195,12 +195,12 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
     from rich.console import Console
 
     console = console or Console()
-    out = Path(cfg.out_dir) if cfg.out_dir else Path("runs") / f"demo__{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
     fly_cfg = FlyConfig(world_scale_m=cfg.world_scale_m, time_scale=cfg.speedup)
     policy = CheckpointPolicy(cfg.checkpoint, fly_cfg) if cfg.checkpoint else ScriptedPolicy(fly_cfg)
     if cfg.checkpoint and policy.n_agents != cfg.vehicles:
         raise ValueError(f"--checkpoint {cfg.checkpoint}: trained for {policy.n_agents} agents, the demo flies {cfg.vehicles} (use --vehicles {policy.n_agents})")
+    out = Path(cfg.out_dir) if cfg.out_dir else Path("runs") / f"demo__{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
     liars = cfg.liars()
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
