@@ -39,8 +39,10 @@ __all__ = [
     "prepare_inputs",
 ]
 
-#: test every data point up front when n is at most this (cost O(n^2 d) per problem)
+#: below this n the median distance (the scale) is found by repeated minima, above by a sort
 ALL_POINTS_MAX_N = 12
+#: pairwise-distance elements held at once when finding the medoid
+MEDOID_CHUNK = 1 << 22
 #: Newton step lengths tried at once (batched backtracking)
 STEPS = (1.0, 0.5, 0.25, 0.1)
 #: relative error the quadratic-convergence stopping rule aims at (one-pair estimates of
@@ -529,31 +531,33 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     valid_f = valid.to(dtype)
     big = 0.25 * big  # a penalty that cannot overflow when added to a distance
     invalid_pen = (1 - valid_f) * big
-    all_points = n <= ALL_POINTS_MAX_N
-    if all_points:
-        # medoid (data point of least F): if the median is a data point, it is the medoid
-        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])  # (n, n, M), in place from here
+    # medoid (data point of least F): if the median is a data point, it is the medoid.
+    # Pairwise distances are built in chunks of problems to bound memory (n^2 per problem).
+    uniform = bool((~valid | (wt == wt.amax(0))).all())
+    nv = valid.sum(0)
+    c = torch.empty(d, M, dtype=dtype, device=dev)
+    dc = torch.empty(n, M, dtype=dtype, device=dev)
+    chunk = max(1, MEDOID_CHUNK // (n * n))
+    for a in range(0, M, chunk):
+        b = min(M, a + chunk)
+        Xc = Xt[:, :, a:b]
+        P = torch.sub(Xc[0][:, None, :], Xc[0][None, :, :])  # (n, n, m), in place from here
         P.mul_(P)
         for i in range(1, d):
-            diff = torch.sub(Xt[i][:, None, :], Xt[i][None, :, :])
+            diff = torch.sub(Xc[i][:, None, :], Xc[i][None, :, :])
             P.addcmul_(diff, diff)
         P.sqrt_()
-        uniform = bool((~valid | (wt == wt.amax(0))).all())
-        Fk = P.sum(0) if uniform else (P * wt[:, None, :]).sum(0)  # (n, M): F at each data point (/ w)
-        oh = _onehot_min(Fk + invalid_pen)
-        c = (Xt * oh).sum(1)  # (d, M) the medoid
-        dc = (P * oh[None, :, :]).sum(1)  # (n, M) distances to the medoid
-        # scale: the (weighted) median distance to the medoid; the honest spread
-        nv = valid.sum(0)
-        scale = _lower_median0(dc + invalid_pen, nv) if uniform else weighted_median_1d(dc.T, w)
+        Fk = P.sum(0) if uniform else (P * wt[:, None, a:b]).sum(0)  # (n, m): F at each data point
+        oh = _onehot_min(Fk + invalid_pen[:, a:b])
+        c[:, a:b] = (Xc * oh).sum(1)
+        dc[:, a:b] = (P * oh[None, :, :]).sum(1)  # (n, m) distances to the medoid
+    # scale: the (weighted) median distance to the medoid; the honest spread
+    if not uniform:
+        scale = weighted_median_1d(dc.T, w)
+    elif n <= ALL_POINTS_MAX_N:
+        scale = _lower_median0(dc + invalid_pen, nv)
     else:
-        nv = valid.sum(0)
-        uniform = bool((~valid | (wt == wt.amax(0))).all())
-        Xb = X.transpose(1, 2)  # (M, d, n)
-        cb = _median_uniform(Xb, valid.T[:, None, :], nv[:, None]) if uniform else weighted_median_1d(Xb, w[:, None, :].expand(M, d, n))
-        c = cb.T.contiguous()  # (d, M)
-        dc = _sq_norm_planes(Xt - c[:, None, :]).sqrt()
-        scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
+        scale = _median_uniform(dc.T, valid.T, nv)
     Z = Xt - c[:, None, :]  # (d, n, M) centred
     far = (dc * valid_f).amax(0)
     scale = torch.where(scale > 0, scale, far)
@@ -563,11 +567,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     result = torch.empty(d, M, dtype=dtype, device=dev)
     n_dp = 0
     # 1. data-point certificate at the start candidate (medoid, or the point nearest the coordinate median)
-    if all_points:
-        xk = torch.zeros(d, M, dtype=dtype, device=dev)
-    else:
-        ohn = _onehot_min(dc + invalid_pen)
-        xk = (Z * ohn).sum(1)
+    xk = torch.zeros(d, M, dtype=dtype, device=dev)  # the medoid, in centred coordinates
     ok = _test_at(Z, wt, xk, delta, slack)
     hit = ok
     if bool(hit.any()):
@@ -585,13 +585,13 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         y = torch.zeros(d, A, dtype=dtype, device=dev)
         D = Z
         dist = _sq_norm_planes(D).sqrt()
-        if all_points:  # leave the medoid (it failed the test, so there is a descent step)
-            if d == 2:
-                y = _leave_datapoint(D, dist, wt, delta)
-            else:
-                _, y = _step_blm(D, dist, wt, delta)
-            D = Z - y[:, None, :]
-            dist = _sq_norm_planes(D).sqrt()
+        # leave the medoid (it failed the test, so there is a descent step)
+        if d == 2:
+            y = _leave_datapoint(D, dist, wt, delta)
+        else:
+            _, y = _step_blm(D, dist, wt, delta)
+        D = Z - y[:, None, :]
+        dist = _sq_norm_planes(D).sqrt()
     done = torch.zeros(A, dtype=torch.bool, device=dev)
     prev = torch.zeros(A, dtype=dtype, device=dev)
     prev_full = torch.zeros(A, dtype=torch.bool, device=dev)
