@@ -401,6 +401,45 @@ def _lower_median0(v: Tensor, nv: Tensor) -> Tensor:
     return out
 
 
+def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve ``H p = R`` with ``H = S I - sum_n pR_i u_j`` for small d, one unrolled
+    Cholesky per problem on (A,) planes (far faster than batched LAPACK on tiny matrices).
+    pR, u (d, n, A), S (A,), R (d, A) -> (p (d, A), ok (A,) positive definite)."""
+    d = R.shape[0]
+    tiny = torch.finfo(R.dtype).tiny
+    h = [[None] * d for _ in range(d)]
+    for i in range(d):
+        for j in range(i, d):
+            v = -(pR[i] * u[j]).sum(0)
+            h[i][j] = v + S if i == j else v
+    L = [[None] * d for _ in range(d)]
+    ok = torch.ones_like(S, dtype=torch.bool)
+    for j in range(d):
+        acc = h[j][j]
+        for k in range(j):
+            acc = acc - L[j][k] * L[j][k]
+        ok = ok & (acc > 1e-12 * S)
+        L[j][j] = acc.clamp_min(tiny).sqrt()
+        for i in range(j + 1, d):
+            a = h[j][i]
+            for k in range(j):
+                a = a - L[i][k] * L[j][k]
+            L[i][j] = a / L[j][j]
+    z = [None] * d
+    for i in range(d):
+        a = R[i]
+        for k in range(i):
+            a = a - L[i][k] * z[k]
+        z[i] = a / L[i][i]
+    p = [None] * d
+    for i in reversed(range(d)):
+        a = z[i]
+        for k in range(i + 1, d):
+            a = a - L[k][i] * p[k]
+        p[i] = a / L[i][i]
+    return torch.stack(p), ok
+
+
 def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor]:
     """Newton direction (VZ step where Newton is undefined) and the Vardi-Zhang step.
 
@@ -437,11 +476,7 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
             ok = ok & (eta == 0)
         return torch.where(ok, p, vz), vz
     else:
-        H = -torch.einsum("ina,jna->aij", pR, u)
-        H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
-        sol, info = torch.linalg.solve_ex(H, R.T[..., None])
-        p = sol[..., 0].T
-        ok = info == 0
+        p, ok = _spd_solve_planes(pR, u, S, R)
     ok = ok & torch.isfinite(p).all(0)
     if any_co:
         ok = ok & (eta == 0)
