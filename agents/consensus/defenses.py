@@ -62,14 +62,15 @@ def _check_inputs(own: Tensor, reports: Tensor, mask: Tensor | None, where: str)
         raise ValueError(f"{where}: reports must be a float (B, R, E, d) tensor, got {getattr(reports, 'shape', type(reports))}")
     if not isinstance(own, Tensor) or own.shape != reports.shape:
         raise ValueError(f"{where}: own must have reports' shape {tuple(reports.shape)}, got {getattr(own, 'shape', None)}")
-    B, R = reports.shape[:2]
+    B, R, E = reports.shape[:3]
+    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (B, R)):
+        raise ValueError(f"{where}: mask must be a bool (B, R)={(B, R)} tensor or None, got {getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
+    if bool(torch.isfinite(reports.sum())):  # fast path: one reduction (huge values take the slow path)
+        if mask is None:
+            return torch.ones((), dtype=torch.bool, device=reports.device).expand(B, R, E), reports
+        return mask[:, :, None].expand(B, R, E), reports
     finite = torch.isfinite(reports).all(-1)  # (B, R, E)
-    if mask is None:
-        valid = finite
-    else:
-        if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (B, R):
-            raise ValueError(f"{where}: mask must be a bool (B, R)={(B, R)} tensor or None, got {getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
-        valid = finite & mask[:, :, None]
+    valid = finite if mask is None else finite & mask[:, :, None]
     if not bool(finite.all()):
         reports = torch.where(finite[..., None], reports, torch.zeros((), dtype=reports.dtype, device=reports.device))
     return valid, reports
@@ -101,6 +102,8 @@ def _consensus(fn, reports: Tensor, valid: Tensor, **kw) -> tuple[Tensor, Tensor
     pts = reports.transpose(1, 2)  # (B, E, R, d)
     v = valid.transpose(1, 2)  # (B, E, R)
     usable = v.any(-1)
+    if bool(v.all()):
+        return fn(pts, mask=None, **kw), usable
     if not bool(usable.all()):
         v = v | ~usable[..., None]  # any value; replaced by own below
     return fn(pts, mask=v, **kw), usable
