@@ -40,7 +40,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+import numbers
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Union
 
@@ -58,17 +59,30 @@ __all__ = [
     "ReplacementAttack",
     "SelfPositionLie",
     "StealthyAttack",
+    "MAX_ATTACK_ABS",
     "alie_z",
     "apply_attack",
     "attack_from_dict",
+    "check_attack_dim",
+    "check_attack_for_env",
     "n_liars",
     "sample_malicious",
 ]
 
 
+MAX_ATTACK_ABS = 1e6
+"""Largest magnitude accepted for any numeric attack field (world units; z in std units).
+
+The paper's bias is ``N(500, 1000)``; 1e6 is 2000x that and keeps every corrupted
+report, its square and sums over thousands of reporters finite in float32 (max ~3.4e38).
+"""
+
+
 def _check_finite(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if abs(value) > MAX_ATTACK_ABS:
+        raise ValueError(f"{name} must be within +-{MAX_ATTACK_ABS:g} (sim.attacks.MAX_ATTACK_ABS), got {value!r}")
 
 
 def _check_vector(name: str, value: Any) -> tuple[float, ...]:
@@ -227,17 +241,62 @@ class AttackConfig:
         if (self.malicious is None) == (self.fraction is None):
             raise ValueError("AttackConfig: give exactly one of 'malicious' (agent indices) and 'fraction'")
         if self.malicious is not None:
+            if isinstance(self.malicious, np.ndarray):
+                object.__setattr__(self, "malicious", tuple(self.malicious.tolist()))
             if not isinstance(self.malicious, (tuple, list)) or not all(
-                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.malicious
+                isinstance(i, numbers.Integral) and not isinstance(i, (bool, np.bool_)) and i >= 0 for i in self.malicious
             ):
                 raise ValueError(f"AttackConfig.malicious must be a tuple of agent indices >= 0, got {self.malicious!r}")
-            if len(set(self.malicious)) != len(self.malicious):
+            mal = tuple(int(i) for i in self.malicious)  # numpy / torch-free plain ints
+            if len(set(mal)) != len(mal):
                 raise ValueError(f"AttackConfig.malicious has duplicate indices: {self.malicious!r}")
-            object.__setattr__(self, "malicious", tuple(self.malicious))
+            object.__setattr__(self, "malicious", mal)
         if self.fraction is not None:
             _check_finite("AttackConfig.fraction", self.fraction)
             if not 0.0 <= self.fraction <= 1.0:
                 raise ValueError(f"AttackConfig.fraction must be in [0, 1], got {self.fraction}")
+
+
+def _parts(model: AttackModel, where: str) -> Iterator[tuple[_Inner, str]]:
+    """The model itself, or an on-off model's inner one, with its field path prefix."""
+    if isinstance(model, OnOffAttack):
+        yield model.inner, f"{where}.inner"
+    else:
+        yield model, where
+
+
+def check_attack_dim(cfg: AttackConfig | AttackModel, d: int, where: str = "attack") -> None:
+    """Raise ``ValueError`` naming the field (``where.value`` ...) when a vector field's length is not ``d``.
+
+    :class:`ReplacementAttack` ``value``, :class:`CollusionAttack` ``direction`` and
+    :class:`SelfPositionLie` ``offset`` must have one number per coordinate of the
+    reports (the batched scenarios are 2-D).
+    """
+    model = cfg.model if isinstance(cfg, AttackConfig) else cfg
+    for m, w in _parts(model, where):
+        for name in ("value", "direction", "offset"):
+            v = getattr(m, name, None)
+            if v is not None and len(v) != d:
+                raise ValueError(f"{w}.{name} has {len(v)} coordinates, the reports have d={d}: give {d} numbers, got {list(v)}")
+
+
+def check_attack_for_env(cfg: AttackConfig | AttackModel, d: int, sensor_noise: float, where: str = "attack") -> None:
+    """Checks an attack against the environment it is used in, naming the field on error.
+
+    - vector fields must have ``d`` coordinates (:func:`check_attack_dim`);
+    - :class:`StealthyAttack` with ``spread_floor = 0`` and noise-free sensors would be a
+      no-op (every honest report is exact, so ``z * honest std`` is 0): that is an error,
+      asking for ``sensor_noise > 0`` or a positive ``spread_floor``.
+    """
+    check_attack_dim(cfg, d, where)
+    model = cfg.model if isinstance(cfg, AttackConfig) else cfg
+    for m, w in _parts(model, where):
+        if isinstance(m, StealthyAttack) and m.spread_floor == 0 and sensor_noise <= 0:
+            raise ValueError(
+                f"{w}.spread_floor: a stealthy attack shifts by z * honest std, which is 0 with sensor_noise=0 "
+                "(every honest report is exact), so it would do nothing; set sensor_noise > 0 or "
+                f"{w}.spread_floor > 0 (e.g. 0.05 world units)"
+            )
 
 
 def n_liars(fraction: float, n: int) -> int:

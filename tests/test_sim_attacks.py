@@ -234,3 +234,92 @@ def test_liar_identity_does_not_leak_into_observations():
     obs, _, _, info = env.step(a)
     torch.testing.assert_close(obs, clean.step(a)[0])
     assert info["malicious"][:, [0, 2]].all()
+
+
+# --- distributions (review finding 1): the draws are the configured ones, fresh per coordinate and step ----
+def _liar_draws(model, n=20000, e=3, seed=0, reports=None):
+    """(n, e, 2) what one liar of n envs reports (from all-zero truth), honest reporter untouched."""
+    rep = torch.zeros(n, 2, e, 2, dtype=torch.float64) if reports is None else reports
+    mal = torch.tensor([[True, False]]).expand(n, 2)
+    g = torch.Generator().manual_seed(seed)
+    out = apply_attack(rep, mal, model, g, self_entity=torch.tensor([0, 1]))
+    assert torch.equal(out[:, 1], rep[:, 1])
+    return out[:, 0] - rep[:, 0], g
+
+
+def _max_abs_corr(x):
+    """Largest |correlation| between distinct columns of x (n, k)."""
+    c = torch.corrcoef(x.T)
+    return (c - torch.eye(c.shape[0], dtype=c.dtype)).abs().max().item()
+
+
+def test_bias_is_normal_per_coordinate_and_independent():
+    from scipy import stats
+
+    model = BiasAttack(mu=500.0, sigma=1000.0)
+    d, g = _liar_draws(model)
+    cols = d.reshape(d.shape[0], -1)  # (n, E*2): every entity and coordinate
+    for k in range(cols.shape[1]):
+        assert stats.kstest(cols[:, k].numpy(), "norm", args=(500.0, 1000.0)).pvalue > 1e-3, k
+    # fresh per entity and coordinate, not one number per liar
+    assert _max_abs_corr(cols) < 0.05
+    # redrawn every step: a second call on the same generator is independent of the first
+    out2 = apply_attack(torch.zeros(d.shape[0], 2, 3, 2, dtype=torch.float64), torch.tensor([[True, False]]).expand(d.shape[0], 2), model, g)
+    both = torch.stack([cols[:, 0], out2[:, 0].reshape(d.shape[0], -1)[:, 0]], dim=1)
+    assert _max_abs_corr(both) < 0.05
+
+
+def test_replacement_is_uniform_per_coordinate_and_independent():
+    from scipy import stats
+
+    d, _ = _liar_draws(ReplacementAttack(low=-2.0, high=3.0), reports=torch.full((20000, 2, 3, 2), 7.0, dtype=torch.float64))
+    cols = (d + 7.0).reshape(d.shape[0], -1)  # the reported positions
+    for k in range(cols.shape[1]):
+        assert stats.kstest(cols[:, k].numpy(), "uniform", args=(-2.0, 5.0)).pvalue > 1e-3, k
+    assert _max_abs_corr(cols) < 0.05
+
+
+def test_self_position_jitter_has_the_configured_sigma():
+    from scipy import stats
+
+    d, _ = _liar_draws(SelfPositionLie(offset=(0.5, -1.0), sigma=0.3))
+    own = d[:, 0]  # the liar's own entry (self_entity 0): offset + N(0, 0.3) per coordinate
+    assert stats.kstest(own[:, 0].numpy(), "norm", args=(0.5, 0.3)).pvalue > 1e-3
+    assert stats.kstest(own[:, 1].numpy(), "norm", args=(-1.0, 0.3)).pvalue > 1e-3
+    assert _max_abs_corr(own) < 0.05
+    assert (d[:, 1:] == 0).all()  # other entries honest
+
+
+def test_collusion_direction_is_uniform_and_redrawn_each_step():
+    from scipy import stats
+
+    n = 20000
+    rep = torch.zeros(n, 3, 2, 2, dtype=torch.float64)
+    mal = torch.tensor([[True, True, False]]).expand(n, 3)
+    g = torch.Generator().manual_seed(0)
+    m = CollusionAttack(magnitude=2.0)
+    s1 = apply_attack(rep, mal, m, g)[:, 0, 0]  # (n, 2) this step's shift per env
+    s2 = apply_attack(rep, mal, m, g)[:, 0, 0]  # next step
+    for s in (s1, s2):
+        assert stats.kstest(torch.atan2(s[:, 1], s[:, 0]).numpy(), "uniform", args=(-math.pi, 2 * math.pi)).pvalue > 1e-3
+    cos = (s1 * s2).sum(-1) / 4.0  # cosine between the two steps' directions, per env
+    assert (cos < 0.99).float().mean() > 0.9  # a new direction each step ...
+    assert abs(cos.mean().item()) < 0.03  # ... independent of the last one
+
+
+def test_attack_fields_bounded_and_numpy_liar_indices():
+    # review finding 10: huge values would give inf observations; numpy ints are fine indices
+    from sim.attacks import MAX_ATTACK_ABS
+
+    for bad in (lambda: BiasAttack(mu=1e308), lambda: BiasAttack(sigma=1e308), lambda: ReplacementAttack(high=1e9),
+                lambda: CollusionAttack(magnitude=1e300), lambda: SelfPositionLie(offset=(1e300, 0.0))):
+        with pytest.raises(ValueError, match="MAX_ATTACK_ABS"):
+            bad()
+    BiasAttack(mu=MAX_ATTACK_ABS, sigma=MAX_ATTACK_ABS)  # the bound itself is fine
+    cfg = AttackConfig(BiasAttack(), malicious=(np.int64(1), np.int32(2)))
+    assert cfg.malicious == (1, 2) and all(type(i) is int for i in cfg.malicious)
+    assert AttackConfig(BiasAttack(), malicious=np.array([0, 2])).malicious == (0, 2)
+    with pytest.raises(ValueError, match="malicious"):
+        AttackConfig(BiasAttack(), malicious=(np.float64(1.0),))
+    with pytest.raises(ValueError, match="malicious"):
+        AttackConfig(BiasAttack(), malicious=(np.True_,))
