@@ -12,6 +12,7 @@ from .defenses import (
     WMSRDefense,
     make_defense,
 )
+from .detection import detection_rates
 from .geomedian import GeoMedInfo, coordinate_median, geometric_median
 from .resilience import (
     BetaConfig,
@@ -44,6 +45,7 @@ __all__ = [
     "clamp_beta",
     "coord_median",
     "coordinate_median",
+    "detection_rates",
     "geometric_median",
     "krum",
     "lemma1_threshold",
