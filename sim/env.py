@@ -24,15 +24,57 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from sim.attacks import AttackConfig, apply_attack, sample_malicious
+from sim.attacks import AttackConfig, apply_attack, check_attack_for_env, sample_malicious
 from sim.comm import Fusion, MeanFusion, perceive
 from sim.physics import contact_forces, integrate
 from sim.scenarios import DISCRETE_DIRECTIONS, SCENARIOS, Scenario
 
-__all__ = ["VecEnv", "make_env", "SCENARIO_NAMES"]
+__all__ = ["DTYPES", "SCENARIO_NAMES", "VecEnv", "comm_seed", "make_env"]
 
 SCENARIO_NAMES = tuple(SCENARIOS)
 """Scenario names accepted by :func:`make_env`."""
+
+DTYPES = (torch.float32, torch.float64)
+"""State dtypes :func:`make_env` accepts (half precision breaks mpe2's contact physics)."""
+
+
+def comm_seed(seed: int) -> int:
+    """Seed of the communication generator for a state seed ``seed``.
+
+    A fixed, well-mixed function (numpy's ``SeedSequence``) so the state stream (initial
+    positions) and the comm stream (liar draws, sensor noise, attack noise) never overlap:
+    turning an attack or noise on or off leaves every episode's start unchanged.
+    """
+    ss = np.random.SeedSequence(entropy=int(seed) % 2**64, spawn_key=(0x5EED, 0xC0AA))
+    return int(ss.generate_state(1, np.uint64)[0])
+
+
+def _same_device(a: torch.device | str, b: torch.device | str) -> bool:
+    """Whether two devices are the same one (``cuda`` = the current cuda device)."""
+    a, b = torch.device(a), torch.device(b)
+    if a.type != b.type:
+        return False
+    if a.type == "cpu" or a.index == b.index:
+        return True
+
+    def index(d: torch.device) -> int:
+        if d.index is not None:
+            return d.index
+        mod = getattr(torch, d.type, None)
+        return int(mod.current_device()) if mod is not None and hasattr(mod, "current_device") else 0
+
+    return index(a) == index(b)
+
+
+def _check_generator(name: str, generator: Any, device: torch.device) -> torch.Generator:
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(f"{name} must be a torch.Generator, got {type(generator).__name__}")
+    if not _same_device(generator.device, device):
+        raise ValueError(
+            f"{name} is on {generator.device} but the env is on {device}: create it with "
+            f"torch.Generator(device={str(device)!r})"
+        )
+    return generator
 
 
 class VecEnv:
@@ -63,22 +105,28 @@ class VecEnv:
         device: torch.device | str,
         dtype: torch.dtype,
         landmarks: Tensor | None = None,
+        comm_generator: torch.Generator | None = None,
     ) -> None:
         if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         if not isinstance(max_cycles, int) or isinstance(max_cycles, bool) or max_cycles < 1:
             raise ValueError(f"max_cycles must be an int >= 1, got {max_cycles!r}")
-        if not isinstance(sensor_noise, (int, float)) or not math.isfinite(sensor_noise) or sensor_noise < 0:
+        if isinstance(sensor_noise, bool) or not isinstance(sensor_noise, (int, float)) or not math.isfinite(sensor_noise) or sensor_noise < 0:
             raise ValueError(f"sensor_noise must be a finite number >= 0, got {sensor_noise!r}")
         if attack is not None and not isinstance(attack, AttackConfig):
             raise TypeError(f"attack must be an AttackConfig or None, got {type(attack).__name__}")
         if fusion is not None and not callable(fusion):
             raise TypeError(f"fusion must be callable (the Fusion protocol), got {type(fusion).__name__}")
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
         self.device = torch.device(device)
         if generator is None:
             generator = torch.Generator(device=self.device)
-        elif not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        generator = _check_generator("generator", generator, self.device)
+        if comm_generator is None:
+            comm_generator = torch.Generator(device=self.device)
+            comm_generator.manual_seed(comm_seed(generator.initial_seed()))
+        comm_generator = _check_generator("comm_generator", comm_generator, self.device)
         self.scenario = scenario
         self.n_envs = n_envs
         self.n_agents = scenario.n_agents
@@ -93,12 +141,24 @@ class VecEnv:
         self._team_fusion = MeanFusion()
         self.sensor_noise = float(sensor_noise)
         self.generator = generator
+        """State RNG: initial positions only (``reset(seed)`` reseeds it)."""
+        self.comm_generator = comm_generator
+        """Comm RNG: liar draws, sensor noise, attack noise (``reset(seed)`` reseeds it with ``comm_seed(seed)``)."""
         self.dtype = dtype
         self.comm_active = attack is not None or self.sensor_noise > 0
+        if attack is not None:
+            check_attack_for_env(attack, scenario.dim_p, self.sensor_noise)
         if attack is not None and attack.malicious is not None:
             bad = [i for i in attack.malicious if i >= self.n_agents]
             if bad:
                 raise ValueError(f"attack.malicious: indices {bad} out of range for {self.n_agents} agents")
+            outside = [i for i in attack.malicious if not bool(scenario.swarm[i])]
+            if outside:
+                swarm = [scenario.agent_names[i] for i in range(self.n_agents) if bool(scenario.swarm[i])]
+                raise ValueError(
+                    f"attack.malicious: agent {outside[0]} ({scenario.agent_names[outside[0]]}) is not in the "
+                    f"reporting swarm {swarm}; only the swarm's reports are attacked"
+                )
 
         s = scenario
         self._dirs = torch.tensor(DISCRETE_DIRECTIONS, device=self.device, dtype=dtype)  # (5, 2)
@@ -112,6 +172,7 @@ class VecEnv:
         self._self_entity = torch.arange(self.n_agents, device=self.device)
         self._swarm_index = torch.nonzero(s.swarm).squeeze(1)
         self._single_team = len(s.teams) == 1 and s.teams[0].numel() == self.n_agents
+        self._fusion_name = getattr(self.fusion, "__name__", None) or type(self.fusion).__name__
         self._done = torch.zeros(n_envs, dtype=torch.bool, device=self.device)
         self._done_true = torch.ones(n_envs, dtype=torch.bool, device=self.device)
         self.fixed_landmarks: Tensor | None = None
@@ -128,6 +189,7 @@ class VecEnv:
             self.landmark_pos = self.fixed_landmarks.expand(n_envs, -1, -1).clone()
         self.agent_vel = torch.zeros_like(self.agent_pos)
         self.malicious = torch.zeros(n_envs, self.n_agents, dtype=torch.bool, device=self.device)
+        self._last_true_obs: Tensor | None = None  # true_obs of the last observation (PettingZoo reset infos)
         self._needs_reset = True
 
     # ------------------------------------------------------------------ API
@@ -136,9 +198,15 @@ class VecEnv:
 
         Returns:
             obs ``(B, N, obs_dim)``.
+
+        A seed reseeds both RNGs: ``generator`` with ``seed`` (initial states) and
+        ``comm_generator`` with ``comm_seed(seed)`` (liars, noise, attacks), so clean and
+        attacked runs with the same seed start every episode from the same states.
         """
         if seed is not None:
-            self.generator.manual_seed(int(seed))
+            seed = int(seed)
+            self.generator.manual_seed(seed)
+            self.comm_generator.manual_seed(comm_seed(seed))
         agent_pos, landmark_pos = self.scenario.sample_state(self.n_envs, self.generator, self.dtype)
         if self.fixed_landmarks is not None:  # same draws either way, so seeds give the same agents
             landmark_pos = self.fixed_landmarks.expand(self.n_envs, -1, -1)
@@ -165,20 +233,21 @@ class VecEnv:
             landmark_pos = torch.as_tensor(landmark_pos, **kw)
             if landmark_pos.shape != (B, L, 2):
                 raise ValueError(f"landmark_pos must be (B, L, 2)={(B, L, 2)}, got {tuple(landmark_pos.shape)}")
-            self.landmark_pos = landmark_pos.clone()
+            # a fresh contiguous copy: empty (L = 0) numpy arrays come with strides view_as_complex rejects
+            self.landmark_pos = torch.empty((B, L, 2), **kw).copy_(landmark_pos)
         for name, x in (("agent_pos", agent_pos), ("agent_vel", agent_vel), ("landmark_pos", self.landmark_pos)):
             if not torch.isfinite(x).all():
                 raise ValueError(f"{name} contains NaN or inf")
-        self.agent_pos = agent_pos.clone()
-        self.agent_vel = agent_vel.clone()
+        self.agent_pos = agent_pos.contiguous().clone()
+        self.agent_vel = agent_vel.contiguous().clone()
         self.t = 0
         if self.attack is not None:
-            self.malicious = sample_malicious(self.attack, B, N, self._swarm_index, self.generator, self.device)
+            self.malicious = sample_malicious(self.attack, B, N, self._swarm_index, self.comm_generator, self.device)
         reset = getattr(self.fusion, "reset", None)
         if callable(reset):
             reset(None)
         self._needs_reset = False
-        obs, _ = self._observe()
+        obs, self._last_true_obs = self._observe()
         return obs
 
     def step(self, actions: Tensor | np.ndarray) -> tuple[Tensor, Tensor, Tensor, dict[str, Any]]:
@@ -204,13 +273,14 @@ class VecEnv:
         self.t += 1
         reward, collisions, extras = s.reward(self.agent_pos, self.landmark_pos)
         obs, true_obs = self._observe()
+        self._last_true_obs = true_obs
         if self.t >= self.max_cycles:
             done = self._done_true
             self._needs_reset = True
         else:
             done = self._done
         info: dict[str, Any] = {
-            "malicious": self.malicious,
+            "malicious": self.malicious.clone(),  # a copy: callers may not write the env's liar mask
             "attack": self.attack,
             "true_obs": true_obs,
             "collisions": collisions,
@@ -235,7 +305,7 @@ class VecEnv:
                 raise ValueError(f"discrete actions must be int (B, N)={(B, N)}, got {a.dtype} {tuple(a.shape)}")
             if ((a < 0) | (a >= 5)).any():
                 raise ValueError(f"discrete actions must be in [0, 5), got min {int(a.min())}, max {int(a.max())}")
-            u = self._dirs[a]
+            u = self._dirs[a.long()]  # uint8 would index as a boolean mask
         return u * self._accel
 
     def _observe(self) -> tuple[Tensor, Tensor]:
@@ -247,7 +317,7 @@ class VecEnv:
             return true_obs, true_obs
         ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
         E = ent.shape[1]
-        own = perceive(ent, N, self.sensor_noise, self.generator)  # (B, N, E, 2)
+        own = perceive(ent, N, self.sensor_noise, self.comm_generator)  # (B, N, E, 2)
         if self._single_team:
             reports = self._attack(own, self.malicious, self._self_entity)
             est = self.fusion(own, reports, None)
@@ -259,7 +329,9 @@ class VecEnv:
                 fuse = self.fusion if bool(s.swarm[team[0]]) else self._team_fusion
                 est[:, team] = fuse(own_t, reports_t, None)
         if est.shape != (B, N, E, 2):
-            raise ValueError(f"fusion returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
+            raise ValueError(f"fusion {self._fusion_name} returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
+        if not bool(torch.isfinite(est).all()):
+            raise ValueError(f"fusion {self._fusion_name} returned NaN or inf estimates; observations would be corrupted")
         obs = s.observation(self.agent_pos, self.agent_vel, self.landmark_pos, est)
         return obs, true_obs
 
@@ -267,7 +339,7 @@ class VecEnv:
         """Reports ``(B, R, E, 2)`` of one team: liars' corrupted, honest ones = own perception."""
         if self.attack is None:
             return own
-        return apply_attack(own, malicious, self.attack, self.generator, self.t, self_entity=self_entity)
+        return apply_attack(own, malicious, self.attack, self.comm_generator, self.t, self_entity=self_entity)
 
 
 def make_env(
@@ -284,6 +356,7 @@ def make_env(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     landmarks: Any = None,
+    comm_generator: torch.Generator | None = None,
     **scenario_kwargs: Any,
 ) -> VecEnv:
     """Build a batched environment.
@@ -301,11 +374,15 @@ def make_env(
             It serves the scenario's swarm team (predator-prey: the predators); other teams use
             MeanFusion.
         sensor_noise: std of Gaussian noise on every perceived position (world units).
-        generator: torch RNG for initial states, liar draws, noise and attacks (default: a fresh one).
+        generator: torch RNG for the initial states (default: a fresh one), on ``device``.
         device: torch device for all tensors.
-        dtype: float dtype of the state (float32 default; float64 for exact comparisons).
+        dtype: float dtype of the state: ``torch.float32`` (default) or ``torch.float64`` (exact
+            comparisons); anything else is an error.
         landmarks: optional fixed ``(L, 2)`` landmark (predator-prey: obstacle) positions used at
             every reset instead of random ones (scenario files' ``[world] landmarks``).
+        comm_generator: torch RNG for liar draws, sensor noise and attack noise, on ``device``
+            (default: seeded with ``comm_seed(generator.initial_seed())``). Kept apart from
+            ``generator`` so an attack never changes where episodes start.
         **scenario_kwargs: cooperative navigation: ``local_ratio``; predator-prey:
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
@@ -334,8 +411,8 @@ def make_env(
         if "num_adversaries" in kwargs and kwargs["num_adversaries"] != n_adv:
             raise ValueError(f"n_agents={n_agents} != num_adversaries + num_good = {kwargs['num_adversaries']} + {num_good}")
         kwargs["num_adversaries"] = n_adv
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise ValueError(f"dtype must be a torch float dtype, got {dtype!r}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
     cfg = cfg_cls(**kwargs)
     scenario = scen_cls(cfg, device=device, dtype=dtype)
     return VecEnv(
@@ -350,4 +427,5 @@ def make_env(
         device=device,
         dtype=dtype,
         landmarks=landmarks,
+        comm_generator=comm_generator,
     )

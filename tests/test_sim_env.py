@@ -176,3 +176,147 @@ def test_predator_prey_reports_stay_within_teams():
     expect = (2 * ent + 5.0) / 3  # (B, E, 2)
     rel_obstacles = obs[:, :3, 4:8].reshape(3, 3, 2, 2)
     torch.testing.assert_close(rel_obstacles, expect[:, None, 4:] - env.agent_pos[:, :3, None], atol=1e-5, rtol=0)
+
+
+# --- review findings ------------------------------------------------------------------------------
+def test_attack_vectors_must_be_2d_and_name_the_field():
+    # finding 2: wrong-length vectors fail when the env is built, naming attack.<field>
+    from sim import CollusionAttack, OnOffAttack, SelfPositionLie
+
+    for model, field in [
+        (ReplacementAttack(value=(1.0, 2.0, 3.0)), r"attack\.value"),
+        (SelfPositionLie(offset=(1.0,)), r"attack\.offset"),
+        (CollusionAttack(direction=(1.0, 0.0, 0.0)), r"attack\.direction"),
+        (OnOffAttack(inner=ReplacementAttack(value=(1.0,))), r"attack\.inner\.value"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            make_env("cooperative_navigation", attack=AttackConfig(model, malicious=(0,)))
+
+
+def test_stealthy_without_any_spread_is_an_error():
+    # finding 3: StealthyAttack() with noise-free sensors would shift by z * 0 = nothing
+    from sim import StealthyAttack
+
+    with pytest.raises(ValueError, match=r"attack\.spread_floor.*sensor_noise"):
+        make_env("cooperative_navigation", attack=AttackConfig(StealthyAttack(), malicious=(0,)))
+    from sim import OnOffAttack
+
+    with pytest.raises(ValueError, match=r"attack\.inner\.spread_floor"):
+        make_env("cooperative_navigation", attack=AttackConfig(OnOffAttack(inner=StealthyAttack()), malicious=(0,)))
+    # either a floor or sensor noise gives it something to scale
+    for kw in (dict(attack=AttackConfig(StealthyAttack(spread_floor=0.05), malicious=(0,))),
+               dict(attack=AttackConfig(StealthyAttack(), malicious=(0,)), sensor_noise=0.05)):
+        env = make_env("cooperative_navigation", n_envs=4, **kw)
+        env.reset(seed=0)
+        obs, _, _, info = env.step(torch.zeros(4, 3, dtype=torch.int64))
+        assert (obs - info["true_obs"]).abs().max() > 1e-3
+
+
+def test_attack_does_not_change_episode_starts():
+    # finding 4: states and comm (liars, noise, attack draws) use separate generators
+    attacked = make_env("predator_prey", n_envs=4, sensor_noise=0.05,
+                        attack=AttackConfig(BiasAttack(), fraction=0.5))
+    clean = make_env("predator_prey", n_envs=4)
+    g = torch.Generator().manual_seed(0)
+    for ep in range(4):
+        seed = 11 if ep == 0 else None
+        attacked.reset(seed=seed)
+        clean.reset(seed=seed)
+        assert torch.equal(attacked.agent_pos, clean.agent_pos), ep
+        assert torch.equal(attacked.landmark_pos, clean.landmark_pos), ep
+        for _ in range(25):
+            a = torch.randint(0, 5, (4, 4), generator=g)
+            attacked.step(a)
+            clean.step(a)
+    # the comm stream is reproducible too: same seed, same liars and observations
+    other = make_env("predator_prey", n_envs=4, sensor_noise=0.05, attack=AttackConfig(BiasAttack(), fraction=0.5))
+    o1, o2 = attacked.reset(seed=5), other.reset(seed=5)
+    assert torch.equal(o1, o2) and torch.equal(attacked.malicious, other.malicious)
+    assert not torch.equal(o1, attacked.reset(seed=6))
+    # a user generator gives the same starts with and without an attack as well
+    a = make_env("cooperative_navigation", n_envs=2, generator=torch.Generator().manual_seed(3),
+                 attack=AttackConfig(BiasAttack(), fraction=0.4), sensor_noise=0.1)
+    c = make_env("cooperative_navigation", n_envs=2, generator=torch.Generator().manual_seed(3))
+    for _ in range(3):
+        a.reset(), c.reset()
+        assert torch.equal(a.agent_pos, c.agent_pos)
+
+
+def test_set_state_without_landmarks_from_numpy():
+    # finding 5: L = 0 (predator-prey without obstacles) from numpy arrays
+    env = make_env("predator_prey", n_envs=2, num_obstacles=0)
+    obs = env.set_state(np.zeros((2, 4, 2)), None, np.zeros((2, 0, 2)))
+    assert obs.shape == (2, 4, env.obs_dim)
+    env.step(np.zeros((2, 4), dtype=np.int64))
+
+
+@pytest.mark.parametrize("dt", [np.uint8, np.int8, np.int16, np.int32, np.int64])
+def test_any_int_action_dtype(dt):
+    # finding 6: uint8 indexed as a boolean mask before
+    env = make_env("cooperative_navigation", n_envs=2)
+    ref = make_env("cooperative_navigation", n_envs=2)
+    env.reset(seed=0), ref.reset(seed=0)
+    a = np.array([[0, 1, 2], [3, 4, 0]])
+    torch.testing.assert_close(env.step(a.astype(dt))[0], ref.step(torch.as_tensor(a))[0])
+
+
+def test_non_finite_fusion_output_is_an_error_naming_the_fusion():
+    # finding 7
+    class Broken:
+        def __call__(self, own, reports, mask):
+            out = reports.clone()
+            out[0, 0, 0, 0] = float("nan")
+            return out
+
+    env = make_env("cooperative_navigation", n_envs=2, sensor_noise=0.1, fusion=Broken())
+    with pytest.raises(ValueError, match="Broken.*NaN or inf"):
+        env.reset(seed=0)
+    env = make_env("cooperative_navigation", n_envs=2, sensor_noise=0.1, fusion=lambda o, r, m: r * float("inf"))
+    with pytest.raises(ValueError, match="fusion <lambda>"):
+        env.reset(seed=0)
+
+
+def test_info_malicious_is_a_copy():
+    # finding 8
+    env = make_env("cooperative_navigation", n_envs=2, attack=AttackConfig(BiasAttack(), malicious=(1,)))
+    env.reset(seed=0)
+    _, _, _, info = env.step(torch.zeros(2, 3, dtype=torch.int64))
+    info["malicious"][:] = False
+    assert env.malicious[:, 1].all()
+    _, _, _, info = env.step(torch.zeros(2, 3, dtype=torch.int64))
+    assert info["malicious"][:, 1].all()
+
+
+def test_minor_validation():
+    # finding 10: prey cannot be liars; float32/float64 only; bounded n_agents
+    with pytest.raises(ValueError, match=r"agent 3 \(agent_0\) is not in the reporting swarm"):
+        make_env("predator_prey", attack=AttackConfig(BiasAttack(), malicious=(3,)))
+    make_env("predator_prey", attack=AttackConfig(BiasAttack(), malicious=(np.int64(2),)))
+    for dt in (torch.bfloat16, torch.float16, torch.int64, "float32"):
+        with pytest.raises(ValueError, match="float32 or torch.float64"):
+            make_env("cooperative_navigation", dtype=dt)
+    with pytest.raises(ValueError, match="MAX_AGENTS"):
+        make_env("cooperative_navigation", n_agents=10**6)
+    with pytest.raises(ValueError, match="MAX_AGENTS"):
+        make_env("predator_prey", n_agents=10**6)
+    with pytest.raises(ValueError, match="MAX_LANDMARKS"):
+        make_env("predator_prey", num_obstacles=10**6)
+    from sim.scenarios import MAX_AGENTS
+
+    assert make_env("cooperative_navigation", n_agents=MAX_AGENTS).n_agents == MAX_AGENTS
+
+
+def test_generator_device_must_match_env_device():
+    # finding 11 (the device comparison itself, then a real mismatch where a GPU exists)
+    from sim.env import _same_device
+
+    assert _same_device("cpu", torch.device("cpu"))
+    assert not _same_device("cpu", "cuda:0") and not _same_device("cuda:0", "cuda:1")
+    assert _same_device("cuda:1", torch.device("cuda", 1))
+    with pytest.raises(TypeError, match="comm_generator"):
+        make_env("cooperative_navigation", comm_generator=np.random.default_rng(0))
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="generator is on cpu"):
+            make_env("cooperative_navigation", device="cuda", generator=torch.Generator())
+        with pytest.raises(ValueError, match="generator is on cuda"):
+            make_env("cooperative_navigation", generator=torch.Generator(device="cuda"))

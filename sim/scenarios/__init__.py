@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sim.scenarios.base import DISCRETE_DIRECTIONS, Scenario
+from sim.scenarios.base import DISCRETE_DIRECTIONS, MAX_AGENTS, MAX_LANDMARKS, Scenario
 from sim.scenarios.cooperative_navigation import CooperativeNavigation, CooperativeNavigationConfig
 from sim.scenarios.predator_prey import PredatorPrey, PredatorPreyConfig
 
@@ -14,6 +14,8 @@ SCENARIOS: dict[str, tuple[type[Scenario], type]] = {
 
 __all__ = [
     "DISCRETE_DIRECTIONS",
+    "MAX_AGENTS",
+    "MAX_LANDMARKS",
     "SCENARIOS",
     "CooperativeNavigation",
     "CooperativeNavigationConfig",

@@ -15,7 +15,13 @@ from torch import Tensor
 
 from sim.physics import pairwise_delta
 
-__all__ = ["DISCRETE_DIRECTIONS", "Scenario", "others_index"]
+__all__ = ["DISCRETE_DIRECTIONS", "MAX_AGENTS", "MAX_LANDMARKS", "Scenario", "others_index"]
+
+MAX_AGENTS = 1024
+"""Most agents a scenario accepts. The step holds ``(B, N, N)`` pairwise terms and, on the
+comm path, ``(B, N, N + L, 2)`` reports: N = 1024 is ~16 MB per env in float32 already."""
+MAX_LANDMARKS = 1024
+"""Most landmarks (predator-prey: obstacles) a scenario accepts."""
 
 DISCRETE_DIRECTIONS = ((0.0, 0.0), (-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0))
 """Unit force direction of mpe2's Discrete(5) actions: no-op, -x, +x, -y, +y."""

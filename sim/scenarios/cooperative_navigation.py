@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from sim.physics import pairwise_delta
-from sim.scenarios.base import Scenario
+from sim.scenarios.base import MAX_AGENTS, Scenario
 
 __all__ = ["CooperativeNavigation", "CooperativeNavigationConfig"]
 
@@ -30,13 +30,15 @@ class CooperativeNavigationConfig:
     """Parameters of cooperative navigation (mpe2 ``simple_spread_v3`` arguments)."""
 
     n_agents: int = 3
-    """N: number of agents and of landmarks (mpe2 ``N``), >= 2."""
+    """N: number of agents and of landmarks (mpe2 ``N``), in [2, MAX_AGENTS = 1024]."""
     local_ratio: float = 0.5
     """Weight of the local (collision) reward; the global reward gets ``1 - local_ratio``. In [0, 1]."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or self.n_agents < 2:
             raise ValueError(f"n_agents must be an int >= 2, got {self.n_agents!r}")
+        if self.n_agents > MAX_AGENTS:
+            raise ValueError(f"n_agents must be <= {MAX_AGENTS} (sim.scenarios.MAX_AGENTS), got {self.n_agents}")
         if not isinstance(self.local_ratio, (int, float)) or not math.isfinite(self.local_ratio) or not 0.0 <= self.local_ratio <= 1.0:
             raise ValueError(f"local_ratio must be in [0, 1], got {self.local_ratio!r}")
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from sim.scenarios.base import Scenario
+from sim.scenarios.base import MAX_AGENTS, MAX_LANDMARKS, Scenario
 
 __all__ = ["PredatorPrey", "PredatorPreyConfig"]
 
@@ -43,12 +43,19 @@ class PredatorPreyConfig:
     num_adversaries: int = 3
     """Number of predators (mpe2 ``num_adversaries``), >= 1."""
     num_obstacles: int = 2
-    """Number of obstacles (mpe2 ``num_obstacles``), >= 0."""
+    """Number of obstacles (mpe2 ``num_obstacles``), in [0, MAX_LANDMARKS = 1024]. Predators + prey <= MAX_AGENTS = 1024."""
 
     def __post_init__(self) -> None:
         _check_int("num_good", self.num_good, 1)
         _check_int("num_adversaries", self.num_adversaries, 1)
         _check_int("num_obstacles", self.num_obstacles, 0)
+        if self.num_obstacles > MAX_LANDMARKS:
+            raise ValueError(f"num_obstacles must be <= {MAX_LANDMARKS} (sim.scenarios.MAX_LANDMARKS), got {self.num_obstacles}")
+        if self.num_good + self.num_adversaries > MAX_AGENTS:
+            raise ValueError(
+                f"num_adversaries + num_good = {self.num_adversaries} + {self.num_good} must be <= {MAX_AGENTS} "
+                "(sim.scenarios.MAX_AGENTS)"
+            )
 
 
 def _bound(x: Tensor) -> Tensor:
