@@ -159,6 +159,7 @@ def register(app: typer.Typer) -> None:
         tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
         csv_out: Optional[str] = typer.Option(None, "--csv", help="Write every fused cycle to this CSV at the end."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+        request_streams: bool = typer.Option(True, "--request-streams/--no-request-streams", help="Ask each vehicle for GLOBAL_POSITION_INT / HOME_POSITION (ArduPilot needs it)."),
         tlog_speed: float = typer.Option(1.0, "--tlog-speed", help=".tlog links: 1 = as recorded, 0 = as fast as possible."),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
@@ -182,7 +183,10 @@ def register(app: typer.Typer) -> None:
         cycles: list = []
         keep = csv_out is not None
         try:
-            counters = _run_edge(urls, gw, [], tlog, duration, f"swarmguard gateway ({defense})", console,
+            from bridge.gateway import StreamRequester
+
+            ctls = [StreamRequester(sysids=gw.cfg.sysids)] if request_streams else []
+            counters = _run_edge(urls, gw, ctls, tlog, duration, f"swarmguard gateway ({defense})", console,
                                  on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed)
         except LinkError as exc:
             _fail(console, str(exc))
@@ -233,7 +237,9 @@ def register(app: typer.Typer) -> None:
             _fail(console, str(exc).replace("FlyConfig.", "--"))
             return
         try:
-            counters = _run_edge(urls, gw, [ctl], tlog, duration, "swarmguard fly", console)
+            from bridge.gateway import StreamRequester
+
+            counters = _run_edge(urls, gw, [StreamRequester(sysids=ids or None), ctl], tlog, duration, "swarmguard fly", console)
         except LinkError as exc:
             _fail(console, str(exc))
             return

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
-from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig
+from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.replay import TlogWriter
 
 __all__ = ["DemoConfig", "DemoResult", "run_demo", "consensus_errors", "read_truth"]
@@ -226,7 +226,7 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
     gw = Gateway(GatewayConfig(defense=cfg.defense, origin=origin, sysids=tuple(range(1, cfg.vehicles + 1))))
     ctl = FlightController(gw, policy, fly_cfg)
     recorder = TlogWriter(out / "traffic.tlog")
-    edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[ctl], recorder=recorder)
+    edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[StreamRequester(), ctl], recorder=recorder)
     edge.keep_cycles = True
     try:
         await edge.start()

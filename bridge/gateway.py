@@ -46,7 +46,8 @@ import torch
 
 from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link
 
-__all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "VehicleState", "config_from_dict", "gateway_config_from_dict", "entity_name"]
+__all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "StreamRequester", "VehicleState", "config_from_dict",
+           "gateway_config_from_dict", "entity_name"]
 
 _m = dialect()
 _PEER = _m.MAVLINK_MSG_ID_SWARM_PEER_REPORT
@@ -505,6 +506,61 @@ class Gateway:
         if r is None:
             return {}
         return {s: float(r.scores[i]) for i, s in enumerate(r.sysids) if r.suspects[i]}
+
+
+class StreamRequester:
+    """Asks every vehicle for the streams the gateway needs (a controller for :class:`Edge`).
+
+    ArduPilot sends GLOBAL_POSITION_INT only when asked; on a vehicle's first HEARTBEAT
+    this sends MAV_CMD_SET_MESSAGE_INTERVAL for GLOBAL_POSITION_INT (``position_hz``)
+    and HOME_POSITION (``home_hz``), re-sent every ``retry_s`` until a COMMAND_ACK
+    accepts it, at most ``tries`` times (PX4 and the project's SITL accept it too).
+    """
+
+    def __init__(self, position_hz: float = 20.0, home_hz: float = 0.5, retry_s: float = 1.0, tries: int = 3,
+                 sysids: Iterable[int] | None = None) -> None:
+        for name, v in (("position_hz", position_hz), ("home_hz", home_hz), ("retry_s", retry_s)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"StreamRequester.{name} must be a finite number > 0, got {v!r}")
+        self.wanted = ((_GPI, 1e6 / position_hz), (_HOME, 1e6 / home_hz))
+        self.retry_s, self.tries = retry_s, int(tries)
+        self.sysids = None if sysids is None else frozenset(sysids)
+        self.pending: dict[tuple[int, int], list] = {}  # (sysid, msg id) -> [next_send_t, sends]
+        self.seen: set[int] = set()
+        self.counters = {"requests_sent": 0, "requests_acked": 0}
+
+    def handle(self, msg: Any, now: float) -> list:
+        sysid = msg.get_srcSystem()
+        if sysid == GCS_SYSID or (self.sysids is not None and sysid not in self.sysids):
+            return []
+        mid = msg.get_msgId()
+        if mid == _HB and sysid not in self.seen and msg.get_srcComponent() == 1 and msg.type != _m.MAV_TYPE_GCS:
+            self.seen.add(sysid)
+            for wid, _ in self.wanted:
+                self.pending[(sysid, wid)] = [now, 0]
+        elif mid == _m.MAVLINK_MSG_ID_COMMAND_ACK and msg.command == _m.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if msg.result == _m.MAV_RESULT_ACCEPTED:
+                for key in [k for k in self.pending if k[0] == sysid]:
+                    # the ACK does not say which stream: accept the oldest pending one
+                    self.pending.pop(key)
+                    self.counters["requests_acked"] += 1
+                    break
+        return []
+
+    def tick(self, now: float) -> list:
+        out = []
+        for (sysid, wid), st in list(self.pending.items()):
+            if now < st[0]:
+                continue
+            if st[1] >= self.tries:
+                self.pending.pop((sysid, wid))
+                continue
+            st[0], st[1] = now + self.retry_s, st[1] + 1
+            us = dict(self.wanted)[wid]
+            out.append((sysid, _m.MAVLink_command_long_message(sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, st[1] - 1,
+                                                               float(wid), float(us), 0, 0, 0, 0, 0)))
+            self.counters["requests_sent"] += 1
+        return out
 
 
 # ==== asyncio edge ==========================================================================

@@ -153,3 +153,37 @@ def test_config_errors_name_the_field():
     assert DemoConfig(vehicles=5).malicious == 2 and len(DemoConfig(vehicles=5, seed=4).liars()) == 2
     with pytest.raises(ValueError, match="beta"):
         Gateway(GatewayConfig(defense="geomed_su", defense_params={"beta": -1}))
+
+
+def test_stream_requester_asks_each_vehicle_once_until_acked():
+    from bridge.gateway import StreamRequester
+
+    cfg = SitlConfig(n_vehicles=2, autopilot="ardupilot")
+    sw = Swarm(cfg)
+    req = StreamRequester(position_hz=5.0, retry_s=1.0, tries=3)
+    enc = [m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(2)]
+
+    def deliver(i, msg, t):
+        data = bytes(msg.pack(enc[i]))
+        for d in Decoder().feed(data, datagram=True):
+            req.handle(d, t)
+
+    for i in range(2):
+        deliver(i, sw.vehicles[i].heartbeat(), 0.0)
+    out = req.tick(0.0)
+    assert len(out) == 4 and {o[1].command for o in out} == {m.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert not req.tick(0.5)  # waits retry_s
+    # vehicle 1 answers (the SITL's own state machine), vehicle 2 stays silent
+    gcs = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    for sysid, msg in out:
+        if sysid == 1:
+            wire = Decoder(own_sysid=0).feed(bytes(msg.pack(gcs)), datagram=True)[0]
+            for reply in sw.handle(0, wire, 0.1):
+                deliver(0, reply, 0.1)
+    assert sw.vehicles[0].interval(m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT) == pytest.approx(0.2)
+    assert req.counters["requests_acked"] == 2
+    again = req.tick(1.1)
+    assert {s for s, _ in again} == {2} and len(again) == 2
+    req.tick(2.2)
+    req.tick(3.3)
+    assert not req.pending and req.counters["requests_sent"] == 4 + 2 + 2  # 3 tries for the silent vehicle

@@ -21,7 +21,7 @@ import pytest
 
 from bridge.demo import consensus_errors, read_truth
 from bridge.fly import FlightController, FlyConfig, ScriptedPolicy
-from bridge.gateway import Edge, Gateway, GatewayConfig
+from bridge.gateway import Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.links import dialect
 from bridge.replay import TlogWriter, plot_cycles, replay, write_cycles_csv
 from sim.attacks import AttackConfig, BiasAttack
@@ -70,7 +70,8 @@ def flight(tmp_path_factory):
         fcfg = FlyConfig(time_scale=SPEEDUP)
         ctl = FlightController(gw, ScriptedPolicy(fcfg), fcfg)
         rec = TlogWriter(out / "live.tlog")
-        edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[ctl], recorder=rec)
+        req = StreamRequester()
+        edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[req, ctl], recorder=rec)
         edge.keep_cycles = True
         await edge.start()
         port = edge.links[0].local_port
@@ -84,11 +85,11 @@ def flight(tmp_path_factory):
             sent = await loop.run_in_executor(None, _junk, port)
             await asyncio.wait_for(run, FLY_S + 20)
         rec.close()
-        return edge, ctl, sent
+        return edge, ctl, sent, req
 
-    edge, ctl, sent = asyncio.run(main())
+    edge, ctl, sent, req = asyncio.run(main())
     header, t_s, pos = read_truth(out / "truth.jsonl")
-    return {"edge": edge, "ctl": ctl, "sent": sent, "out": out, "header": header, "t_s": t_s, "pos": pos,
+    return {"edge": edge, "ctl": ctl, "sent": sent, "req": req, "out": out, "header": header, "t_s": t_s, "pos": pos,
             "rows": consensus_errors(edge.cycles, header, t_s, pos)}
 
 
@@ -129,6 +130,7 @@ def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
     ctl, pos = flight["ctl"], flight["pos"]
     assert all(ctl.phase(s) == "fly" for s in range(1, N + 1)), {s: ctl.phase(s) for s in range(1, N + 1)}
     assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0 and ctl.counters["reengaged"] == 0
+    assert flight["req"].counters["requests_acked"] == 2 * N and not flight["req"].pending  # streams asked for and granted
     lm = np.asarray(LANDMARKS)
     for s in range(1, N + 1):
         if s in LIARS:
