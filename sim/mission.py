@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.attacks import AttackConfig, attack_from_dict
+from sim.attacks import AttackConfig, attack_from_dict, check_attack_dim
 from sim.scenarios import SCENARIOS
 
 __all__ = ["Mission", "MissionFileError", "load_mission", "mission_from_dict"]
@@ -78,7 +78,7 @@ class Mission:
     sensor_noise: float = 0.0
     """Std of the Gaussian noise on perceived positions, world units."""
     seed: int | None = None
-    """Seed for the first reset, if any."""
+    """Seed of the env's generators (applied by :meth:`make_env` / :meth:`parallel_env`), if any."""
     scenario_args: tuple[tuple[str, Any], ...] = ()
     """The scenario's own arguments, as (name, value) pairs."""
     landmarks: tuple[tuple[float, float], ...] | None = None
@@ -102,21 +102,43 @@ class Mission:
             kw["n_agents"] = self.n_agents
         return kw
 
+    def _seeded(self, kw: dict[str, Any]) -> dict[str, Any]:
+        """The file's ``seed`` as the env's generator (unless the caller passed one)."""
+        if self.seed is not None and kw.get("generator") is None:
+            import torch
+
+            kw["generator"] = torch.Generator(device=kw.get("device", "cpu")).manual_seed(self.seed)
+        return kw
+
     def make_env(self, n_envs: int = 1, **overrides: Any):
-        """``sim.make_env`` for this mission; ``overrides`` replace file values (e.g. ``fusion=``, ``device=``)."""
+        """``sim.make_env`` for this mission; ``overrides`` replace file values (e.g. ``fusion=``, ``device=``).
+
+        With a ``seed`` in the file the env's generators are seeded from it, so ``reset()``
+        without a seed gives the same episodes as ``reset(seed=mission.seed)``.
+        """
         from sim.env import make_env
 
         kw = self.env_kwargs()
         kw.update(overrides)
-        return make_env(self.scenario, n_envs=n_envs, **kw)
+        try:
+            return make_env(self.scenario, n_envs=n_envs, **self._seeded(kw))
+        except MissionFileError:
+            raise
+        except ValueError as exc:  # e.g. an attack that does nothing in this env: say which file
+            raise _err(self.source, str(exc)) from None
 
     def parallel_env(self, **overrides: Any):
-        """``sim.parallel_env`` for this mission; ``overrides`` replace file values."""
+        """``sim.parallel_env`` for this mission; ``overrides`` replace file values; the file's ``seed`` applies."""
         from sim.pettingzoo_env import parallel_env
 
         kw = self.env_kwargs()
         kw.update(overrides)
-        return parallel_env(self.scenario, **kw)
+        try:
+            return parallel_env(self.scenario, **self._seeded(kw))
+        except MissionFileError:
+            raise
+        except ValueError as exc:
+            raise _err(self.source, str(exc)) from None
 
 
 def _err(source: str, msg: str) -> MissionFileError:
@@ -222,10 +244,22 @@ def mission_from_dict(data: Mapping[str, Any], source: str = "") -> Mission:
             attack = attack_from_dict(data["attack"], where="attack")
         except ValueError as exc:
             raise _err(source, str(exc)) from None
+        try:
+            check_attack_dim(attack, scen.dim_p, where="attack")
+        except ValueError as exc:
+            raise _err(source, str(exc)) from None
         if attack.malicious is not None:
             bad = [i for i in attack.malicious if i >= scen.n_agents]
             if bad:
                 raise _err(source, f"attack.malicious: indices {bad} out of range for {scen.n_agents} agents")
+            outside = [i for i in attack.malicious if not bool(scen.swarm[i])]
+            if outside:
+                swarm = [scen.agent_names[i] for i in range(scen.n_agents) if bool(scen.swarm[i])]
+                raise _err(
+                    source,
+                    f"attack.malicious: agent {outside[0]} ({scen.agent_names[outside[0]]}) is not in the reporting "
+                    f"swarm {swarm}; only the swarm's reports are attacked",
+                )
 
     return Mission(
         scenario=scenario,
@@ -251,7 +285,7 @@ def load_mission(path: str | Path) -> Mission:
     except OSError as exc:
         raise _err(str(p), f"cannot read ({exc.strerror or exc})") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        data = tomllib.loads(raw.decode("utf-8-sig"))  # -sig: drop a UTF-8 byte-order mark (Windows editors)
     except UnicodeDecodeError:
         raise _err(str(p), "not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:

@@ -98,3 +98,64 @@ def test_predator_prey_n_agents_sets_adversaries(tmp_path):
     m = load_mission(p)
     env = m.make_env()
     assert env.agent_names == ("adversary_0", "adversary_1", "adversary_2", "adversary_3", "agent_0", "agent_1")
+
+
+# --- review findings ------------------------------------------------------------------------------
+PP = '[mission]\nscenario = "predator_prey"\nn_agents = 4\n'
+
+
+@pytest.mark.parametrize(
+    "text,field",
+    [
+        # finding 2: vectors must be 2-D, caught at load time with the file and field
+        (GOOD + '[attack]\nmodel = "replacement"\nvalue = [1.0, 2.0, 3.0]\nmalicious = [0]\n', "attack.value has 3 coordinates"),
+        (GOOD + '[attack]\nmodel = "self_position"\noffset = [1.0]\nmalicious = [0]\n', "attack.offset has 1 coordinates"),
+        (GOOD + '[attack]\nmodel = "colluding"\ndirection = [1.0, 0.0, 0.0]\nmalicious = [0]\n', "attack.direction has 3"),
+        (GOOD + '[attack]\nmodel = "on_off"\nmalicious = [0]\n[attack.inner]\nmodel = "replacement"\nvalue = [1.0]\n',
+         "attack.inner.value has 1"),
+        # finding 10: only the swarm (predators) reports; values must be finite and bounded
+        (PP + '[attack]\nmodel = "bias"\nmalicious = [3]\n', "attack.malicious: agent 3 (agent_0) is not in the reporting swarm"),
+        (GOOD + '[attack]\nmodel = "bias"\nmu = 1e308\nsigma = 1e308\nmalicious = [0]\n', "MAX_ATTACK_ABS"),
+        (GOOD + "n_agents = 5000\n", "mission.n_agents must be <= 1024"),
+    ],
+)
+def test_more_bad_files_name_the_field(tmp_path, text, field):
+    p = _write(tmp_path, text)
+    with pytest.raises(MissionFileError) as exc:
+        load_mission(p)
+    msg = str(exc.value)
+    assert msg.startswith(str(p)) and field in msg, msg
+
+
+def test_utf8_bom_is_accepted(tmp_path):
+    # finding 10: files saved by Windows editors start with a byte-order mark
+    p = tmp_path / "bom.toml"
+    p.write_bytes(b"\xef\xbb\xbf" + (GOOD + "n_agents = 4\n").encode())
+    assert load_mission(p).n_agents == 4
+
+
+def test_file_seed_is_applied(tmp_path):
+    # finding 9: Mission.make_env()/parallel_env() use the file's seed
+    p = _write(tmp_path, GOOD + 'seed = 1234\nsensor_noise = 0.05\n[attack]\nmodel = "bias"\nfraction = 0.34\n')
+    m = load_mission(p)
+    ref = m.make_env(n_envs=3, generator=torch.Generator())  # caller's generator wins
+    expect = ref.reset(seed=1234)
+    torch.testing.assert_close(m.make_env(n_envs=3).reset(), expect, rtol=0, atol=0)
+    a, b = m.parallel_env(), m.parallel_env()
+    oa, _ = a.reset()
+    ob, _ = b.reset()
+    ref_pz = m.parallel_env(generator=torch.Generator())
+    oref, _ = ref_pz.reset(seed=1234)
+    for agent in oa:
+        assert (oa[agent] == ob[agent]).all() and (oa[agent] == oref[agent]).all()
+
+
+def test_env_level_errors_name_the_file(tmp_path):
+    # finding 3 from a file: a stealthy attack with exact sensors would do nothing
+    p = _write(tmp_path, GOOD + '[attack]\nmodel = "stealthy"\nmalicious = [0]\n')
+    m = load_mission(p)  # the SITL may add its own peer noise, so the file itself loads
+    with pytest.raises(MissionFileError, match=r"bad\.toml: attack\.spread_floor"):
+        m.make_env()
+    with pytest.raises(MissionFileError, match=r"bad\.toml: attack\.spread_floor"):
+        m.parallel_env()
+    assert m.make_env(sensor_noise=0.1).sensor_noise == 0.1
