@@ -7,7 +7,7 @@ Box(0, 1, (5,)) actions, and truncation of every agent after ``max_cycles``.
 
 ``infos[agent]`` holds ``malicious`` (bool) and ``attack`` (the AttackConfig or
 None) — for evaluation only, never in the observation — and ``collisions`` (int), plus ``true_obs`` (float32 array) when
-the communication path is active (an attack or sensor noise is configured).
+the communication path is active (an attack or sensor noise is configured), in ``reset()``'s infos as in ``step()``'s.
 """
 
 from __future__ import annotations
@@ -105,14 +105,16 @@ class SwarmParallelEnv(ParallelEnv):
         return {a: arr[i, : self._env.obs_dims[i]].copy() for i, a in enumerate(self.possible_agents)}
 
     def _infos(self, info: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+        """Per-agent infos; ``info`` None = at reset (no collisions yet, true_obs of the reset state)."""
         mal = self._env.malicious[0].tolist()
         coll = info["collisions"][0].tolist() if info is not None else [0] * len(self.possible_agents)
         attack = self._env.attack
         out = {
             a: {"malicious": bool(mal[i]), "attack": attack, "collisions": int(coll[i])} for i, a in enumerate(self.possible_agents)
         }
-        if info is not None and self._env.comm_active:
-            true_obs = info["true_obs"][0].detach().to("cpu", torch.float32).numpy()
+        if self._env.comm_active:
+            src = info["true_obs"] if info is not None else self._env._last_true_obs
+            true_obs = src[0].detach().to("cpu", torch.float32).numpy()
             for i, a in enumerate(self.possible_agents):
                 out[a]["true_obs"] = true_obs[i, : self._env.obs_dims[i]].copy()
         return out

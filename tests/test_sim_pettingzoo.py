@@ -78,3 +78,25 @@ def test_same_trajectory_as_mpe2_parallel_env():
             np.testing.assert_allclose(obs[a], ref_obs[a], atol=1e-5)
             assert abs(rew[a] - ref_rew[a]) < 1e-5
         assert trunc == ref_trunc
+
+
+def test_reset_and_step_infos_have_the_same_keys():
+    # review finding 12: true_obs in reset() infos too (when the comm path is on), never when it is off
+    for kwargs, has_true in [({"attack": {"model": "bias", "malicious": [0]}}, True), ({"sensor_noise": 0.1}, True), ({}, False)]:
+        env = sim.parallel_env("predator_prey", **kwargs)
+        obs, infos = env.reset(seed=0)
+        _, _, _, _, step_infos = env.step({a: 0 for a in env.agents})
+        for a in env.possible_agents:
+            assert set(infos[a]) == set(step_infos[a]), (kwargs, a)
+            assert ("true_obs" in infos[a]) == has_true
+            if has_true:
+                assert infos[a]["true_obs"].shape == obs[a].shape == env.observation_space(a).shape
+                honest_prey = a == "agent_0" and "attack" in kwargs  # the prey hears only prey: exact
+                assert np.array_equal(infos[a]["true_obs"], obs[a]) == honest_prey, (kwargs, a)
+    # at reset, true_obs is the observation of the true state: the clean env's
+    env = sim.parallel_env("cooperative_navigation", attack={"model": "bias", "malicious": [1]})
+    clean = sim.parallel_env("cooperative_navigation")
+    _, infos = env.reset(seed=3)
+    clean_obs, _ = clean.reset(seed=3)
+    for a in clean_obs:
+        np.testing.assert_array_equal(infos[a]["true_obs"], clean_obs[a])
