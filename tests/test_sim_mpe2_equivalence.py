@@ -10,7 +10,10 @@ penalties, captures and (prey near the edge) boundary penalties all happen.
 - float32 (the default), free-running: 1e-5 for N=3. For N=9 the stiff soft
   contacts amplify float32 rounding over 25 steps (measured up to ~2e-4), so
   the float32 N=9 check re-synchronises the state from mpe2 before every step
-  and then requires 1e-5 for that step.
+  and then requires 1e-5 for that step; so does the float32 3v1 run whose agents start
+  on the obstacles (agent-obstacle contacts), measured up to ~7e-5 free-running.
+- The paper's predator-prey setup (3 predators, 1 prey, 2 obstacles) is checked as well,
+  with starts that make agent-obstacle contacts happen (asserted from mpe2's own state).
 """
 
 import numpy as np
@@ -34,7 +37,7 @@ def _mpe(name: str, n: int, continuous: bool):
     )
 
 
-def _run(name: str, n: int, continuous: bool, crowded: bool, seed: int, dtype=torch.float64, resync=False) -> dict:
+def _run(name: str, n: int, continuous: bool, crowded: bool, seed: int, dtype=torch.float64, resync=False, on_obstacles=False) -> dict:
     tol = 1e-7 if dtype == torch.float64 else 1e-5
     obs_tol = 1e-6 if dtype == torch.float64 else 1e-5
     envs = []
@@ -52,13 +55,21 @@ def _run(name: str, n: int, continuous: bool, crowded: bool, seed: int, dtype=to
             if name == "predator_prey":
                 w.agents[-1].state.p_pos = np.array([0.93, -0.2])  # prey near the edge ...
                 w.agents[0].state.p_pos = np.array([0.84, -0.2])  # ... touched by a predator
+    if on_obstacles:
+        # every agent starts within 0.2 of an obstacle (size 0.2): agent-obstacle contacts
+        for pe in envs:
+            w = pe.unwrapped.world
+            for i, a in enumerate(w.agents):
+                a.state.p_pos = w.landmarks[i % len(w.landmarks)].state.p_pos + rng.uniform(-0.2, 0.2, 2)
     agent_pos = np.stack([np.stack([a.state.p_pos for a in pe.unwrapped.world.agents]) for pe in envs])
     lm_pos = np.stack([np.stack([lm.state.p_pos for lm in pe.unwrapped.world.landmarks]) for pe in envs])
     ours = sim.make_env(name, n_envs=B, continuous_actions=continuous, dtype=dtype, **kw)
     assert ours.agent_names == tuple(envs[0].possible_agents)
     obs = ours.set_state(torch.tensor(agent_pos), None, torch.tensor(lm_pos))
     mpe_obs = [{ag: pe.unwrapped.observe(ag) for ag in pe.agents} for pe in envs]
-    stats = {"collisions": 0, "max_err": 0.0, "rewards": []}
+    stats = {"collisions": 0, "max_err": 0.0, "rewards": [], "obstacle_contacts": 0}
+    sizes = np.array([a.size for a in envs[0].unwrapped.world.agents])
+    lm_sizes = np.array([lm.size for lm in envs[0].unwrapped.world.landmarks])
 
     def mpe_state():
         pos = np.stack([np.stack([a.state.p_pos for a in pe.unwrapped.world.agents]) for pe in envs])
@@ -97,6 +108,10 @@ def _run(name: str, n: int, continuous: bool, crowded: bool, seed: int, dtype=to
         compare(obs, rew, mpe_rew)
         assert done.tolist() == done_flags == [t == STEPS - 1] * B
         stats["collisions"] += int(info["collisions"].sum())
+        pos = mpe_state()[0].numpy()  # (B, N, 2): agents overlapping a colliding landmark in mpe2's own state
+        if lm_sizes.size and name == "predator_prey":
+            gap = np.linalg.norm(pos[:, :, None] - lm_pos[:, None], axis=-1) - (sizes[:, None] + lm_sizes[None])
+            stats["obstacle_contacts"] += int((gap < 0).sum())
         stats["rewards"].append(rew)
     return stats
 
@@ -122,3 +137,17 @@ def test_matches_mpe2_float32(name, n, continuous):
     for crowded in (False, True):
         stats = _run(name, n, continuous, crowded=crowded, seed=10 * n + crowded, dtype=torch.float32, resync=n > 3)
     assert stats["collisions"] > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("continuous", [False, True], ids=["discrete", "continuous"])
+def test_matches_mpe2_predator_prey_3v1(continuous, dtype):
+    # the paper's predator-prey setup: 3 predators, 1 prey, 2 obstacles (mpe2 simple_tag_v3 defaults)
+    _run("predator_prey", 4, continuous, crowded=False, seed=40, dtype=dtype)
+    stats = _run("predator_prey", 4, continuous, crowded=True, seed=41, dtype=dtype)
+    assert stats["collisions"] > 0
+    prey = torch.stack(stats["rewards"])[..., -1]
+    assert ((prey % 10).abs() > 1e-3).any()  # boundary penalty
+    # float32 through stiff agent-obstacle contacts drifts like N=9 (~7e-5 over 25 steps): per-step check
+    stats = _run("predator_prey", 4, continuous, crowded=False, seed=42, dtype=dtype, on_obstacles=True, resync=dtype == torch.float32)
+    assert stats["obstacle_contacts"] > 0  # agent-obstacle contact forces were exercised
