@@ -271,10 +271,38 @@ def report(name: str, folder: Path, jobs: list[tuple[str, int, TrainConfig]]) ->
             for key in ("reward_mean", "reward_final"):
                 gap = (results[s.label][key] - ref[key]) / abs(ref[key]) if ref[key] else float("nan")
                 results[s.label][f"gap_vs_clean_{key.split('_')[1]}"] = gap
-    (folder / "results.json").write_text(json.dumps({"experiment": name, "title": exp.title, "results": results}, indent=2))
-    _plot(folder / "curves.png", exp.title, curves)
-    (folder / "table.md").write_text(_table(exp, results))
+    ref = random_reference(exp)
+    (folder / "results.json").write_text(json.dumps({"experiment": name, "title": exp.title, "results": results,
+                                                     "random_policy": ref}, indent=2))
+    _plot(folder / "curves.png", exp.title, curves, ref)
+    (folder / "table.md").write_text(_table(exp, results, ref))
     return folder
+
+
+def random_reference(exp: Experiment, episodes: int = 256, seed: int = 0) -> dict[str, float]:
+    """Mean per-agent return of a uniform random policy, attack-free, for each team size of ``exp``."""
+    import torch
+
+    from agents.policies import RandomPolicy
+    from agents.train import build_env
+
+    out: dict[str, float] = {}
+    for s in exp.settings:
+        fields = {**exp.base, **s.overrides, "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
+                  "defense": "none", "n_envs": episodes, "progress": False}
+        cfg = TrainConfig.from_dict(fields)
+        key = f"N={cfg.agents}"
+        if key in out:
+            continue
+        env, team = build_env(cfg, torch.Generator().manual_seed(seed))
+        pol = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed))
+        obs = env.reset(seed=seed)
+        ret = torch.zeros(env.n_envs, env.n_agents)
+        for _ in range(env.max_cycles):
+            obs, r, done, _ = env.step(pol.act(obs))
+            ret += r
+        out[key] = float(ret[:, team].mean())
+    return out
 
 
 def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
@@ -288,7 +316,7 @@ def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
     return out
 
 
-def _plot(path: Path, title: str, curves: dict) -> None:
+def _plot(path: Path, title: str, curves: dict, ref: dict[str, float] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -298,6 +326,9 @@ def _plot(path: Path, title: str, curves: dict) -> None:
     for label, (x, m, s) in curves.items():
         ax.plot(x, m, lw=1.3, label=label)
         ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], alpha=0.15)
+    for k, v in (ref or {}).items():
+        ax.axhline(v, color="grey", ls="--", lw=0.8)
+        ax.annotate(f"random policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
     ax.set_xlabel("training episode")
     ax.set_ylabel("mean episode reward (per agent)")
     ax.set_title(title, fontsize=9)
@@ -312,7 +343,7 @@ def _fmt(m: float, s: float) -> str:
     return f"{m:.1f} ± {s:.1f}"
 
 
-def _table(exp: Experiment, results: dict) -> str:
+def _table(exp: Experiment, results: dict, ref: dict[str, float] | None = None) -> str:
     lines = [f"### {exp.title}", ""]
     if exp.note:
         lines += [exp.note, ""]
@@ -328,6 +359,8 @@ def _table(exp: Experiment, results: dict) -> str:
             gap = f"{100 * r['gap_vs_clean_mean']:+.1f} % / {100 * r['gap_vs_clean_final']:+.1f} %"
         lines.append(f"| {s.label} | {r['seeds']} | {r['episodes']} | {_fmt(r['reward_mean'], r['reward_mean_std'])} | "
                      f"{_fmt(r['reward_final'], r['reward_final_std'])} | {s.paper if s.paper is not None else '–'} | {gap} |")
+    for k, v in (ref or {}).items():
+        lines.append(f"| random policy, {k}, no attack (reference) | – | – | {v:.1f} | {v:.1f} | – | – |")
     lines += ["", "Rewards: team mean per-agent episode return, mpe2 conventions (± = std over seeds). "
               "The paper's reward convention is not stated; compare orderings and gaps, not absolute values.", ""]
     return "\n".join(lines)
