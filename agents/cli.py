@@ -126,6 +126,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(None, help="parallel processes (default: CPU count)"),
         backend: str = typer.Option("local", help="local | ray"),
         out: Path = typer.Option(Path("runs/experiments")),
+        only: list[str] = typer.Option(None, "--only", help="run only settings whose label contains this (repeatable)"),
     ) -> None:
         """Run one of the paper's experiments; writes curves.png, table.md, results.json."""
         from agents.experiments import list_experiments, run_experiment
@@ -136,7 +137,7 @@ def register(app: typer.Typer) -> None:
             return
         try:
             folder = run_experiment(name, quick=quick, seeds=seeds, episodes=episodes, workers=workers,
-                                    backend=backend, out_dir=out)
+                                    backend=backend, out_dir=out, only=tuple(only) if only else None)
         except (ValueError, RuntimeError) as exc:
             _fail(str(exc))
         typer.echo(str(folder))

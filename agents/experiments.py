@@ -135,8 +135,12 @@ EXPERIMENTS: dict[str, Experiment] = {
 
 # --- running ------------------------------------------------------------------------------------
 def plan(name: str, *, quick: bool = False, seeds: int | None = None, episodes: int | None = None,
-         out_dir: str | Path = "runs/experiments", extra: dict | None = None) -> tuple[Path, list[tuple[str, int, TrainConfig]]]:
-    """The experiment's folder and its ``(label, seed, TrainConfig)`` jobs (validated before anything runs)."""
+         out_dir: str | Path = "runs/experiments", extra: dict | None = None,
+         only: tuple[str, ...] | None = None) -> tuple[Path, list[tuple[str, int, TrainConfig]]]:
+    """The experiment's folder and its ``(label, seed, TrainConfig)`` jobs (validated before anything runs).
+
+    ``only``: keep the settings whose label contains one of these substrings (the
+    table still lists the others, as "not run")."""
     try:
         exp = EXPERIMENTS[name]
     except KeyError:
@@ -147,7 +151,10 @@ def plan(name: str, *, quick: bool = False, seeds: int | None = None, episodes: 
     n_ep = episodes if episodes is not None else (exp.quick_episodes if quick else exp.episodes)
     folder = Path(out_dir) / (name + ("-quick" if quick else ""))
     jobs = []
-    for s in exp.settings:
+    settings = [s for s in exp.settings if not only or any(o in s.label for o in only)]
+    if not settings:
+        raise ValueError(f"only={list(only or ())} matches no setting of {name}; labels: {[s.label for s in exp.settings]}")
+    for s in settings:
         for seed in range(n_seeds):
             fields = {**exp.base, **s.overrides, **(exp.quick_overrides if quick else {}), **(extra or {})}
             fields.update(episodes=n_ep, seed=seed, progress=False, out_dir=str(folder / "runs"),
@@ -174,7 +181,8 @@ def _run_one(cfg: TrainConfig) -> str:
 
 def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, workers: int | None = None,
                    backend: str = "local", episodes: int | None = None, out_dir: str | Path = "runs/experiments",
-                   extra: dict | None = None, progress: bool = True, skip_existing: bool = True) -> Path:
+                   extra: dict | None = None, progress: bool = True, skip_existing: bool = True,
+                   only: tuple[str, ...] | None = None) -> Path:
     """Train the experiment's grid and write its curves, table and results; returns its folder.
 
     ``backend``: "local" (a ``multiprocessing`` pool of ``workers`` processes,
@@ -183,7 +191,7 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
-    folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra)
+    folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra, only=only)
     folder.mkdir(parents=True, exist_ok=True)
     todo = [cfg for _, _, cfg in jobs if not (skip_existing and (Path(cfg.out_dir) / cfg.run_name / "summary.json").exists())]
     if todo:
