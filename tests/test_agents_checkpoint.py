@@ -103,6 +103,10 @@ def test_experiment_grid_and_report(tmp_path):
     assert {c.malicious for _, _, c in jobs if c.agents == 5 and c.attack == "bias"} == {2}
     with pytest.raises(ValueError, match="unknown experiment"):
         plan("nope")
+    _, part = plan("fig5", quick=True, out_dir=tmp_path, only=("N=3",))
+    assert len(part) == 3 * 2 and {c.agents for _, _, c in part} == {3}
+    with pytest.raises(ValueError, match="matches no setting"):
+        plan("fig5", only=("N=11",))
     folder = run_experiment("fig7", quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False,
                             extra={"n_envs": 8})
     table = (folder / "table.md").read_text()
