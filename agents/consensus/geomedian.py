@@ -1,24 +1,26 @@
-"""Exact, batched geometric median (and the weighted coordinate-wise median it starts from).
+"""Exact, batched geometric median (and the weighted coordinate-wise median).
 
 The geometric median of points ``x_1..x_n`` with weights ``w_i >= 0`` minimises
 ``F(y) = sum_i w_i * ||y - x_i||``. ``F`` is convex; its minimiser is unique unless
 the points are collinear (then it can be any point of a segment).
 
-Solver (per problem, all problems at once in torch):
+Solver (all problems at once, in a batch-last layout ``(d, n, problems)``):
 
-1. centre every problem at its weighted coordinate-wise median ``c`` (this keeps
-   float32 accurate: the honest cluster sits near 0 even when liars are 1e3 away);
-2. exact data-point test: a data point ``x_k`` is *the* minimiser iff
+1. start at the medoid (the data point of least F) and centre the problem there
+   (this keeps float32 accurate: the honest cluster sits near 0 even when liars are
+   1e3 away). Exact data-point certificate: ``x_k`` is *the* minimiser iff
    ``|| sum_{x_i != x_k} w_i (x_i - x_k)/||x_i - x_k|| || <= sum_{x_i == x_k} w_i``
-   (the sub-gradient condition, Lemma 1's eq. 19).  For ``n <= ALL_POINTS_MAX_N``
-   every point is tested up front; otherwise the points nearest to the iterate are
-   tested during and after the iterations.  Medians sit exactly on a data point
-   very often with liars present (65 % of problems at N=3), which is where plain
-   Weiszfeld crawls;
-3. for the rest, safeguarded Newton steps (the Hessian is
-   ``sum_i w_i/d_i (I - u_i u_i^T)``) with a Weiszfeld / Vardi-Zhang step as the
-   fallback whenever Newton does not decrease ``F``; converged problems leave the
-   active set, so stragglers do not slow the batch down.
+   (the sub-gradient condition, eq. 19 of Lemma 1's proof); if the median is a data
+   point it is the medoid. Medians sit exactly on a data point very often with liars
+   present (65 % of problems at N=3), which is where plain Weiszfeld crawls;
+2. otherwise leave the medoid by the minimiser of its local cone + quadratic model
+   (d = 2) or the Vardi-Zhang step, then safeguarded Newton steps (Hessian
+   ``sum_i w_i/d_i (I - u_i u_i^T)``) with a batched backtracking line search and the
+   Vardi-Zhang step as the last resort, every candidate judged by the exact,
+   cancellation-free change of F;
+3. the data point nearest to the iterate is re-tested now and then and at
+   convergence; a converged iterate stuck beside near-coincident points is tested
+   with them merged and jumps off if that fails; converged problems leave the batch.
 
 Shapes: ``points (..., n, d)``, ``weights``/``mask`` ``(..., n)``, result ``(..., d)``.
 """
@@ -39,8 +41,6 @@ __all__ = [
     "prepare_inputs",
 ]
 
-#: below this n the median distance (the scale) is found by repeated minima, above by a sort
-ALL_POINTS_MAX_N = 12
 #: pairwise-distance elements held at once when finding the medoid
 MEDOID_CHUNK = 1 << 22
 #: Newton step lengths tried at once (batched backtracking)
@@ -384,23 +384,6 @@ def _onehot_min(v: Tensor) -> Tensor:
     return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
 
 
-def _lower_median0(v: Tensor, nv: Tensor) -> Tensor:
-    """Lower median along dim 0 without sorting (repeatedly extract the minimum; n <= 12).
-
-    v (n, A) with invalid entries already +big, nv (A,) count of valid -> (A,) the
-    ``(nv - 1) // 2``-th smallest value."""
-    target = torch.div(nv - 1, 2, rounding_mode="floor").to(v.dtype)
-    big = 0.25 * torch.finfo(v.dtype).max
-    out = torch.zeros(v.shape[1:], dtype=v.dtype, device=v.device)
-    v = v.clone()
-    for j in range(int(target.max()) + 1):
-        m = v.amin(0)
-        sel = 1 - (target - j).abs().clamp(max=1)  # 1 where j == target
-        out = out + sel * m
-        v = v + _onehot_min(v) * big
-    return out
-
-
 def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     """Solve ``H p = R`` with ``H = S I - sum_n pR_i u_j`` for small d, one unrolled
     Cholesky per problem on (A,) planes (far faster than batched LAPACK on tiny matrices).
@@ -484,7 +467,7 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     return p, vz
 
 
-def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_iters: int = 6) -> Tensor:
+def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_iters: int = 4) -> Tensor:
     """First step away from a data point that failed the certificate (2-D only).
 
     Minimises the local model ``eta ||s|| - R.s + 1/2 s^T H s`` (eta: weight sitting at
@@ -587,12 +570,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         c[:, a:b] = (Xc * oh).sum(1)
         dc[:, a:b] = (P * oh[None, :, :]).sum(1)  # (n, m) distances to the medoid
     # scale: the (weighted) median distance to the medoid; the honest spread
-    if not uniform:
-        scale = weighted_median_1d(dc.T, w)
-    elif n <= ALL_POINTS_MAX_N:
-        scale = _lower_median0(dc + invalid_pen, nv)
-    else:
-        scale = _median_uniform(dc.T, valid.T, nv)
+    scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
     Z = Xt - c[:, None, :]  # (d, n, M) centred
     far = (dc * valid_f).amax(0)
     scale = torch.where(scale > 0, scale, far)
