@@ -219,8 +219,8 @@ def test_physics_is_sim_physics_batched():
     pos0, vel0 = sw.pos.clone(), sw.vel.clone()
     sw.step_physics()
     damping = 1 - 0.75 ** (cfg.physics_dt_s / 0.1)
-    acc = (sw.vel_ff - vel0 * (1 - damping)) / cfg.physics_dt_s
-    acc = acc * torch.clamp(cfg.max_accel_m_s2 / torch.linalg.vector_norm(acc, dim=-1, keepdim=True), max=1.0)
+    dv = (sw.vel_ff - vel0) / cfg.physics_dt_s  # velocity change limited to max_accel, drag compensated on top
+    acc = dv * torch.clamp(cfg.max_accel_m_s2 / torch.linalg.vector_norm(dv, dim=-1, keepdim=True), max=1.0) + vel0 * damping / cfg.physics_dt_s
     ref_pos, ref_vel = physics.integrate(pos0, vel0, acc, damping=damping, dt=cfg.physics_dt_s, max_speed=cfg.max_speed_m_s)
     assert torch.allclose(sw.pos, ref_pos) and torch.allclose(sw.vel, ref_vel)
 
@@ -379,3 +379,40 @@ def test_device_is_honoured(device):
     out = sw.tick(t + 0.1)
     assert any(x.get_type() == "SWARM_PEER_REPORT" for _, x in out)
     assert float(sw.pos[0, 2]) == pytest.approx(-2.5, abs=0.1)
+
+
+def _px4_offboard_velocity(sw: Swarm, vn: float, seconds: float, i: int = 0) -> tuple[float, float]:
+    """Fly vehicle i in PX4 offboard at vn m/s north for ``seconds``; returns (speed at the end, mean speed over the last second)."""
+    t = _fly_px4(sw, i)
+    sp = _vel_sp(i, vn, 0.0, 0.0, mask=3527)
+    sw.handle(i, sp, t)
+    assert _ack(_cmd(sw, i, m.MAV_CMD_DO_SET_MODE, 1, 6, 0, now=t)) == m.MAV_RESULT_ACCEPTED
+    t = _run(sw, t, seconds - 1.0, feed=[(i, sp)])
+    p0 = float(sw.pos[i, 0])
+    _run(sw, t, 1.0, feed=[(i, sp)])
+    return float(sw.vel[i, 0]), float(sw.pos[i, 0]) - p0
+
+
+@pytest.mark.parametrize("speed", [5.0, 10.0])
+def test_commanded_speed_is_flown_above_the_old_drag_cap(speed):
+    """Review #1: the acceleration limit used to include the damping drag, so nothing flew faster than 2.86 m/s."""
+    sw = Swarm(SitlConfig(n_vehicles=1))
+    v_end, mean = _px4_offboard_velocity(sw, speed, 4.0)
+    assert v_end == pytest.approx(speed, abs=1e-3)
+    assert mean == pytest.approx(speed, rel=0.01)
+    assert abs(float(sw.vel[0, 1])) < 1e-6 and abs(float(sw.vel[0, 2])) < 1e-3
+
+
+def test_speed_is_capped_at_max_speed_and_position_targets_fly_fast():
+    cfg = SitlConfig(n_vehicles=1, max_speed_m_s=12.0)
+    v_end, mean = _px4_offboard_velocity(Swarm(cfg), 30.0, 5.0)
+    assert v_end == pytest.approx(12.0, abs=1e-3) and mean == pytest.approx(12.0, rel=0.01)
+    # a far position target (gain 1/s) is approached at the speed cap too, not at 2.86 m/s
+    ap = Swarm(SitlConfig(n_vehicles=1, autopilot="ardupilot", max_speed_m_s=8.0))
+    _cmd(ap, 0, m.MAV_CMD_DO_SET_MODE, 1, 4)
+    _cmd(ap, 0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _cmd(ap, 0, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+    t = _run(ap, 0.0, 4.0)
+    ap.handle(0, _pos_sp(0, 100.0, 0.0, -3.0), t)
+    _run(ap, t, 3.0)
+    assert float(ap.vel[0, 0]) == pytest.approx(8.0, abs=1e-3)

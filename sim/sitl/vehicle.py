@@ -154,8 +154,11 @@ class Vehicle:
         self.swarm.phase[self.index] = phase
 
     def _hold_here(self) -> None:
+        """Hold at the braking stop point (as PX4 Hold / ArduCopter's stopping point): pos + v |v| / (2 max_accel)."""
         s, i = self.swarm, self.index
-        s.target[i] = s.pos[i]
+        v = s.vel[i]
+        s.target[i] = s.pos[i] + v * (torch.linalg.vector_norm(v) / (2.0 * self.cfg.max_accel_m_s2))
+        s.target[i, 2] = torch.clamp(s.target[i, 2], max=0.0)  # never a stop point below the ground
         s.vel_ff[i] = 0.0
         s.gain[i] = self.cfg.position_gain_1_s
         self._set_phase(HOLD if s.airborne(i) else IDLE)
@@ -695,9 +698,12 @@ class Swarm:
         v_cmd = self.vel_ff + self.gain * (self.target - self.pos)  # (N, 3)
         speed = torch.linalg.vector_norm(v_cmd, dim=-1, keepdim=True)
         v_cmd = v_cmd * torch.clamp(c.max_speed_m_s / torch.clamp(speed, min=1e-9), max=1.0)
-        acc = (v_cmd - self.vel * (1.0 - self.damping)) / dt
-        anorm = torch.linalg.vector_norm(acc, dim=-1, keepdim=True)
-        acc = acc * torch.clamp(c.max_accel_m_s2 / torch.clamp(anorm, min=1e-9), max=1.0)
+        # dead-beat velocity loop: the velocity change is limited to max_accel_m_s2; the
+        # compensation of integrate's damping drag (vel * damping / dt) is not (it is what
+        # keeps a multirotor at speed), so the commanded speed is reached up to max_speed_m_s
+        dv = (v_cmd - self.vel) / dt
+        dnorm = torch.linalg.vector_norm(dv, dim=-1, keepdim=True)
+        acc = dv * torch.clamp(c.max_accel_m_s2 / torch.clamp(dnorm, min=1e-9), max=1.0) + self.vel * (self.damping / dt)
         grounded = self.pos[:, 2] >= -1e-6
         gravity = torch.tensor([0.0, 0.0, 9.81], dtype=self.dtype, device=self.device)
         # disarmed: motors off -> fall (the ground stops it); grounded & disarmed: nothing
