@@ -125,9 +125,15 @@ def test_ardupilot_guided_only_and_type_masks():
     t = _run(sw, t, 12.0, feed=[(0, _pos_sp(0, *target))])
     local = (sw.pos[0] - sw.spawn[0]).tolist()
     assert local == pytest.approx(list(target), abs=0.05)
-    # GUID_TIMEOUT (3 s): stays GUIDED, stops
+    # GUID_TIMEOUT (3 s) applies to velocity targets only: a position target is kept (no failsafe), in GUIDED
+    t = _run(sw, t, 4.0)
+    assert sw.vehicles[0].custom_mode == 4 and sw.vehicles[0].counters["offboard_failsafes"] == 0
+    assert (sw.pos[0] - sw.spawn[0]).tolist() == pytest.approx(list(target), abs=0.05)
+    # a velocity stream that stops: after 3 s the copter stops, still GUIDED
+    t = _run(sw, t, 1.0, feed=[(0, sp)])
     t = _run(sw, t, 4.0)
     assert sw.vehicles[0].custom_mode == 4 and sw.vehicles[0].counters["offboard_failsafes"] == 1
+    assert torch.linalg.vector_norm(sw.vel[0]).item() < 0.05
 
 
 def test_land_disarms_and_disarm_in_air_denied():
@@ -416,3 +422,60 @@ def test_speed_is_capped_at_max_speed_and_position_targets_fly_fast():
     ap.handle(0, _pos_sp(0, 100.0, 0.0, -3.0), t)
     _run(ap, t, 3.0)
     assert float(ap.vel[0, 0]) == pytest.approx(8.0, abs=1e-3)
+
+
+def _ap_guided_airborne(cfg: SitlConfig | None = None) -> tuple[Swarm, float]:
+    sw = Swarm(cfg or SitlConfig(n_vehicles=1, autopilot="ardupilot"))
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_SET_MODE, 1, 4)) == m.MAV_RESULT_ACCEPTED
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_ACCEPTED
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0)) == m.MAV_RESULT_ACCEPTED
+    return sw, _run(sw, 0.0, 6.0)
+
+
+def test_ardupilot_single_position_target_is_kept_past_guid_timeout():
+    """Review #2: one GUIDED position target ('fly to here') is flown to, not dropped after GUID_TIMEOUT."""
+    sw, t = _ap_guided_airborne()
+    sw.handle(0, _pos_sp(0, 30.0, 0.0, -5.0), t)  # sent once
+    t = _run(sw, t, 20.0)
+    assert (sw.pos[0] - sw.spawn[0]).tolist() == pytest.approx([30.0, 0.0, -5.0], abs=0.1)
+    assert sw.vehicles[0].counters["offboard_failsafes"] == 0 and sw.vehicles[0].custom_mode == 4
+    # position + velocity (type_mask 0xDC0 = 3520): the timeout zeroes the velocity part, the position target stays
+    pv = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 3520, 10.0, 5.0, -5.0, 1.0, 0.0, 0.0, 0, 0, 0, 0, 0)
+    sw.handle(0, pv, t)
+    t = _run(sw, t, 25.0)
+    assert sw.vehicles[0].counters["offboard_failsafes"] == 1
+    assert (sw.pos[0] - sw.spawn[0]).tolist() == pytest.approx([10.0, 5.0, -5.0], abs=0.1)
+    # PX4 flavour is unchanged: offboard needs the stream whatever it holds (COM_OF_LOSS_T -> Hold)
+    px = Swarm(SitlConfig(n_vehicles=1))
+    t = _fly_px4(px)
+    px.handle(0, _pos_sp(0, 30.0, 0.0, -5.0), t)
+    assert _ack(_cmd(px, 0, m.MAV_CMD_DO_SET_MODE, 1, 6, 0, now=t)) == m.MAV_RESULT_ACCEPTED
+    t = _run(px, t, 3.0)
+    assert px.vehicles[0].counters["offboard_failsafes"] == 1 and px.vehicles[0].custom_mode == px4_custom_mode(4, 3)
+
+
+def test_do_change_speed_sets_the_vehicle_speed_limit():
+    """Review #3: DO_CHANGE_SPEED used to be ACCEPTED and ignored."""
+    sw = Swarm(SitlConfig(n_vehicles=2))
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 1, 3.0, -1)) == m.MAV_RESULT_ACCEPTED
+    assert sw.vehicles[0].speed_limit() == (3.0, 12.0, 12.0) and sw.vehicles[1].speed_limit() == (12.0, 12.0, 12.0)
+    v_end, mean = _px4_offboard_velocity(sw, 8.0, 4.0)
+    assert v_end == pytest.approx(3.0, abs=1e-3) and mean == pytest.approx(3.0, rel=0.01)  # 8 m/s commanded, 3 flown
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 1, -1)) == m.MAV_RESULT_ACCEPTED  # -1: no change
+    assert sw.vehicles[0].speed_limit()[0] == 3.0
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 2, 0.5)) == m.MAV_RESULT_ACCEPTED  # climb speed
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 1, 50.0)) == m.MAV_RESULT_ACCEPTED  # capped at max_speed_m_s
+    assert sw.vehicles[0].speed_limit() == (12.0, 0.5, 12.0)
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 2, -2)) == m.MAV_RESULT_ACCEPTED  # -2: default
+    assert sw.vehicles[0].speed_limit() == (12.0, 12.0, 12.0)
+    for bad in ((1, 0.0), (1, -5.0), (7, 2.0)):
+        assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, *bad)) == m.MAV_RESULT_DENIED
+    assert _ack(_cmd(sw, 0, m.MAV_CMD_DO_CHANGE_SPEED, 1, NAN)) == m.MAV_RESULT_DENIED
+    assert sw.vehicles[0].counters["rx_nan"] == 1
+    # climb limit applies to takeoff
+    up = Swarm(SitlConfig(n_vehicles=1))
+    _cmd(up, 0, m.MAV_CMD_DO_CHANGE_SPEED, 2, 0.5)
+    _cmd(up, 0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _cmd(up, 0, m.MAV_CMD_NAV_TAKEOFF, NAN, NAN, NAN, NAN, NAN, NAN, NAN)
+    _run(up, 0.0, 1.0)
+    assert -float(up.vel[0, 2]) == pytest.approx(0.5, abs=1e-3)

@@ -384,9 +384,28 @@ class Vehicle:
                 self.set_interval(mid, max(us * 1e-6, 1e-3), now)
             return [self._ack(msg, cmd, _ACK)]
         if cmd == m.MAV_CMD_DO_CHANGE_SPEED:
-            return [self._ack(msg, cmd, _ACK)]
+            return [self._ack(msg, cmd, self._change_speed(p[0], p[1]))]
         self.counters["commands_unsupported"] += 1
         return [self._ack(msg, cmd, _UNSUPPORTED)]
+
+    def _change_speed(self, kind: float, speed: float) -> int:
+        """MAV_CMD_DO_CHANGE_SPEED: param1 SPEED_TYPE (0 air / 1 ground = horizontal, 2 climb, 3 descent),
+        param2 m/s (-1 no change, -2 back to the default ``max_speed_m_s``); capped at ``max_speed_m_s``."""
+        if not _is_finite(kind, speed):
+            self.counters["rx_nan"] += 1
+            return _DENIED
+        if kind not in (0.0, 1.0, 2.0, 3.0) or not (speed > 0 or speed in (-1.0, -2.0)):
+            return _DENIED
+        if speed == -1.0:
+            return _ACK
+        col = 0 if kind <= 1.0 else int(kind) - 1
+        cap = self.cfg.max_speed_m_s
+        self.swarm.speed_limits[self.index, col] = cap if speed == -2.0 else min(float(speed), cap)
+        return _ACK
+
+    def speed_limit(self) -> tuple[float, float, float]:
+        """Current (horizontal, climb, descent) speed limits, m/s."""
+        return tuple(self.swarm.speed_limits[self.index].tolist())  # type: ignore[return-value]
 
     def set_interval(self, mid: int, interval_s: float, now: float) -> None:
         """Send stream ``mid`` every ``interval_s`` simulated seconds from ``now`` (inf = off)."""
@@ -514,6 +533,9 @@ class Vehicle:
         s.gain[i] = torch.tensor(gain, dtype=s.dtype, device=s.device)
         if yaw is not None:
             self.yaw_rad = math.remainder(float(yaw), 2 * math.pi)
+        # PX4: offboard needs the setpoint stream whatever it holds; ArduCopter's GUID_TIMEOUT applies to
+        # velocity (and acceleration) targets only: a position target is kept until reached
+        s.sp_timeout[i] = self.px4 or any(use_vel)
         self._set_phase(SETPOINT)
 
     # ---- events from the physics tick --------------------------------------------
@@ -532,10 +554,23 @@ class Vehicle:
 
     def on_offboard_loss(self) -> None:
         self.counters["offboard_failsafes"] += 1
-        self.pending = None
+        sp, self.pending = self.pending, None
         if self.px4:
             self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_LOITER  # failsafe: Hold
-        self._hold_here()  # ArduPilot stays in GUIDED and stops
+            self._hold_here()
+            return
+        # ArduCopter stays in GUIDED: velocity targets are zeroed (GUID_TIMEOUT); a position part is kept
+        if sp is not None and any(sp[2]):
+            s, i, kp = self.swarm, self.index, self.cfg.position_gain_1_s
+            keep = torch.tensor(sp[2], dtype=torch.bool, device=s.device)
+            v = s.vel[i]
+            stop = s.pos[i] + v * (torch.linalg.vector_norm(v) / (2.0 * self.cfg.max_accel_m_s2))
+            s.target[i] = torch.where(keep, s.target[i], stop)
+            s.vel_ff[i] = 0.0
+            s.gain[i] = kp
+            s.sp_timeout[i] = False  # flies on to the position target, no further timeout
+            return
+        self._hold_here()  # velocity-only: stops
 
     # ---- params ----------------------------------------------------------------------
     def _default_params(self) -> dict[str, float]:
@@ -666,6 +701,10 @@ class Swarm:
         self.intervals = torch.tensor([[_default_interval(cfg, mid) for mid in _STREAM_IDS]] * n, dtype=self.dtype, device=self.device)
         self.next_due = torch.zeros(n, len(_STREAM_IDS), dtype=self.dtype, device=self.device)
         self.last_setpoint_t = torch.full((n,), -math.inf, dtype=self.dtype, device=self.device)
+        self.sp_timeout = torch.ones(n, dtype=torch.bool, device=self.device)
+        """(N,) the active setpoint falls under the offboard-loss timeout (PX4: always; ArduCopter: velocity targets only)."""
+        self.speed_limits = torch.full((n, 3), cfg.max_speed_m_s, dtype=self.dtype, device=self.device)
+        """(N, 3) per-vehicle horizontal / climb / descent speed limits, m/s (MAV_CMD_DO_CHANGE_SPEED; <= max_speed_m_s)."""
         self.vehicles = [Vehicle(self, i) for i in range(n)]
         self.truth_log = truth_log
         if truth_log is not None:
@@ -696,6 +735,10 @@ class Swarm:
         c = self.cfg
         dt = c.physics_dt_s
         v_cmd = self.vel_ff + self.gain * (self.target - self.pos)  # (N, 3)
+        lim = self.speed_limits  # (N, 3): horizontal, up, down (DO_CHANGE_SPEED)
+        hspeed = torch.linalg.vector_norm(v_cmd[:, :2], dim=-1, keepdim=True)
+        v_cmd = torch.cat([v_cmd[:, :2] * torch.clamp(lim[:, :1] / torch.clamp(hspeed, min=1e-9), max=1.0),
+                           torch.maximum(torch.minimum(v_cmd[:, 2:], lim[:, 2:]), -lim[:, 1:2])], dim=-1)
         speed = torch.linalg.vector_norm(v_cmd, dim=-1, keepdim=True)
         v_cmd = v_cmd * torch.clamp(c.max_speed_m_s / torch.clamp(speed, min=1e-9), max=1.0)
         # dead-beat velocity loop: the velocity change is limited to max_accel_m_s2; the
@@ -732,7 +775,7 @@ class Swarm:
             self.vehicles[i].on_rtl_home()
         for i in landed.nonzero().flatten().tolist():
             self.vehicles[i].on_landed()
-        lost = (self.phase == SETPOINT) & (now - self.last_setpoint_t > self.cfg.offboard_timeout)
+        lost = (self.phase == SETPOINT) & self.sp_timeout & (now - self.last_setpoint_t > self.cfg.offboard_timeout)
         for i in lost.nonzero().flatten().tolist():
             if self.vehicles[i].offboard:
                 self.vehicles[i].on_offboard_loss()
