@@ -479,3 +479,51 @@ def test_do_change_speed_sets_the_vehicle_speed_limit():
     _cmd(up, 0, m.MAV_CMD_NAV_TAKEOFF, NAN, NAN, NAN, NAN, NAN, NAN, NAN)
     _run(up, 0.0, 1.0)
     assert -float(up.vel[0, 2]) == pytest.approx(0.5, abs=1e-3)
+
+
+def _global_sp(lat_int: int, lon_int: int, alt: float, mask: int = 3576, vel=(0.0, 0.0, 0.0), frame: int = m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+    return m.MAVLink_set_position_target_global_int_message(0, 1, 1, frame, mask, lat_int, lon_int, alt, *vel, 0, 0, 0, 0, 0)
+
+
+def test_absurd_setpoints_are_dropped_and_counted_valid_velocity_only_global_kept():
+    """Review #4: lat_int 2^31-1, alt 1e30 and local 3e38 were accepted; a velocity-only GLOBAL_INT with NaN alt was dropped."""
+    sw, t = _ap_guided_airborne(SitlConfig(n_vehicles=1, autopilot="ardupilot", max_distance_m=1000.0))
+    c = sw.vehicles[0].counters
+    hold = sw.target[0].clone()
+    lat0, lon0 = int(round(sw.cfg.home_lat_deg * 1e7)), int(round(sw.cfg.home_lon_deg * 1e7))
+    bad = [
+        _global_sp(2**31 - 1, lon0, 5.0),                          # latitude 214 deg
+        _global_sp(lat0, -(2**31), 5.0),                            # longitude -214 deg
+        _global_sp(lat0, lon0, 1e30),                               # 1e30 m up
+        _global_sp(lat0 + 1_000_000, lon0, 5.0),                    # 0.1 deg = 11 km away > max_distance_m
+        m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 3576, 3e38, 0, -5, 0, 0, 0, 0, 0, 0, 0, 0),
+        m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_OFFSET_NED, 3576, 0, 1500.0, 0, 0, 0, 0, 0, 0, 0, 0, 0),
+    ]
+    for msg in bad:
+        assert sw.handle(0, msg, t) == []
+    assert c["rx_bad_setpoint"] == len(bad) and c["rx_nan"] == 0
+    assert torch.equal(sw.target[0], hold)
+    t = _run(sw, t, 1.0)
+    assert torch.isfinite(sw.pos).all() and torch.linalg.vector_norm(sw.vel[0]).item() < 0.05
+    # velocity-only GLOBAL_INT (ArduPilot's 3527): position fields unused, so a NaN alt / zero lat-lon are fine
+    vel_only = _global_sp(0, 0, NAN, mask=3527, vel=(0.0, 2.0, 0.0))
+    t = _run(sw, t, 2.0, feed=[(0, vel_only)])
+    assert c["rx_nan"] == 0 and c["rx_bad_setpoint"] == len(bad)
+    assert sw.vel[0].tolist() == pytest.approx([0.0, 2.0, 0.0], abs=1e-3)
+    # a sane global position target 20 m north is accepted and reached
+    north20 = lat0 + int(round(math.degrees(20.0 / 6378137.0) * 1e7))
+    t = _run(sw, t, 12.0, feed=[(0, _global_sp(north20, lon0, 5.0))])
+    assert float(sw.pos[0, 0]) == pytest.approx(20.0, abs=0.1) and float(sw.pos[0, 2]) == pytest.approx(-5.0, abs=0.1)
+
+
+def test_body_ned_position_is_rotated_and_relative_to_the_current_position():
+    """Review #6: MAV_FRAME_BODY_NED positions were added to the spawn point; ArduCopter adds the current position."""
+    sw, t = _ap_guided_airborne()
+    face_east = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_LOCAL_NED, 2503, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, math.pi / 2, 0)
+    t = _run(sw, t, 3.0, feed=[(0, face_east)])  # fly 3 m north, facing east
+    start = sw.pos[0].clone()
+    body = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, m.MAV_FRAME_BODY_NED, 3576, 4.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    sw.handle(0, body, t)
+    t = _run(sw, t, 12.0)
+    d = (sw.pos[0] - start).tolist()
+    assert d == pytest.approx([0.0, 4.0, 0.0], abs=0.1)  # 4 m forward = east, from where it was

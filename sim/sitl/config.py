@@ -122,6 +122,11 @@ class SitlConfig:
     """Explicit spawn points (one per vehicle, NED metres from home); None = grid."""
     truth_log: str | None = None
     """Path of the JSON-lines truth log (true positions, who lies, what they sent); None = off."""
+    max_distance_m: float = 5000.0
+    """Setpoint targets farther than this from home (3-D, metres) are dropped and counted (``rx_bad_setpoint``)."""
+    udp_relearn_remote: bool = False
+    """PX4: False = latch onto the first peer that sends a valid packet (as PX4's mavlink module does);
+    True = re-target to every new valid sender."""
 
     def __post_init__(self) -> None:
         _int("n_vehicles", self.n_vehicles, low=1, high=250)
@@ -181,6 +186,9 @@ class SitlConfig:
             if len(sp) != n:
                 raise ValueError(f"SitlConfig.spawn_ned_m has {len(sp)} points for {n} vehicles")
             object.__setattr__(self, "spawn_ned_m", sp)
+        _finite("max_distance_m", self.max_distance_m, low=0.0, strict_low=True)
+        if not isinstance(self.udp_relearn_remote, bool):
+            raise ValueError(f"SitlConfig.udp_relearn_remote must be a bool, got {self.udp_relearn_remote!r}")
         if self.truth_log is not None and not isinstance(self.truth_log, str):
             object.__setattr__(self, "truth_log", str(self.truth_log))
 

@@ -466,8 +466,7 @@ class Vehicle:
             c, sn = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
             vel = (c * vel[0] - sn * vel[1], sn * vel[0] + c * vel[1], vel[2])
             rp = (c * pos[0] - sn * pos[1], sn * pos[0] + c * pos[1], pos[2])
-            base = cur if frame != m.MAV_FRAME_BODY_NED else spawn
-            pos_sw = tuple(rp[k] + base[k] for k in range(3))
+            pos_sw = tuple(rp[k] + cur[k] for k in range(3))  # ArduCopter: rotated by yaw, from the current position
         else:
             self.counters["rx_bad_setpoint"] += 1
             return []
@@ -480,9 +479,12 @@ class Vehicle:
             return []
         use_pos, use_vel, use_yaw = parsed
         vel = (msg.vx, msg.vy, msg.vz)
-        used = [msg.alt] + [vel[k] for k in range(3) if use_vel[k]] + ([msg.yaw] if use_yaw else [])
+        used = ([msg.alt] if use_pos[2] else []) + [vel[k] for k in range(3) if use_vel[k]] + ([msg.yaw] if use_yaw else [])
         if not _is_finite(*used):
             self.counters["rx_nan"] += 1
+            return []
+        if (use_pos[0] or use_pos[1]) and not (abs(msg.lat_int) <= 900_000_000 and abs(msg.lon_int) <= 1_800_000_000):
+            self.counters["rx_bad_setpoint"] += 1  # latitude beyond +-90 deg / longitude beyond +-180 deg
             return []
         from sim.sitl.geo import geodetic_to_ned
 
@@ -499,6 +501,12 @@ class Vehicle:
         return self._accept_setpoint(pos_sw, vel, use_pos, use_vel, msg.yaw if use_yaw else None, now)
 
     def _accept_setpoint(self, pos_sw, vel, use_pos, use_vel, yaw, now: float) -> list[Any]:
+        if any(use_pos):
+            cur = self.swarm.pos[self.index].tolist()
+            tgt = [float(pos_sw[k]) if use_pos[k] else cur[k] for k in range(3)]
+            if not math.hypot(*tgt) <= self.cfg.max_distance_m:  # absurd target (3e38, antipode...): drop, count
+                self.counters["rx_bad_setpoint"] += 1
+                return []
         sp = (tuple(pos_sw), tuple(vel), use_pos, use_vel, yaw)
         if self.px4:
             self.pending = sp  # PX4 keeps the latest setpoint even outside offboard
