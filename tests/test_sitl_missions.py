@@ -157,3 +157,42 @@ def test_dialect_load_on_a_fresh_cache(tmp_path):
     assert path.startswith(str(tmp_path / "mavlink")) and module.endswith("swarmguard") and has == "True"
     assert len(list((tmp_path / "mavlink").glob("swarmguard_*.py"))) == 1
     assert not list((tmp_path / "mavlink").glob("*.part"))
+
+
+def test_toml_without_landmarks_draws_the_scenarios_own_with_the_seed():
+    """Review #5: a .toml without [world].landmarks (the docs' example) used to start with 0 landmarks."""
+    import sim.mission
+
+    path = MISSIONS / "coop_nav_n5_replacement_40pct.toml"
+    assert sim.mission.load_mission(path).landmarks is None  # the file has none
+    a, b, c = (load_mission(path, seed=s) for s in (7, 7, 8))
+    assert len(a.landmarks_ned_m) == 5  # cooperative navigation: one landmark per agent
+    assert a.landmarks_ned_m == b.landmarks_ned_m and a.landmarks_ned_m != c.landmarks_ned_m
+    # exactly what the batched env draws at reset(seed), scaled: (x = east, y = north) x world_scale_m -> NED
+    env = sim.mission.load_mission(path).make_env(n_envs=1)
+    env.reset(seed=7)
+    ref = [(y * 10.0, x * 10.0, -2.5) for x, y in env.landmark_pos[0].tolist()]
+    assert [v for p in a.landmarks_ned_m for v in p] == pytest.approx([v for p in ref for v in p])
+    assert all(abs(n) <= 10.0 and abs(e) <= 10.0 for n, e, _ in a.landmarks_ned_m)  # U[-1, 1]^2 units x 10 m
+
+
+def test_landmarks_far_from_home_are_an_error_naming_the_line():
+    """Review #5: waypoints at lat/lon 0,0 (or the antipode) became landmarks 5000-10000 km away."""
+    home = "0\t1\t0\t16\t0\t0\t0\t0\t47.0\t8.0\t400\t1\n"
+    zero = "QGC WPL 110\n" + home + "1\t0\t3\t16\t0\t0\t0\t0\t47.0001\t8.0\t5\t1\n2\t0\t3\t16\t0\t0\t0\t0\t0.0\t0.0\t5\t1\n"
+    with pytest.raises(MissionError, match=r"z.waypoints:4: landmark .* km from home"):
+        parse_waypoints(zero, "z.waypoints")
+    anti = "QGC WPL 110\n" + home + "1\t0\t3\t16\t0\t0\t0\t0\t-47.0\t-172.0\t5\t1\n"
+    with pytest.raises(MissionError, match=r"a.waypoints:3: landmark"):
+        parse_waypoints(anti, "a.waypoints")
+    with pytest.raises(MissionError, match=r"items\[1\]: landmark"):
+        parse_plan(_plan([_wp(), _wp(lat=0.0, lon=0.0)]), "far.plan")
+    with pytest.raises(MissionError, match=r"items\[0\]: landmark"):
+        parse_plan(_plan([_wp(frame=1, lat=9000.0, lon=0.0, alt=-5.0)]), "local.plan")  # local NED, 9 km north
+    # the limit is configurable; 11 m away is fine by default
+    near = "QGC WPL 110\n" + home + "1\t0\t3\t16\t0\t0\t0\t0\t47.0001\t8.0\t5\t1\n"
+    assert len(parse_waypoints(near, "n.waypoints").landmarks_ned_m) == 1
+    with pytest.raises(MissionError, match="limit 5 m"):
+        parse_waypoints(near, "n.waypoints", max_distance_m=5.0)
+    for name in ("sitl_square.plan", "sitl_square.waypoints"):
+        assert len(load_mission(MISSIONS / name).landmarks_ned_m) == 3  # the shipped examples are near home

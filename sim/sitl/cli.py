@@ -115,7 +115,8 @@ def register(app: typer.Typer) -> None:
         sensing_range: float = typer.Option(math.inf, "--sensing-range", help="Metres; farther entities are not reported."),
         world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (.toml scenarios, attack parameters)."),
         truth_log: Optional[str] = typer.Option(None, "--truth-log", help="Write the JSON-lines truth log (true positions, liars, what they sent) here."),
-        seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks)."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks) and of a .toml scenario's drawn landmarks."),
+        max_distance: float = typer.Option(5000.0, "--max-distance", help="Metres from home: farther mission landmarks are an error, farther setpoint targets are dropped."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many wall seconds (default: until Ctrl-C)."),
     ) -> None:
         """Start N simulated multirotors speaking MAVLink 2 on loopback (PX4 or ArduPilot flavour)."""
@@ -130,8 +131,10 @@ def register(app: typer.Typer) -> None:
             kw: dict[str, Any] = {}
             ms = None
             if mission:
-                ms = load_mission(mission, world_scale_m=world_scale)
+                ms = load_mission(mission, world_scale_m=world_scale, seed=seed, max_distance_m=max_distance)
                 kw["landmarks_ned_m"] = ms.landmarks_ned_m
+                if not ms.landmarks_ned_m:
+                    console.print(f"[yellow]warning:[/yellow] {mission}: no landmarks (no position items)")
                 if ms.home is not None:
                     kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
             n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
@@ -151,7 +154,7 @@ def register(app: typer.Typer) -> None:
                 udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
                 tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
                 peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
-                attack=attack_cfg, truth_log=truth_log, seed=seed, **kw,
+                attack=attack_cfg, truth_log=truth_log, seed=seed, max_distance_m=max_distance, **kw,
             )
         except (ValueError, MissionError) as exc:
             console.print(f"[red]error:[/red] {exc}")

@@ -18,7 +18,13 @@ Formats (chosen by suffix):
   their landmark positions (scenario units, x = east, y = north) are scaled by
   ``world_scale_m`` (landmarks at ``landmark_alt_m`` above home); the file's
   ``n_agents`` and ``[attack]`` are passed on (the CLI uses them unless
-  ``--vehicles`` / ``--byzantine`` are given).
+  ``--vehicles`` / ``--byzantine`` are given). A file without
+  ``[world].landmarks`` gets the scenario's own landmarks as its batched env
+  draws them at ``reset(seed)`` (cooperative navigation: uniform in
+  [-1, 1]^2), ``seed`` = the ``seed`` argument, else the file's, else 0.
+
+Every landmark must lie within ``max_distance_m`` (default 5 km) of home: a
+waypoint at lat/lon 0,0 or a wrong home is an error naming the item/line.
 
 Latitude/longitude are degrees in both formats, whatever the frame. Altitude frames: 0 (GLOBAL, AMSL), 3 (GLOBAL_RELATIVE_ALT) and 10
 (GLOBAL_TERRAIN_ALT, flat terrain = relative), plus their ``_INT`` variants
@@ -44,6 +50,10 @@ POSITION_COMMANDS = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER
 _AMSL_FRAMES = {0, 5}
 _REL_FRAMES = {3, 6, 10, 11}
 _LOCAL_FRAMES = {1}
+
+
+DEFAULT_MAX_DISTANCE_M = 5000.0
+"""Landmarks farther than this from home are an error (a typo'd coordinate, lat/lon 0,0...)."""
 
 
 class MissionError(ValueError):
@@ -82,17 +92,24 @@ def _latlon(where: str, lat: float, lon: float) -> None:
         raise MissionError(f"{where}: longitude {lon} out of [-180, 180]")
 
 
-def _to_ned(where: str, frame: int, x: float, y: float, z: float, home: tuple[float, float, float]) -> tuple[float, float, float]:
+def _near(where: str, ned: tuple[float, float, float], max_distance_m: float) -> tuple[float, float, float]:
+    d = math.hypot(*ned)
+    if not d <= max_distance_m:
+        raise MissionError(f"{where}: landmark {d / 1000.0:.1f} km from home (limit {max_distance_m:g} m): wrong coordinates (lat/lon 0,0?) or wrong home")
+    return ned
+
+
+def _to_ned(where: str, frame: int, x: float, y: float, z: float, home: tuple[float, float, float], max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> tuple[float, float, float]:
     if frame in _LOCAL_FRAMES:
-        return (x, y, z)
+        return _near(where, (x, y, z), max_distance_m)
     if frame in _AMSL_FRAMES or frame in _REL_FRAMES:
         _latlon(where, x, y)
         alt_amsl = z if frame in _AMSL_FRAMES else home[2] + z
-        return geodetic_to_ned(x, y, alt_amsl, *home)
+        return _near(where, geodetic_to_ned(x, y, alt_amsl, *home), max_distance_m)
     raise MissionError(f"{where}: unsupported frame {frame} (use 0/5 AMSL, 3/6 relative, 10/11 terrain, 1 local NED)")
 
 
-def parse_plan(text: str, source: str = "<plan>", default_home: tuple[float, float, float] | None = None) -> SitlMission:
+def parse_plan(text: str, source: str = "<plan>", default_home: tuple[float, float, float] | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
     """Parse a QGC ``.plan`` (JSON) document."""
     try:
         doc = json.loads(text)
@@ -138,7 +155,7 @@ def parse_plan(text: str, source: str = "<plan>", default_home: tuple[float, flo
         x, y, z = (_num(f"{where}.params[{j}]", params[j]) for j in (4, 5, 6))
         if ref is None and frame not in _LOCAL_FRAMES:
             raise MissionError(f"{source}: global waypoints need mission.plannedHomePosition")
-        landmarks.append(_to_ned(where, frame, x, y, z, ref or (0.0, 0.0, 0.0)))
+        landmarks.append(_to_ned(where, frame, x, y, z, ref or (0.0, 0.0, 0.0), max_distance_m))
     rally = doc.get("rallyPoints")
     if isinstance(rally, dict):
         pts = rally.get("points", [])
@@ -151,11 +168,11 @@ def parse_plan(text: str, source: str = "<plan>", default_home: tuple[float, flo
             if ref is None:
                 raise MissionError(f"{source}: rally points need mission.plannedHomePosition")
             lat, lon, alt = (_num(where, v) for v in p)
-            landmarks.append(_to_ned(where, 3, lat, lon, alt, ref))
+            landmarks.append(_to_ned(where, 3, lat, lon, alt, ref, max_distance_m))
     return SitlMission(source, home, tuple(landmarks))
 
 
-def parse_waypoints(text: str, source: str = "<waypoints>", default_home: tuple[float, float, float] | None = None) -> SitlMission:
+def parse_waypoints(text: str, source: str = "<waypoints>", default_home: tuple[float, float, float] | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
     """Parse a ``QGC WPL 110`` ``.waypoints`` document."""
     lines = text.splitlines()
     if not lines or not lines[0].strip().startswith("QGC WPL"):
@@ -195,11 +212,11 @@ def parse_waypoints(text: str, source: str = "<waypoints>", default_home: tuple[
             continue
         if ref is None and frame not in _LOCAL_FRAMES:
             raise MissionError(f"{source}:{ln}: global waypoints need a home line (index 0)")
-        landmarks.append(_to_ned(f"{source}:{ln}", frame, vals[4], vals[5], vals[6], ref or (0.0, 0.0, 0.0)))
+        landmarks.append(_to_ned(f"{source}:{ln}", frame, vals[4], vals[5], vals[6], ref or (0.0, 0.0, 0.0), max_distance_m))
     return SitlMission(source, home, tuple(landmarks))
 
 
-def _load_toml(path: Path, world_scale_m: float, landmark_alt_m: float) -> SitlMission:
+def _load_toml(path: Path, world_scale_m: float, landmark_alt_m: float, seed: int | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
     try:
         from sim import mission as sim_mission  # the project's scenario files (simulation core)
     except ImportError as exc:
@@ -208,39 +225,59 @@ def _load_toml(path: Path, world_scale_m: float, landmark_alt_m: float) -> SitlM
         sc = sim_mission.load_mission(path)  # type: ignore[attr-defined]
     except (ValueError, OSError) as exc:
         raise MissionError(f"{path}: {exc}") from None
-    return _from_scenario(sc, str(path), world_scale_m, landmark_alt_m)
+    return _from_scenario(sc, str(path), world_scale_m, landmark_alt_m, seed, max_distance_m)
 
 
-def _from_scenario(sc: Any, source: str, world_scale_m: float, landmark_alt_m: float) -> SitlMission:
-    """Landmarks from a ``sim.mission`` scenario object (``landmarks``: (x, y) scenario units)."""
+def _drawn_landmarks(sc: Any, source: str, seed: int | None) -> list:
+    """The scenario's landmarks as its batched env draws them at ``reset(seed)`` (scenario units)."""
+    if seed is None:
+        seed = sc.seed if isinstance(getattr(sc, "seed", None), int) else 0
+    try:
+        env = sc.make_env(n_envs=1)
+        env.reset(seed=seed)
+        return env.landmark_pos[0].tolist()
+    except (ValueError, TypeError, AttributeError, RuntimeError) as exc:
+        raise MissionError(f"{source}: no [world].landmarks and the scenario's own could not be drawn ({exc})") from None
+
+
+def _from_scenario(sc: Any, source: str, world_scale_m: float, landmark_alt_m: float, seed: int | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
+    """Landmarks from a ``sim.mission`` scenario object (``landmarks``: (x, y) scenario units; drawn with ``seed`` if absent)."""
     lms = getattr(sc, "landmarks", None)
     if lms is None:
         lms = getattr(sc, "landmark_positions", None)
+    if lms is None and hasattr(sc, "make_env"):
+        lms = _drawn_landmarks(sc, source, seed)
     pts = []
     for k, p in enumerate(lms or ()):
         try:
             x, y = float(p[0]), float(p[1])
         except (TypeError, ValueError, IndexError):
             raise MissionError(f"{source}: landmark {k} is not an (x, y) point") from None
-        pts.append((y * world_scale_m, x * world_scale_m, -landmark_alt_m))
+        pts.append(_near(f"{source}: landmark {k}", (y * world_scale_m, x * world_scale_m, -landmark_alt_m), max_distance_m))
     n = getattr(sc, "n_agents", None)
     return SitlMission(source, None, tuple(pts), n if isinstance(n, int) else None, getattr(sc, "attack", None))
 
 
-def load_mission(path: str | Path, *, default_home: tuple[float, float, float] | None = None, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5) -> SitlMission:
-    """Load a ``.plan``, ``.waypoints`` or ``.toml`` mission file (see the module docstring)."""
+def load_mission(path: str | Path, *, default_home: tuple[float, float, float] | None = None, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5,
+                 seed: int | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
+    """Load a ``.plan``, ``.waypoints`` or ``.toml`` mission file (see the module docstring).
+
+    ``seed``: draws a ``.toml`` scenario's landmarks when the file has none; ``max_distance_m``: landmarks
+    farther than this from home are a :class:`MissionError`."""
+    if isinstance(max_distance_m, bool) or not isinstance(max_distance_m, (int, float)) or not max_distance_m > 0:
+        raise MissionError(f"{path}: max_distance_m must be > 0, got {max_distance_m!r}")
     p = Path(path)
     if not p.is_file():
         raise MissionError(f"{p}: no such mission file")
     suffix = p.suffix.lower()
     if suffix == ".toml":
-        return _load_toml(p, world_scale_m, landmark_alt_m)
+        return _load_toml(p, world_scale_m, landmark_alt_m, seed, max_distance_m)
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionError(f"{p}: cannot read ({exc})") from None
     if suffix == ".plan":
-        return parse_plan(text, str(p), default_home)
+        return parse_plan(text, str(p), default_home, max_distance_m)
     if suffix == ".waypoints":
-        return parse_waypoints(text, str(p), default_home)
+        return parse_waypoints(text, str(p), default_home, max_distance_m)
     raise MissionError(f"{p}: unknown mission format {suffix!r} (use .plan, .waypoints or .toml)")
