@@ -527,3 +527,22 @@ def test_body_ned_position_is_rotated_and_relative_to_the_current_position():
     t = _run(sw, t, 12.0)
     d = (sw.pos[0] - start).tolist()
     assert d == pytest.approx([0.0, 4.0, 0.0], abs=0.1)  # 4 m forward = east, from where it was
+
+
+def test_time_boot_ms_is_the_simulated_time_of_the_state():
+    """Review #7: time_boot_ms was the (jittery, wall-derived) tick time, not the time physics had reached."""
+    log = io.StringIO()
+    sw = Swarm(SitlConfig(n_vehicles=2, landmarks_ned_m=((5.0, 0.0, -1.0),)), truth_log=log)
+    stamps: dict[str, list[tuple[int, int]]] = {}
+    t = 0.0
+    for k in range(150):
+        t = k * 0.02 + (0.009 if k % 3 else 0.004)  # ticks arrive late by a few ms, as on a loaded machine
+        for _, msg in sw.tick(t):
+            if hasattr(msg, "time_boot_ms"):
+                stamps.setdefault(msg.get_type(), []).append((msg.time_boot_ms, sw.steps))
+    assert {"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SWARM_PEER_REPORT"} <= set(stamps)
+    for mtype, st in stamps.items():
+        assert all(tb == steps * 20 for tb, steps in st), (mtype, st[:5])  # 20 ms physics steps, exactly
+    recs = [json.loads(x) for x in log.getvalue().splitlines()[1:]]
+    reports = sorted({tb for tb, _ in stamps["SWARM_PEER_REPORT"]})
+    assert [round(r["t"] * 1000) for r in recs] == reports  # truth log and wire share the clock

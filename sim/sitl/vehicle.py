@@ -266,7 +266,7 @@ class Vehicle:
             return self._setpoint_global(msg, now)
         if mid == m.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:
-                return [m.MAVLink_timesync_message(int(now * 1e9), msg.ts1)]
+                return [m.MAVLink_timesync_message(int(round(self.swarm.sim_time * 1e9)), msg.ts1)]
             return []
         if mid == m.MAVLINK_MSG_ID_PING:
             if msg.target_system == 0 and msg.target_component == 0:  # a ping request: answer it
@@ -620,7 +620,7 @@ class Vehicle:
     def home_position(self, now: float) -> Any:
         s, i, c = self.swarm, self.index, self.cfg
         lat, lon, alt = ned_to_geodetic(s.spawn[i], c.home_lat_deg, c.home_lon_deg, c.home_alt_m)
-        return m.MAVLink_home_position_message(int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round(float(alt) * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now * 1e6))
+        return m.MAVLink_home_position_message(int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), int(round(float(alt) * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(round(s.sim_time * 1e6)))
 
     def make_message(self, mid: int, now: float) -> Any | None:
         """Build message ``mid`` from the current state (for REQUEST_MESSAGE); None if not supported."""
@@ -801,6 +801,10 @@ class Swarm:
             k += 1
 
     # ---- telemetry ----------------------------------------------------------------
+    def boot_ms(self) -> int:
+        """``time_boot_ms`` of the current state: the simulated time physics has reached (a multiple of ``physics_dt_s``)."""
+        return int(round(self.sim_time * 1000.0)) & 0xFFFFFFFF
+
     def snapshot(self) -> dict[str, list]:
         """Python lists of the state needed to build telemetry (one tensor->list conversion per tick)."""
         c = self.cfg
@@ -830,7 +834,7 @@ class Swarm:
 
     def _telemetry(self, i: int, mid: int, now: float, snap: dict[str, list]) -> Any:
         v = self.vehicles[i]
-        tb = int(now * 1000) & 0xFFFFFFFF
+        tb = self.boot_ms()
         if mid == m.MAVLINK_MSG_ID_HEARTBEAT:
             return v.heartbeat()
         if mid == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -897,11 +901,11 @@ class Swarm:
         if self.truth_log is not None:
             liars = self.malicious[0].nonzero().flatten().tolist()
             self._log({
-                "kind": "state", "t": round(now, 4), "pos_ned_m": self.pos.tolist(), "vel_ned_m_s": self.vel.tolist(),
+                "kind": "state", "t": round(self.sim_time, 4), "pos_ned_m": self.pos.tolist(), "vel_ned_m_s": self.vel.tolist(),
                 "armed": self.armed.tolist(),
                 "lies": [{"sysid": j + 1, "true_rel_ned_m": true_rel[j].tolist(), "sent_rel_ned_m": sent[j].tolist()} for j in liars],
             })
-        tb = int(now * 1000) & 0xFFFFFFFF
+        tb = self.boot_ms()
         sent_l = sent.tolist()
         vis_l = visible.tolist()
         out: list[tuple[int, Any]] = []
