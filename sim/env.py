@@ -330,7 +330,9 @@ class VecEnv:
                 est[:, team] = fuse(own_t, reports_t, None)
         if est.shape != (B, N, E, 2):
             raise ValueError(f"fusion {self._fusion_name} returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
-        if not bool(torch.isfinite(est).all()):
+        # check each distinct value once: broadcast (stride-0) dims, e.g. MeanFusion's expanded mean, are read at index 0
+        distinct = est[tuple(slice(0, 1) if st == 0 else slice(None) for st in est.stride())]
+        if not bool(torch.isfinite(distinct).all()):
             raise ValueError(f"fusion {self._fusion_name} returned NaN or inf estimates; observations would be corrupted")
         obs = s.observation(self.agent_pos, self.agent_vel, self.landmark_pos, est)
         return obs, true_obs

@@ -275,6 +275,15 @@ def test_non_finite_fusion_output_is_an_error_naming_the_fusion():
     with pytest.raises(ValueError, match="fusion <lambda>"):
         env.reset(seed=0)
 
+    def expanded_nan(own, reports, mask):  # a broadcast view (like MeanFusion's) with one bad env
+        mean = reports.mean(dim=1, keepdim=True).clone()
+        mean[1, 0, 2, 1] = float("nan")
+        return mean.expand_as(reports)
+
+    env = make_env("cooperative_navigation", n_envs=2, sensor_noise=0.1, fusion=expanded_nan)
+    with pytest.raises(ValueError, match="fusion expanded_nan"):
+        env.reset(seed=0)
+
 
 def test_info_malicious_is_a_copy():
     # finding 8
