@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -16,7 +18,7 @@ from pymavlink import mavutil
 from sim.attacks import BiasAttack
 from sim.sitl import dialect
 from sim.sitl.config import SitlConfig
-from sim.sitl.net import SitlThread, free_port_block
+from sim.sitl.net import SitlThread, _ephemeral_low, free_port_block
 
 sg = dialect.load()
 TIMEOUT = 5.0
@@ -46,6 +48,56 @@ def _px4_sitl(n=2, **kw):
     base = free_port_block(n, kind="udp")
     cfg = SitlConfig(n_vehicles=n, udp_remote_base=base, udp_local_base=0, telemetry_rate_hz=20.0, **kw)
     return cfg, base
+
+
+def _udpin_any():
+    """A mavutil udpin connection on an OS-assigned port (no race with other tests); returns (conn, port)."""
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190, dialect="swarmguard")
+    return conn, conn.port.getsockname()[1]
+
+
+def _poll(fn, pred, timeout=TIMEOUT, what="condition"):
+    """Call fn() until pred(value) holds (bounded); returns the value."""
+    end = time.monotonic() + timeout
+    while True:
+        v = fn()
+        if pred(v):
+            return v
+        if time.monotonic() > end:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}: {v!r}")
+        time.sleep(0.02)
+
+
+class _Lines:
+    """A subprocess's stdout lines through a reader thread, so every read has a deadline."""
+
+    def __init__(self, stream):
+        self.q: queue.Queue = queue.Queue()
+        self.t = threading.Thread(target=self._pump, args=(stream,), daemon=True)
+        self.t.start()
+
+    def _pump(self, stream):
+        for line in iter(stream.readline, ""):
+            self.q.put(line)
+        self.q.put(None)
+
+    def until(self, marker: str, timeout: float) -> str:
+        """Lines up to the first containing ``marker`` (or EOF / the deadline)."""
+        out, end = [], time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                line = self.q.get(timeout=max(0.01, end - time.monotonic()))
+            except queue.Empty:
+                break
+            if line is None:
+                break
+            out.append(line)
+            if marker in line:
+                break
+        return "".join(out)
+
+    def rest(self, timeout: float) -> str:
+        return self.until("\0never\0", timeout)
 
 
 def test_px4_udp_with_mavutil_peer():
@@ -134,18 +186,17 @@ def _garbage_packets():
 
 
 def test_malformed_bytes_are_dropped_and_counted_never_crash():
-    cfg, base = _px4_sitl(1)
+    rx, base = _udpin_any()
+    cfg = SitlConfig(n_vehicles=1, udp_remote_base=base, udp_local_base=0)
     with SitlThread(cfg) as sitl:
         port = sitl.ports[0]
-        rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base}", source_system=255, dialect="swarmguard")
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             _recv(rx, "HEARTBEAT", src=1)
             for _ in range(3):
                 for pkt in _garbage_packets():
                     tx.sendto(pkt, ("127.0.0.1", port))
-            time.sleep(0.3)
-            c = sitl.call(lambda s: s.all_counters())
+            c = _poll(lambda: sitl.call(lambda s: s.all_counters()), lambda c: c["rx_datagrams"] >= 27, what="27 datagrams counted")
             assert c["rx_bad_crc"] >= 3 and c["rx_malformed"] >= 3 and c["vehicle_rx_nan"] == 3 and c["vehicle_rx_unknown_target"] == 3
             assert c["rx_datagrams"] == 27
             # still alive and answering properly -- to the sender of the last valid packet (PX4 behaviour)
@@ -176,20 +227,13 @@ def test_cli_prints_endpoints_and_stops_cleanly_on_signal(tmp_path, sig):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        lines = []
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "Ctrl-C" in line:
-                break
-        text = "".join(lines)
+        lines = _Lines(proc.stdout)
+        text = lines.until("Ctrl-C", timeout=60)  # every read bounded (reader thread)
         assert f"-> 127.0.0.1:{base}" in text and f"-> 127.0.0.1:{base + 1}" in text and "3 landmarks" in text
         time.sleep(0.5)
         proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=20)
+        proc.wait(timeout=20)
+        out = lines.rest(timeout=5)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -209,12 +253,11 @@ def test_cli_bad_mission_is_a_clear_error(tmp_path):
 
 
 def test_byzantine_reports_on_the_wire_differ_from_truth_honest_ones_match():
-    base = free_port_block(1, kind="udp")
+    conn, base = _udpin_any()
     cfg = SitlConfig(n_vehicles=3, udp_remote_base=base, udp_remote_stride=0, udp_local_base=0, byzantine=(3,),
                      attack=BiasAttack(mu=1.0, sigma=0.1),
                      landmarks_ned_m=((8.0, 0.0, -2.0),))
     with SitlThread(cfg) as sitl:
-        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base}", source_system=255, dialect="swarmguard")
         try:
             reports: dict[int, object] = {}
             end = time.monotonic() + TIMEOUT
@@ -242,3 +285,53 @@ def test_port_in_use_is_an_oserror_at_start():
             SitlThread(SitlConfig(n_vehicles=1, udp_local_base=port, udp_remote_base=port + 1)).start()
     finally:
         blocker.close()
+
+
+def _acks(sock: socket.socket, seconds: float) -> list:
+    """COMMAND_ACKs that arrive on ``sock`` within ``seconds``."""
+    parser, got, end = sg.MAVLink(None), [], time.monotonic() + seconds
+    sock.settimeout(0.05)
+    while time.monotonic() < end:
+        try:
+            got += parser.parse_buffer(sock.recv(65536)) or []
+        except socket.timeout:
+            pass
+    return [x for x in got if x.get_type() == "COMMAND_ACK"]
+
+
+@pytest.mark.parametrize("relearn", [False, True])
+def test_px4_udp_latches_onto_the_first_valid_peer(relearn):
+    """Review #8: PX4 keeps its first partner address; a second sender's commands are answered to the first."""
+    rx, base = _udpin_any()
+    cfg = SitlConfig(n_vehicles=1, udp_remote_base=base, udp_local_base=0, udp_relearn_remote=relearn)
+    cmd = sg.MAVLink_command_long_message(1, 1, 520, 0, 0, 0, 0, 0, 0, 0, 0).pack(sg.MAVLink(None, 255, 190))  # REQUEST_AUTOPILOT_CAPABILITIES
+    first, second = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        for s_ in (first, second):
+            s_.bind(("127.0.0.1", 0))
+        with SitlThread(cfg) as sitl:
+            port = sitl.ports[0]
+            _recv(rx, "HEARTBEAT", src=1)
+            first.sendto(b"\x00garbage" * 10, ("127.0.0.1", port))  # invalid bytes do not count as a partner
+            first.sendto(cmd, ("127.0.0.1", port))
+            assert [a.command for a in _acks(first, 1.0)] == [520]
+            second.sendto(cmd, ("127.0.0.1", port))
+            _poll(lambda: sitl.call(lambda s: s.all_counters()["vehicle_commands"]), lambda n: n >= 2, what="second command handled")
+            to_first, to_second = _acks(first, 0.5), _acks(second, 0.5)
+            if relearn:
+                assert to_second and not to_first
+            else:
+                assert to_first and not to_second  # latched: PX4 answers its partner only
+            assert sitl.call(lambda s: s.links[0].remote) == (second if relearn else first).getsockname()
+    finally:
+        first.close()
+        second.close()
+        rx.close()
+
+
+def test_free_port_block_stays_below_the_ephemeral_range():
+    """Review #10: blocks drawn in 20000-60000 overlapped ports the OS hands out (bind(0), outgoing sockets)."""
+    low = min(_ephemeral_low(), 32768)
+    for seed in range(40):
+        base = free_port_block(4, kind="udp", stride=10, seed=seed)
+        assert 20000 <= base and base + 30 < low

@@ -70,6 +70,8 @@ class _Link:
         self.udp: asyncio.DatagramTransport | None = None
         self.udp_parser = _new_parser(self.sysid)
         self.remote: tuple[str, int] | None = None
+        self.latched = False
+        """PX4 UDP: True once a valid packet fixed the remote (then kept unless ``udp_relearn_remote``)."""
         self.tcp_server: asyncio.base_events.Server | None = None
         self.out: list[bytes] = []
         self.clients: set[asyncio.StreamWriter] = set()
@@ -151,8 +153,13 @@ class _Link:
             parser.buf, parser.buf_index = bytearray(), 0
             parser.expected_length = m.HEADER_LEN_V1 + 2
         now = srv.sim_now()
-        if addr is not None and addr != self.remote and any(x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN") for x in msgs):
-            self.remote = addr  # answer where (valid) traffic came from, as PX4 does
+        if addr is not None and (not self.latched or (addr != self.remote and srv.cfg.udp_relearn_remote)) and any(
+            x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN") for x in msgs
+        ):
+            # answer the first peer that sent a valid packet and keep it (PX4's mavlink module latches
+            # its partner address); udp_relearn_remote: follow every new valid sender instead
+            self.remote = addr
+            self.latched = True
         for msg in msgs:
             t = msg.get_type()
             if t == "BAD_DATA":
@@ -464,19 +471,33 @@ def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = N
     return asyncio.run(_main())
 
 
+def _ephemeral_low() -> int:
+    """Lowest port of the OS's ephemeral range (Linux ``ip_local_port_range``; 32768 if unknown)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range", encoding="ascii") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_port_block(n: int, *, kind: str = "udp", host: str = "127.0.0.1", stride: int = 1, tries: int = 200, seed: int | None = None) -> int:
     """A base port such that ``base + k * stride`` (k < n) are all free right now (for tests, benches).
 
-    Probes by binding; another process may still take a port afterwards, so callers keep their own retries.
+    Draws from 20000 up to below the OS's ephemeral range, so ports the OS hands out to other
+    sockets (``bind(0)``, outgoing connections) never collide with the block; all n ports are
+    bound at once to check them. Another process may still take a port afterwards, so callers
+    that can should bind port 0 instead.
     """
     import random
     import socket
 
     rng = random.Random(seed)
     st = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
-    top = 60000 - stride * n
+    low, top = 20000, min(_ephemeral_low(), 32768) - stride * (n - 1)
+    if top <= low:
+        low, top = 10000, 65536 - stride * (n - 1)
     for _ in range(tries):
-        base = rng.randrange(20000, top)
+        base = rng.randrange(low, top)
         socks = []
         try:
             for k in range(n):
