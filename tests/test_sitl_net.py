@@ -335,3 +335,25 @@ def test_free_port_block_stays_below_the_ephemeral_range():
     for seed in range(40):
         base = free_port_block(4, kind="udp", stride=10, seed=seed)
         assert 20000 <= base and base + 30 < low
+
+
+def test_cli_ctrl_c_during_startup_is_clean(tmp_path):
+    """Review #9: a Ctrl-C before serve() installed its handlers. The driver sends a real SIGINT to the CLI
+    process at a fixed point of its startup (right before the mission file loads), so the test is not timing-bound."""
+    drv = (
+        "import os, signal, sys\n"
+        "import bridge.cli, sim.sitl.missions as M\n"
+        "real = M.load_mission\n"
+        "def load(*a, **k):\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return real(*a, **k)\n"
+        "M.load_mission = load\n"
+        "sys.argv = ['swarmguard', 'sitl', '-n', '1', '--udp-local-base', '0', '--mission', 'mission_files/sitl_square.plan']\n"
+        "bridge.cli.main()\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", drv], cwd=root, capture_output=True, text=True, timeout=60)
+    out = r.stdout + r.stderr
+    assert r.returncode == 130, out
+    assert "Traceback" not in out and "KeyboardInterrupt" not in out
+    assert "interrupted during startup" in out

@@ -122,56 +122,61 @@ def register(app: typer.Typer) -> None:
         """Start N simulated multirotors speaking MAVLink 2 on loopback (PX4 or ArduPilot flavour)."""
         from rich.console import Console
 
-        from sim.sitl.config import SitlConfig
-        from sim.sitl.missions import MissionError, load_mission
-        from sim.sitl.net import serve
-
         console = Console(stderr=True, soft_wrap=True, highlight=False)
         try:
-            kw: dict[str, Any] = {}
-            ms = None
-            if mission:
-                ms = load_mission(mission, world_scale_m=world_scale, seed=seed, max_distance_m=max_distance)
-                kw["landmarks_ned_m"] = ms.landmarks_ned_m
-                if not ms.landmarks_ned_m:
-                    console.print(f"[yellow]warning:[/yellow] {mission}: no landmarks (no position items)")
-                if ms.home is not None:
-                    kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
-            n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
-            byz = parse_ids(byzantine)
-            attack_cfg = None
-            if byz:
-                from sim.attacks import attack_from_dict
+            from sim.sitl.config import SitlConfig
+            from sim.sitl.missions import MissionError, load_mission
+            from sim.sitl.net import serve
 
-                d = parse_attack(attack)
-                attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
-            elif ms is not None and ms.attack is not None:
-                attack_cfg = ms.attack
-                byz = mission_liars(ms.attack, n_vehicles, seed)
-                attack = f"{type(ms.attack.model).__name__} from {mission}"
-            cfg = SitlConfig(
-                n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
-                udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
-                tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
-                peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
-                attack=attack_cfg, truth_log=truth_log, seed=seed, max_distance_m=max_distance, **kw,
-            )
-        except (ValueError, MissionError) as exc:
-            console.print(f"[red]error:[/red] {exc}")
-            raise typer.Exit(2) from None
+            try:
+                kw: dict[str, Any] = {}
+                ms = None
+                if mission:
+                    ms = load_mission(mission, world_scale_m=world_scale, seed=seed, max_distance_m=max_distance)
+                    kw["landmarks_ned_m"] = ms.landmarks_ned_m
+                    if not ms.landmarks_ned_m:
+                        console.print(f"[yellow]warning:[/yellow] {mission}: no landmarks (no position items)")
+                    if ms.home is not None:
+                        kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
+                n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
+                byz = parse_ids(byzantine)
+                attack_cfg = None
+                if byz:
+                    from sim.attacks import attack_from_dict
 
-        def ready(eps: list[str]) -> None:
-            console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks, speedup {cfg.speedup:g}")
-            for e in eps:
-                console.print(f"  {e}")
-            if byz:
-                console.print(f"  byzantine sysids {list(byz)}: {attack}")
-            console.print("Ctrl-C to stop.")
+                    d = parse_attack(attack)
+                    attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
+                elif ms is not None and ms.attack is not None:
+                    attack_cfg = ms.attack
+                    byz = mission_liars(ms.attack, n_vehicles, seed)
+                    attack = f"{type(ms.attack.model).__name__} from {mission}"
+                cfg = SitlConfig(
+                    n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
+                    udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
+                    tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
+                    peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
+                    attack=attack_cfg, truth_log=truth_log, seed=seed, max_distance_m=max_distance, **kw,
+                )
+            except (ValueError, MissionError) as exc:
+                console.print(f"[red]error:[/red] {exc}")
+                raise typer.Exit(2) from None
 
-        try:
-            counters = serve(cfg, duration_s=duration, on_ready=ready)
-        except OSError as exc:
-            console.print(f"[red]error:[/red] cannot bind: {exc}")
-            raise typer.Exit(1) from None
-        nz = {k: v for k, v in counters.items() if v}
-        console.print("stopped; counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+            def ready(eps: list[str]) -> None:
+                console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks, speedup {cfg.speedup:g}")
+                for e in eps:
+                    console.print(f"  {e}")
+                if byz:
+                    console.print(f"  byzantine sysids {list(byz)}: {attack}")
+                console.print("Ctrl-C to stop.")
+
+            try:
+                counters = serve(cfg, duration_s=duration, on_ready=ready)
+            except OSError as exc:
+                console.print(f"[red]error:[/red] cannot bind: {exc}")
+                raise typer.Exit(1) from None
+            nz = {k: v for k, v in counters.items() if v}
+            console.print("stopped; counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+        except KeyboardInterrupt:
+            # Ctrl-C before serve() installed its handlers (config, mission, imports, binding): no traceback
+            console.print("interrupted during startup; stopped")
+            raise typer.Exit(130) from None
