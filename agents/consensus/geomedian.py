@@ -41,8 +41,6 @@ __all__ = [
     "prepare_inputs",
 ]
 
-#: pairwise-distance elements held at once when finding the medoid
-MEDOID_CHUNK = 1 << 22
 #: Newton step lengths tried at once (batched backtracking)
 STEPS = (1.0, 0.5, 0.25, 0.1)
 #: relative error the quadratic-convergence stopping rule aims at (one-pair estimates of
@@ -174,104 +172,6 @@ def coordinate_median(points, weights=None, mask=None, *, device=None):
     return out.cpu().numpy() if is_np else out
 
 
-def _first_true(ok: Tensor) -> tuple[Tensor, Tensor]:
-    """ok (M, K) -> (any (M,), index of the first True (M,))."""
-    K = ok.shape[-1]
-    ar = torch.arange(K, 0, -1, device=ok.device)
-    return ok.any(-1), torch.argmax(ok.to(torch.int64) * ar, dim=-1)
-
-
-def _norm0(Dt: Tensor) -> Tensor:
-    """Euclidean norm over the leading (coordinate) dim: (d, ...) -> (...)."""
-    if Dt.shape[0] == 2:
-        return torch.hypot(Dt[0], Dt[1])
-    return (Dt * Dt).sum(0).sqrt()
-
-
-def _test_points(Zt: Tensor, w: Tensor, idx: Tensor, delta: Tensor, slack: float) -> Tensor:
-    """Exact sub-gradient optimality test at data points.
-
-    A data point x_k minimises F iff ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i``.
-    Zt (d, M, n) centred points, w (M, n), idx (M, K) candidate indices, delta (M,)
-    coincidence distance -> ok (M, K) bool.
-    """
-    d, M, n = Zt.shape
-    K = idx.shape[1]
-    zk = torch.gather(Zt, 2, idx[None].expand(d, M, K))  # (d, M, K)
-    D = Zt[:, :, None, :] - zk[..., None]  # (d, M, K, n)
-    dist = _norm0(D)  # (M, K, n)
-    coinc = dist <= delta[:, None, None]
-    wi = w[:, None, :]
-    mult = (wi * coinc).sum(-1)  # (M, K)
-    inv = torch.where(coinc, 0.0, wi / dist.clamp_min(torch.finfo(Zt.dtype).tiny))
-    G = (inv * D).sum(-1)  # (d, M, K)
-    g = _norm0(G)
-    wk = torch.gather(w, 1, idx)
-    return (wk > 0) & (g <= mult * (1 + slack))
-
-
-def _delta_f(Zt: Tensor, w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """F(y + p) - F(y) without cancellation, with D = Z - y.
-
-    Uses ``||x - y'|| - ||x - y|| = -(y' - y).(D + D') / (||D|| + ||D'||)``, which stays
-    accurate in float32 even when far points dominate F.
-    Zt, D (d, M, n), dist (M, n), p (d, M) -> (dF (M,), D' (d, M, n), ||D'|| (M, n)).
-    """
-    Dn = D - p[..., None]
-    dn = _norm0(Dn)
-    num = (p[..., None] * (D + Dn)).sum(0)  # (M, n)
-    den = (dist + dn).clamp_min(torch.finfo(D.dtype).tiny)
-    return -(w * num / den).sum(-1), Dn, dn
-
-
-def _newton_vz(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Newton direction (Vardi-Zhang step where Newton is undefined) and the VZ step.
-
-    D = Z - y (d, M, n), dist (M, n), w (M, n), delta (M,) ->
-    (p (d, M), vz (d, M), newton_ok (M,)).
-    """
-    d, M, n = D.shape
-    coinc = dist <= delta[:, None]
-    any_coinc = bool(coinc.any())
-    ds = torch.maximum(dist, delta[:, None])
-    inv = w / ds
-    if any_coinc:
-        eta = (w * coinc).sum(-1)
-        inv = torch.where(coinc, 0.0, inv)
-    R = (inv * D).sum(-1)  # (d, M): minus the gradient of the smooth part
-    S = inv.sum(-1).clamp_min(torch.finfo(D.dtype).tiny)
-    if any_coinc:
-        r = _norm0(R)
-        fac = (1 - eta / r.clamp_min(torch.finfo(D.dtype).tiny)).clamp_min(0)
-        vz = R * (fac / S)
-    else:
-        vz = R / S
-    c3 = inv / (ds * ds)
-    if d == 2:
-        cD0 = c3 * D[0]
-        h00 = S - (cD0 * D[0]).sum(-1)
-        h01 = -(cD0 * D[1]).sum(-1)
-        h11 = S - (c3 * D[1] * D[1]).sum(-1)
-        det = h00 * h11 - h01 * h01
-        ok = det > (S * S) * 1e-12
-        det = torch.where(ok, det, 1.0)
-        p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
-        if any_co:
-            ok = ok & (eta == 0)
-        return torch.where(ok, p, vz), vz
-    else:
-        H = -torch.einsum("mn,imn,jmn->mij", c3, D, D)
-        H.diagonal(dim1=-2, dim2=-1).add_(S[:, None])
-        sol, info = torch.linalg.solve_ex(H, R.T[..., None])
-        p = sol[..., 0].T
-        ok = info == 0
-    ok = ok & torch.isfinite(p).all(0)
-    if any_coinc:
-        ok = ok & (eta == 0)
-    p = torch.where(ok, p, vz)
-    return p, vz, ok
-
-
 def geometric_median(
     points,
     weights=None,
@@ -355,11 +255,25 @@ def _le_f(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _sq_norm_planes(D: Tensor) -> Tensor:
-    """(d, ...) -> (...) sum of squares over the leading dim."""
+    """(d, ...) -> (...) sum of squares over the leading dim (fused, in place: fresh
+    temporaries of this size cost more than the arithmetic in CPU torch here)."""
     out = D[0] * D[0]
     for i in range(1, D.shape[0]):
-        out = out + D[i] * D[i]
+        out.addcmul_(D[i], D[i])
     return out
+
+
+def _norm_planes(D: Tensor) -> Tensor:
+    """(d, ...) -> (...) Euclidean norm over the leading dim."""
+    return _sq_norm_planes(D).sqrt_()
+
+
+def _take(t: Tensor, idx: Tensor) -> Tensor:
+    """Select problems ``idx`` along the last (problem) dim. ``index_select`` on a 2-D
+    view: 4-10x faster than advanced indexing or ``index_select`` on a 3-D tensor."""
+    if t.ndim == 1:
+        return t.index_select(0, idx)
+    return t.reshape(-1, t.shape[-1]).index_select(1, idx).reshape(*t.shape[:-1], idx.numel())
 
 
 def _test_at(Z: Tensor, w: Tensor, xk: Tensor, delta: Tensor, slack: float) -> Tensor:
@@ -368,20 +282,57 @@ def _test_at(Z: Tensor, w: Tensor, xk: Tensor, delta: Tensor, slack: float) -> T
     Exact sub-gradient test: ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i``.
     """
     D = Z - xk[:, None, :]
-    dist = _sq_norm_planes(D).sqrt()  # (n, A)
+    dist = _norm_planes(D)  # (n, A)
     co = _le_f(dist, delta)
     wco = w * co
     mult = wco.sum(0)
     inv = (w - wco) / torch.maximum(dist, delta)
     G = (inv * D).sum(1)  # (d, A)
-    g = _sq_norm_planes(G).sqrt()
+    g = _norm_planes(G)
     return g <= mult * (1 + slack)
 
 
 def _onehot_min(v: Tensor) -> Tensor:
-    """(n, A) -> (n, A) float one-hot of the first minimum along dim 0 (float ops only)."""
+    """(n, A) -> (n, A) float one-hot of the first minimum along dim 0 (float ops only).
+
+    A running "seen" plane instead of ``cumsum`` over dim 0 (which is not vectorised
+    across the problems in CPU torch and cost ~10x more here)."""
     m = 1 - (v - v.amin(0)).sign()  # 1 at minima, 0 elsewhere
-    return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
+    if v.shape[0] > 32:
+        return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
+    seen = m[0].clone()
+    for k in range(1, v.shape[0]):
+        o = m[k] - m[k] * seen
+        m[k] = o
+        seen += o
+    return m
+
+
+#: sorting networks (odd-even transposition) replace torch.sort for the medoid's median
+#: distance when there are many problems and few reporters (sort is ~8x slower there)
+NETWORK_MAX_N = 16
+NETWORK_MIN_A = 2048
+
+
+def _median_planes(v: Tensor, pen: Tensor, nv: Tensor, all_valid: bool) -> Tensor:
+    """Unweighted median over dim 0 of the valid entries (middle two averaged), as
+    :func:`_median_uniform` but for the batch-last layout.
+    v (n, A) values, pen (n, A) 0 for valid entries and a huge finite penalty for invalid
+    ones, nv (A,) count of valid entries (>= 1) -> (A,)."""
+    n, A = v.shape
+    if n > NETWORK_MAX_N or A < NETWORK_MIN_A:
+        return _median_uniform(v.T, (pen == 0).T, nv)
+    r = list((v + pen).unbind(0)) if not all_valid else list(v.unbind(0))
+    for rnd in range(n):
+        for j in range(rnd % 2, n - 1, 2):
+            a, b = r[j], r[j + 1]
+            r[j], r[j + 1] = torch.minimum(a, b), torch.maximum(a, b)
+    if all_valid:
+        return 0.5 * (r[(n - 1) // 2] + r[n // 2])
+    vs = torch.stack(r)
+    lo = torch.div(nv - 1, 2, rounding_mode="floor")[None]
+    hi = torch.div(nv, 2, rounding_mode="floor")[None]
+    return (0.5 * (torch.gather(vs, 0, lo) + torch.gather(vs, 0, hi))).squeeze(0)
 
 
 def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
@@ -442,7 +393,7 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     R = (inv * D).sum(1)  # (d, A): sum w u = minus the gradient of the smooth part
     S = inv.sum(0).clamp_min(tiny)
     if any_co:
-        fac = (1 - eta / _sq_norm_planes(R).sqrt().clamp_min(tiny)).clamp_min(0)
+        fac = (1 - eta / _norm_planes(R).clamp_min(tiny)).clamp_min(0)
         vz = R * (fac / S)
     else:
         vz = R / S
@@ -490,7 +441,7 @@ def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_i
     a = (pR[1] * u[1]).sum(0)
     c = (pR[0] * u[0]).sum(0)
     b = -(pR[0] * u[1]).sum(0)
-    r = _sq_norm_planes(R).sqrt()
+    r = _norm_planes(R)
     vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min(0) / S)
     lam = torch.zeros_like(S) + 1e-12 * S
     etac = eta.clamp_min(tiny)
@@ -526,7 +477,7 @@ def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Ten
     w (n, A), D (d, n, A), dist (n, A), p (d, A) -> (dF (A,), D' (d, n, A), ||D'|| (n, A)).
     """
     Dn = D - p[:, None, :]
-    dn = _sq_norm_planes(Dn).sqrt()
+    dn = _norm_planes(Dn)
     num = (p[:, None, :] * (D + Dn)).sum(0)  # (n, A)
     den = (dist + dn).clamp_min(torch.finfo(D.dtype).tiny)
     return -(w * num / den).sum(0), Dn, dn
@@ -553,25 +504,29 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     # Pairwise distances are built in chunks of problems to bound memory (n^2 per problem).
     uniform = bool((~valid | (wt == wt.amax(0))).all())
     nv = valid.sum(0)
-    c = torch.empty(d, M, dtype=dtype, device=dev)
-    dc = torch.empty(n, M, dtype=dtype, device=dev)
-    chunk = max(1, MEDOID_CHUNK // (n * n))
-    for a in range(0, M, chunk):
-        b = min(M, a + chunk)
-        Xc = Xt[:, :, a:b]
-        P = torch.sub(Xc[0][:, None, :], Xc[0][None, :, :])  # (n, n, m), in place from here
-        P.mul_(P)
-        for i in range(1, d):
-            diff = torch.sub(Xc[i][:, None, :], Xc[i][None, :, :])
-            P.addcmul_(diff, diff)
-        P.sqrt_()
-        Fk = P.sum(0) if uniform else (P * wt[:, None, a:b]).sum(0)  # (n, m): F at each data point
-        oh = _onehot_min(Fk + invalid_pen[:, a:b])
-        c[:, a:b] = (Xc * oh).sum(1)
-        dc[:, a:b] = (P * oh[None, :, :]).sum(1)  # (n, m) distances to the medoid
-    # scale: the (weighted) median distance to the medoid; the honest spread
-    scale = _median_uniform(dc.T, valid.T, nv) if uniform else weighted_median_1d(dc.T, w)
+    # F at every data point, one reporter at a time into preallocated buffers: the
+    # (n, n, M) pairwise block would be a fresh multi-MB allocation per call, and its
+    # page faults cost more than the arithmetic here
+    all_valid = bool(valid.all())
+    Fk = torch.zeros(n, M, dtype=dtype, device=dev)
+    Dbuf = torch.empty(d, n, M, dtype=dtype, device=dev)
+    sq = torch.empty(n, M, dtype=dtype, device=dev)
+    for i in range(n):
+        torch.sub(Xt, Xt[:, i : i + 1, :], out=Dbuf)
+        torch.mul(Dbuf[0], Dbuf[0], out=sq)
+        for j in range(1, d):
+            sq.addcmul_(Dbuf[j], Dbuf[j])
+        sq.sqrt_()
+        if uniform and all_valid:
+            Fk += sq
+        else:
+            Fk.addcmul_(sq, wt[i])
+    oh = _onehot_min(Fk.add_(invalid_pen))
+    c = (Xt * oh).sum(1)  # (d, M) the medoid
     Z = Xt - c[:, None, :]  # (d, n, M) centred
+    dc = _norm_planes(Z)  # (n, M) distances to the medoid
+    # scale: the (weighted) median distance to the medoid; the honest spread
+    scale = _median_planes(dc, invalid_pen, nv, all_valid) if uniform else weighted_median_1d(dc.T, w)
     far = (dc * valid_f).amax(0)
     scale = torch.where(scale > 0, scale, far)
     scale = torch.where(scale > 0, scale, 1.0)
@@ -593,18 +548,18 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     if init is not None:
         y = (init.T - c)[:, active]
         D = Z - y[:, None, :]
-        dist = _sq_norm_planes(D).sqrt()
+        dist = _norm_planes(D)
     else:
         y = torch.zeros(d, A, dtype=dtype, device=dev)
         D = Z
-        dist = _sq_norm_planes(D).sqrt()
+        dist = _norm_planes(D)
         # leave the medoid (it failed the test, so there is a descent step)
         if d == 2:
             y = _leave_datapoint(D, dist, wt, delta)
         else:
             _, y = _step_blm(D, dist, wt, delta)
         D = Z - y[:, None, :]
-        dist = _sq_norm_planes(D).sqrt()
+        dist = _norm_planes(D)
     done = torch.zeros(A, dtype=torch.bool, device=dev)
     prev = torch.zeros(A, dtype=dtype, device=dev)
     prev_full = torch.zeros(A, dtype=torch.bool, device=dev)
@@ -628,7 +583,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             # all candidates in one batched evaluation: (d, K, Ar)
             cands = torch.stack([t * pr for t in STEPS[1:]] + [vzr], dim=1)
             Dnk = Dr[:, :, None, :] - cands[:, None]  # (d, n, K, Ar)
-            dnk = _sq_norm_planes(Dnk).sqrt()
+            dnk = _norm_planes(Dnk)
             numk = (cands[:, None] * (Dr[:, :, None, :] + Dnk)).sum(0)
             denk = (dr[:, None, :] + dnk).clamp_min(torch.finfo(dtype).tiny)
             fk = -(wr[:, None, :] * numk / denk).sum(0)  # (K, Ar)
@@ -642,9 +597,9 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             dist = dist + (dn - dist) * accf
             Dnr = Dr - best_s[:, None, :]
             D[..., ri] = Dnr
-            dist[:, ri] = _sq_norm_planes(Dnr).sqrt()
+            dist[:, ri] = _norm_planes(Dnr)
         y = y + step_v
-        step = _sq_norm_planes(step_v).sqrt()
+        step = _norm_planes(step_v)
         # converged: a step below tol, or observed quadratic convergence (two full Newton
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         L = step / prev.square().clamp_min(torch.finfo(dtype).tiny)
@@ -664,7 +619,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             eta_c = wco.sum(0)
             inv_c = (wc - wco) / torch.maximum(dcc, dl)
             Rc = (inv_c * Dc).sum(1)
-            rc = _sq_norm_planes(Rc).sqrt()
+            rc = _norm_planes(Rc)
             stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * wc.sum(0)
             if bool(stuck.any()):
                 si = ci[stuck]
@@ -673,7 +628,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
                 y[:, si] = y[:, si] + jump
                 Dn_s = D[..., si] - jump[:, None, :]
                 D[..., si] = Dn_s
-                dist[:, si] = _sq_norm_planes(Dn_s).sqrt()
+                dist[:, si] = _norm_planes(Dn_s)
                 conv[si] = False
                 prev[si] = 0.0
         # 2. test the data point nearest to the iterate: now and then for all, always for
