@@ -14,6 +14,14 @@ encoding the very same messages with pymavlink alone (``msg.pack(mav)``),
 beside the SITL's whole cost per message (physics, state machines,
 scheduling, encoding, sendto). Target: 32 vehicles at 50 Hz with < 5 % late.
 
+Caveats (what this does *not* measure): "busy" is wall-clock time spent inside
+ticks (time.perf_counter around each tick), not CPU time, so on a shared
+machine it includes time the process was preempted; the vehicles sit idle on
+the ground (disarmed, no setpoints received, no commands to answer), so the
+receive path and the flying state machines are not exercised (the batched
+physics step costs the same flying or not); the baseline is pymavlink
+encoding alone, not a whole autopilot.
+
     python bench/sitl_rate.py [--quick]
 
 Ends with one JSON line.
@@ -203,6 +211,8 @@ def main() -> None:
         "busy_pct_of_core_32x50": {"value": target["busy_pct_of_core"], "unit": "%"},
         "baseline_encode_pct_of_core_32x50": {"value": enc["encode_pct_of_core"], "unit": "%"},
     }
+    out["caveats"] = ("busy = wall time inside ticks (includes preemption on a shared machine); vehicles idle on the ground, "
+                      "no inbound traffic; baseline = pymavlink encoding of the same messages only")
     print(json.dumps(out))
 
 
