@@ -12,19 +12,26 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.attacks import (
-    AttackConfig,
-    BiasAttack,
-    CollusionAttack,
-    OnOffAttack,
-    ReplacementAttack,
-    SelfPositionLie,
-    StealthyAttack,
-    apply_attack,
-)
-from sim.comm import Fusion, MeanFusion
-from sim.env import SCENARIO_NAMES, VecEnv, make_env
-from sim.physics import contact_forces, integrate
+# Attribute -> module; everything is imported on first use (PEP 562), so that
+# `import sim.sitl` or `swarmguard --help` does not pay for torch until needed.
+_LAZY = {
+    "AttackConfig": "sim.attacks",
+    "BiasAttack": "sim.attacks",
+    "CollusionAttack": "sim.attacks",
+    "OnOffAttack": "sim.attacks",
+    "ReplacementAttack": "sim.attacks",
+    "SelfPositionLie": "sim.attacks",
+    "StealthyAttack": "sim.attacks",
+    "apply_attack": "sim.attacks",
+    "Fusion": "sim.comm",
+    "MeanFusion": "sim.comm",
+    "SCENARIO_NAMES": "sim.env",
+    "VecEnv": "sim.env",
+    "make_env": "sim.env",
+    "contact_forces": "sim.physics",
+    "integrate": "sim.physics",
+    "parallel_env": "sim.pettingzoo_env",
+}
 
 __all__ = [
     "SCENARIO_NAMES",
@@ -47,9 +54,15 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    # PettingZoo/gymnasium are imported only when the adapter is asked for.
-    if name == "parallel_env":
-        from sim.pettingzoo_env import parallel_env
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    import importlib
 
-        return parallel_env
-    raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -28,3 +28,18 @@ def test_console_script_runs():
 def test_unknown_flag_is_a_clear_error():
     result = CliRunner().invoke(app, ["--no-such-flag"])
     assert result.exit_code != 0
+
+
+def test_help_does_not_import_torch():
+    # `swarmguard --help` must stay instant: heavy imports happen inside the commands.
+    code = "import sys, bridge.cli; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
+def test_every_subcommand_has_help():
+    for cmd in ["train", "eval", "experiment", "sitl", "gateway", "fly", "replay", "demo"]:
+        result = CliRunner().invoke(app, [cmd, "--help"])
+        assert result.exit_code == 0, (cmd, result.output)
+        assert "Usage" in result.output, cmd
