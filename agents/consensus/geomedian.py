@@ -276,18 +276,27 @@ def _take(t: Tensor, idx: Tensor) -> Tensor:
     return t.reshape(-1, t.shape[-1]).index_select(1, idx).reshape(*t.shape[:-1], idx.numel())
 
 
-def _test_at(Z: Tensor, w: Tensor, xk: Tensor, delta: Tensor, slack: float) -> Tensor:
+def _put(t: Tensor, idx: Tensor, v: Tensor) -> None:
+    """In place ``t[..., idx] = v`` along the last (problem) dim (contiguous ``t``)."""
+    if t.ndim == 1:
+        t.index_copy_(0, idx, v)
+    else:
+        t.view(-1, t.shape[-1]).index_copy_(1, idx, v.reshape(-1, idx.numel()))
+
+
+def _test_at(Z: Tensor, w: Tensor, xk: Tensor | None, delta: Tensor, slack: float, dist: Tensor | None = None) -> Tensor:
     """Is the data point ``xk (d, A)`` the minimiser? Z (d, n, A), w (n, A), delta (A,) -> (A,) bool.
+    ``xk=None`` means the origin (then ``dist`` may pass the norms of Z).
 
     Exact sub-gradient test: ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i``.
     """
-    D = Z - xk[:, None, :]
-    dist = _norm_planes(D)  # (n, A)
-    co = _le_f(dist, delta)
-    wco = w * co
+    D = Z if xk is None else Z - xk[:, None, :]
+    if dist is None:
+        dist = _norm_planes(D)  # (n, A)
+    wco = w * _le_f(dist, delta)
     mult = wco.sum(0)
-    inv = (w - wco) / torch.maximum(dist, delta)
-    G = (inv * D).sum(1)  # (d, A)
+    inv = (w - wco).div_(torch.maximum(dist, delta))
+    G = torch.stack([(inv * D[j]).sum(0) for j in range(D.shape[0])])  # (d, A)
     g = _norm_planes(G)
     return g <= mult * (1 + slack)
 
@@ -374,6 +383,23 @@ def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tens
     return torch.stack(p), ok
 
 
+def _newton_2d(D: Tensor, q: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """Newton direction in 2-D: ``H = sum q_i (|D_i|^2 I - D_i D_i^T)`` (q = w/d^3, which
+    is ``sum w/d (I - u u^T)``), ``p = H^-1 R`` by Cramer's rule.
+    D (2, n, A), q (n, A), R (2, A) -> (p (2, A) finite, ok (A,) H well conditioned)."""
+    t0 = q * D[0]
+    t1 = q * D[1]
+    h11 = (t0 * D[0]).sum(0)
+    h01 = (t0.mul_(D[1])).sum(0).neg_()
+    h00 = (t1.mul_(D[1])).sum(0)
+    det = h00 * h11 - h01 * h01
+    tr = h00 + h11
+    ok = det > (tr * tr) * 2.5e-13  # as det > 1e-12 S^2 with S = tr (sum w/d)
+    det = torch.where(ok, det, 1.0)
+    p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]).div_(det)
+    return p, ok
+
+
 def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor, Tensor]:
     """Newton direction (VZ step where Newton is undefined) and the Vardi-Zhang step.
 
@@ -388,9 +414,7 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
         wco = w * _le_f(dist, delta)
         eta = wco.sum(0)
         inv = (w - wco) / ds
-    u = D / ds  # (d, n, A) unit vectors (garbage where coincident, but inv = 0 there)
-    pR = inv * u  # (d, n, A): w u / ds, for the Hessian
-    R = (inv * D).sum(1)  # (d, A): sum w u = minus the gradient of the smooth part
+    R = torch.stack([(inv * D[j]).sum(0) for j in range(d)])  # (d, A): minus the gradient of the smooth part
     S = inv.sum(0).clamp_min(tiny)
     if any_co:
         fac = (1 - eta / _norm_planes(R).clamp_min(tiny)).clamp_min(0)
@@ -398,19 +422,13 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     else:
         vz = R / S
     if d == 2:
-        # H = sum inv (I - u u^T); for unit u in 2-D: I - u u^T = [[u1^2, -u0 u1], [-u0 u1, u0^2]]
-        h00 = (pR[1] * u[1]).sum(0)
-        h11 = (pR[0] * u[0]).sum(0)
-        h01 = -(pR[0] * u[1]).sum(0)
-        det = h00 * h11 - h01 * h01
-        ok = det > (S * S) * 1e-12
-        det = torch.where(ok, det, 1.0)
-        p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]) / det
+        p, ok = _newton_2d(D, inv / (ds * ds), R)
         if any_co:
             ok = ok & (eta == 0)
-        return torch.where(ok, p, vz), vz
-    else:
-        p, ok = _spd_solve_planes(pR, u, S, R)
+        return torch.where(ok, p, vz), vz  # not lerp: p may be inf where not ok
+    u = D / ds  # (d, n, A) unit vectors (garbage where coincident, but inv = 0 there)
+    pR = inv * u  # (d, n, A): w u / ds, for the Hessian
+    p, ok = _spd_solve_planes(pR, u, S, R)
     ok = ok & torch.isfinite(p).all(0)
     if any_co:
         ok = ok & (eta == 0)
@@ -478,9 +496,13 @@ def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Ten
     """
     Dn = D - p[:, None, :]
     dn = _norm_planes(Dn)
-    num = (p[:, None, :] * (D + Dn)).sum(0)  # (n, A)
-    den = (dist + dn).clamp_min(torch.finfo(D.dtype).tiny)
-    return -(w * num / den).sum(0), Dn, dn
+    # p.(D + D') = 2 p.D - |p|^2 (D' = D - p), fused in place
+    num = D[0] * p[0]
+    for j in range(1, D.shape[0]):
+        num.addcmul_(D[j], p[j])
+    num.mul_(2).sub_(_sq_norm_planes(p))
+    den = (dist + dn).clamp_min_(torch.finfo(D.dtype).tiny)
+    return num.mul_(w).div_(den).sum(0).neg_(), Dn, dn
 
 
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
