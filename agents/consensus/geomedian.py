@@ -557,24 +557,21 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     result = torch.empty(d, M, dtype=dtype, device=dev)
     n_dp = 0
     # 1. data-point certificate at the start candidate (medoid, or the point nearest the coordinate median)
-    xk = torch.zeros(d, M, dtype=dtype, device=dev)  # the medoid, in centred coordinates
-    ok = _test_at(Z, wt, xk, delta, slack)
-    hit = ok
-    if bool(hit.any()):
-        result[:, hit] = xk[:, hit] + c[:, hit]
-        n_dp += int(hit.sum())
+    hit = _test_at(Z, wt, None, delta, slack, dist=dc)  # the medoid is the origin now
+    result.copy_(c)  # certified medoids are final; the others are overwritten below
+    n_dp += int(hit.sum())
     active = torch.nonzero(~hit).squeeze(-1)
     A = active.numel()
     if A < M:
-        Z, wt, delta, scale, invalid_pen = Z[..., active], wt[:, active], delta[active], scale[active], invalid_pen[:, active]
+        Z, wt, delta, scale, invalid_pen, dc = (_take(t, active) for t in (Z, wt, delta, scale, invalid_pen, dc))
     if init is not None:
-        y = (init.T - c)[:, active]
+        y = _take(init.T.contiguous() - c, active)
         D = Z - y[:, None, :]
         dist = _norm_planes(D)
     else:
         y = torch.zeros(d, A, dtype=dtype, device=dev)
         D = Z
-        dist = _norm_planes(D)
+        dist = dc
         # leave the medoid (it failed the test, so there is a descent step)
         if d == 2:
             y = _leave_datapoint(D, dist, wt, delta)
@@ -592,16 +589,20 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         dF, Dn, dn = _delta_f(wt, D, dist, p)
         acc = (dF < 0) & ~done
         rej = ~acc & ~done
+        any_done = bool(done.any())
         if not bool(rej.any()):
-            keepf = done.to(dtype)
-            step_v = p * (1 - keepf)
-            D = Dn + (D - Dn) * keepf
-            dist = dn + (dist - dn) * keepf
+            if any_done:
+                keepf = done.to(dtype)
+                step_v = p * (1 - keepf)
+                D = torch.lerp(Dn, D, keepf)
+                dist = torch.lerp(dn, dist, keepf)
+            else:
+                step_v, D, dist = p, Dn, dn
         else:
             # batched backtracking along the Newton direction, VZ as the last resort
             ri = torch.nonzero(rej).squeeze(-1)
-            Dr, dr, wr = D[..., ri], dist[:, ri], wt[:, ri]
-            pr, vzr = p[:, ri], vz[:, ri]
+            Dr, dr, wr = _take(D, ri), _take(dist, ri), _take(wt, ri)
+            pr, vzr = _take(p, ri), _take(vz, ri)
             # all candidates in one batched evaluation: (d, K, Ar)
             cands = torch.stack([t * pr for t in STEPS[1:]] + [vzr], dim=1)
             Dnk = Dr[:, :, None, :] - cands[:, None]  # (d, n, K, Ar)
@@ -614,12 +615,12 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             best_s = best_s * (best < 0).to(dtype)
             accf = acc.to(dtype)
             step_v = p * accf
-            step_v[:, ri] = best_s
-            D = D + (Dn - D) * accf
-            dist = dist + (dn - dist) * accf
+            _put(step_v, ri, best_s)
+            D = torch.lerp(D, Dn, accf)
+            dist = torch.lerp(dist, dn, accf)
             Dnr = Dr - best_s[:, None, :]
-            D[..., ri] = Dnr
-            dist[:, ri] = _norm_planes(Dnr)
+            _put(D, ri, Dnr)
+            _put(dist, ri, _norm_planes(Dnr))
         y = y + step_v
         step = _norm_planes(step_v)
         # converged: a step below tol, or observed quadratic convergence (two full Newton
@@ -635,12 +636,12 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             # this passes trivially (the full gradient is ~0); if it fails, leave the
             # cluster by the merged Vardi-Zhang step and keep iterating.
             ci = torch.nonzero(conv).squeeze(-1)
-            Dc, dcc, wc = D[..., ci], dist[:, ci], wt[:, ci]
-            dl = torch.maximum(delta[ci], 4 * (dcc + invalid_pen[:, ci]).amin(0))
+            Dc, dcc, wc = _take(D, ci), _take(dist, ci), _take(wt, ci)
+            dl = torch.maximum(_take(delta, ci), 4 * (dcc + _take(invalid_pen, ci)).amin(0))
             wco = wc * _le_f(dcc, dl)
             eta_c = wco.sum(0)
             inv_c = (wc - wco) / torch.maximum(dcc, dl)
-            Rc = (inv_c * Dc).sum(1)
+            Rc = torch.stack([(inv_c * Dc[j]).sum(0) for j in range(d)])
             rc = _norm_planes(Rc)
             stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * wc.sum(0)
             if bool(stuck.any()):
@@ -657,28 +658,41 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         # the converged (also catches a medoid mis-picked because float32 F cannot tell
         # close data points apart when far liars dominate F)
         test = ~done if it % 3 == 2 else conv
-        if bool(test.any()):
-            ti = torch.nonzero(test).squeeze(-1)
-            ohn = _onehot_min(dist[:, ti] + invalid_pen[:, ti])
-            zt = Z[..., ti]
-            xn = (zt * ohn).sum(1)
-            okp = _test_at(zt, wt[:, ti], xn, delta[ti], slack)
-            if bool(okp.any()):
-                hi = ti[okp]
-                y[:, hi] = xn[:, okp]
-                conv[hi] = True
-                n_dp += int(okp.sum())
+        n_test = int(test.sum())
+        if n_test:
+            if n_test == test.numel():  # everyone: no gathers
+                ohn = _onehot_min(dist + invalid_pen)
+                zt, wtt, dtt = Z, wt, delta
+            else:
+                ti = torch.nonzero(test).squeeze(-1)
+                ohn = _onehot_min(_take(dist, ti) + _take(invalid_pen, ti))
+                zt, wtt, dtt = _take(Z, ti), _take(wt, ti), _take(delta, ti)
+            xn = torch.stack([(zt[j] * ohn).sum(0) for j in range(d)])
+            okp = _test_at(zt, wtt, xn, dtt, slack)
+            n_ok = int(okp.sum())
+            if n_ok:
+                if n_test == test.numel():
+                    okf = okp.to(dtype)
+                    y = torch.lerp(y, xn, okf)
+                    conv |= okp
+                else:
+                    hi = ti[okp]
+                    y[:, hi] = xn[:, okp]
+                    conv[hi] = True
+                n_dp += n_ok
         done |= conv
         nd = int(done.sum())
         if nd and (nd >= 0.25 * done.numel() or nd == done.numel() or it == max_iter):
-            gi = active[done]
-            result[:, gi] = y[:, done] + c[:, gi]
+            di = torch.nonzero(done).squeeze(-1)
+            gi = active.index_select(0, di)
+            result.index_add_(1, gi, _take(y, di))  # result holds c there
             keep = torch.nonzero(~done).squeeze(-1)
-            active = active[keep]
-            Z, D, dist, y = Z[..., keep], D[..., keep], dist[:, keep], y[:, keep]
-            wt, delta, scale, invalid_pen = wt[:, keep], delta[keep], scale[keep], invalid_pen[:, keep]
+            active = active.index_select(0, keep)
+            Z, D, dist, y, wt, delta, scale, invalid_pen = (
+                _take(t, keep) for t in (Z, D, dist, y, wt, delta, scale, invalid_pen)
+            )
             done, prev, prev_full = done[keep], prev[keep], prev_full[keep]
     n_unconv = int(active.numel())
     if n_unconv:
-        result[:, active] = y + c[:, active]
+        result.index_add_(1, active, y)
     return result.T, GeoMedInfo(it, n_dp, n_unconv)
