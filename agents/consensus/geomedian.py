@@ -383,15 +383,22 @@ def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tens
     return torch.stack(p), ok
 
 
-def _newton_2d(D: Tensor, q: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
-    """Newton direction in 2-D: ``H = sum q_i (|D_i|^2 I - D_i D_i^T)`` (q = w/d^3, which
-    is ``sum w/d (I - u u^T)``), ``p = H^-1 R`` by Cramer's rule.
-    D (2, n, A), q (n, A), R (2, A) -> (p (2, A) finite, ok (A,) H well conditioned)."""
+def _hess_2d(D: Tensor, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``sum q_i (|D_i|^2 I - D_i D_i^T)`` entries (h00, h01, h11), each (A,).
+    D (2, n, A), q (n, A)."""
     t0 = q * D[0]
     t1 = q * D[1]
     h11 = (t0 * D[0]).sum(0)
     h01 = (t0.mul_(D[1])).sum(0).neg_()
     h00 = (t1.mul_(D[1])).sum(0)
+    return h00, h01, h11
+
+
+def _newton_2d(D: Tensor, q: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """Newton direction in 2-D: ``H = sum q_i (|D_i|^2 I - D_i D_i^T)`` (q = w/d^3, which
+    is ``sum w/d (I - u u^T)``), ``p = H^-1 R`` by Cramer's rule.
+    D (2, n, A), q (n, A), R (2, A) -> (p (2, A) finite, ok (A,) H well conditioned)."""
+    h00, h01, h11 = _hess_2d(D, q)
     det = h00 * h11 - h01 * h01
     tr = h00 + h11
     ok = det > (tr * tr) * 2.5e-13  # as det > 1e-12 S^2 with S = tr (sum w/d)
@@ -452,13 +459,9 @@ def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_i
     wco = w * _le_f(dist, delta)
     eta = wco.sum(0)
     inv = (w - wco) / ds
-    u = D / ds
-    pR = inv * u
-    R = (inv * D).sum(1)
+    R = torch.stack([(inv * D[0]).sum(0), (inv * D[1]).sum(0)])
     S = inv.sum(0).clamp_min(tiny)
-    a = (pR[1] * u[1]).sum(0)
-    c = (pR[0] * u[0]).sum(0)
-    b = -(pR[0] * u[1]).sum(0)
+    a, b, c = _hess_2d(D, inv.div_(ds * ds))
     r = _norm_planes(R)
     vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min(0) / S)
     lam = torch.zeros_like(S) + 1e-12 * S
@@ -518,31 +521,42 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         return X[:, 0, :].clone(), GeoMedInfo(0, M, 0)
     Xt = X.permute(2, 1, 0).contiguous()  # (d, n, M)
     wt = w.T.contiguous()  # (n, M)
-    valid = wt > 0
-    valid_f = valid.to(dtype)
     big = 0.25 * big  # a penalty that cannot overflow when added to a distance
-    invalid_pen = (1 - valid_f) * big
+    wmin, wmax = float(wt.amin()), float(wt.amax())
+    all_valid = wmin > 0
+    if all_valid:  # the common case: no bool planes (slow in CPU torch)
+        uniform = wmin == wmax
+        valid_f = torch.ones_like(wt)
+        invalid_pen = torch.zeros_like(wt)
+        nv = torch.full((M,), n, dtype=torch.int64, device=dev)
+    else:
+        valid = wt > 0
+        valid_f = valid.to(dtype)
+        invalid_pen = (1 - valid_f) * big
+        uniform = bool((~valid | (wt == wt.amax(0))).all())
+        nv = valid.sum(0)
     # medoid (data point of least F): if the median is a data point, it is the medoid.
-    # Pairwise distances are built in chunks of problems to bound memory (n^2 per problem).
-    uniform = bool((~valid | (wt == wt.amax(0))).all())
-    nv = valid.sum(0)
-    # F at every data point, one reporter at a time into preallocated buffers: the
-    # (n, n, M) pairwise block would be a fresh multi-MB allocation per call, and its
-    # page faults cost more than the arithmetic here
-    all_valid = bool(valid.all())
+    # F at every data point from the distances of each pair once (i < j), into
+    # preallocated buffers: an (n, n, M) pairwise block would be a fresh multi-MB
+    # allocation per call, and its page faults cost more than the arithmetic here
+    unit = uniform and all_valid
     Fk = torch.zeros(n, M, dtype=dtype, device=dev)
-    Dbuf = torch.empty(d, n, M, dtype=dtype, device=dev)
-    sq = torch.empty(n, M, dtype=dtype, device=dev)
-    for i in range(n):
-        torch.sub(Xt, Xt[:, i : i + 1, :], out=Dbuf)
-        torch.mul(Dbuf[0], Dbuf[0], out=sq)
+    Dbuf = torch.empty(d, n - 1, M, dtype=dtype, device=dev)
+    sqb = torch.empty(n - 1, M, dtype=dtype, device=dev)
+    for i in range(n - 1):
+        m = n - 1 - i
+        Db, sq = Dbuf[:, :m], sqb[:m]
+        torch.sub(Xt[:, i + 1 :], Xt[:, i : i + 1, :], out=Db)
+        torch.mul(Db[0], Db[0], out=sq)
         for j in range(1, d):
-            sq.addcmul_(Dbuf[j], Dbuf[j])
-        sq.sqrt_()
-        if uniform and all_valid:
-            Fk += sq
+            sq.addcmul_(Db[j], Db[j])
+        sq.sqrt_()  # (m, M): |x_j - x_i| for j > i
+        if unit:
+            Fk[i + 1 :] += sq
+            Fk[i] += sq.sum(0)
         else:
-            Fk.addcmul_(sq, wt[i])
+            Fk[i + 1 :].addcmul_(sq, wt[i])
+            Fk[i] += (sq * wt[i + 1 :]).sum(0)
     oh = _onehot_min(Fk.add_(invalid_pen))
     c = (Xt * oh).sum(1)  # (d, M) the medoid
     Z = Xt - c[:, None, :]  # (d, n, M) centred
