@@ -603,6 +603,18 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         dF, Dn, dn = _delta_f(wt, D, dist, p)
         acc = (dF < 0) & ~done
         rej = ~acc & ~done
+        if bool(rej.any()):
+            # a rejected step already below tol is float noise at the optimum: stop there
+            # (backtracking would return a step of ~0 too; convergence then runs the same
+            # cluster and data-point tests)
+            tiny_p = rej & (_sq_norm_planes(p) <= (tol * scale).square())
+            if bool(tiny_p.any()):
+                tf = tiny_p.to(dtype)
+                p = p * (1 - tf)
+                Dn = torch.lerp(Dn, D, tf)
+                dn = torch.lerp(dn, dist, tf)
+                acc = acc | tiny_p
+                rej = rej & ~tiny_p
         any_done = bool(done.any())
         if not bool(rej.any()):
             if any_done:
