@@ -307,7 +307,7 @@ def _onehot_min(v: Tensor) -> Tensor:
     A running "seen" plane instead of ``cumsum`` over dim 0 (which is not vectorised
     across the problems in CPU torch and cost ~10x more here)."""
     m = 1 - (v - v.amin(0)).sign()  # 1 at minima, 0 elsewhere
-    if v.shape[0] > 32:
+    if v.shape[0] > 32 or v.shape[1] < NETWORK_MIN_A:  # few problems: fewer ops wins
         return m * (2 - torch.cumsum(m, 0)).clamp(0, 1)
     seen = m[0].clone()
     for k in range(1, v.shape[0]):
@@ -321,6 +321,8 @@ def _onehot_min(v: Tensor) -> Tensor:
 #: distance when there are many problems and few reporters (sort is ~8x slower there)
 NETWORK_MAX_N = 16
 NETWORK_MIN_A = 2048
+#: up to this many pairwise elements the medoid's (n, n, M) block is built at once
+SMALL_BLOCK = 1 << 16
 
 
 def _median_planes(v: Tensor, pen: Tensor, nv: Tensor, all_valid: bool) -> Tensor:
@@ -508,6 +510,33 @@ def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Ten
     return num.mul_(w).div_(den).sum(0).neg_(), Dn, dn
 
 
+def _medoid_f(Xt: Tensor, wt: Tensor, unit: bool) -> Tensor:
+    """F at every data point, ``Xt (d, n, M)``, ``wt (n, M)`` -> ``(n, M)`` (``unit``: all
+    weights are 1), from the distance of each pair once (i < j) into preallocated buffers:
+    an (n, n, M) block would be a fresh multi-MB allocation per call whose page faults
+    cost more than the arithmetic."""
+    d, n, M = Xt.shape
+    dtype, dev = Xt.dtype, Xt.device
+    Fk = torch.zeros(n, M, dtype=dtype, device=dev)
+    Dbuf = torch.empty(d, n - 1, M, dtype=dtype, device=dev)
+    sqb = torch.empty(n - 1, M, dtype=dtype, device=dev)
+    for i in range(n - 1):
+        m = n - 1 - i
+        Db, sq = Dbuf[:, :m], sqb[:m]
+        torch.sub(Xt[:, i + 1 :], Xt[:, i : i + 1, :], out=Db)
+        torch.mul(Db[0], Db[0], out=sq)
+        for j in range(1, d):
+            sq.addcmul_(Db[j], Db[j])
+        sq.sqrt_()  # (m, M): |x_j - x_i| for j > i
+        if unit:
+            Fk[i + 1 :] += sq
+            Fk[i] += sq.sum(0)
+        else:
+            Fk[i + 1 :].addcmul_(sq, wt[i])
+            Fk[i] += (sq * wt[i + 1 :]).sum(0)
+    return Fk
+
+
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
     """X (M, n, d), w (M, n) (masked = 0, every row has a positive weight) -> (M, d)."""
     M, n, d = X.shape
@@ -536,27 +565,17 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         uniform = bool((~valid | (wt == wt.amax(0))).all())
         nv = valid.sum(0)
     # medoid (data point of least F): if the median is a data point, it is the medoid.
-    # F at every data point from the distances of each pair once (i < j), into
-    # preallocated buffers: an (n, n, M) pairwise block would be a fresh multi-MB
-    # allocation per call, and its page faults cost more than the arithmetic here
     unit = uniform and all_valid
-    Fk = torch.zeros(n, M, dtype=dtype, device=dev)
-    Dbuf = torch.empty(d, n - 1, M, dtype=dtype, device=dev)
-    sqb = torch.empty(n - 1, M, dtype=dtype, device=dev)
-    for i in range(n - 1):
-        m = n - 1 - i
-        Db, sq = Dbuf[:, :m], sqb[:m]
-        torch.sub(Xt[:, i + 1 :], Xt[:, i : i + 1, :], out=Db)
-        torch.mul(Db[0], Db[0], out=sq)
+    if n * n * M <= SMALL_BLOCK:  # few problems: the whole (n, n, M) block at once (fewer ops)
+        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
+        P.mul_(P)
         for j in range(1, d):
-            sq.addcmul_(Db[j], Db[j])
-        sq.sqrt_()  # (m, M): |x_j - x_i| for j > i
-        if unit:
-            Fk[i + 1 :] += sq
-            Fk[i] += sq.sum(0)
-        else:
-            Fk[i + 1 :].addcmul_(sq, wt[i])
-            Fk[i] += (sq * wt[i + 1 :]).sum(0)
+            diff = torch.sub(Xt[j][:, None, :], Xt[j][None, :, :])
+            P.addcmul_(diff, diff)
+        P.sqrt_()
+        Fk = P.sum(0) if unit else (P * wt[:, None, :]).sum(0)
+    else:
+        Fk = _medoid_f(Xt, wt, unit)
     oh = _onehot_min(Fk.add_(invalid_pen))
     c = (Xt * oh).sum(1)  # (d, M) the medoid
     Z = Xt - c[:, None, :]  # (d, n, M) centred
