@@ -209,7 +209,11 @@ def geometric_median(
     wf = w.reshape(-1, n)
     init_t = None if init is None else _init(init, X, bshape, d)
     # keep squared distances inside the float range: rescale by a power of two if needed
-    amax = float(Xf.abs().amax()) if Xf.numel() else 0.0
+    if Xf.numel():
+        lo_, hi_ = torch.aminmax(Xf)
+        amax = max(-float(lo_), float(hi_))
+    else:
+        amax = 0.0
     lim = 1e15 if Xf.dtype == torch.float32 else 1e150
     k = 0
     if amax > lim or 0.0 < amax < 1.0 / lim:
@@ -555,7 +559,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     all_valid = wmin > 0
     if all_valid:  # the common case: no bool planes (slow in CPU torch)
         uniform = wmin == wmax
-        valid_f = torch.ones_like(wt)
+        valid_f = None
         invalid_pen = torch.zeros_like(wt)
         nv = torch.full((M,), n, dtype=torch.int64, device=dev)
     else:
@@ -577,12 +581,12 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     else:
         Fk = _medoid_f(Xt, wt, unit)
     oh = _onehot_min(Fk.add_(invalid_pen))
-    c = (Xt * oh).sum(1)  # (d, M) the medoid
+    c = torch.stack([(Xt[j] * oh).sum(0) for j in range(d)])  # (d, M) the medoid
     Z = Xt - c[:, None, :]  # (d, n, M) centred
     dc = _norm_planes(Z)  # (n, M) distances to the medoid
     # scale: the (weighted) median distance to the medoid; the honest spread
     scale = _median_planes(dc, invalid_pen, nv, all_valid) if uniform else weighted_median_1d(dc.T, w)
-    far = (dc * valid_f).amax(0)
+    far = (dc if valid_f is None else dc * valid_f).amax(0)
     scale = torch.where(scale > 0, scale, far)
     scale = torch.where(scale > 0, scale, 1.0)
     # points closer than this are the same point (rounding of the centring included)
@@ -636,13 +640,10 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
                 rej = rej & ~tiny_p
         any_done = bool(done.any())
         if not bool(rej.any()):
-            if any_done:
-                keepf = done.to(dtype)
-                step_v = p * (1 - keepf)
-                D = torch.lerp(Dn, D, keepf)
-                dist = torch.lerp(dn, dist, keepf)
-            else:
-                step_v, D, dist = p, Dn, dn
+            # D, dist of finished problems are never read again (they only await
+            # compaction), so they may move with the others
+            step_v = torch.where(done, 0.0, p) if any_done else p
+            D, dist = Dn, dn
         else:
             # batched backtracking along the Newton direction, VZ as the last resort
             ri = torch.nonzero(rej).squeeze(-1)
@@ -658,11 +659,9 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             best, kbest = fk.min(0)
             best_s = torch.gather(cands, 1, kbest[None, None, :].expand(d, 1, -1))[:, 0]
             best_s = best_s * (best < 0).to(dtype)
-            accf = acc.to(dtype)
-            step_v = p * accf
+            step_v = torch.where(acc, p, 0.0)
             _put(step_v, ri, best_s)
-            D = torch.lerp(D, Dn, accf)
-            dist = torch.lerp(dist, dn, accf)
+            D, dist = Dn, dn  # rejected ones are overwritten next; finished ones are not read
             Dnr = Dr - best_s[:, None, :]
             _put(D, ri, Dnr)
             _put(dist, ri, _norm_planes(Dnr))
