@@ -632,10 +632,11 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             # cluster and data-point tests)
             tiny_p = rej & (_sq_norm_planes(p) <= (tol * scale).square())
             if bool(tiny_p.any()):
-                tf = tiny_p.to(dtype)
-                p = p * (1 - tf)
-                Dn = torch.lerp(Dn, D, tf)
-                dn = torch.lerp(dn, dist, tf)
+                tpi = torch.nonzero(tiny_p).squeeze(-1)
+                p = p.clone()
+                _put(p, tpi, torch.zeros(d, tpi.numel(), dtype=dtype, device=dev))
+                _put(Dn, tpi, _take(D, tpi))
+                _put(dn, tpi, _take(dist, tpi))
                 acc = acc | tiny_p
                 rej = rej & ~tiny_p
         any_done = bool(done.any())
