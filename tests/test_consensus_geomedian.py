@@ -218,3 +218,31 @@ def test_lemma1_breakdown(n, alpha, seed, far):
     X = np.concatenate([inliers, outliers])
     y = geometric_median(X)
     assert np.linalg.norm(y - z) <= c_alpha(alpha) * r * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("masked", [False, True])
+def test_large_batch_paths_agree_with_small_batches(dtype, masked):
+    """Big batches take other code paths (sorting-network scale, pairwise medoid loop,
+    loop one-hot); they must give the same exact medians as small batches and scipy."""
+    rng = np.random.default_rng(7 + masked)
+    X = torch.tensor(workload(150, 9, 2, rng)[:2600], dtype=dtype)  # > NETWORK_MIN_A problems
+    mask = None
+    if masked:
+        mask = torch.tensor(rng.random((len(X), 9)) > 0.2)
+        mask[:, 5] = True  # every problem keeps an honest reporter
+    big = geometric_median(X, mask=mask)
+    small = torch.cat([geometric_median(X[a : a + 40], mask=None if mask is None else mask[a : a + 40]) for a in range(0, len(X), 40)])
+    assert torch.isfinite(big).all()
+    Xr = X.double().numpy()
+    mr = np.ones((len(X), 9), bool) if mask is None else mask.numpy()
+    idx = np.arange(0, len(X), 37)
+    ref = np.stack([scipy_geometric_median(Xr[i][mr[i]]) for i in idx])
+    spread = np.array([np.median(np.linalg.norm(Xr[i][mr[i]] - r, axis=-1)) for i, r in zip(idx, ref)])
+    scale = np.maximum(np.linalg.norm(ref, axis=-1), spread)
+    for y in (big, small):
+        err = np.linalg.norm(y.double().numpy()[idx] - ref, axis=-1) / scale
+        assert err.max() <= 1e-5, err.max()
+    ys, yb = small.double().numpy(), big.double().numpy()
+    spread_all = np.median(np.linalg.norm(Xr - ys[:, None], axis=-1), axis=-1)
+    assert (np.linalg.norm(yb - ys, axis=-1) / np.maximum(np.linalg.norm(ys, axis=-1), spread_all)).max() <= 2e-5
