@@ -8,8 +8,9 @@ when its greedy policy's mean return over 128 evaluation episodes exceeds the
 random policy's on the same episodes by ``MARGIN`` (3 reward units, ~1/4 of
 the gap to the heuristic); seeds are fixed.  Measured margins at these
 settings: a2c 6.2, ddpg 5.8, maddpg 5.2, resilient 5.2 (same as MADDPG: with
-no liars and exact perception the median is the truth); under attack (192
-episodes) the resilient policy scored -32.3 against the undefended MADDPG's -61.0.  The attack test uses N=3 with one
+no liars and exact perception the median is the truth); under attack (960
+episodes, N=3) the resilient policy scored -23.7 against the undefended MADDPG's -36.8
+(random -25.9); shorter runs sit in MADDPG's early dip below random and are not robust.  The attack test uses N=3 with one
 liar (bias N(500, 1000)), where the geometric median still has an honest majority.
 """
 
@@ -45,7 +46,7 @@ def test_learner_beats_random(tmp_path, algo):
 
 
 def test_resilient_beats_undefended_under_attack(tmp_path):
-    common = dict(scenario="cooperative_navigation", agents=3, attack="bias", malicious=1, episodes=192, n_envs=16,
+    common = dict(scenario="cooperative_navigation", agents=3, attack="bias", malicious=1, episodes=960, n_envs=16,
                   seed=3, out_dir=str(tmp_path), progress=False, checkpoint_every=0, algo_params=FAST_OFFPOLICY)
     res_run = train(TrainConfig(algo="resilient", run_name="resilient", **common))
     und_run = train(TrainConfig(algo="maddpg", run_name="maddpg", **common))
