@@ -39,6 +39,8 @@ def test_learner_beats_random(tmp_path, algo):
                       progress=False, checkpoint_every=0, algo_params=hp, **fields)
     run = train(cfg)
     res = evaluate(run, episodes=128, seed=7)
+    # the greedy policy beats a uniform random policy on the same evaluation episodes
+    assert res["reward"] > res["random_reward"] + MARGIN, res
     # the run folder holds what the docs promise
     for name in ("config.json", "metrics.csv", "summary.json", "learning_curve.png", "checkpoints/policy.pt"):
         assert (run / name).exists(), name
