@@ -44,19 +44,23 @@ def _mpe2_env(scenario: str, n: int):
     return simple_tag_v3.parallel_env(num_good=1, num_adversaries=n - 1, max_cycles=25)
 
 
-def bench_mpe2(scenario: str, n: int, steps: int, seed: int = 0) -> float:
-    """mpe2 parallel_env env-steps/s (one env, random discrete actions, resets every 25 steps)."""
-    env = _mpe2_env(scenario, n)
+def _time_parallel_env(env, steps: int, seed: int) -> float:
+    """env-steps/s of a PettingZoo ParallelEnv (one env, random discrete actions drawn up front, resets at episode end)."""
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     names = list(env.possible_agents)
     acts = [dict(zip(names, (int(a) for a in row), strict=True)) for row in rng.integers(0, 5, (steps, len(names)))]
     t0 = time.perf_counter()
     for a in acts:
-        _, _, _, trunc, _ = env.step(a)
+        env.step(a)
         if not env.agents:
             env.reset()
     return steps / (time.perf_counter() - t0)
+
+
+def bench_mpe2(scenario: str, n: int, steps: int, seed: int = 0) -> float:
+    """mpe2 parallel_env env-steps/s (one env, random discrete actions, resets every 25 steps)."""
+    return _time_parallel_env(_mpe2_env(scenario, n), steps, seed)
 
 
 def bench_ours(scenario: str, n: int, n_envs: int, steps: int, attack=None, seed: int = 0, device: str = "cpu") -> float:
@@ -77,18 +81,8 @@ def bench_ours(scenario: str, n: int, n_envs: int, steps: int, attack=None, seed
 
 
 def bench_pettingzoo(scenario: str, n: int, steps: int, seed: int = 0) -> float:
-    """Our PettingZoo adapter (B=1) env-steps/s."""
-    env = sim.parallel_env(scenario, n_agents=n)
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    names = list(env.possible_agents)
-    acts = [dict(zip(names, (int(a) for a in row), strict=True)) for row in rng.integers(0, 5, (steps, len(names)))]
-    t0 = time.perf_counter()
-    for a in acts:
-        env.step(a)
-        if not env.agents:
-            env.reset()
-    return steps / (time.perf_counter() - t0)
+    """Our PettingZoo adapter (B=1) env-steps/s, timed exactly as mpe2's."""
+    return _time_parallel_env(sim.parallel_env(scenario, n_agents=n), steps, seed)
 
 
 def main(argv: list[str] | None = None) -> dict:
