@@ -2,20 +2,31 @@
 
 Workload (issue 3): N reporters in {3, 5, 9, 17, 33}, 40 % liars (round(0.4 N)) whose
 reports carry a bias N(500, 1000) per coordinate, honest reports = truth + N(0, 1),
-truth ~ U(-1, 1)^d, d in {2, 4}, E = 2N entities, B batches -> B*E medians per setting.
+truth ~ U(-1, 1)^d, d in {2, 4}, E = 2N entities, B batches -> M = B*E medians per setting.
 
-For every setting, in the same run:
-- ours: ``agents.consensus.geometric_median`` on all B*E problems at once (float32 and
-  float64; median of ``--repeats`` timings), medians/s;
-- baseline: ``hdmedians.geomedian`` (Cython Weiszfeld, eps 1e-8) in a Python loop over
-  ``--hd-samples`` problems, medians/s;
-- accuracy: max over ``--ref-samples`` problems of ``||y - y*|| / max(||y*||, s)`` where
-  y* is :func:`agents.consensus.reference.scipy_geometric_median` of the same (dtype-rounded)
-  input and s the median distance of the points to y* (the honest spread).
+Timing method (per setting; the machine is shared, so only same-moment ratios count):
+- the baseline's sample: ``--hd-samples`` problems (default 4000, or all M if fewer)
+  drawn uniformly without replacement from the M problems, so its mix of easy
+  (data-point) and hard medians is the workload's;
+- ``--rounds`` interleaved rounds (default 5, ``--quick`` 3); round r times, back to back,
+  (a) ours, ``agents.consensus.geometric_median``, on all M problems at once in float32
+  (the call repeated k times, k fixed per setting from a warm-up so a round's timing
+  window is >= ~0.15 s like the baseline's) and (b) ``hdmedians.geomedian`` (Cython
+  Weiszfeld, eps 1e-8) in a Python loop over the sample. Round r's ratio is
+  (ours medians/s) / (hdmedians medians/s) of that round; the setting reports the
+  median, min and max of the per-round ratios and the median per-round rate of each;
+- float64 (ours only) is timed once per round after the pair, against the same round's
+  hdmedians rate;
+- accuracy: max over the first ``--ref-samples`` problems of the sample of
+  ``||y - y*|| / max(||y*||, s)`` where y* is
+  :func:`agents.consensus.reference.scipy_geometric_median` of the same (dtype-rounded)
+  input and s the median distance of the points to y* (the honest spread); outputs of
+  every timed call are checked for NaN/inf.
 Then the cost of one env step of every defense (``make_defense``) at B in {32, 1024},
 N in {3, 9}, E = 2N, d = 2, against the simulator's ``MeanFusion`` measured alongside.
 
-Prints a table and ends with exactly one JSON line. ``--quick`` runs B=256, fewer samples.
+Prints tables and ends with exactly one JSON line (headline: N = 9, d = 2). ``--quick``
+runs B=256, 3 rounds, fewer reference samples (< ~60 s).
 """
 
 from __future__ import annotations
@@ -51,17 +62,16 @@ def rel_err(y: np.ndarray, ref: np.ndarray, X: np.ndarray) -> np.ndarray:
     return np.linalg.norm(y - ref, axis=-1) / np.maximum(np.linalg.norm(ref, axis=-1), spread)
 
 
-def time_ours(X: torch.Tensor, repeats: int) -> tuple[float, np.ndarray]:
-    geometric_median(X[:64])  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+def _time_calls(X: torch.Tensor, k: int) -> tuple[float, torch.Tensor]:
+    """Seconds per call of ``geometric_median(X)`` over ``k`` back-to-back calls."""
+    t = time.perf_counter()
+    for _ in range(k):
         y = geometric_median(X)
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), y.double().numpy()
+    return (time.perf_counter() - t) / k, y
 
 
 def time_hdmedians(Xf: np.ndarray) -> tuple[float, np.ndarray]:
+    """Seconds for ``hdmedians.geomedian`` on every problem of ``Xf (S, n, d)`` in a loop."""
     import hdmedians
 
     Xt = np.ascontiguousarray(Xf.transpose(0, 2, 1))  # hdmedians wants (d, n)
@@ -72,34 +82,58 @@ def time_hdmedians(Xf: np.ndarray) -> tuple[float, np.ndarray]:
     return time.perf_counter() - t, out
 
 
+#: a round's timing window for ours (the call is repeated to fill it), seconds
+WINDOW_S = 0.15
+
+
 def bench_median(args, rng, progress) -> list[dict]:
     rows = []
     settings = [(N, d) for N in args.n for d in args.d]
-    task = progress.add_task("geometric median", total=len(settings))
+    task = progress.add_task("geometric median", total=len(settings) * args.rounds)
     for N, d in settings:
         X = workload(args.batches, N, d, rng).reshape(-1, N, d)
         M = X.shape[0]
-        row: dict = {"n": N, "d": d, "problems": M}
-        for name, dt in (("f32", torch.float32), ("f64", torch.float64)):
-            Xt = torch.tensor(X, dtype=dt)
-            el, y = time_ours(Xt, args.repeats)
-            Xr = Xt[: args.ref_samples].double().numpy()
+        hs = min(args.hd_samples, M)
+        sample = np.sort(rng.choice(M, size=hs, replace=False))
+        Xs = X[sample]
+        row: dict = {"n": N, "d": d, "problems": M, "hd_sample": hs, "rounds": args.rounds}
+        X32, X64 = torch.tensor(X, dtype=torch.float32), torch.tensor(X, dtype=torch.float64)
+        k = {}
+        for name, Xt in (("f32", X32), ("f64", X64)):
+            geometric_median(Xt[:64])  # warm-up
+            el, _ = _time_calls(Xt, 1)
+            k[name] = max(1, min(50, int(np.ceil(WINDOW_S / max(el, 1e-6)))))
+        r32, r64, rhd, nonfinite = [], [], [], {"f32": 0, "f64": 0}
+        for _ in range(args.rounds):
+            el, y32 = _time_calls(X32, k["f32"])
+            r32.append(M / el)
+            el, yh = time_hdmedians(Xs)
+            rhd.append(hs / el)
+            el, y64 = _time_calls(X64, k["f64"])
+            r64.append(M / el)
+            nonfinite["f32"] = max(nonfinite["f32"], int((~torch.isfinite(y32)).any(-1).sum()))
+            nonfinite["f64"] = max(nonfinite["f64"], int((~torch.isfinite(y64)).any(-1).sum()))
+            progress.advance(task)
+        r32, r64, rhd = np.array(r32), np.array(r64), np.array(rhd)
+        ratio32, ratio64 = r32 / rhd, r64 / rhd
+        kref = min(args.ref_samples, hs)
+        for name, Xt, y in (("f32", X32, y32), ("f64", X64, y64)):
+            Xr = Xt[torch.as_tensor(sample[:kref])].double().numpy()
             ref = np.stack([scipy_geometric_median(x) for x in Xr])
-            err = rel_err(y[: args.ref_samples], ref, Xr)
-            row[f"ours_{name}_medians_per_s"] = M / el
+            err = rel_err(y.double().numpy()[sample[:kref]], ref, Xr)
+            row[f"ours_{name}_medians_per_s"] = float(np.median(r32 if name == "f32" else r64))
             row[f"ours_{name}_max_rel_err"] = float(err.max())
-            row[f"ours_{name}_nonfinite"] = int((~np.isfinite(y)).any(-1).sum())
+            row[f"ours_{name}_nonfinite"] = nonfinite[name]
             if name == "f64":
                 ref64 = ref
-        hs = min(args.hd_samples, M)
-        el, yh = time_hdmedians(X[:hs])
-        row["hdmedians_medians_per_s"] = hs / el
-        k = min(hs, args.ref_samples)
-        row["hdmedians_max_rel_err"] = float(rel_err(yh[:k], ref64[:k], X[:k]).max())
-        row["ratio_f32_vs_hdmedians"] = row["ours_f32_medians_per_s"] / row["hdmedians_medians_per_s"]
-        row["ratio_f64_vs_hdmedians"] = row["ours_f64_medians_per_s"] / row["hdmedians_medians_per_s"]
+        row["hdmedians_medians_per_s"] = float(np.median(rhd))
+        row["hdmedians_max_rel_err"] = float(rel_err(yh[:kref], ref64, X[sample[:kref]]).max())
+        for name, ratio in (("f32", ratio32), ("f64", ratio64)):
+            row[f"ratio_{name}_vs_hdmedians"] = float(np.median(ratio))
+            row[f"ratio_{name}_vs_hdmedians_min"] = float(ratio.min())
+            row[f"ratio_{name}_vs_hdmedians_max"] = float(ratio.max())
+        row["calls_per_round_f32"] = k["f32"]
         rows.append(row)
-        progress.advance(task)
     return rows
 
 
@@ -143,11 +177,12 @@ def bench_defenses(args, progress) -> list[dict]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="B=256, fewer samples and repeats (< ~60 s)")
+    p.add_argument("--quick", action="store_true", help="B=256, 3 rounds, fewer reference samples and repeats (< ~60 s)")
     p.add_argument("--batches", type=int, default=1024, help="B (medians per setting = B * 2N)")
     p.add_argument("--n", type=int, nargs="+", default=[3, 5, 9, 17, 33])
     p.add_argument("--d", type=int, nargs="+", default=[2, 4])
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=5, help="interleaved ours/hdmedians timing rounds per setting")
+    p.add_argument("--repeats", type=int, default=5, help="timed calls per defense step figure")
     p.add_argument("--ref-samples", type=int, default=400)
     p.add_argument("--hd-samples", type=int, default=4000)
     p.add_argument("--defense-b", type=int, nargs="+", default=[32, 1024])
@@ -155,25 +190,28 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.quick:
-        args.batches, args.repeats, args.ref_samples, args.hd_samples = 256, 3, 100, 1000
+        args.batches, args.rounds, args.repeats, args.ref_samples = 256, 3, 3, 100
+    if args.rounds < 1 or args.hd_samples < 1 or args.ref_samples < 1 or args.batches < 1:
+        p.error("--batches, --rounds, --hd-samples and --ref-samples must be >= 1")
     torch.set_num_threads(1)
     from rich.console import Console
     from rich.progress import Progress
     from rich.table import Table
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, width=None if sys.stderr.isatty() else 170)
     rng = np.random.default_rng(args.seed)
     with Progress(console=console, transient=True) as progress:
         med = bench_median(args, rng, progress)
         dfs = bench_defenses(args, progress)
-    t = Table(title=f"geometric median, B={args.batches}, E=2N, 40 % liars N(500, 1000), 1 torch thread")
-    for col in ("N", "d", "medians", "ours f32 /s", "ours f64 /s", "hdmedians /s", "f32 / hd", "err f32", "err f64", "err hd"):
+    t = Table(title=f"geometric median, B={args.batches}, E=2N, 40 % liars N(500, 1000), 1 torch thread; "
+              f"medians of {args.rounds} interleaved rounds")
+    for col in ("N", "d", "medians", "hd sample", "ours f32 /s", "ours f64 /s", "hdmedians /s", "f32 / hd (min-max)", "err f32", "err f64", "err hd"):
         t.add_column(col, justify="right")
     for r in med:
         t.add_row(
-            str(r["n"]), str(r["d"]), str(r["problems"]),
+            str(r["n"]), str(r["d"]), str(r["problems"]), str(r["hd_sample"]),
             f"{r['ours_f32_medians_per_s']:,.0f}", f"{r['ours_f64_medians_per_s']:,.0f}", f"{r['hdmedians_medians_per_s']:,.0f}",
-            f"{r['ratio_f32_vs_hdmedians']:.1f}x", f"{r['ours_f32_max_rel_err']:.1e}", f"{r['ours_f64_max_rel_err']:.1e}",
+            f"{r['ratio_f32_vs_hdmedians']:.1f}x ({r['ratio_f32_vs_hdmedians_min']:.1f}-{r['ratio_f32_vs_hdmedians_max']:.1f})", f"{r['ours_f32_max_rel_err']:.1e}", f"{r['ours_f64_max_rel_err']:.1e}",
             f"{r['hdmedians_max_rel_err']:.1e}",
         )
     console.print(t)
@@ -189,10 +227,14 @@ def main(argv=None) -> int:
         "quick": bool(args.quick),
         "torch_threads": 1,
         "headline": {
-            "setting": f"N={head['n']}, d={head['d']}, B*E={head['problems']}",
+            "setting": f"N={head['n']}, d={head['d']}, B*E={head['problems']}, hdmedians sample {head['hd_sample']}",
+            "baseline": "hdmedians.geomedian (Cython Weiszfeld, eps 1e-8) in a Python loop",
+            "method": f"median of {args.rounds} interleaved rounds (ours on all B*E, then hdmedians on a uniform sample)",
             "ours_f32_medians_per_s": round(head["ours_f32_medians_per_s"]),
             "hdmedians_medians_per_s": round(head["hdmedians_medians_per_s"]),
             "ratio_f32_vs_hdmedians": round(head["ratio_f32_vs_hdmedians"], 2),
+            "ratio_f32_vs_hdmedians_min": round(head["ratio_f32_vs_hdmedians_min"], 2),
+            "ratio_f32_vs_hdmedians_max": round(head["ratio_f32_vs_hdmedians_max"], 2),
             "max_rel_err_f32": head["ours_f32_max_rel_err"],
             "max_rel_err_f64": head["ours_f64_max_rel_err"],
         },
