@@ -541,6 +541,289 @@ def _medoid_f(Xt: Tensor, wt: Tensor, unit: bool) -> Tensor:
     return Fk
 
 
+# ----------------------------------------------------------------------------- d = 2, equal weights
+# The common case (no mask, no weights: every defense call without lost messages, the
+# benchmark) in the plane layout with no weight or penalty planes at all, no centred copy
+# of the points carried through the iterations (data-point tests work on D = Z - y), and
+# the 2x2 algebra on stacked (2, A) tensors (fewer, larger ops: small batches are bound by
+# per-op overhead, large ones by passes over the (n, A) planes).
+
+#: use the equal-weight 2-D path where it applies (tests switch it off to compare)
+FAST_2D = True
+
+
+def _median_all_valid(v: Tensor) -> Tensor:
+    """Median over dim 0 of ``v (n, A)`` (middle two averaged) -> ``(A,)``."""
+    n, A = v.shape
+    if n > NETWORK_MAX_N or A < NETWORK_MIN_A:
+        vs = torch.sort(v.T, dim=-1).values
+        return 0.5 * (vs[:, (n - 1) // 2] + vs[:, n // 2])
+    return _median_planes(v, None, None, True)
+
+
+def _hess_unit(D: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+    """``T = (sum q D0^2, sum q D1^2)`` (2, A) and ``m = sum q D0 D1`` (A,) for D (2, n, A),
+    q (n, A): the 2-D Hessian ``sum q (|D|^2 I - D D^T)`` is ``[[T1, -m], [-m, T0]]``."""
+    t = q * D
+    T = (t * D).sum(1)
+    m = (t[0].mul_(D[1])).sum(0)
+    return T, m
+
+
+def _solve_2x2(T: Tensor, m: Tensor, det: Tensor, R: Tensor) -> Tensor:
+    """``[[T1, -m], [-m, T0]]^-1 R`` with its determinant ``det``: T, R (2, A), m, det (A,)."""
+    return torch.addcmul(T * R, m, R.flip(0)).div_(det)
+
+
+def _delta_f_unit(D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_delta_f` with equal weights; also returns ``|p|^2 (A,)``.
+    D (2, n, A), dist (n, A), p (2, A) -> (dF (A,), D' (2, n, A), ||D'|| (n, A), |p|^2 (A,))."""
+    Dn = D - p[:, None, :]
+    dn = _norm_planes(Dn)
+    p2 = _sq_norm_planes(p)
+    num = D[0] * p[0]
+    num.addcmul_(D[1], p[1]).mul_(2).sub_(p2)
+    den = (dist + dn).clamp_min_(torch.finfo(D.dtype).tiny)
+    return num.div_(den).sum(0).neg_(), Dn, dn, p2
+
+
+def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple[Tensor, Tensor]:
+    """:func:`_step_blm` with equal weights in 2-D: (Newton step or VZ, VZ step), each (2, A)."""
+    tiny = torch.finfo(D.dtype).tiny
+    inv = torch.maximum(dist, delta).reciprocal_()
+    if any_co:
+        co = _le_f(dist, delta)
+        eta = co.sum(0)
+        inv.mul_(1 - co)
+    R = (inv * D).sum(1)  # (2, A): minus the gradient of the smooth part
+    S = inv.sum(0).clamp_min_(tiny)
+    q = inv * inv
+    T, m = _hess_unit(D, q.mul_(inv))  # q = w / d^3
+    det = torch.addcmul(T[0] * T[1], m, m, value=-1)
+    tr = T.sum(0)
+    ok = det > tr.square_().mul_(2.5e-13)
+    if any_co:
+        ok &= eta == 0
+        vz = R * ((1 - eta / _norm_planes(R).clamp_min_(tiny)).clamp_min_(0) / S)
+    else:
+        vz = R / S
+    p = _solve_2x2(T, m, torch.where(ok, det, 1.0), R)
+    return torch.where(ok, p, vz), vz
+
+
+def _leave_unit_2d(Z, dc, inv, eta, R, r, S, newton_iters: int = 4):
+    """:func:`_leave_datapoint` with equal weights, from the medoid certificate's sums.
+    Z (2, n, A) centred at the medoid, dc (n, A) = |Z|, inv (n, A) = 1/dc (0 at coincident
+    points), eta (A,) coincident count, R (2, A) = sum inv Z, r = |R|, S = sum inv
+    -> (step (2, A), D' = Z - step, |D'|)."""
+    tiny = torch.finfo(Z.dtype).tiny
+    q = inv * inv
+    T, m = _hess_unit(Z, q.mul_(inv))
+    m2 = m * m
+    vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min_(0) / S)
+    lam = 1e-12 * S
+    ietac = eta.clamp_min(tiny).reciprocal_()
+    for _ in range(newton_iters):
+        Tl = T + lam
+        det = (Tl[0] * Tl[1]).sub_(m2).clamp_min_(tiny)
+        s = _solve_2x2(Tl, m, det, R)
+        ns2 = _sq_norm_planes(s).clamp_min_(tiny)
+        ns = ns2.sqrt()
+        sMs = (s * _solve_2x2(Tl, m, det, s)).sum(0)
+        psi = ns.reciprocal().sub_(lam * ietac)
+        dpsi = sMs.div_(ns2.mul_(ns)).sub_(ietac)
+        lam = (lam - psi.div_(dpsi)).clamp_min_(0)
+    Tl = T + lam
+    det = (Tl[0] * Tl[1]).sub_(m2)
+    ok = (det > (S * S) * 1e-12) & (eta > 0) & (r > eta)
+    s = _solve_2x2(Tl, m, torch.where(ok, det, 1.0), R)
+    ok &= torch.isfinite(s).all(0)
+    s = torch.where(ok, s, vz)
+    dF, Dn, dn, _ = _delta_f_unit(Z, dc, s)
+    better = dF < 0
+    if bool(better.all()):
+        return s, Dn, dn
+    s = torch.where(better, s, vz)
+    D = Z - s[:, None, :]
+    return s, D, _norm_planes(D)
+
+
+def _certify_unit(D: Tensor, Dk: Tensor, delta: Tensor, slack: float) -> Tensor:
+    """Is the data point at ``Dk (2, A)`` (relative to the iterate; D (2, n, A) = points
+    relative to the iterate) the minimiser (equal weights)? -> (A,) bool."""
+    Dt = D - Dk[:, None, :]
+    dist = _norm_planes(Dt)
+    co = _le_f(dist, delta)
+    inv = (1 - co).div_(torch.maximum(dist, delta))
+    return _norm_planes((inv * Dt).sum(1)) <= co.sum(0) * (1 + slack)
+
+
+def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None) -> tuple[Tensor, GeoMedInfo]:
+    """:func:`_solve` for d = 2 with every weight equal: Xt (2, n, M) -> (M, 2)."""
+    _, n, M = Xt.shape
+    dtype, dev = Xt.dtype, Xt.device
+    eps, tiny = torch.finfo(dtype).eps, torch.finfo(dtype).tiny
+    # 1. the medoid, its certificate (whose sums are also the first step's)
+    if n * n * M <= SMALL_BLOCK:
+        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
+        P.mul_(P)
+        diff = torch.sub(Xt[1][:, None, :], Xt[1][None, :, :])
+        Fk = P.addcmul_(diff, diff).sqrt_().sum(0)
+    else:
+        Fk = _medoid_f(Xt, None, True)
+    c = (Xt * _onehot_min(Fk)).sum(1)  # (2, M)
+    Z = Xt - c[:, None, :]
+    dc = _norm_planes(Z)
+    scale = _median_all_valid(dc)
+    scale = torch.where(scale > 0, scale, dc.amax(0))
+    scale = torch.where(scale > 0, scale, 1.0)
+    delta = (c.abs().amax(0) + scale).mul_(64 * eps)
+    co = _le_f(dc, delta)
+    eta = co.sum(0)
+    inv = (1 - co).div_(torch.maximum(dc, delta))
+    R = (inv * Z).sum(1)
+    r = _norm_planes(R)
+    hit = r <= eta * (1 + slack)
+    result = c
+    n_dp = int(hit.sum())
+    if n_dp == M:
+        return result.T, GeoMedInfo(0, n_dp, 0)
+    active = torch.nonzero(~hit).squeeze(-1)
+    A = active.numel()
+    if A < M:
+        Z, dc, inv, eta, R, r, delta, scale = (_take(t, active) for t in (Z, dc, inv, eta, R, r, delta, scale))
+    if init is not None:
+        y = _take(init.T.contiguous() - result, active)
+        D = Z - y[:, None, :]
+        dist = _norm_planes(D)
+    else:
+        y, D, dist = _leave_unit_2d(Z, dc, inv, eta, R, r, inv.sum(0).clamp_min_(tiny))
+    del Z, dc, inv, eta, R, r
+    done = torch.zeros(A, dtype=torch.bool, device=dev)
+    prev = torch.zeros(A, dtype=dtype, device=dev)
+    prev_full = torch.zeros(A, dtype=torch.bool, device=dev)
+    it = 0
+    while A > 0 and it < max_iter:
+        it += 1
+        any_co = bool((dist.amin(0) <= delta).any())
+        p, vz = _step_unit_2d(D, dist, delta, any_co)
+        dF, Dn, dn, p2 = _delta_f_unit(D, dist, p)
+        acc = (dF < 0) & ~done
+        rej = ~acc & ~done
+        n_rej = int(rej.sum())
+        if n_rej:
+            # a rejected step already below tol is float noise at the optimum: stop there
+            tiny_p = rej & (p2 <= (tol * scale).square())
+            n_tiny = int(tiny_p.sum())
+            if n_tiny:
+                tpi = torch.nonzero(tiny_p).squeeze(-1)
+                p = p.clone()
+                _put(p, tpi, torch.zeros(2, n_tiny, dtype=dtype, device=dev))
+                _put(p2, tpi, torch.zeros(n_tiny, dtype=dtype, device=dev))
+                _put(Dn, tpi, _take(D, tpi))
+                _put(dn, tpi, _take(dist, tpi))
+                acc |= tiny_p
+                rej &= ~tiny_p
+                n_rej -= n_tiny
+        if not n_rej:
+            step_v = p.mul_(~done) if it > 1 else p  # finished problems stay put
+            step2 = p2.mul_(~done) if it > 1 else p2
+            D, dist = Dn, dn
+        else:
+            # batched backtracking along the Newton direction, VZ as the last resort
+            ri = torch.nonzero(rej).squeeze(-1)
+            Dr, dr = _take(D, ri), _take(dist, ri)
+            pr, vzr = _take(p, ri), _take(vz, ri)
+            cands = torch.stack([t * pr for t in STEPS[1:]] + [vzr], dim=1)  # (2, K, Ar)
+            Dnk = Dr[:, :, None, :] - cands[:, None]  # (2, n, K, Ar)
+            dnk = _norm_planes(Dnk)
+            numk = (cands[:, None] * (Dr[:, :, None, :] + Dnk)).sum(0)
+            denk = (dr[:, None, :] + dnk).clamp_min(tiny)
+            fk = -(numk / denk).sum(0)  # (K, Ar)
+            best, kbest = fk.min(0)
+            best_s = torch.gather(cands, 1, kbest[None, None, :].expand(2, 1, -1))[:, 0]
+            best_s = best_s * (best < 0).to(dtype)
+            step_v = p.mul_(acc)
+            _put(step_v, ri, best_s)
+            step2 = _sq_norm_planes(step_v)
+            D, dist = Dn, dn
+            Dnr = Dr - best_s[:, None, :]
+            _put(D, ri, Dnr)
+            _put(dist, ri, _norm_planes(Dnr))
+        y += step_v
+        step = step2.sqrt_()
+        # converged: a step below tol, or observed quadratic convergence (two full Newton
+        # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
+        L = step / prev.square().clamp_min_(tiny)
+        Ls = L.mul_(step)
+        quad = acc & prev_full & (Ls <= 0.25) & (Ls.mul_(step) <= QUAD_TOL * scale)
+        conv = ((step <= tol * scale) | quad) & ~done
+        prev, prev_full = step, acc
+        n_conv = int(conv.sum())
+        if n_conv:
+            # 3. stuck beside a cluster of near-coincident points? (see _solve)
+            ci = torch.nonzero(conv).squeeze(-1)
+            Dc, dcc = _take(D, ci), _take(dist, ci)
+            dl = torch.maximum(_take(delta, ci), 4 * dcc.amin(0))
+            wco = _le_f(dcc, dl)
+            eta_c = wco.sum(0)
+            inv_c = (1 - wco).div_(torch.maximum(dcc, dl))
+            Rc = (inv_c * Dc).sum(1)
+            rc = _norm_planes(Rc)
+            stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * n
+            if bool(stuck.any()):
+                si = ci[stuck]
+                Sc = inv_c[:, stuck].sum(0).clamp_min(tiny)
+                jump = Rc[:, stuck] * ((1 - eta_c[stuck] / rc[stuck]) / Sc)
+                y[:, si] = y[:, si] + jump
+                Dn_s = D[..., si] - jump[:, None, :]
+                D[..., si] = Dn_s
+                dist[:, si] = _norm_planes(Dn_s)
+                conv[si] = False
+                prev[si] = 0.0
+                n_conv -= int(stuck.sum())
+        # 2. test the data point nearest to the iterate: now and then for all, always for
+        # the converged
+        if it % 3 == 2:
+            test = ~done
+            n_test = A - int(done.sum()) if it > 1 else A
+        else:
+            test, n_test = conv, n_conv
+        if n_test:
+            if n_test == A:  # everyone: no gathers
+                Dk = (D * _onehot_min(dist)).sum(1)
+                okp = _certify_unit(D, Dk, delta, slack)
+                n_ok = int(okp.sum())
+                if n_ok:
+                    y.addcmul_(Dk, okp.to(dtype))
+                    conv |= okp
+            else:
+                ti = torch.nonzero(test).squeeze(-1)
+                Dt = _take(D, ti)
+                Dk = (Dt * _onehot_min(_take(dist, ti))).sum(1)
+                okp = _certify_unit(Dt, Dk, _take(delta, ti), slack)
+                n_ok = int(okp.sum())
+                if n_ok:
+                    hi = ti[okp]
+                    y[:, hi] += Dk[:, okp]
+                    conv[hi] = True
+            n_dp += n_ok
+        done |= conv
+        nd = int(done.sum())
+        if nd and (nd >= 0.25 * A or nd == A or it == max_iter):
+            di = torch.nonzero(done).squeeze(-1)
+            result.index_add_(1, active.index_select(0, di), _take(y, di))  # result holds c there
+            keep = torch.nonzero(~done).squeeze(-1)
+            active = active.index_select(0, keep)
+            D, dist, y, delta, scale, prev = (_take(t, keep) for t in (D, dist, y, delta, scale, prev))
+            done, prev_full = done[keep], prev_full[keep]
+            A = active.numel()
+    n_unconv = A
+    if n_unconv:
+        result.index_add_(1, active, y)
+    return result.T, GeoMedInfo(it, n_dp, n_unconv)
+
+
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
     """X (M, n, d), w (M, n) (masked = 0, every row has a positive weight) -> (M, d)."""
     M, n, d = X.shape
@@ -559,6 +842,8 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     all_valid = wmin > 0
     if all_valid:  # the common case: no bool planes (slow in CPU torch)
         uniform = wmin == wmax
+        if uniform and d == 2 and FAST_2D:
+            return _solve_unit_2d(Xt, tol=tol, slack=slack, max_iter=max_iter, init=init)
         valid_f = None
         invalid_pen = torch.zeros_like(wt)
         nv = torch.full((M,), n, dtype=torch.int64, device=dev)
