@@ -590,8 +590,10 @@ def _delta_f_unit(D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, T
 def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple[Tensor, Tensor]:
     """:func:`_step_blm` with equal weights in 2-D: (Newton step or VZ, VZ step), each (2, A)."""
     tiny = torch.finfo(D.dtype).tiny
-    inv = torch.maximum(dist, delta).reciprocal_()
-    if any_co:
+    if not any_co:  # every distance is above delta
+        inv = dist.reciprocal()
+    else:
+        inv = torch.maximum(dist, delta).reciprocal_()
         co = _le_f(dist, delta)
         eta = co.sum(0)
         inv.mul_(1 - co)
@@ -756,58 +758,62 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         L = step / prev.square().clamp_min_(tiny)
         Ls = L.mul_(step)
-        quad = acc & prev_full & (Ls <= 0.25) & (Ls.mul_(step) <= QUAD_TOL * scale)
+        clean = acc & prev_full & (Ls <= 0.25)  # two full Newton steps, contracting
+        quad = clean & (Ls.mul_(step) <= QUAD_TOL * scale)
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
         n_conv = int(conv.sum())
-        if n_conv:
-            # 3. stuck beside a cluster of near-coincident points? (see _solve)
-            ci = torch.nonzero(conv).squeeze(-1)
-            Dc, dcc = _take(D, ci), _take(dist, ci)
-            dl = torch.maximum(_take(delta, ci), 4 * dcc.amin(0))
-            wco = _le_f(dcc, dl)
-            eta_c = wco.sum(0)
-            inv_c = (1 - wco).div_(torch.maximum(dcc, dl))
-            Rc = (inv_c * Dc).sum(1)
-            rc = _norm_planes(Rc)
-            stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * n
-            if bool(stuck.any()):
-                si = ci[stuck]
-                Sc = inv_c[:, stuck].sum(0).clamp_min(tiny)
-                jump = Rc[:, stuck] * ((1 - eta_c[stuck] / rc[stuck]) / Sc)
-                y[:, si] = y[:, si] + jump
-                Dn_s = D[..., si] - jump[:, None, :]
-                D[..., si] = Dn_s
-                dist[:, si] = _norm_planes(Dn_s)
-                conv[si] = False
-                prev[si] = 0.0
-                n_conv -= int(stuck.sum())
-        # 2. test the data point nearest to the iterate: now and then for all, always for
-        # the converged
+        # 2. test the data point nearest to the iterate: always for the converged, and
+        # every third step for the others not in clean quadratic convergence (Newton
+        # bounces near a data point that is the minimiser, so those are the candidates)
         if it % 3 == 2:
-            test = ~done
-            n_test = A - int(done.sum()) if it > 1 else A
+            test = conv | ~(done | clean)
+            n_test = int(test.sum())
         else:
             test, n_test = conv, n_conv
         if n_test:
             if n_test == A:  # everyone: no gathers
-                Dk = (D * _onehot_min(dist)).sum(1)
-                okp = _certify_unit(D, Dk, delta, slack)
-                n_ok = int(okp.sum())
-                if n_ok:
-                    y.addcmul_(Dk, okp.to(dtype))
-                    conv |= okp
+                ti, Dt, dtt, delt, convt = None, D, dist, delta, conv
             else:
                 ti = torch.nonzero(test).squeeze(-1)
-                Dt = _take(D, ti)
-                Dk = (Dt * _onehot_min(_take(dist, ti))).sum(1)
-                okp = _certify_unit(Dt, Dk, _take(delta, ti), slack)
-                n_ok = int(okp.sum())
-                if n_ok:
+                Dt, dtt, delt, convt = _take(D, ti), _take(dist, ti), _take(delta, ti), conv.index_select(0, ti)
+            n_stuck = 0
+            if n_conv:
+                # 3. a converged iterate stuck beside a cluster of near-coincident points?
+                # (see _solve) Tested with the points within 4x the nearest distance merged
+                dl = torch.maximum(delt, 4 * dtt.amin(0))
+                wco = _le_f(dtt, dl)
+                eta_c = wco.sum(0)
+                inv_c = (1 - wco).div_(torch.maximum(dtt, dl))
+                Rc = (inv_c * Dt).sum(1)
+                rc = _norm_planes(Rc)
+                stuck = (rc > eta_c * (1 + 1e-3) + 1e-6 * n) & convt
+                n_stuck = int(stuck.sum())
+                if n_stuck:
+                    sl = torch.nonzero(stuck).squeeze(-1)
+                    si = sl if ti is None else ti.index_select(0, sl)
+                    Sc = inv_c[:, sl].sum(0).clamp_min(tiny)
+                    jump = Rc[:, sl] * ((1 - eta_c[sl] / rc[sl]) / Sc)
+                    y[:, si] += jump
+                    Dn_s = D[..., si] - jump[:, None, :]
+                    D[..., si] = Dn_s
+                    dist[:, si] = _norm_planes(Dn_s)
+                    conv[si] = False
+                    prev[si] = 0.0
+            Dk = (Dt * _onehot_min(dtt)).sum(1)
+            okp = _certify_unit(Dt, Dk, delt, slack)
+            if n_stuck:
+                okp &= ~stuck  # they moved; their Dk is stale
+            n_ok = int(okp.sum())
+            if n_ok:
+                if ti is None:
+                    y.addcmul_(Dk, okp.to(dtype))
+                    conv |= okp
+                else:
                     hi = ti[okp]
                     y[:, hi] += Dk[:, okp]
                     conv[hi] = True
-            n_dp += n_ok
+                n_dp += n_ok
         done |= conv
         nd = int(done.sum())
         if nd and (nd >= 0.25 * A or nd == A or it == max_iter):
