@@ -6,7 +6,8 @@
 
 Field shapes (C = capacity, N = agents, D = obs_dim):
 ``obs (C, N, D)`` float32, ``actions (C, N)`` int64, ``rewards (C, N)``,
-``next_obs (C, N, D)``, ``dones (C,)`` bool.
+``next_obs (C, N, D)``, ``dones (C,)`` the *terminal* flags (1 = do not bootstrap
+from ``next_obs``; a time-limit end is not terminal, see :mod:`agents.learners.common`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ class Batch:
     actions: Tensor  # (S, N) int64
     rewards: Tensor  # (S, N)
     next_obs: Tensor  # (S, N, D)
-    dones: Tensor  # (S,) float 0/1
+    dones: Tensor  # (S,) float 0/1, terminal (no bootstrap)
 
 
 class ReplayBuffer:
@@ -98,33 +99,44 @@ class ReplayBuffer:
 class RolloutBuffer:
     """On-policy storage for T steps of B environments.
 
-    ``obs (T, B, N, D)``, ``actions (T, B, N)``, ``rewards (T, B, N)``,
-    ``dones (T, B)``; ``last_obs (B, N, D)`` is the observation after the final
-    step (for bootstrapping).
+    ``obs``/``next_obs (T, B, N, D)``, ``actions (T, B, N)``, ``rewards (T, B, N)``,
+    ``dones (T, B)`` (the episode ended at this step: the advantage chain is cut)
+    and ``terminated (T, B)`` (it ended in a terminal state: no bootstrap).
+    ``next_obs`` is kept per step so that a time-limit end inside a rollout is
+    bootstrapped from the episode's real last observation, not the next reset's.
     """
 
     def __init__(self, n_steps: int, n_envs: int, n_agents: int, obs_dim: int, *, device: str | torch.device = "cpu") -> None:
         self.n_steps = n_steps
         kw = {"device": torch.device(device)}
         self.obs = torch.zeros(n_steps, n_envs, n_agents, obs_dim, **kw)
+        self.next_obs = torch.zeros(n_steps, n_envs, n_agents, obs_dim, **kw)
         self.actions = torch.zeros(n_steps, n_envs, n_agents, dtype=torch.int64, **kw)
         self.rewards = torch.zeros(n_steps, n_envs, n_agents, **kw)
         self.dones = torch.zeros(n_steps, n_envs, **kw)
-        self.last_obs = torch.zeros(n_envs, n_agents, obs_dim, **kw)
+        self.terminated = torch.zeros(n_steps, n_envs, **kw)
         self.t = 0
+
+    @property
+    def last_obs(self) -> Tensor:
+        """The observation after the latest step ``(B, N, D)``."""
+        return self.next_obs[max(self.t - 1, 0)]
 
     def full(self) -> bool:
         return self.t >= self.n_steps
 
-    def add(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> None:
-        """Store one step of all B envs (shapes as in :meth:`ReplayBuffer.add`)."""
+    def add(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
+            terminated: Tensor | None = None) -> None:
+        """Store one step of all B envs (shapes as in :meth:`ReplayBuffer.add`; ``terminated``
+        None = not terminal)."""
         if self.full():
             raise RuntimeError("RolloutBuffer.add: buffer full; call clear() after the update")
         self.obs[self.t] = obs
+        self.next_obs[self.t] = next_obs
         self.actions[self.t] = actions
         self.rewards[self.t] = rewards
         self.dones[self.t] = dones.float()
-        self.last_obs.copy_(next_obs)
+        self.terminated[self.t] = 0.0 if terminated is None else terminated.float()
         self.t += 1
 
     def clear(self) -> None:

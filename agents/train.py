@@ -260,7 +260,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                 for _t in range(env.max_cycles):
                     actions = learner.act(obs, explore=True)
                     next_obs, reward, done, info = env.step(actions)
-                    step_logs = learner.observe(obs, actions, reward, next_obs, done)
+                    step_logs = learner.observe(obs, actions, reward, next_obs, done, info.get("terminated"))
                     if step_logs:
                         logs.update(step_logs)
                     ep_ret += reward

@@ -175,6 +175,7 @@ class VecEnv:
         self._fusion_name = getattr(self.fusion, "__name__", None) or type(self.fusion).__name__
         self._done = torch.zeros(n_envs, dtype=torch.bool, device=self.device)
         self._done_true = torch.ones(n_envs, dtype=torch.bool, device=self.device)
+        self._terminated = torch.zeros(n_envs, dtype=torch.bool, device=self.device)  # no terminal states
         self.fixed_landmarks: Tensor | None = None
         if landmarks is not None:
             lm = torch.as_tensor(landmarks, device=self.device, dtype=dtype)
@@ -259,6 +260,9 @@ class VecEnv:
         Returns:
             obs ``(B, N, obs_dim)``, reward ``(B, N)``, done ``(B,)`` bool (all True at
             ``max_cycles``; then call :meth:`reset`), info (see :func:`make_env`).
+            ``done`` is a time-limit *truncation* (PettingZoo's ``truncations``): these
+            scenarios have no terminal states, so ``info["terminated"]`` is always False
+            and learners must bootstrap through ``done`` from the returned ``obs``.
         """
         if self._needs_reset:
             raise RuntimeError("episode is over (or never started): call reset() before step()")
@@ -284,6 +288,7 @@ class VecEnv:
             "attack": self.attack,
             "true_obs": true_obs,
             "collisions": collisions,
+            "terminated": self._terminated.clone(),
             "t": self.t,
             **extras,
         }
@@ -391,7 +396,8 @@ def make_env(
     Returns:
         a :class:`VecEnv`. ``info`` from ``step``: ``malicious (B, N)`` bool and ``attack`` (the
         :class:`AttackConfig` or None), both for evaluation only and never in the observations,
-        ``true_obs (B, N, obs_dim)``, ``collisions (B, N)``, ``t`` and scenario extras
+        ``true_obs (B, N, obs_dim)``, ``collisions (B, N)``, ``terminated (B,)`` bool (always
+        False: ``done`` is a time limit, not a terminal state), ``t`` and scenario extras
         (cooperative navigation: ``occupied_landmarks``, ``min_dists``; predator-prey: ``captures``).
     """
     if name not in SCENARIOS:

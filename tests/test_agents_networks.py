@@ -120,3 +120,42 @@ def test_update_is_finite_and_changes_actor_with_huge_inputs(algo):
     assert L.n_updates > 0
     assert all(torch.isfinite(w).all() for w in L.actor.weights)
     assert any(not torch.equal(w0, w) for w0, w in zip(before, L.actor.weights))
+
+
+def test_time_limit_is_bootstrapped_not_terminal():
+    """The env's done is a truncation: learners keep bootstrapping through it."""
+    import sim
+
+    env = sim.make_env("cooperative_navigation", n_envs=4, n_agents=3, max_cycles=3, generator=torch.Generator().manual_seed(0))
+    env.reset(seed=0)
+    for _ in range(3):
+        obs, r, done, info = env.step(torch.zeros(4, 3, dtype=torch.long))
+        assert info["terminated"].shape == (4,) and not info["terminated"].any()
+    assert done.all()
+    L = make_learner("maddpg", 3, env.obs_dim, {"learning_starts": 100}, n_envs=4)
+    z = torch.zeros(4, 3, env.obs_dim)
+    a = torch.zeros(4, 3, dtype=torch.long)
+    L.observe(z, a, torch.zeros(4, 3), z, torch.ones(4, dtype=torch.bool), info["terminated"])
+    L.observe(z, a, torch.zeros(4, 3), z, torch.ones(4, dtype=torch.bool))  # None = no terminal states
+    L.observe(z, a, torch.zeros(4, 3), z, torch.ones(4, dtype=torch.bool), torch.ones(4, dtype=torch.bool))
+    assert L.buffer.dones[:8].sum() == 0 and L.buffer.dones[8:12].sum() == 4
+    with pytest.raises(ValueError, match="terminated"):
+        L.observe(z, a, torch.zeros(4, 3), z, torch.ones(4, dtype=torch.bool), torch.ones(3, dtype=torch.bool))
+
+
+def test_gae_cuts_the_chain_at_done_and_bootstraps_unless_terminated():
+    from agents.learners.a2c import gae
+
+    T, B, N, g, lam = 3, 2, 1, 0.9, 0.5
+    r = torch.tensor([1.0, 2.0, 3.0]).view(T, 1, 1).expand(T, B, N)
+    v = torch.tensor([0.5, 0.25, 0.125]).view(T, 1, 1).expand(T, B, N)
+    nv = torch.tensor([7.0, 0.125, 4.0]).view(T, 1, 1).expand(T, B, N)  # nv[0] = V(final obs of episode 1)
+    done = torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    term = torch.tensor([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])  # env 0 truncated, env 1 terminal
+    adv = gae(r, v, nv, done, term, g, lam)
+    d2 = 3.0 + g * 4.0 - 0.125
+    d1 = 2.0 + g * 0.125 - 0.25
+    torch.testing.assert_close(adv[2, :, 0], torch.tensor([d2, d2]))
+    torch.testing.assert_close(adv[1, :, 0], torch.tensor([d1 + g * lam * d2] * 2))
+    # step 0 ends an episode: no chain from step 1; truncated bootstraps V(final obs) = 7, terminal does not
+    torch.testing.assert_close(adv[0, :, 0], torch.tensor([1.0 + g * 7.0 - 0.5, 1.0 - 0.5]))

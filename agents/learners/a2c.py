@@ -8,8 +8,12 @@ so five updates per 25-step episode), then one synchronous update::
     A_t   = GAE(lambda) of r + gamma V(o') - V(o)     (per agent, per env)
     L     = -mean(log pi(a|o) A) + vf_coef mean((V - R)^2) - ent_coef mean(H[pi])
 
-Episodes end by time limit at ``max_cycles``; the value after the last step is
-bootstrapped unless the step was ``done``.
+Episodes end by time limit at ``max_cycles``: that end cuts the advantage chain
+but is not terminal, so its return is bootstrapped from the value of the
+episode's last observation (only ``terminated`` steps are not bootstrapped)::
+
+    delta_t = r_t + gamma (1 - terminated_t) V(o'_t) - V(o_t)
+    A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1}
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import torch
 from torch import Tensor
 
 from agents.buffer import RolloutBuffer
-from agents.learners.common import Learner, check_positive, guarded_step, sample_actions
+from agents.learners.common import Learner, check_positive, guarded_step, sample_actions, terminal_mask
 from agents.networks import AgentMLP
 
 
@@ -57,6 +61,25 @@ class A2CConfig:
                 raise ValueError(f"A2CConfig.{name} must be in [0, 1], got {getattr(self, name)}")
 
 
+def gae(rewards: Tensor, values: Tensor, next_values: Tensor, dones: Tensor, terminated: Tensor,
+        gamma: float, lam: float) -> Tensor:
+    """Generalised advantage estimates, ``(T, B, N)``.
+
+    rewards/values/next_values ``(T, B, N)`` (``next_values[t] = V(o'_t)``, the value of
+    the observation *after* step t, also at an episode end); dones/terminated ``(T, B)``
+    float 0/1.  A done step cuts the chain; only a terminated one drops the bootstrap.
+    """
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):  # loop over time only; everything else batched
+        boot = (1.0 - terminated[t]).unsqueeze(-1)
+        cont = (1.0 - dones[t]).unsqueeze(-1)
+        delta = rewards[t] + gamma * boot * next_values[t] - values[t]
+        last = delta + gamma * lam * cont * last
+        adv[t] = last
+    return adv
+
+
 class A2C(Learner):
     """Synchronous advantage actor-critic over B envs, N agents."""
 
@@ -80,10 +103,11 @@ class A2C(Learner):
         logits = self.actor(obs.to(self.device))
         return sample_actions(logits, self.generator) if explore else logits.argmax(-1)
 
-    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> dict[str, float]:
+    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
+                terminated: Tensor | None = None) -> dict[str, float]:
         if obs.shape[0] != self.n_envs:
             raise ValueError(f"A2C was built for n_envs={self.n_envs}, got a batch of {obs.shape[0]}")
-        self.rollout.add(obs, actions, rewards, next_obs, dones)
+        self.rollout.add(obs, actions, rewards, next_obs, dones, terminal_mask(terminated, dones))
         if not self.rollout.full():
             return {}
         logs = self.update()
@@ -92,18 +116,10 @@ class A2C(Learner):
 
     def update(self) -> dict[str, float]:
         cfg, ro = self.cfg, self.rollout
-        T = ro.n_steps
         values = self.critic(ro.obs).squeeze(-1)  # (T, B, N)
         with torch.no_grad():
-            next_v = self.critic(ro.last_obs).squeeze(-1)  # (B, N)
-            adv = torch.zeros_like(ro.rewards)
-            last = torch.zeros_like(next_v)
-            for t in reversed(range(T)):  # loop over time only; everything else batched
-                nonterm = (1.0 - ro.dones[t]).unsqueeze(-1)
-                v_next = next_v if t == T - 1 else values[t + 1]
-                delta = ro.rewards[t] + cfg.gamma * nonterm * v_next - values[t]
-                last = delta + cfg.gamma * cfg.gae_lambda * nonterm * last
-                adv[t] = last
+            next_v = self.critic(ro.next_obs).squeeze(-1)  # (T, B, N): V(o'_t), one batched pass
+            adv = gae(ro.rewards, values, next_v, ro.dones, ro.terminated, cfg.gamma, cfg.gae_lambda)
             returns = adv + values
             if cfg.normalize_advantages:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)

@@ -3,8 +3,16 @@ explicit generator, Polyak averaging, guarded optimiser steps and config parsing
 
 Every learner acts on a team of N agents over B batched environments:
 ``act(obs (B, N, D), explore) -> actions (B, N) int64`` and
-``observe(obs, actions, rewards, next_obs, dones) -> {metric: value}`` (the
-losses of any update that step triggered; empty when none ran).
+``observe(obs, actions, rewards, next_obs, dones, terminated=None) -> {metric: value}``
+(the losses of any update that step triggered; empty when none ran).
+
+``dones (B,)`` marks the last step of an episode (the caller resets next);
+``terminated (B,)`` marks the steps that ended in a *terminal state*, the only
+ones whose return is not bootstrapped from ``next_obs``.  ``None`` means no
+terminal states, which is the case of every scenario here: their episodes end by
+the time limit (``sim.VecEnv`` reports ``info["terminated"]`` all False).
+Treating a time-limit end as terminal makes the value of a state depend on the
+unobserved step count, and it kept every learner near the random policy at N >= 3.
 """
 
 from __future__ import annotations
@@ -99,6 +107,15 @@ def check_positive(cfg: Any, *names: str, allow_zero: bool = False) -> None:
             raise ValueError(f"{type(cfg).__name__}.{n} must be {'>= 0' if allow_zero else '> 0'}, got {v}")
 
 
+def terminal_mask(terminated: Tensor | None, like: Tensor) -> Tensor:
+    """``terminated`` as a ``(B,)`` bool tensor shaped like ``like``; None -> all False."""
+    if terminated is None:
+        return torch.zeros(like.shape, dtype=torch.bool, device=like.device)
+    if tuple(terminated.shape) != tuple(like.shape):
+        raise ValueError(f"terminated must have shape {tuple(like.shape)}, got {tuple(terminated.shape)}")
+    return terminated.to(torch.bool)
+
+
 def gumbel_noise(shape: torch.Size | tuple, generator: torch.Generator | None, device: torch.device) -> Tensor:
     """Standard Gumbel(0, 1) samples drawn from ``generator`` (CPU) and moved to ``device``."""
     u = torch.rand(shape, generator=generator).clamp_(1e-10, 1.0 - 1e-7)
@@ -182,7 +199,9 @@ class Learner:
         """obs ``(B, N, D)`` -> actions ``(B, N)`` int64."""
         raise NotImplementedError
 
-    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> dict[str, float]:  # pragma: no cover
+    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
+                terminated: Tensor | None = None) -> dict[str, float]:  # pragma: no cover
+        """Store one vector step (shapes in the module docstring); run the updates it is due."""
         raise NotImplementedError
 
     def end_episode(self, episode_rewards: Tensor, info: dict) -> dict[str, float]:

@@ -7,7 +7,10 @@ and all N critics are evaluated together (:class:`agents.networks.AgentMLP`).
 
 Update, per minibatch of S transitions (shapes ``(S, N, ...)``)::
 
-    y_i   = r_i + gamma (1 - done) Q'_i(o'_i, onehot(argmax pi'_i(o'_i)))
+    y_i   = r_i + gamma (1 - terminal) Q'_i(o'_i, onehot(argmax pi'_i(o'_i)))
+
+(``terminal`` is never set by a time limit: the 25-step episodes are bootstrapped
+through their end, as in openai/maddpg.)
     L_Q   = mean_i (Q_i(o_i, a_i) - y_i)^2                  (eq. 3-4 of the paper)
     L_pi  = -mean_i Q_i(o_i, gumbel_softmax(pi_i(o_i))) + reg * mean(logits^2)
     theta' <- (1 - tau) theta' + tau theta                 (Polyak targets)
@@ -32,6 +35,7 @@ from agents.learners.common import (
     guarded_steps,
     polyak,
     sample_actions,
+    terminal_mask,
 )
 from agents.networks import AgentMLP
 
@@ -119,9 +123,15 @@ class DDPG(Learner):
         return sample_actions(logits, self.generator) if explore else logits.argmax(-1)
 
     # --- learning ---------------------------------------------------------------
-    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> dict[str, float]:
-        """Store the B transitions of one vector step; run the updates they are due."""
-        self._since_update += self.buffer.add(obs, actions, rewards, next_obs, dones)
+    def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
+                terminated: Tensor | None = None) -> dict[str, float]:
+        """Store the B transitions of one vector step; run the updates they are due.
+
+        The buffer keeps ``terminated`` (not ``dones``): ``next_obs`` is the true
+        next observation even at a time-limit end, so the target bootstraps from it.
+        """
+        term = terminal_mask(terminated, dones)
+        self._since_update += self.buffer.add(obs, actions, rewards, next_obs, term)
         if len(self.buffer) < max(self.cfg.learning_starts, 1):
             self._since_update = 0
             return {}
