@@ -550,6 +550,7 @@ def _medoid_f(Xt: Tensor, wt: Tensor, unit: bool) -> Tensor:
 
 #: use the equal-weight 2-D path where it applies (tests switch it off to compare)
 FAST_2D = True
+LEAVE_ITERS = 1
 
 
 def _median_all_valid(v: Tensor) -> Tensor:
@@ -561,13 +562,26 @@ def _median_all_valid(v: Tensor) -> Tensor:
     return _median_planes(v, None, None, True)
 
 
-def _hess_unit(D: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
-    """``T = (sum q D0^2, sum q D1^2)`` (2, A) and ``m = sum q D0 D1`` (A,) for D (2, n, A),
-    q (n, A): the 2-D Hessian ``sum q (|D|^2 I - D D^T)`` is ``[[T1, -m], [-m, T0]]``."""
-    t = q * D
-    T = (t * D).sum(1)
-    m = (t[0].mul_(D[1])).sum(0)
+def _hess_unit(u: Tensor, inv: Tensor) -> tuple[Tensor, Tensor]:
+    """``T = (sum inv u0^2, sum inv u1^2)`` (2, A) and ``m = sum inv u0 u1`` (A,) for the unit
+    vectors ``u = inv * D`` (2, n, A), inv (n, A) = 1/|D|: the 2-D Hessian
+    ``sum inv (I - u u^T)`` is ``[[T1, -m], [-m, T0]]``."""
+    iu = u * inv
+    T = (iu * u).sum(1)
+    m = (iu[0].mul_(u[1])).sum(0)
     return T, m
+
+
+def _argmin_point(X: Tensor, v: Tensor) -> Tensor:
+    """Exact coordinates of the first point of least ``v``: X (d, n, A), v (n, A) -> (d, A).
+    (Float ops only: -rank at the minima, 0 elsewhere, picks the first; a huge penalty
+    hides the others from a min over the reporters.)"""
+    n = v.shape[0]
+    big = 0.25 * torch.finfo(v.dtype).max
+    rank = torch.arange(n, 0, -1, dtype=v.dtype, device=v.device)[:, None]
+    key = (v - v.amin(0)).sign_().sub_(1).mul_(rank)
+    pen = (key - key.amin(0)).sign_().mul_(big)
+    return (X + pen).amin(1)
 
 
 def _solve_2x2(T: Tensor, m: Tensor, det: Tensor, R: Tensor) -> Tensor:
@@ -575,15 +589,19 @@ def _solve_2x2(T: Tensor, m: Tensor, det: Tensor, R: Tensor) -> Tensor:
     return torch.addcmul(T * R, m, R.flip(0)).div_(det)
 
 
-def _delta_f_unit(D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`_delta_f` with equal weights; also returns ``|p|^2 (A,)``.
-    D (2, n, A), dist (n, A), p (2, A) -> (dF (A,), D' (2, n, A), ||D'|| (n, A), |p|^2 (A,))."""
+def _delta_f_unit(D: Tensor, dist: Tensor, p: Tensor, any_co: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_delta_f` with equal weights; also returns ``|p|^2 (A,)``. ``any_co=False``
+    promises every ``dist`` > 0. D (2, n, A), dist (n, A), p (2, A)
+    -> (dF (A,), D' (2, n, A), ||D'|| (n, A), |p|^2 (A,))."""
     Dn = D - p[:, None, :]
     dn = _norm_planes(Dn)
     p2 = _sq_norm_planes(p)
-    num = D[0] * p[0]
-    num.addcmul_(D[1], p[1]).mul_(2).sub_(p2)
-    den = (dist + dn).clamp_min_(torch.finfo(D.dtype).tiny)
+    p_2 = p * 2
+    num = D[0] * p_2[0]
+    num.addcmul_(D[1], p_2[1]).sub_(p2)
+    den = dist + dn
+    if any_co:
+        den.clamp_min_(torch.finfo(D.dtype).tiny)
     return num.div_(den).sum(0).neg_(), Dn, dn, p2
 
 
@@ -597,10 +615,10 @@ def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple
         co = _le_f(dist, delta)
         eta = co.sum(0)
         inv.mul_(1 - co)
-    R = (inv * D).sum(1)  # (2, A): minus the gradient of the smooth part
+    u = inv * D  # (2, n, A) unit vectors (0 at coincident points)
+    R = u.sum(1)  # (2, A): minus the gradient of the smooth part
     S = inv.sum(0).clamp_min_(tiny)
-    q = inv * inv
-    T, m = _hess_unit(D, q.mul_(inv))  # q = w / d^3
+    T, m = _hess_unit(u, inv)
     det = torch.addcmul(T[0] * T[1], m, m, value=-1)
     tr = T.sum(0)
     ok = det > tr.square_().mul_(2.5e-13)
@@ -613,17 +631,18 @@ def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple
     return torch.where(ok, p, vz), vz
 
 
-def _leave_unit_2d(Z, dc, inv, eta, R, r, S, newton_iters: int = 4):
+def _leave_unit_2d(Z, dc, inv, eta, R, r, S, newton_iters: int = LEAVE_ITERS):
     """:func:`_leave_datapoint` with equal weights, from the medoid certificate's sums.
     Z (2, n, A) centred at the medoid, dc (n, A) = |Z|, inv (n, A) = 1/dc (0 at coincident
     points), eta (A,) coincident count, R (2, A) = sum inv Z, r = |R|, S = sum inv
     -> (step (2, A), D' = Z - step, |D'|)."""
     tiny = torch.finfo(Z.dtype).tiny
-    q = inv * inv
-    T, m = _hess_unit(Z, q.mul_(inv))
+    T, m = _hess_unit(inv * Z, inv)
     m2 = m * m
     vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min_(0) / S)
-    lam = 1e-12 * S
+    # start: the root for an isotropic H = h I, h the curvature of H along R
+    hR = torch.addcmul(T[1] * R[0].square(), T[0], R[1].square()).addcmul_(m * R[0], R[1], value=-2)
+    lam = (eta * hR).div_((r - eta).clamp_min_(tiny) * r.square().clamp_min_(tiny)).clamp_min_(0)
     ietac = eta.clamp_min(tiny).reciprocal_()
     for _ in range(newton_iters):
         Tl = T + lam
@@ -673,7 +692,7 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
         Fk = P.addcmul_(diff, diff).sqrt_().sum(0)
     else:
         Fk = _medoid_f(Xt, None, True)
-    c = (Xt * _onehot_min(Fk)).sum(1)  # (2, M)
+    c = _argmin_point(Xt, Fk)  # (2, M) the medoid
     Z = Xt - c[:, None, :]
     dc = _norm_planes(Z)
     scale = _median_all_valid(dc)
@@ -701,7 +720,13 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
     else:
         y, D, dist = _leave_unit_2d(Z, dc, inv, eta, R, r, inv.sum(0).clamp_min_(tiny))
     del Z, dc, inv, eta, R, r
+    tsc = scale.mul_(tol)  # tol * scale
+    quad_tol = QUAD_TOL / tol
+    # frozen problems: `done` (final, await compaction) or `pend` (converged, await the
+    # tests, which run in batches: each test pass costs ~50 ops whatever its size)
     done = torch.zeros(A, dtype=torch.bool, device=dev)
+    pend = torch.zeros(A, dtype=torch.bool, device=dev)
+    n_done = n_pend = 0
     prev = torch.zeros(A, dtype=dtype, device=dev)
     prev_full = torch.zeros(A, dtype=torch.bool, device=dev)
     it = 0
@@ -709,29 +734,27 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
         it += 1
         any_co = bool((dist.amin(0) <= delta).any())
         p, vz = _step_unit_2d(D, dist, delta, any_co)
-        dF, Dn, dn, p2 = _delta_f_unit(D, dist, p)
-        acc = (dF < 0) & ~done
-        rej = ~acc & ~done
+        frozen = (done | pend) if n_done + n_pend else None
+        if frozen is not None:
+            p.mul_(~frozen)  # frozen problems stay put (D, dist too: the tests read them)
+        dF, Dn, dn, p2 = _delta_f_unit(D, dist, p, any_co)
+        acc = dF < 0
+        rej = ~acc if frozen is None else ~(acc | frozen)
         n_rej = int(rej.sum())
         if n_rej:
             # a rejected step already below tol is float noise at the optimum: stop there
-            tiny_p = rej & (p2 <= (tol * scale).square())
+            tiny_p = rej & (p2 <= tsc.square())
             n_tiny = int(tiny_p.sum())
             if n_tiny:
                 tpi = torch.nonzero(tiny_p).squeeze(-1)
-                p = p.clone()
-                _put(p, tpi, torch.zeros(2, n_tiny, dtype=dtype, device=dev))
-                _put(p2, tpi, torch.zeros(n_tiny, dtype=dtype, device=dev))
+                p.index_fill_(1, tpi, 0.0)
+                p2.index_fill_(0, tpi, 0.0)
                 _put(Dn, tpi, _take(D, tpi))
                 _put(dn, tpi, _take(dist, tpi))
                 acc |= tiny_p
                 rej &= ~tiny_p
                 n_rej -= n_tiny
-        if not n_rej:
-            step_v = p.mul_(~done) if it > 1 else p  # finished problems stay put
-            step2 = p2.mul_(~done) if it > 1 else p2
-            D, dist = Dn, dn
-        else:
+        if n_rej:
             # batched backtracking along the Newton direction, VZ as the last resort
             ri = torch.nonzero(rej).squeeze(-1)
             Dr, dr = _take(D, ri), _take(dist, ri)
@@ -745,40 +768,48 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
             best, kbest = fk.min(0)
             best_s = torch.gather(cands, 1, kbest[None, None, :].expand(2, 1, -1))[:, 0]
             best_s = best_s * (best < 0).to(dtype)
-            step_v = p.mul_(acc)
-            _put(step_v, ri, best_s)
-            step2 = _sq_norm_planes(step_v)
-            D, dist = Dn, dn
+            _put(p, ri, best_s)
+            p2 = _sq_norm_planes(p)
             Dnr = Dr - best_s[:, None, :]
-            _put(D, ri, Dnr)
-            _put(dist, ri, _norm_planes(Dnr))
-        y += step_v
-        step = step2.sqrt_()
+            _put(Dn, ri, Dnr)
+            _put(dn, ri, _norm_planes(Dnr))
+        if frozen is not None:
+            acc &= ~frozen
+        D, dist = Dn, dn
+        y += p
+        step = p2.sqrt_()
         # converged: a step below tol, or observed quadratic convergence (two full Newton
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
-        L = step / prev.square().clamp_min_(tiny)
-        Ls = L.mul_(step)
+        Ls = step / prev.square().clamp_min_(tiny)
+        Ls.mul_(step)
         clean = acc & prev_full & (Ls <= 0.25)  # two full Newton steps, contracting
-        quad = clean & (Ls.mul_(step) <= QUAD_TOL * scale)
-        conv = ((step <= tol * scale) | quad) & ~done
+        quad = clean & (Ls.mul_(step) <= quad_tol * tsc)
+        conv = (step <= tsc) | quad
+        if frozen is not None:
+            conv &= ~frozen
         prev, prev_full = step, acc
         n_conv = int(conv.sum())
-        # 2. test the data point nearest to the iterate: always for the converged, and
-        # every third step for the others not in clean quadratic convergence (Newton
+        if n_conv:
+            pend |= conv
+            n_pend += n_conv
+        # 2. test the data point nearest to the iterate: for the converged (in batches),
+        # and every third step for the others not in clean quadratic convergence (Newton
         # bounces near a data point that is the minimiser, so those are the candidates)
         if it % 3 == 2:
-            test = conv | ~(done | clean)
+            test = pend | ~(done | clean)
             n_test = int(test.sum())
+        elif n_pend and (n_pend >= 0.25 * A or n_done + n_pend == A or it == max_iter):
+            test, n_test = pend, n_pend
         else:
-            test, n_test = conv, n_conv
+            n_test = 0
         if n_test:
             if n_test == A:  # everyone: no gathers
-                ti, Dt, dtt, delt, convt = None, D, dist, delta, conv
+                ti, Dt, dtt, delt, pendt = None, D, dist, delta, pend
             else:
                 ti = torch.nonzero(test).squeeze(-1)
-                Dt, dtt, delt, convt = _take(D, ti), _take(dist, ti), _take(delta, ti), conv.index_select(0, ti)
+                Dt, dtt, delt, pendt = _take(D, ti), _take(dist, ti), _take(delta, ti), pend.index_select(0, ti)
             n_stuck = 0
-            if n_conv:
+            if n_pend:
                 # 3. a converged iterate stuck beside a cluster of near-coincident points?
                 # (see _solve) Tested with the points within 4x the nearest distance merged
                 dl = torch.maximum(delt, 4 * dtt.amin(0))
@@ -787,7 +818,7 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
                 inv_c = (1 - wco).div_(torch.maximum(dtt, dl))
                 Rc = (inv_c * Dt).sum(1)
                 rc = _norm_planes(Rc)
-                stuck = (rc > eta_c * (1 + 1e-3) + 1e-6 * n) & convt
+                stuck = (rc > eta_c * (1 + 1e-3) + 1e-6 * n) & pendt
                 n_stuck = int(stuck.sum())
                 if n_stuck:
                     sl = torch.nonzero(stuck).squeeze(-1)
@@ -798,9 +829,9 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
                     Dn_s = D[..., si] - jump[:, None, :]
                     D[..., si] = Dn_s
                     dist[:, si] = _norm_planes(Dn_s)
-                    conv[si] = False
+                    pend[si] = False
                     prev[si] = 0.0
-            Dk = (Dt * _onehot_min(dtt)).sum(1)
+            Dk = _argmin_point(Dt, dtt)
             okp = _certify_unit(Dt, Dk, delt, slack)
             if n_stuck:
                 okp &= ~stuck  # they moved; their Dk is stale
@@ -808,21 +839,25 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
             if n_ok:
                 if ti is None:
                     y.addcmul_(Dk, okp.to(dtype))
-                    conv |= okp
+                    pend |= okp
                 else:
                     hi = ti[okp]
                     y[:, hi] += Dk[:, okp]
-                    conv[hi] = True
+                    pend[hi] = True
                 n_dp += n_ok
-        done |= conv
-        nd = int(done.sum())
-        if nd and (nd >= 0.25 * A or nd == A or it == max_iter):
+            # every pending problem was tested: final now
+            done |= pend
+            pend.zero_()
+            n_pend = 0
+            n_done = int(done.sum())
+        if n_done and (n_done >= 0.25 * A or n_done == A or it == max_iter):
             di = torch.nonzero(done).squeeze(-1)
             result.index_add_(1, active.index_select(0, di), _take(y, di))  # result holds c there
             keep = torch.nonzero(~done).squeeze(-1)
             active = active.index_select(0, keep)
-            D, dist, y, delta, scale, prev = (_take(t, keep) for t in (D, dist, y, delta, scale, prev))
-            done, prev_full = done[keep], prev_full[keep]
+            D, dist, y, delta, tsc, prev = (_take(t, keep) for t in (D, dist, y, delta, tsc, prev))
+            done, pend, prev_full = done[keep], pend[keep], prev_full[keep]
+            n_done = 0
             A = active.numel()
     n_unconv = A
     if n_unconv:
