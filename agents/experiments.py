@@ -33,6 +33,11 @@ from typing import Any
 from agents.train import TrainConfig
 
 BIAS = {"mu": 500.0, "sigma": 1000.0}
+SENSOR_NOISE = 0.05
+"""Perception noise std (world units, 2.5 % of the arena's width) in every figure: each agent
+perceives every entity with N(0, 0.05^2) noise per coordinate and reports what it perceives.
+Without noise the geometric median of the honest reports *is* the truth and the defense's
+job is trivial; with it, the state update's blend of own perception and consensus matters."""
 
 
 @dataclass(frozen=True)
@@ -112,21 +117,21 @@ EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in (
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
-                   {"scenario": "cooperative_navigation", "agents": 9},
+                   {"scenario": "cooperative_navigation", "agents": 9, "sensor_noise": SENSOR_NOISE},
                    _grid_fig4({"a2c": -74, "ddpg": -100, "maddpg": -121, "resilient": -48}, 3)),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
-                   {"scenario": "predator_prey", "agents": 3},
+                   {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE},
                    _grid_fig4({"a2c": -2, "ddpg": 1, "maddpg": 3, "resilient": 11}, 1),
                    note="Reward = the predators' mean per-agent return; the prey learns with the same algorithm."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 7, 9, 40 % liars, bias N(500,1000)",
-                   {"scenario": "cooperative_navigation"}, _grid_fig5(),
+                   {"scenario": "cooperative_navigation", "sensor_noise": SENSOR_NOISE}, _grid_fig5(),
                    note="40 % of N rounded: 1, 2, 3, 4 liars. Baseline = MADDPG."),
         Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias from N(0,1) to N(500,1000)",
-                   {"scenario": "cooperative_navigation", "agents": 5}, _grid_fig6(),
+                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE}, _grid_fig6(),
                    note="The paper names only the end points; the middle levels N(10,10), N(100,100) are ours. "
                         "Paper numbers for the baseline are listed in order of increasing bias."),
         Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement attack, 20/40/60 % liars",
-                   {"scenario": "cooperative_navigation", "agents": 5}, _grid_fig7(),
+                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE}, _grid_fig7(),
                    note="Replacement = sim's ReplacementAttack default: reported positions replaced by U(-1, 1)^2 "
                         "(in-arena fakes). At 60 % the liars are a majority: no median-based defense is expected to hold."),
     )
