@@ -246,3 +246,125 @@ def test_large_batch_paths_agree_with_small_batches(dtype, masked):
     ys, yb = small.double().numpy(), big.double().numpy()
     spread_all = np.median(np.linalg.norm(Xr - ys[:, None], axis=-1), axis=-1)
     assert (np.linalg.norm(yb - ys, axis=-1) / np.maximum(np.linalg.norm(ys, axis=-1), spread_all)).max() <= 2e-5
+
+
+# ----------------------------------------------------------------------------- the 2-D equal-weight path
+
+
+def _adversarial_2d(rng, offset):
+    """Hard 2-D sets: coincident clusters (the median on them or beside them), collinear
+    sets, n = 2, near-coincident points next to far liars (where the float32 medoid can
+    miss the data point that is the median), mirror-symmetric ties, a large offset (within
+    the dtype's resolution of the spread)."""
+    sets = []
+    for _ in range(40):
+        n = int(rng.integers(3, 12))
+        X = rng.normal(0, 1, (n, 2))
+        k = int(rng.integers(1, n))
+        X[:k] = X[0]  # a coincident cluster
+        X[n - 1] += rng.normal(0, 1000, 2)
+        sets.append(X)
+    for _ in range(20):
+        n = int(rng.integers(3, 10))
+        t = rng.normal(0, 1, (n, 1))
+        sets.append(np.concatenate([t, 2 * t + 1], 1))  # collinear
+    for _ in range(10):
+        sets.append(rng.normal(0, 1, (2, 2)))  # n = 2: a whole segment minimises
+    for _ in range(30):
+        n = 9
+        X = 0.01 * rng.normal(0, 1, (n, 2)) + rng.uniform(-1, 1, 2)
+        X[:4] += rng.normal(500, 1000, (4, 2))  # the simulator's case: tiny spread, far liars
+        sets.append(X)
+    for _ in range(10):
+        a = rng.uniform(0, 2 * np.pi)
+        sq = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)], [-np.cos(a), -np.sin(a)], [np.sin(a), -np.cos(a)]])
+        sets.append(np.concatenate([sq, sq[:1]]))  # symmetric: every corner has the same F
+    for _ in range(10):
+        sets.append(rng.normal(0, 1, (7, 2)) + offset)
+    return sets
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fast_2d_path_agrees_with_general_path_and_scipy(dtype, monkeypatch):
+    """Equal weights in 2-D take their own solver (FAST_2D); it must give the general
+    solver's exact medians, and scipy's, on the benchmark workload and on hard sets."""
+    import agents.consensus.geomedian as gm
+
+    rng = np.random.default_rng(11)
+    work = [x for N in (3, 5, 9) for x in workload(2, N, 2, rng)[:60]]
+    sets = work + _adversarial_2d(rng, 1e3 if dtype == torch.float32 else 1e6)
+    groups: dict[int, list] = {}
+    for x in sets:
+        groups.setdefault(len(x), []).append(x)
+    for n, xs in groups.items():
+        X = torch.tensor(np.stack(xs), dtype=dtype)
+        assert gm.FAST_2D
+        fast, info = geometric_median(X, return_info=True)
+        monkeypatch.setattr(gm, "FAST_2D", False)
+        general = geometric_median(X)
+        monkeypatch.setattr(gm, "FAST_2D", True)
+        assert torch.isfinite(fast).all() and info.n_unconverged == 0
+        Xr = X.double().numpy()
+        ref = np.stack([scipy_geometric_median(x) for x in Xr])
+        f_ref = objective(Xr, ref[:, None])
+        for y in (fast, general):
+            yr = y.double().numpy()
+            f = objective(Xr, yr[:, None])
+            assert np.all(f <= f_ref * (1 + 1e-6) + 1e-12), (n, (f / f_ref).max())
+            unique = np.array([_unique(x) for x in Xr])
+            if unique.any():
+                assert rel_err(yr[unique], ref[unique], Xr[unique]).max() <= 1e-5, n
+        if unique.any():
+            fr, gr = fast.double().numpy()[unique], general.double().numpy()[unique]
+            assert rel_err(fr, gr, Xr[unique]).max() <= 2e-5, n
+
+
+def test_fast_2d_path_data_points_warm_start_and_uniform_weights():
+    # a median on a coincident cluster is returned bit-exact
+    X = torch.tensor([[[0.3, -0.7]] * 3 + [[500.0, 20.0], [-800.0, 3.0]]], dtype=torch.float32)
+    assert torch.equal(geometric_median(X)[0], X[0, 0])
+    # equal weights other than 1 (and an all-True mask) are the same problem
+    rng = np.random.default_rng(5)
+    X = torch.tensor(workload(4, 9, 2, rng), dtype=torch.float32)
+    y = geometric_median(X)
+    torch.testing.assert_close(geometric_median(X, weights=torch.full((9,), 2.5)), y, rtol=0, atol=0)
+    torch.testing.assert_close(geometric_median(X, mask=torch.ones(len(X), 9, dtype=torch.bool)), y, rtol=0, atol=0)
+    # warm start from a nearby point converges to the same medians
+    y0 = y + 0.05 * torch.randn(y.shape, generator=torch.Generator().manual_seed(0))
+    yw = geometric_median(X, init=y0)
+    Xr = X.double().numpy()
+    assert rel_err(yw.double().numpy(), y.double().numpy(), Xr).max() <= 2e-5
+
+
+def test_argmin_point_is_exact_and_takes_the_first_minimum():
+    from agents.consensus.geomedian import _argmin_point
+
+    g = torch.Generator().manual_seed(3)
+    v = torch.randint(0, 4, (7, 500), generator=g).float()  # many ties
+    X = torch.randn(2, 7, 500, generator=g) * 1e3
+    idx = v.argmin(0)  # torch returns the first minimal index
+    want = torch.gather(X, 1, idx[None, None].expand(2, 1, 500))[:, 0]
+    assert torch.equal(_argmin_point(X, v), want)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_mispicked_medoid_is_corrected_by_the_data_point_test(fast, monkeypatch):
+    """float32 F cannot tell the two honest data points 1e-4 apart (far liars dominate it),
+    so the medoid is the wrong one; the minimiser is the single point at index 2. The
+    nearest-data-point test in the iterations must land on it exactly."""
+    import agents.consensus.geomedian as gm
+
+    monkeypatch.setattr(gm, "FAST_2D", fast)
+    X = np.array(
+        [[0.368532121, -0.290391892], [0.368532121, -0.290391892], [0.368585676, -0.290301502],
+         [0.421409607, -0.244272351], [0.340405732, -0.275551081], [1581.47595, -835.324524],
+         [-173.649887, -770.667053], [1108.78943, 477.181946], [-370.390320, 1009.87573]],
+        dtype=np.float32,
+    )
+    Fk = torch.cdist(torch.tensor(X), torch.tensor(X)).sum(0).numpy()  # float32 F at each point
+    assert Fk.argmin() != 2  # the float32 medoid is not the minimiser
+    ref = scipy_geometric_median(X.astype(np.float64))
+    assert np.array_equal(ref, X[2].astype(np.float64))  # the minimiser is that data point
+    y, info = geometric_median(torch.tensor(X), return_info=True)
+    assert info.n_at_datapoint == 1 and info.iterations >= 1
+    np.testing.assert_allclose(y.numpy(), X[2], rtol=0, atol=1e-7)
