@@ -63,7 +63,8 @@ def register(app: typer.Typer) -> None:
         checkpoint_every: int = typer.Option(1000, help="checkpoint every this many episodes (0 = final only)"),
         device: str = typer.Option("cpu"),
         threads: int = typer.Option(1, help="torch threads"),
-        tensorboard: bool = typer.Option(False, help="also write TensorBoard events (if installed)"),
+        tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard",
+                                                help="TensorBoard events in RUN/tb (default: when tensorboard is installed)"),
         progress: bool = typer.Option(True, help="show a progress bar"),
     ) -> None:
         """Train one learner; prints the run folder and its summary."""

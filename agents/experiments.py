@@ -201,7 +201,7 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
     todo = [cfg for _, _, cfg in jobs if not (skip_existing and (Path(cfg.out_dir) / cfg.run_name / "summary.json").exists())]
     if todo:
         if backend == "ray":
-            _run_ray(todo)
+            _run_ray(todo, progress, EXPERIMENTS[name].title)
         else:
             _run_local(todo, workers or os.cpu_count() or 1, progress, EXPERIMENTS[name].title)
     return report(name, folder, jobs)
@@ -227,15 +227,25 @@ def _run_local(cfgs: list[TrainConfig], workers: int, progress: bool, title: str
                 bar.advance(task)
 
 
-def _run_ray(cfgs: list[TrainConfig]) -> None:
+def _run_ray(cfgs: list[TrainConfig], progress: bool = True, title: str = "") -> None:
+    """One Ray task (1 CPU) per run, on the cluster at ``RAY_ADDRESS`` or a local one."""
     try:
         import ray
     except ImportError:
         raise RuntimeError("backend='ray' needs Ray: pip install 'swarmguard[ray]'") from None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     if not ray.is_initialized():
-        ray.init(address=os.environ.get("RAY_ADDRESS") or None)
+        ray.init(address=os.environ.get("RAY_ADDRESS") or None, include_dashboard=False, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(_run_one)
-    ray.get([remote.remote(cfg) for cfg in cfgs])
+    pending = [remote.remote(cfg) for cfg in cfgs]
+    cols = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("runs (ray)"), TimeElapsedColumn())
+    with Progress(*cols, disable=not progress) as bar:
+        task = bar.add_task(title[:60], total=len(pending))
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            ray.get(done)  # re-raises a failed run's error here
+            bar.advance(task, len(done))
 
 
 # --- reporting ----------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ setting and one seed.  The run folder (``<out_dir>/<run_name>/``) holds:
 
 - ``config.json``      the resolved :class:`TrainConfig` plus the learner's full hyper-parameters;
 - ``metrics.csv``      one row per batch of B episodes (columns below);
-- ``tb/``              TensorBoard events, only when ``tensorboard`` is installed and asked for;
+- ``tb/``              TensorBoard events (``tensorboard=None``, the default: when the ``tensorboard``
+                       package is installed; True: required; False: never);
 - ``checkpoints/``     ``policy_ep<k>.pt`` every ``checkpoint_every`` episodes and ``policy.pt`` (final),
                        in the format of :mod:`agents.checkpoint`;
 - ``learning_curve.png`` mean episode reward against episodes;
@@ -91,8 +92,9 @@ class TrainConfig:
     """Write a metrics row every this many episode batches."""
     progress: bool = True
     """Show a rich progress bar."""
-    tensorboard: bool = False
-    """Also write TensorBoard events (needs the optional ``tensorboard`` package)."""
+    tensorboard: bool | None = None
+    """Also write TensorBoard events to ``tb/``: None = when the optional ``tensorboard`` package
+    is installed, True = required (an error if it is missing), False = never."""
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -239,7 +241,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                 "env": {"obs_dim": env.obs_dim, "n_agents": N, "agent_names": list(env.agent_names), "team": team.tolist()}}
     (run / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
-    tb = _tensorboard(run) if cfg.tensorboard else None
+    tb = None if cfg.tensorboard is False else _tensorboard(run, required=bool(cfg.tensorboard))
     n_batches = math.ceil(cfg.episodes / B)
     rows: list[dict[str, Any]] = []
     metrics_f = open(run / "metrics.csv", "w", newline="")
@@ -296,6 +298,8 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     metrics_f.flush()
                     if tb is not None:
                         tb.add_scalar("reward/episode", row["reward"], episodes_done)
+                        tb.add_scalar("collisions/episode", row["collisions"], episodes_done)
+                        tb.add_scalar("perf/env_steps_per_s", env_steps / max(wall, 1e-9), episodes_done)
                         for key, v in logs.items():
                             tb.add_scalar(key, v, episodes_done)
                 if next_ckpt is not None and episodes_done >= next_ckpt:
@@ -342,11 +346,19 @@ def _ckpt_meta(cfg: TrainConfig, env, learner) -> dict[str, Any]:
             "train_config": cfg.to_dict()}
 
 
-def _tensorboard(run: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
+def tensorboard_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+def _tensorboard(run: Path, *, required: bool):
+    if not tensorboard_available():
+        if required:
+            raise RuntimeError("TrainConfig.tensorboard=True needs the tensorboard package: pip install 'swarmguard[tensorboard]'")
         return None
+    from torch.utils.tensorboard import SummaryWriter
+
     return SummaryWriter(str(run / "tb"))
 
 

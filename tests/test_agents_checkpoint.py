@@ -126,3 +126,43 @@ def test_experiment_backend_errors(tmp_path):
     except ImportError:
         with pytest.raises(RuntimeError, match=r"swarmguard\[ray\]"):
             run_experiment("fig7", quick=True, seeds=1, episodes=16, backend="ray", out_dir=tmp_path, progress=False)
+
+
+def test_tensorboard_events_when_installed(tmp_path, monkeypatch):
+    """TensorBoard is in the test extras: runs write tb/ events by default; required-but-missing is an error."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    import agents.train as tr
+
+    cfg = dict(scenario="cooperative_navigation", algo="ddpg", agents=2, episodes=16, n_envs=8, out_dir=str(tmp_path),
+               progress=False, checkpoint_every=0, algo_params={"batch_size": 32, "learning_starts": 50})
+    run = train(TrainConfig(**cfg, run_name="tb"))
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert {"reward/episode", "collisions/episode", "loss/critic"} <= set(tags), tags
+    rows = (run / "metrics.csv").read_text().splitlines()[1:]
+    assert [e.step for e in acc.Scalars("reward/episode")] == [int(r.split(",")[0]) for r in rows]
+    assert not (train(TrainConfig(**cfg, run_name="off", tensorboard=False)) / "tb").exists()
+    monkeypatch.setattr(tr, "tensorboard_available", lambda: False)
+    assert not (train(TrainConfig(**cfg, run_name="auto")) / "tb").exists()
+    with pytest.raises(RuntimeError, match=r"swarmguard\[tensorboard\]"):
+        train(TrainConfig(**cfg, run_name="req", tensorboard=True))
+
+
+@pytest.mark.slow
+def test_ray_backend_runs_the_same_grid(tmp_path):
+    """The Ray backend trains the same jobs as the local pool (slow: starts a local Ray; ray is an optional extra)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        kw = dict(quick=True, seeds=1, episodes=16, out_dir=tmp_path, progress=False, extra={"n_envs": 8}, only=("clean",))
+        folder = run_experiment("fig7", backend="ray", **kw)
+    finally:
+        ray.shutdown()
+    res = json.loads((folder / "results.json").read_text())["results"]
+    assert res["clean"]["seeds"] == 1
+    local = run_experiment("fig7", backend="local", workers=1, skip_existing=False, **{**kw, "out_dir": tmp_path / "local"})
+    res_local = json.loads((local / "results.json").read_text())["results"]
+    assert res["clean"]["reward_mean"] == pytest.approx(res_local["clean"]["reward_mean"], abs=1e-6)  # same seed, same run
