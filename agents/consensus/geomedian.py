@@ -605,8 +605,10 @@ def _delta_f_unit(D: Tensor, dist: Tensor, p: Tensor, any_co: bool = True) -> tu
     return num.div_(den).sum(0).neg_(), Dn, dn, p2
 
 
-def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple[Tensor, Tensor]:
-    """:func:`_step_blm` with equal weights in 2-D: (Newton step or VZ, VZ step), each (2, A)."""
+def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_step_blm` with equal weights in 2-D: (Newton step or VZ, VZ step) (2, A), and
+    R = minus the gradient (2, A), S = sum of 1/distance (A,), both over the points not
+    within ``delta``."""
     tiny = torch.finfo(D.dtype).tiny
     if not any_co:  # every distance is above delta
         inv = dist.reciprocal()
@@ -628,7 +630,7 @@ def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple
     else:
         vz = R / S
     p = _solve_2x2(T, m, torch.where(ok, det, 1.0), R)
-    return torch.where(ok, p, vz), vz
+    return torch.where(ok, p, vz), vz, R, S
 
 
 def _leave_unit_2d(Z, dc, inv, eta, R, r, S, newton_iters: int = LEAVE_ITERS):
@@ -732,8 +734,9 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
     it = 0
     while A > 0 and it < max_iter:
         it += 1
-        any_co = bool((dist.amin(0) <= delta).any())
-        p, vz = _step_unit_2d(D, dist, delta, any_co)
+        co_a = dist.amin(0) <= delta  # the iterate sits on a data point
+        any_co = bool(co_a.any())
+        p, vz, R, S = _step_unit_2d(D, dist, delta, any_co)
         frozen = (done | pend) if n_done + n_pend else None
         if frozen is not None:
             p.mul_(~frozen)  # frozen problems stay put (D, dist too: the tests read them)
@@ -809,7 +812,17 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
                 ti = torch.nonzero(test).squeeze(-1)
                 Dt, dtt, delt, pendt = _take(D, ti), _take(dist, ti), _take(delta, ti), pend.index_select(0, ti)
             n_stuck = 0
+            n_pend_t = 0
             if n_pend:
+                # Only where the gradient may be large: stuck needs |grad F| > 1e-3 at the
+                # iterate y' = y + p (below), and |grad F(y')| <= |R(y)| + 2 |p| S(y) since
+                # each unit vector turns by at most 2 |p| / distance (frozen: p = 0); R
+                # leaves out the points within delta of y, so those problems are tested.
+                maybe = _norm_planes(R).addcmul_(step, S, value=2) > 1e-3
+                if any_co:
+                    maybe |= co_a
+                n_pend_t = int((pend & maybe).sum())
+            if n_pend_t:
                 # 3. a converged iterate stuck beside a cluster of near-coincident points?
                 # (see _solve) Tested with the points within 4x the nearest distance merged
                 dl = torch.maximum(delt, 4 * dtt.amin(0))
