@@ -741,22 +741,10 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
         if frozen is not None:
             p.mul_(~frozen)  # frozen problems stay put (D, dist too: the tests read them)
         dF, Dn, dn, p2 = _delta_f_unit(D, dist, p, any_co)
-        acc = dF < 0
+        # a step already below tol that F calls uphill is float noise at the optimum: taken
+        acc = (dF < 0) | (p2 <= tsc.square())
         rej = ~acc if frozen is None else ~(acc | frozen)
         n_rej = int(rej.sum())
-        if n_rej:
-            # a rejected step already below tol is float noise at the optimum: stop there
-            tiny_p = rej & (p2 <= tsc.square())
-            n_tiny = int(tiny_p.sum())
-            if n_tiny:
-                tpi = torch.nonzero(tiny_p).squeeze(-1)
-                p.index_fill_(1, tpi, 0.0)
-                p2.index_fill_(0, tpi, 0.0)
-                _put(Dn, tpi, _take(D, tpi))
-                _put(dn, tpi, _take(dist, tpi))
-                acc |= tiny_p
-                rej &= ~tiny_p
-                n_rej -= n_tiny
         if n_rej:
             # batched backtracking along the Newton direction, VZ as the last resort
             ri = torch.nonzero(rej).squeeze(-1)
