@@ -550,6 +550,9 @@ def _medoid_f(Xt: Tensor, wt: Tensor, unit: bool) -> Tensor:
 
 #: use the equal-weight 2-D path where it applies (tests switch it off to compare)
 FAST_2D = True
+#: below this many problems the 2-D path keeps finished ones in the batch (frozen) until the
+#: end: the ops cost per-call overhead, not size, there, and compaction is ~30 ops
+COMPACT_MIN_A = 256
 LEAVE_ITERS = 1
 
 
@@ -851,7 +854,7 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
             pend.zero_()
             n_pend = 0
             n_done = int(done.sum())
-        if n_done and (n_done >= 0.25 * A or n_done == A or it == max_iter):
+        if n_done and (n_done == A or it == max_iter or (n_done >= 0.25 * A and A >= COMPACT_MIN_A)):
             di = torch.nonzero(done).squeeze(-1)
             result.index_add_(1, active.index_select(0, di), _take(y, di))  # result holds c there
             keep = torch.nonzero(~done).squeeze(-1)
