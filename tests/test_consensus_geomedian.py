@@ -368,3 +368,42 @@ def test_mispicked_medoid_is_corrected_by_the_data_point_test(fast, monkeypatch)
     y, info = geometric_median(torch.tensor(X), return_info=True)
     assert info.n_at_datapoint == 1 and info.iterations >= 1
     np.testing.assert_allclose(y.numpy(), X[2], rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_masked_equal_weight_2d_groups_agree_with_general_path(dtype, monkeypatch):
+    """Masked 2-D problems (suspects excluded) go to the 2-D path grouped by their count of
+    valid reporters (one count, or many problems per count); same medians as the general
+    solver and scipy."""
+    import agents.consensus.geomedian as gm
+
+    calls = []
+    real = gm._solve_masked_2d
+    monkeypatch.setattr(gm, "_solve_masked_2d", lambda *a, **k: calls.append(1) or real(*a, **k))
+    rng = np.random.default_rng(13)
+    big = torch.tensor(workload(460, 9, 2, rng), dtype=dtype)  # 8280 problems: two counts
+    mbig = torch.ones(big.shape[:2], dtype=torch.bool)
+    r = torch.tensor(rng.random(len(big)))
+    mbig[r < 0.6, :4] = False
+    mbig[r >= 0.6, 1:4] = False
+    small = torch.tensor(workload(6, 9, 2, rng), dtype=dtype)  # one count
+    msmall = torch.ones(small.shape[:2], dtype=torch.bool)
+    msmall[:, [0, 2, 7]] = False
+    for X, mask in ((big, mbig), (small, msmall)):
+        n_calls = len(calls)
+        y = geometric_median(X, mask=mask)
+        assert len(calls) == n_calls + 1  # the grouped 2-D path ran
+        monkeypatch.setattr(gm, "FAST_2D", False)
+        yg = geometric_median(X, mask=mask)
+        monkeypatch.setattr(gm, "FAST_2D", True)
+        Xr, mr = X.double().numpy(), mask.numpy()
+        idx = np.arange(0, len(X), max(1, len(X) // 150))
+        ref = np.stack([scipy_geometric_median(Xr[i][mr[i]]) for i in idx])
+        spread = np.array([np.median(np.linalg.norm(Xr[i][mr[i]] - r_, axis=-1)) for i, r_ in zip(idx, ref)])
+        scale = np.maximum(np.linalg.norm(ref, axis=-1), spread)
+        for out in (y, yg):
+            assert torch.isfinite(out).all()
+            assert (np.linalg.norm(out.double().numpy()[idx] - ref, axis=-1) / scale).max() <= 1e-5
+        yd, gd = y.double().numpy(), yg.double().numpy()
+        spread_all = np.array([np.median(np.linalg.norm(Xr[i][mr[i]] - gd[i], axis=-1)) for i in range(len(X))])
+        assert (np.linalg.norm(yd - gd, axis=-1) / np.maximum(np.linalg.norm(gd, axis=-1), spread_all)).max() <= 2e-5

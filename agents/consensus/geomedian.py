@@ -563,6 +563,9 @@ FAST_2D = True
 #: below this many problems the 2-D path keeps finished ones in the batch (frozen) until the
 #: end: the ops cost per-call overhead, not size, there, and compaction is ~30 ops
 COMPACT_MIN_A = 256
+#: masked equal-weight 2-D problems go to the 2-D path grouped by their count of valid
+#: reporters when there is one count or at least this many problems per count
+MASKED_GROUP_MIN = 4096
 LEAVE_ITERS = 1
 
 
@@ -879,6 +882,33 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
     return result.T, GeoMedInfo(it, n_dp, n_unconv)
 
 
+def _solve_masked_2d(X: Tensor, valid: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None) -> tuple[Tensor, GeoMedInfo]:
+    """Equal weights where ``valid`` (a mask, e.g. excluded suspects), d = 2: the problems
+    grouped by their count of valid reporters, each group's valid points gathered to the
+    front and solved by :func:`_solve_unit_2d` (masked points have no influence, so this
+    is the same problem). X (M, n, 2), valid (M, n) bool -> (M, 2)."""
+    M, n, _ = X.shape
+    nv = valid.sum(1)
+    order = torch.sort((~valid).to(torch.uint8), dim=1, stable=True).indices  # valid first
+    Xs = torch.gather(X, 1, order[..., None].expand(M, n, 2))
+    out = torch.empty(M, 2, dtype=X.dtype, device=X.device)
+    its = n_dp = n_unconv = 0
+    for k in torch.unique(nv).tolist():
+        idx = torch.nonzero(nv == k).squeeze(-1)
+        Xk = Xs.index_select(0, idx)[:, :k]
+        if k == 1:
+            out.index_copy_(0, idx, Xk[:, 0])
+            n_dp += idx.numel()
+            continue
+        yk, info = _solve_unit_2d(
+            Xk.permute(2, 1, 0).contiguous(), tol=tol, slack=slack, max_iter=max_iter,
+            init=None if init is None else init.index_select(0, idx),
+        )
+        out.index_copy_(0, idx, yk)
+        its, n_dp, n_unconv = max(its, info.iterations), n_dp + info.n_at_datapoint, n_unconv + info.n_unconverged
+    return out, GeoMedInfo(its, n_dp, n_unconv)
+
+
 def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tensor, GeoMedInfo]:
     """X (M, n, d), w (M, n) (masked = 0, every row has a positive weight) -> (M, d)."""
     M, n, d = X.shape
@@ -907,6 +937,13 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         valid_f = valid.to(dtype)
         invalid_pen = (1 - valid_f) * big
         uniform = bool((~valid | (wt == wt.amax(0))).all())
+        if uniform and d == 2 and FAST_2D:
+            vm = w > 0
+            counts = torch.unique(vm.sum(1))
+            # one solver call per count: worth it for one count or large groups (each call
+            # costs ~1000 ops of overhead)
+            if counts.numel() == 1 or M >= MASKED_GROUP_MIN * counts.numel():
+                return _solve_masked_2d(X, vm, tol=tol, slack=slack, max_iter=max_iter, init=init)
         nv = valid.sum(0)
     # medoid (data point of least F): if the median is a data point, it is the medoid.
     unit = uniform and all_valid
