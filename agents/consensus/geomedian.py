@@ -697,7 +697,9 @@ def _certify_unit(D: Tensor, Dk: Tensor, delta: Tensor, slack: float) -> Tensor:
     return _norm_planes((inv * Dt).sum(1)) <= co.sum(0) * (1 + slack)
 
 
-def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None) -> tuple[Tensor, GeoMedInfo]:
+def _solve_unit_2d(
+    Xt: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None
+) -> tuple[Tensor, GeoMedInfo]:
     """:func:`_solve` for d = 2 with every weight equal: Xt (2, n, M) -> (M, 2)."""
     _, n, M = Xt.shape
     dtype, dev = Xt.dtype, Xt.device
@@ -882,7 +884,9 @@ def _solve_unit_2d(Xt: Tensor, *, tol: float, slack: float, max_iter: int, init:
     return result.T, GeoMedInfo(it, n_dp, n_unconv)
 
 
-def _solve_masked_2d(X: Tensor, valid: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None) -> tuple[Tensor, GeoMedInfo]:
+def _solve_masked_2d(
+    X: Tensor, valid: Tensor, *, tol: float, slack: float, max_iter: int, init: Tensor | None
+) -> tuple[Tensor, GeoMedInfo]:
     """Equal weights where ``valid`` (a mask, e.g. excluded suspects), d = 2: the problems
     grouped by their count of valid reporters, each group's valid points gathered to the
     front and solved by :func:`_solve_unit_2d` (masked points have no influence, so this
