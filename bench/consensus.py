@@ -240,7 +240,7 @@ def main(argv=None) -> int:
         },
         "max_rel_err_all_settings": max(max(r["ours_f32_max_rel_err"], r["ours_f64_max_rel_err"]) for r in med),
         "nonfinite_all_settings": sum(r["ours_f32_nonfinite"] + r["ours_f64_nonfinite"] for r in med),
-        "median": [{k: (round(v, 3) if isinstance(v, float) and v > 1e-3 else v) for k, v in r.items()} for r in med],
+        "median": [{k: (round(v, 3) if isinstance(v, float) and "err" not in k else v) for k, v in r.items()} for r in med],
         "defense_step": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in dfs],
     }
     print(json.dumps(out))
