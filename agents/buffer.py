@@ -119,8 +119,10 @@ class RolloutBuffer:
 
     @property
     def last_obs(self) -> Tensor:
-        """The observation after the latest step ``(B, N, D)``."""
-        return self.next_obs[max(self.t - 1, 0)]
+        """The observation after the latest step of this rollout ``(B, N, D)``."""
+        if self.t == 0:
+            raise RuntimeError("RolloutBuffer.last_obs: no step stored since the last clear()")
+        return self.next_obs[self.t - 1]
 
     def full(self) -> bool:
         return self.t >= self.n_steps

@@ -198,13 +198,43 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra, only=only)
     folder.mkdir(parents=True, exist_ok=True)
-    todo = [cfg for _, _, cfg in jobs if not (skip_existing and (Path(cfg.out_dir) / cfg.run_name / "summary.json").exists())]
+    todo = [cfg for _, _, cfg in jobs if not (skip_existing and _reusable(cfg))]
     if todo:
         if backend == "ray":
             _run_ray(todo, progress, EXPERIMENTS[name].title)
         else:
             _run_local(todo, workers or os.cpu_count() or 1, progress, EXPERIMENTS[name].title)
     return report(name, folder, jobs)
+
+
+#: TrainConfig fields that do not change what a run computes
+_NOT_RESULT_FIELDS = ("progress", "out_dir", "run_name", "tensorboard", "checkpoint_every", "log_every")
+
+
+def _reusable(cfg: TrainConfig) -> bool:
+    """Whether the run folder of ``cfg`` already holds a finished run *of this config*.
+
+    A finished folder written by a different config (older code defaults, another
+    setting under the same label) is not reused: it is renamed to
+    ``<name>.stale-<time>`` (never deleted) and the run is trained again."""
+    run = Path(cfg.out_dir) / str(cfg.run_name)
+    if not (run / "summary.json").exists():
+        return False
+    want = {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
+    try:
+        have = json.loads((run / "config.json").read_text())["train"]
+        have = {k: v for k, v in have.items() if k not in _NOT_RESULT_FIELDS}
+    except (OSError, ValueError, KeyError, TypeError):
+        have = None
+    if have == want:
+        return True
+    import time
+
+    stale = run.with_name(f"{run.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+    run.rename(stale)
+    diff = sorted(k for k in want if have is None or have.get(k) != want[k]) if have is not None else ["config.json unreadable"]
+    print(f"experiment: {run} was trained with a different config ({', '.join(diff)}); kept as {stale.name}, training again")
+    return False
 
 
 def _run_local(cfgs: list[TrainConfig], workers: int, progress: bool, title: str) -> None:

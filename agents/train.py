@@ -241,7 +241,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                 "env": {"obs_dim": env.obs_dim, "n_agents": N, "agent_names": list(env.agent_names), "team": team.tolist()}}
     (run / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
-    tb = None if cfg.tensorboard is False else _tensorboard(run, required=bool(cfg.tensorboard))
+    tb = None if (cfg.tensorboard is not None and not cfg.tensorboard) else _tensorboard(run, required=bool(cfg.tensorboard))
     n_batches = math.ceil(cfg.episodes / B)
     rows: list[dict[str, Any]] = []
     metrics_f = open(run / "metrics.csv", "w", newline="")
@@ -353,12 +353,20 @@ def tensorboard_available() -> bool:
 
 
 def _tensorboard(run: Path, *, required: bool):
+    hint = "TrainConfig.tensorboard=True needs the tensorboard package: pip install 'swarmguard[tensorboard]'"
     if not tensorboard_available():
         if required:
-            raise RuntimeError("TrainConfig.tensorboard=True needs the tensorboard package: pip install 'swarmguard[tensorboard]'")
+            raise RuntimeError(hint)
         return None
-    from torch.utils.tensorboard import SummaryWriter
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:  # installed but broken: only an error when asked for
+        if required:
+            raise RuntimeError(f"{hint} ({exc})") from exc
+        import warnings
 
+        warnings.warn(f"tensorboard is installed but cannot be imported ({exc}); no tb/ events", RuntimeWarning, stacklevel=2)
+        return None
     return SummaryWriter(str(run / "tb"))
 
 

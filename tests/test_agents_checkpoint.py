@@ -116,6 +116,28 @@ def test_experiment_grid_and_report(tmp_path):
                         "resilient, 40% liars", "MADDPG, 60% liars", "resilient, 60% liars"}
     assert "gap_vs_clean_mean" in res["resilient, 20% liars"]
     assert (folder / "curves.png").stat().st_size > 1000
+    # every full-size figure runs with perception noise (the defense is trivial without it)
+    from agents.experiments import EXPERIMENTS, SENSOR_NOISE
+
+    assert SENSOR_NOISE > 0
+    for name in EXPERIMENTS:
+        assert {c.sensor_noise for _, _, c in plan(name, out_dir=tmp_path)[1]} == {SENSOR_NOISE}, name
+
+
+def test_experiment_reuses_only_runs_of_the_same_config(tmp_path, capsys):
+    kw = dict(quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False, only=("clean",))
+    folder = run_experiment("fig7", extra={"n_envs": 8}, **kw)
+    summary = folder / "runs" / "clean__s0" / "summary.json"
+    first = summary.read_text()
+    mtime = summary.stat().st_mtime_ns
+    run_experiment("fig7", extra={"n_envs": 8, "progress": True}, **kw)  # progress does not change the result
+    assert summary.stat().st_mtime_ns == mtime
+    run_experiment("fig7", extra={"n_envs": 8, "sensor_noise": 0.0}, **kw)  # another config: trained again
+    stale = [p for p in (folder / "runs").iterdir() if p.name.startswith("clean__s0.stale-")]
+    assert len(stale) == 1 and (stale[0] / "summary.json").read_text() == first  # the old run is kept, not lost
+    assert summary.stat().st_mtime_ns != mtime and "sensor_noise" in capsys.readouterr().out
+    cfg = json.loads((folder / "runs" / "clean__s0" / "config.json").read_text())["train"]
+    assert cfg["sensor_noise"] == 0.0
 
 
 def test_experiment_backend_errors(tmp_path):

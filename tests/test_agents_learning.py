@@ -7,10 +7,10 @@ episode, a hand-written go-to-your-landmark policy ≈ -10).  A learner passes
 when its greedy policy's mean return over 128 evaluation episodes exceeds the
 random policy's on the same episodes by ``MARGIN`` (3 reward units, ~1/4 of
 the gap to the heuristic); seeds are fixed.  Measured margins at these
-settings: a2c 6.2, ddpg 5.8, maddpg 5.2, resilient 5.2 (same as MADDPG: with
-no liars and exact perception the median is the truth); under attack (960
-episodes, N=3) the resilient policy scored -23.7 against the undefended MADDPG's -36.8
-(random -25.9); shorter runs sit in MADDPG's early dip below random and are not robust.  The attack test uses N=3 with one
+settings (after the time-limit bootstrapping fix, dd0b01b): a2c 5.7, ddpg 7.7,
+maddpg 6.9, resilient 6.9 (same as MADDPG: with no liars and exact perception
+the median is the truth); under attack (960 episodes, N=3) the resilient policy
+scored -19.4 against the undefended MADDPG's -27.3 (random -25.9).  The attack test uses N=3 with one
 liar (bias N(500, 1000)), where the geometric median still has an honest majority.
 """
 

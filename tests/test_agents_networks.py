@@ -97,6 +97,8 @@ def test_rollout_buffer_full_and_clear():
         ro.add(torch.zeros(3, 2, 4), torch.zeros(3, 2, dtype=torch.long), torch.zeros(3, 2), torch.ones(3, 2, 4), torch.zeros(3))
     ro.clear()
     assert not ro.full()
+    with pytest.raises(RuntimeError, match="no step"):
+        ro.last_obs
 
 
 @pytest.mark.parametrize("algo", ["a2c", "ddpg", "maddpg", "resilient"])
@@ -159,3 +161,45 @@ def test_gae_cuts_the_chain_at_done_and_bootstraps_unless_terminated():
     torch.testing.assert_close(adv[1, :, 0], torch.tensor([d1 + g * lam * d2] * 2))
     # step 0 ends an episode: no chain from step 1; truncated bootstraps V(final obs) = 7, terminal does not
     torch.testing.assert_close(adv[0, :, 0], torch.tensor([1.0 + g * 7.0 - 0.5, 1.0 - 0.5]))
+
+
+def test_a2c_bootstraps_the_episode_end_inside_a_rollout(monkeypatch):
+    """n_steps=7 over 25-step episodes: the episode end falls inside a rollout; the
+    advantages A2C computes equal a hand computation from the recorded trace, where the
+    last step of an episode bootstraps from V(its real final obs), not the next reset's."""
+    import copy
+
+    import sim
+    import agents.learners.a2c as a2c_mod
+
+    B, N, T, G, LAM = 2, 3, 7, 0.95, 0.9
+    env = sim.make_env("cooperative_navigation", n_envs=B, n_agents=N, generator=torch.Generator().manual_seed(0))
+    L = make_learner("a2c", N, env.obs_dim, {"n_steps": T, "gamma": G, "gae_lambda": LAM, "normalize_advantages": False},
+                     n_envs=B, generator=torch.Generator().manual_seed(1))
+    advs, critics, trace = [], [], []
+    real_gae, real_update = a2c_mod.gae, L.update
+    monkeypatch.setattr(a2c_mod, "gae", lambda *a: advs.append(real_gae(*a)) or advs[-1])
+    monkeypatch.setattr(L, "update", lambda: critics.append(copy.deepcopy(L.critic)) or real_update())
+    obs = env.reset(seed=0)
+    for _ in range(2):
+        for _t in range(env.max_cycles):
+            a = L.act(obs)
+            nobs, r, done, info = env.step(a)
+            L.observe(obs, a, r, nobs, done, info["terminated"])
+            trace.append((obs, r, nobs, bool(done.all())))
+            obs = nobs
+        obs = env.reset()
+    assert len(advs) == 7 and [i for i, s in enumerate(trace) if s[3]] == [24, 49]
+    for u, adv in enumerate(advs):
+        seg = trace[u * T:(u + 1) * T]
+        with torch.no_grad():
+            V = [critics[u](o).squeeze(-1) for o, _, _, _ in seg]
+            Vn = [critics[u](no).squeeze(-1) for _, _, no, _ in seg]
+        for t in range(T):
+            want, coef = torch.zeros(B, N), 1.0
+            for k in range(t, T):
+                want = want + coef * (seg[k][1] + G * Vn[k] - V[k])
+                if seg[k][3]:
+                    break
+                coef *= G * LAM
+            torch.testing.assert_close(adv[t], want, rtol=1e-5, atol=1e-5)

@@ -107,7 +107,8 @@ class A2C(Learner):
                 terminated: Tensor | None = None) -> dict[str, float]:
         if obs.shape[0] != self.n_envs:
             raise ValueError(f"A2C was built for n_envs={self.n_envs}, got a batch of {obs.shape[0]}")
-        self.rollout.add(obs, actions, rewards, next_obs, dones, terminal_mask(terminated, dones))
+        term = terminal_mask(terminated, dones)
+        self.rollout.add(obs, actions, rewards, next_obs, dones.to(torch.bool) | term, term)  # terminal ends the episode too
         if not self.rollout.full():
             return {}
         logs = self.update()

@@ -108,12 +108,15 @@ def check_positive(cfg: Any, *names: str, allow_zero: bool = False) -> None:
 
 
 def terminal_mask(terminated: Tensor | None, like: Tensor) -> Tensor:
-    """``terminated`` as a ``(B,)`` bool tensor shaped like ``like``; None -> all False."""
+    """``terminated`` as a ``(B,)`` bool tensor shaped like and on the device of ``like``
+    (the step's ``dones``); None -> all False."""
     if terminated is None:
         return torch.zeros(like.shape, dtype=torch.bool, device=like.device)
+    if not isinstance(terminated, Tensor):
+        raise TypeError(f"terminated must be a torch.Tensor (B,) bool or None, got {type(terminated).__name__}")
     if tuple(terminated.shape) != tuple(like.shape):
         raise ValueError(f"terminated must have shape {tuple(like.shape)}, got {tuple(terminated.shape)}")
-    return terminated.to(torch.bool)
+    return terminated.to(device=like.device, dtype=torch.bool)
 
 
 def gumbel_noise(shape: torch.Size | tuple, generator: torch.Generator | None, device: torch.device) -> Tensor:
