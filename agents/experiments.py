@@ -370,23 +370,45 @@ def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
 
 
 def _plot(path: Path, title: str, curves: dict, ref: dict[str, float] | None = None) -> None:
+    """Mean ± std curves; a grid over team sizes (labels "N=k ...") gets one panel per N,
+    with the same colour for the same line kind in every panel."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
-    for label, (x, m, s) in curves.items():
-        ax.plot(x, m, lw=1.3, label=label)
-        ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], alpha=0.15)
-    for k, v in (ref or {}).items():
-        ax.axhline(v, color="grey", ls="--", lw=0.8)
-        ax.annotate(f"random policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
-    ax.set_xlabel("training episode")
-    ax.set_ylabel("mean episode reward (per agent)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2 if len(curves) > 5 else 1)
+    ref = ref or {}
+    groups: dict[str, dict] = {}
+    for label, c in curves.items():
+        head, _, rest = label.partition(" ")
+        key = head if head.startswith("N=") and rest else ""
+        groups.setdefault(key, {})[rest if key else label] = c
+    panels = list(groups.items()) if len(groups) > 1 else [("", curves)]
+    kinds = sorted({k for _, g in panels for k in g}, key=lambda k: list(curves).index(next(lb for lb in curves if lb.endswith(k))))
+    colour = {k: plt.get_cmap("tab10")(i % 10) for i, k in enumerate(kinds)}
+    cols = min(2, len(panels))
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 10, 4.2 if rows == 1 else 3.2 * rows), dpi=110,
+                             squeeze=False, sharex=True)
+    for ax, (key, group) in zip(axes.flat, panels):
+        for label, (x, m, sd) in group.items():
+            ax.plot(x, m, lw=1.3, label=label, color=colour.get(label))
+            ax.fill_between(x, [a - b for a, b in zip(m, sd)], [a + b for a, b in zip(m, sd)], alpha=0.15, color=colour.get(label))
+        for k, v in ref.items():
+            if key and k != key:
+                continue
+            ax.axhline(v, color="grey", ls="--", lw=0.8)
+            ax.annotate(f"random policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
+        ax.set_title(key or title, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2 if len(group) > 5 else 1)
+        ax.set_ylabel("mean episode reward (per agent)", fontsize=8)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("training episode")
+    if len(panels) > 1:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
