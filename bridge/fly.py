@@ -41,6 +41,7 @@ import torch
 
 from bridge.gateway import CycleResult, Gateway
 from bridge.links import dialect
+from sim.checks import check_number
 
 __all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "greedy_assignment", "mpe2_velocity"]
 
@@ -53,11 +54,6 @@ AP_GUIDED = 4
 # vehicle phases
 WAIT, SET_GUIDED, ARM, TAKEOFF, CLIMB, PRESTREAM, OFFBOARD, FLY, FAILED = range(9)
 PHASE_NAMES = ("wait", "set_guided", "arm", "takeoff", "climb", "prestream", "offboard", "fly", "failed")
-
-
-def _num(name: str, v: Any, *, low: float = 0.0, strict: bool = True) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < low or (strict and v == low):
-        raise ValueError(f"FlyConfig.{name} must be a finite number {'>' if strict else '>='} {low}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -98,9 +94,9 @@ class FlyConfig:
     def __post_init__(self) -> None:
         for name in ("world_scale_m", "takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
                      "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz", "mode_grace_s"):
-            _num(name, getattr(self, name))
-        _num("retry_delay_s", self.retry_delay_s, strict=False)
-        _num("prestream_s", self.prestream_s, strict=False)
+            check_number(f"FlyConfig.{name}", getattr(self, name), 0.0, low_open=True)
+        check_number("FlyConfig.retry_delay_s", self.retry_delay_s, 0.0)
+        check_number("FlyConfig.prestream_s", self.prestream_s, 0.0)
         if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or self.command_retries < 1:
             raise ValueError(f"FlyConfig.command_retries must be an int >= 1, got {self.command_retries!r}")
 

@@ -36,6 +36,8 @@ import torch
 from scipy.stats import chi2
 from torch import Tensor
 
+from sim.checks import check_number
+
 __all__ = [
     "c_alpha",
     "noise_radius",
@@ -59,18 +61,9 @@ def check_config_kwargs(cls, kw: dict, where: str) -> None:
         raise ValueError(f"{where}: unknown option(s) {bad}; valid: {sorted(names)}")
 
 
-def _finite(name: str, v, lo=None, hi=None, lo_open=False, hi_open=False) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    if lo is not None and (v < lo or (lo_open and v == lo)):
-        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}, got {v}")
-    if hi is not None and (v > hi or (hi_open and v == hi)):
-        raise ValueError(f"{name} must be {'<' if hi_open else '<='} {hi}, got {v}")
-
-
 def c_alpha(alpha: float) -> float:
     """Lemma 1's constant ``C_alpha = (1 - alpha) / sqrt(1 - 2 alpha)``, alpha in (0, 1/2)."""
-    _finite("alpha", alpha, 0.0, 0.5, lo_open=True, hi_open=True)
+    check_number("alpha", alpha, 0.0, 0.5, low_open=True, high_open=True)
     return (1.0 - alpha) / math.sqrt(1.0 - 2.0 * alpha)
 
 
@@ -78,8 +71,8 @@ def c_alpha(alpha: float) -> float:
 def noise_radius(sigma: float, d: int, quantile: float = 0.999) -> float:
     """Radius r holding an isotropic N(0, sigma^2 I_d) report with probability ``quantile``:
     ``sigma * sqrt(chi2_d.ppf(quantile))`` (3.72 sigma for d=2, q=0.999)."""
-    _finite("sigma", sigma, 0.0)
-    _finite("quantile", quantile, 0.0, 1.0, lo_open=True, hi_open=True)
+    check_number("sigma", sigma, 0.0)
+    check_number("quantile", quantile, 0.0, 1.0, low_open=True, high_open=True)
     return float(sigma * math.sqrt(chi2.ppf(quantile, d)))
 
 
@@ -135,8 +128,8 @@ class BetaConfig:
     """Floor beta to an integer (needed for "median of N - beta agents")."""
 
     def __post_init__(self) -> None:
-        _finite("BetaConfig.rho_clean", self.rho_clean)
-        _finite("BetaConfig.rho_attacked", self.rho_attacked)
+        check_number("BetaConfig.rho_clean", self.rho_clean)
+        check_number("BetaConfig.rho_attacked", self.rho_attacked)
         if not self.rho_attacked < self.rho_clean:
             raise ValueError(
                 f"BetaConfig.rho_attacked ({self.rho_attacked}) must be < BetaConfig.rho_clean ({self.rho_clean})"
@@ -233,19 +226,19 @@ class ResidualConfig:
     """Steps of evidence a reporter needs before the drift test may flag it."""
 
     def __post_init__(self) -> None:
-        _finite("ResidualConfig.sensor_noise", self.sensor_noise, 0.0)
-        _finite("ResidualConfig.alpha", self.alpha, 0.0, 0.5, lo_open=True, hi_open=True)
-        _finite("ResidualConfig.quantile", self.quantile, 0.0, 1.0, lo_open=True, hi_open=True)
-        _finite("ResidualConfig.r_min", self.r_min, 0.0, lo_open=True)
-        _finite("ResidualConfig.p_honest", self.p_honest, 0.0, 1.0, lo_open=True, hi_open=True)
-        _finite("ResidualConfig.p_liar", self.p_liar, 0.0, 1.0, lo_open=True, hi_open=True)
+        check_number("ResidualConfig.sensor_noise", self.sensor_noise, 0.0)
+        check_number("ResidualConfig.alpha", self.alpha, 0.0, 0.5, low_open=True, high_open=True)
+        check_number("ResidualConfig.quantile", self.quantile, 0.0, 1.0, low_open=True, high_open=True)
+        check_number("ResidualConfig.r_min", self.r_min, 0.0, low_open=True)
+        check_number("ResidualConfig.p_honest", self.p_honest, 0.0, 1.0, low_open=True, high_open=True)
+        check_number("ResidualConfig.p_liar", self.p_liar, 0.0, 1.0, low_open=True, high_open=True)
         if not self.p_liar > self.p_honest:
             raise ValueError(f"ResidualConfig.p_liar ({self.p_liar}) must exceed p_honest ({self.p_honest})")
-        _finite("ResidualConfig.alarm", self.alarm, 0.0, lo_open=True)
-        _finite("ResidualConfig.max_exclude_fraction", self.max_exclude_fraction, 0.0, 0.5, hi_open=True)
+        check_number("ResidualConfig.alarm", self.alarm, 0.0, low_open=True)
+        check_number("ResidualConfig.max_exclude_fraction", self.max_exclude_fraction, 0.0, 0.5, high_open=True)
         if not isinstance(self.drift, bool):
             raise ValueError(f"ResidualConfig.drift must be a bool, got {self.drift!r}")
-        _finite("ResidualConfig.drift_false_alarm", self.drift_false_alarm, 0.0, 1.0, lo_open=True, hi_open=True)
+        check_number("ResidualConfig.drift_false_alarm", self.drift_false_alarm, 0.0, 1.0, low_open=True, high_open=True)
         if isinstance(self.drift_min_steps, bool) or not isinstance(self.drift_min_steps, int) or self.drift_min_steps < 1:
             raise ValueError(f"ResidualConfig.drift_min_steps must be an int >= 1, got {self.drift_min_steps!r}")
 

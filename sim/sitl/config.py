@@ -16,6 +16,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from sim.checks import check_number
+
 __all__ = ["AUTOPILOTS", "SitlConfig", "config_from_dict"]
 
 AUTOPILOTS = ("px4", "ardupilot")
@@ -24,13 +26,8 @@ AUTOPILOTS = ("px4", "ardupilot")
 _PORT_MAX = 65535
 
 
-def _finite(name: str, value: Any, *, low: float | None = None, high: float | None = None, strict_low: bool = False) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"SitlConfig.{name} must be a finite number, got {value!r}")
-    if low is not None and (value < low or (strict_low and value == low)):
-        raise ValueError(f"SitlConfig.{name} must be {'>' if strict_low else '>='} {low}, got {value!r}")
-    if high is not None and value > high:
-        raise ValueError(f"SitlConfig.{name} must be <= {high}, got {value!r}")
+def _finite(name: str, value: Any, **bounds: Any) -> None:
+    check_number(f"SitlConfig.{name}", value, **bounds)
 
 
 def _int(name: str, value: Any, *, low: int, high: int) -> None:
@@ -132,7 +129,7 @@ class SitlConfig:
         _int("n_vehicles", self.n_vehicles, low=1, high=250)
         if self.autopilot not in AUTOPILOTS:
             raise ValueError(f"SitlConfig.autopilot must be one of {AUTOPILOTS}, got {self.autopilot!r}")
-        _finite("speedup", self.speedup, low=0.0, strict_low=True, high=1000.0)
+        _finite("speedup", self.speedup, low=0.0, low_open=True, high=1000.0)
         if not isinstance(self.host, str) or not self.host:
             raise ValueError(f"SitlConfig.host must be a non-empty address string, got {self.host!r}")
         n = self.n_vehicles
@@ -158,14 +155,14 @@ class SitlConfig:
         _finite("home_lon_deg", self.home_lon_deg, low=-180.0, high=180.0)
         _finite("home_alt_m", self.home_alt_m, low=-1000.0, high=20000.0)
         _finite("spawn_spacing_m", self.spawn_spacing_m, low=0.0)
-        _finite("world_scale_m", self.world_scale_m, low=0.0, strict_low=True)
+        _finite("world_scale_m", self.world_scale_m, low=0.0, low_open=True)
         _finite("takeoff_alt_m", self.takeoff_alt_m, low=0.1, high=1000.0)
         for name in ("max_speed_m_s", "max_accel_m_s2", "position_gain_1_s", "land_speed_m_s", "vehicle_radius_m", "mass_kg", "contact_margin_m"):
-            _finite(name, getattr(self, name), low=0.0, strict_low=True)
+            _finite(name, getattr(self, name), low=0.0, low_open=True)
         _finite("damping", self.damping, low=0.0, high=0.999)
         _finite("contact_force", self.contact_force, low=0.0)
         if self.offboard_timeout_s is not None:
-            _finite("offboard_timeout_s", self.offboard_timeout_s, low=0.0, strict_low=True)
+            _finite("offboard_timeout_s", self.offboard_timeout_s, low=0.0, low_open=True)
         byz = tuple(self.byzantine)
         for s in byz:
             if isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= n:
@@ -186,7 +183,7 @@ class SitlConfig:
             if len(sp) != n:
                 raise ValueError(f"SitlConfig.spawn_ned_m has {len(sp)} points for {n} vehicles")
             object.__setattr__(self, "spawn_ned_m", sp)
-        _finite("max_distance_m", self.max_distance_m, low=0.0, strict_low=True)
+        _finite("max_distance_m", self.max_distance_m, low=0.0, low_open=True)
         if not isinstance(self.udp_relearn_remote, bool):
             raise ValueError(f"SitlConfig.udp_relearn_remote must be a bool, got {self.udp_relearn_remote!r}")
         if self.truth_log is not None and not isinstance(self.truth_log, str):
