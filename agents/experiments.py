@@ -26,6 +26,7 @@ import csv
 import json
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -228,11 +229,9 @@ def _reusable(cfg: TrainConfig) -> bool:
         have = None
     if have == want:
         return True
-    import time
-
     stale = run.with_name(f"{run.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
     run.rename(stale)
-    diff = sorted(k for k in want if have is None or have.get(k) != want[k]) if have is not None else ["config.json unreadable"]
+    diff = ["config.json unreadable"] if have is None else sorted(k for k in want if have.get(k) != want[k])
     print(f"experiment: {run} was trained with a different config ({', '.join(diff)}); kept as {stale.name}, training again")
     return False
 
@@ -384,8 +383,10 @@ def _plot(path: Path, title: str, curves: dict, ref: dict[str, float] | None = N
         key = head if head.startswith("N=") and rest else ""
         groups.setdefault(key, {})[rest if key else label] = c
     panels = list(groups.items()) if len(groups) > 1 else [("", curves)]
-    kinds = sorted({k for _, g in panels for k in g}, key=lambda k: list(curves).index(next(lb for lb in curves if lb.endswith(k))))
-    colour = {k: plt.get_cmap("tab10")(i % 10) for i, k in enumerate(kinds)}
+    colour: dict[str, Any] = {}  # one colour per line kind, in order of first appearance
+    for _, group in panels:
+        for kind in group:
+            colour.setdefault(kind, plt.get_cmap("tab10")(len(colour) % 10))
     cols = min(2, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 10, 4.2 if rows == 1 else 3.2 * rows), dpi=110,
