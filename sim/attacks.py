@@ -10,7 +10,8 @@ Attack models (frozen dataclasses, each validated on construction):
   every coordinate of every reported position, drawn fresh every step
   (paper: ``mu=500, sigma=1000``).
 - :class:`ReplacementAttack` — the paper's position replacement: report a
-  random position ``U(low, high)^d`` (or a fixed ``value``) instead of the truth.
+  random position ``U(low, high)^d`` or ``N(mu, sigma)^d`` (or a fixed ``value``)
+  instead of the truth.
 - :class:`CollusionAttack` — all liars of an environment push every reported
   position by the same vector ``magnitude * direction`` (a random unit
   direction shared by the env's liars, redrawn each step, when ``direction``
@@ -112,7 +113,13 @@ class BiasAttack:
 
 @dataclass(frozen=True)
 class ReplacementAttack:
-    """Position replacement (paper, §8.2.3): reported positions are replaced by random (or fixed) ones."""
+    """Position replacement (paper, §8.2.3): reported positions are replaced by random (or fixed) ones.
+
+    ``distribution="uniform"`` (default) draws in-arena fakes ``U(low, high)^d``: plausible
+    positions that no range check can reject.  ``distribution="normal"`` draws every
+    coordinate from ``N(mu, sigma)``, the distribution the paper's Fig. 7 caption gives
+    (``mu=500, sigma=1000``): unlike :class:`BiasAttack` the truth is discarded, not shifted.
+    """
 
     low: float = -1.0
     """Lower bound of the uniform replacement box, per coordinate."""
@@ -120,14 +127,30 @@ class ReplacementAttack:
     """Upper bound of the uniform replacement box, per coordinate (> low)."""
     value: tuple[float, ...] | None = None
     """If set, every reported position is replaced by this fixed point (length d) instead."""
+    distribution: str = "uniform"
+    """How random replacements are drawn: ``"uniform"`` = U(low, high) or ``"normal"`` = N(mu, sigma), per coordinate."""
+    mu: float = 500.0
+    """Mean of the normal replacement, world units (used with ``distribution="normal"``; paper: 500)."""
+    sigma: float = 1000.0
+    """Standard deviation of the normal replacement, >= 0 (used with ``distribution="normal"``; paper: 1000)."""
     kind: ClassVar[str] = "replacement"
+
+    DISTRIBUTIONS: ClassVar[tuple[str, ...]] = ("uniform", "normal")
 
     def __post_init__(self) -> None:
         _check_finite("ReplacementAttack.low", self.low)
         _check_finite("ReplacementAttack.high", self.high)
+        _check_finite("ReplacementAttack.mu", self.mu)
+        _check_finite("ReplacementAttack.sigma", self.sigma)
         if not self.high > self.low:
             raise ValueError(f"ReplacementAttack.high must be > low, got low={self.low}, high={self.high}")
+        if self.sigma < 0:
+            raise ValueError(f"ReplacementAttack.sigma must be >= 0, got {self.sigma}")
+        if self.distribution not in self.DISTRIBUTIONS:
+            raise ValueError(f"ReplacementAttack.distribution must be one of {list(self.DISTRIBUTIONS)}, got {self.distribution!r}")
         if self.value is not None:
+            if self.distribution != "uniform":
+                raise ValueError("ReplacementAttack: give either a fixed 'value' or distribution='normal', not both")
             object.__setattr__(self, "value", _check_vector("ReplacementAttack.value", self.value))
 
 
@@ -386,6 +409,8 @@ def _corrupt(
             if len(model.value) != d:
                 raise ValueError(f"ReplacementAttack.value has {len(model.value)} coordinates, reports have d={d}")
             new = torch.tensor(model.value, device=dev, dtype=dt).expand(K, E, d)
+        elif model.distribution == "normal":
+            new = torch.randn((K, E, d), generator=g, device=dev, dtype=dt) * model.sigma + model.mu
         else:
             u = torch.rand((K, E, d), generator=g, device=dev, dtype=dt)
             new = model.low + (model.high - model.low) * u

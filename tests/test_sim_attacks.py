@@ -42,6 +42,7 @@ ALL_MODELS = [
     BiasAttack(mu=0.0, sigma=1.0),
     ReplacementAttack(),
     ReplacementAttack(value=(3.0, -3.0)),
+    ReplacementAttack(distribution="normal"),
     CollusionAttack(),
     CollusionAttack(magnitude=2.0, direction=(1.0, 1.0)),
     StealthyAttack(),
@@ -179,6 +180,12 @@ def test_bad_inputs():
         BiasAttack(sigma=-1.0)
     with pytest.raises(ValueError, match="high"):
         ReplacementAttack(low=1.0, high=0.0)
+    with pytest.raises(ValueError, match="distribution"):
+        ReplacementAttack(distribution="gaussian")
+    with pytest.raises(ValueError, match="sigma"):
+        ReplacementAttack(distribution="normal", sigma=-1.0)
+    with pytest.raises(ValueError, match="not both"):
+        ReplacementAttack(distribution="normal", value=(1.0, 2.0))
     with pytest.raises(ValueError, match="direction"):
         CollusionAttack(direction=(0.0, 0.0))
     with pytest.raises(ValueError, match="on_steps"):
@@ -277,6 +284,22 @@ def test_replacement_is_uniform_per_coordinate_and_independent():
     for k in range(cols.shape[1]):
         assert stats.kstest(cols[:, k].numpy(), "uniform", args=(-2.0, 5.0)).pvalue > 1e-3, k
     assert _max_abs_corr(cols) < 0.05
+
+
+def test_normal_replacement_discards_the_truth():
+    """distribution="normal": every coordinate ~ N(mu, sigma) whatever was reported (the paper's Fig. 7)."""
+    from scipy import stats
+
+    truth = torch.randn(20000, 2, 3, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 50.0
+    mal = torch.tensor([[True, False]]).expand(20000, 2)
+    out = apply_attack(truth, mal, ReplacementAttack(distribution="normal", mu=500.0, sigma=1000.0), torch.Generator().manual_seed(0))
+    cols = out[:, 0].reshape(20000, -1)
+    for k in range(cols.shape[1]):
+        assert stats.kstest(cols[:, k].numpy(), "norm", args=(500.0, 1000.0)).pvalue > 1e-3, k
+        # replaced, not shifted: no trace of the true value left
+        assert abs(float(torch.corrcoef(torch.stack([cols[:, k], truth[:, 0].reshape(20000, -1)[:, k]]))[0, 1])) < 0.05
+    assert _max_abs_corr(cols) < 0.05
+    assert torch.equal(out[:, 1], truth[:, 1])  # honest rows untouched
 
 
 def test_self_position_jitter_has_the_configured_sigma():

@@ -117,6 +117,7 @@ PP = '[mission]\nscenario = "predator_prey"\nn_agents = 4\n'
         (PP + '[attack]\nmodel = "bias"\nmalicious = [3]\n', "attack.malicious: agent 3 (agent_0) is not in the reporting swarm"),
         (GOOD + '[attack]\nmodel = "bias"\nmu = 1e308\nsigma = 1e308\nmalicious = [0]\n', "MAX_ATTACK_ABS"),
         (GOOD + "n_agents = 5000\n", "mission.n_agents must be <= 1024"),
+        (GOOD + '[attack]\nmodel = "replacement"\ndistribution = "cauchy"\nmalicious = [0]\n', "distribution must be one of"),
     ],
 )
 def test_more_bad_files_name_the_field(tmp_path, text, field):
