@@ -120,7 +120,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("experiment")
     def experiment_cmd(
-        name: str = typer.Argument(..., help="fig4a | fig4b | fig5 | fig6 | fig7 | list"),
+        name: str = typer.Argument(..., help="fig4a | fig4b | fig5 | fig6 | fig7 | fig7_in_arena | list"),
         quick: bool = typer.Option(False, help="CI size (few episodes, 2 seeds)"),
         seeds: int = typer.Option(None, help="seeds per setting (default 3, quick 2)"),
         episodes: int = typer.Option(None, help="override the episodes per run"),

@@ -91,14 +91,20 @@ def _grid_fig6() -> tuple[Setting, ...]:
     return tuple(out)
 
 
-def _grid_fig7() -> tuple[Setting, ...]:
+REPLACEMENT_NORMAL = {"distribution": "normal", **BIAS}
+"""Fig 7's replacement: the paper's caption gives N(500, 1000) for the corrupted data, so
+liars report positions drawn from it in place of the truth (``ReplacementAttack``)."""
+
+
+def _grid_fig7(params: dict | None) -> tuple[Setting, ...]:
     paper_base = {1: -72, 2: -85, 3: -59}
-    out = [Setting("clean", {"algo": "maddpg"}, -17)]
+    out = [Setting("clean", {"algo": "maddpg"}, -17 if params is not None else None)]
     for k in (1, 2, 3):
-        att = {"attack": "replacement", "malicious": k}
+        att = {"attack": "replacement", "malicious": k, **({"attack_params": params} if params else {})}
         pct = 20 * k
-        out.append(Setting(f"MADDPG, {pct}% liars", {**att, "algo": "maddpg"}, paper_base[k]))
-        out.append(Setting(f"resilient, {pct}% liars", {**att, "algo": "resilient"}, -17 if k < 3 else None,
+        paper = params is not None
+        out.append(Setting(f"MADDPG, {pct}% liars", {**att, "algo": "maddpg"}, paper_base[k] if paper else None))
+        out.append(Setting(f"resilient, {pct}% liars", {**att, "algo": "resilient"}, -17 if paper and k < 3 else None,
                            "clean" if k < 3 else None))
     return tuple(out)
 
@@ -131,10 +137,17 @@ EXPERIMENTS: dict[str, Experiment] = {
                    {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE}, _grid_fig6(),
                    note="The paper names only the end points; the middle levels N(10,10), N(100,100) are ours. "
                         "Paper numbers for the baseline are listed in order of increasing bias."),
-        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement attack, 20/40/60 % liars",
-                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE}, _grid_fig7(),
-                   note="Replacement = sim's ReplacementAttack default: reported positions replaced by U(-1, 1)^2 "
-                        "(in-arena fakes). At 60 % the liars are a majority: no median-based defense is expected to hold."),
+        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement attack N(500,1000), 20/40/60 % liars",
+                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE},
+                   _grid_fig7(REPLACEMENT_NORMAL),
+                   note="Replacement as the paper's caption gives it: liars report positions drawn from N(500, 1000) "
+                        "per coordinate instead of the truth. At 60 % the liars are a majority: no median-based "
+                        "defense is expected to hold."),
+        Experiment("fig7_in_arena", "Not in the paper: Fig 7's grid with in-arena replacement U(-1,1)^2",
+                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE},
+                   _grid_fig7(None),
+                   note="Stealthier replacement (sim's ReplacementAttack default): fakes drawn uniformly inside the "
+                        "arena, [-1, 1]^2, so no range check can reject them. No paper numbers."),
     )
 }
 
@@ -323,37 +336,47 @@ def report(name: str, folder: Path, jobs: list[tuple[str, int, TrainConfig]]) ->
             for key in ("reward_mean", "reward_final"):
                 gap = (results[s.label][key] - ref[key]) / abs(ref[key]) if ref[key] else float("nan")
                 results[s.label][f"gap_vs_clean_{key.split('_')[1]}"] = gap
-    ref = random_reference(exp)
+    ref = reference_returns(exp)
     (folder / "results.json").write_text(json.dumps({"experiment": name, "title": exp.title, "results": results,
-                                                     "random_policy": ref}, indent=2))
+                                                     "random_policy": ref["random"], "hover_policy": ref["hover"]},
+                                                    indent=2))
     _plot(folder / "curves.png", exp.title, curves, ref)
     (folder / "table.md").write_text(_table(exp, results, ref))
     return folder
 
 
-def random_reference(exp: Experiment, episodes: int = 256, seed: int = 0) -> dict[str, float]:
-    """Mean per-agent return of a uniform random policy, attack-free, for each team size of ``exp``."""
+REFERENCES = ("random", "hover")
+"""Scripted reference policies every table and plot shows: ``random`` = uniform random actions,
+``hover`` = always the no-op action (every agent stays where it starts). A learner that ends
+near ``hover`` has learned little more than to stop wandering."""
+
+
+def reference_returns(exp: Experiment, episodes: int = 256, seed: int = 0) -> dict[str, dict[str, float]]:
+    """Mean per-agent return of each :data:`REFERENCES` policy, attack-free, for each team size of ``exp``:
+    ``{"random": {"N=5": -34.8, ...}, "hover": {...}}``."""
     import torch
 
     from agents.policies import RandomPolicy
     from agents.train import build_env
 
-    out: dict[str, float] = {}
+    out: dict[str, dict[str, float]] = {k: {} for k in REFERENCES}
     for s in exp.settings:
         fields = {**exp.base, **s.overrides, "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
                   "defense": "none", "n_envs": episodes, "progress": False}
         cfg = TrainConfig.from_dict(fields)
         key = f"N={cfg.agents}"
-        if key in out:
+        if key in out["random"]:
             continue
-        env, team = build_env(cfg, torch.Generator().manual_seed(seed))
-        pol = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed))
-        obs = env.reset(seed=seed)
-        ret = torch.zeros(env.n_envs, env.n_agents)
-        for _ in range(env.max_cycles):
-            obs, r, done, _ = env.step(pol.act(obs))
-            ret += r
-        out[key] = float(ret[:, team].mean())
+        for kind in REFERENCES:
+            env, team = build_env(cfg, torch.Generator().manual_seed(seed))
+            rand = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed))
+            obs = env.reset(seed=seed)
+            ret = torch.zeros(env.n_envs, env.n_agents)
+            for _ in range(env.max_cycles):
+                act = rand.act(obs) if kind == "random" else torch.zeros(env.n_envs, env.n_agents, dtype=torch.int64)
+                obs, r, done, _ = env.step(act)
+                ret += r
+            out[kind][key] = float(ret[:, team].mean())
     return out
 
 
@@ -368,7 +391,7 @@ def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
     return out
 
 
-def _plot(path: Path, title: str, curves: dict, ref: dict[str, float] | None = None) -> None:
+def _plot(path: Path, title: str, curves: dict, ref: dict[str, dict[str, float]] | None = None) -> None:
     """Mean ± std curves; a grid over team sizes (labels "N=k ...") gets one panel per N,
     with the same colour for the same line kind in every panel."""
     import matplotlib
@@ -395,11 +418,12 @@ def _plot(path: Path, title: str, curves: dict, ref: dict[str, float] | None = N
         for label, (x, m, sd) in group.items():
             ax.plot(x, m, lw=1.3, label=label, color=colour.get(label))
             ax.fill_between(x, [a - b for a, b in zip(m, sd)], [a + b for a, b in zip(m, sd)], alpha=0.15, color=colour.get(label))
-        for k, v in ref.items():
-            if key and k != key:
-                continue
-            ax.axhline(v, color="grey", ls="--", lw=0.8)
-            ax.annotate(f"random policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
+        for kind, per_n in ref.items():
+            for k, v in per_n.items():
+                if key and k != key:
+                    continue
+                ax.axhline(v, color="grey", ls="--" if kind == "random" else ":", lw=0.8)
+                ax.annotate(f"{kind} policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
         ax.set_title(key or title, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2 if len(group) > 5 else 1)
@@ -419,7 +443,7 @@ def _fmt(m: float, s: float) -> str:
     return f"{m:.1f} ± {s:.1f}"
 
 
-def _table(exp: Experiment, results: dict, ref: dict[str, float] | None = None) -> str:
+def _table(exp: Experiment, results: dict, ref: dict[str, dict[str, float]] | None = None) -> str:
     lines = [f"### {exp.title}", ""]
     if exp.note:
         lines += [exp.note, ""]
@@ -435,8 +459,10 @@ def _table(exp: Experiment, results: dict, ref: dict[str, float] | None = None) 
             gap = f"{100 * r['gap_vs_clean_mean']:+.1f} % / {100 * r['gap_vs_clean_final']:+.1f} %"
         lines.append(f"| {s.label} | {r['seeds']} | {r['episodes']} | {_fmt(r['reward_mean'], r['reward_mean_std'])} | "
                      f"{_fmt(r['reward_final'], r['reward_final_std'])} | {s.paper if s.paper is not None else '–'} | {gap} |")
-    for k, v in (ref or {}).items():
-        lines.append(f"| random policy, {k}, no attack (reference) | – | – | {v:.1f} | {v:.1f} | – | – |")
+    names = {"random": "random policy", "hover": "hover policy (no-op)"}
+    for kind, per_n in (ref or {}).items():
+        for k, v in per_n.items():
+            lines.append(f"| {names.get(kind, kind)}, {k}, no attack (reference) | – | – | {v:.1f} | {v:.1f} | – | – |")
     lines += ["", "Rewards: team mean per-agent episode return, mpe2 conventions (± = std over seeds). "
               "The paper's reward convention is not stated; compare orderings and gaps, not absolute values.", ""]
     return "\n".join(lines)
@@ -447,6 +473,7 @@ def list_experiments() -> list[tuple[str, str, int]]:
     return [(e.name, e.title, len(e.settings)) for e in EXPERIMENTS.values()]
 
 
-__all__ = ["EXPERIMENTS", "Experiment", "Setting", "list_experiments", "plan", "report", "run_experiment"]
+__all__ = ["EXPERIMENTS", "REFERENCES", "Experiment", "Setting", "list_experiments", "plan", "reference_returns", "report",
+           "run_experiment"]
 
 

@@ -115,13 +115,40 @@ def test_experiment_grid_and_report(tmp_path):
     assert set(res) == {"clean", "MADDPG, 20% liars", "resilient, 20% liars", "MADDPG, 40% liars",
                         "resilient, 40% liars", "MADDPG, 60% liars", "resilient, 60% liars"}
     assert "gap_vs_clean_mean" in res["resilient, 20% liars"]
+    assert "| hover policy (no-op), N=5, no attack (reference) |" in table and "| random policy, N=5," in table
     assert (folder / "curves.png").stat().st_size > 1000
+    # fig7 replaces positions with the caption's N(500, 1000); fig7_in_arena with sim's in-arena default
+    for name, params in (("fig7", {"distribution": "normal", "mu": 500.0, "sigma": 1000.0}), ("fig7_in_arena", {})):
+        attacked = [c for _, _, c in plan(name, out_dir=tmp_path)[1] if c.attack != "none"]
+        assert len(attacked) == 18 and all(c.attack == "replacement" and c.attack_params == params for c in attacked), name
     # every full-size figure runs with perception noise (the defense is trivial without it)
     from agents.experiments import EXPERIMENTS, SENSOR_NOISE
 
     assert SENSOR_NOISE > 0
     for name in EXPERIMENTS:
         assert {c.sensor_noise for _, _, c in plan(name, out_dir=tmp_path)[1]} == {SENSOR_NOISE}, name
+
+
+def test_reference_policies_match_a_direct_computation():
+    """hover = the no-op action every step (agents move only where contact forces push them apart)."""
+    import torch
+
+    from agents.experiments import EXPERIMENTS, reference_returns
+    from agents.train import TrainConfig, build_env
+
+    ref = reference_returns(EXPERIMENTS["fig7"], episodes=64, seed=3)
+    assert set(ref) == {"random", "hover"} and set(ref["hover"]) == {"N=5"}
+    cfg = TrainConfig.from_dict({**EXPERIMENTS["fig7"].base, "n_envs": 64, "progress": False})
+    env, team = build_env(cfg, torch.Generator().manual_seed(3))
+    env.reset(seed=3)
+    start = env.scenario.reward(env.agent_pos, env.landmark_pos)[0]  # (B, N)
+    ret = torch.zeros_like(start)
+    for _ in range(25):
+        ret += env.step(torch.zeros(64, 5, dtype=torch.int64))[1]
+    assert ref["hover"]["N=5"] == pytest.approx(float(ret[:, team].mean()), rel=1e-5)
+    # without contacts nobody would move at all; contacts only push agents apart, off the start state
+    assert abs(ref["hover"]["N=5"] - float(25 * start[:, team].mean())) < 0.2 * abs(ref["hover"]["N=5"])
+    assert ref["hover"]["N=5"] > ref["random"]["N=5"]  # random agents drift away from the landmarks
 
 
 def test_experiment_reuses_only_runs_of_the_same_config(tmp_path, capsys):
