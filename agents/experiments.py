@@ -347,8 +347,9 @@ def report(name: str, folder: Path, jobs: list[tuple[str, int, TrainConfig]]) ->
 
 REFERENCES = ("random", "hover")
 """Scripted reference policies every table and plot shows: ``random`` = uniform random actions,
-``hover`` = always the no-op action (every agent stays where it starts). A learner that ends
-near ``hover`` has learned little more than to stop wandering."""
+``hover`` = always the no-op action (agents move only where contacts push them apart; in
+predator-prey the prey hovers too). A learner that ends near ``hover`` has learned little
+more than to stop wandering."""
 
 
 def reference_returns(exp: Experiment, episodes: int = 256, seed: int = 0) -> dict[str, dict[str, float]]:
