@@ -58,6 +58,8 @@ def register(app: typer.Typer) -> None:
         hp: list[str] = typer.Option(None, "--hp", help="learner hyper-parameter KEY=VALUE (repeatable)"),
         attack_param: list[str] = typer.Option(None, "--attack-param", help="attack model field KEY=VALUE, e.g. mu=500"),
         defense_param: list[str] = typer.Option(None, "--defense-param", help="make_defense option KEY=VALUE"),
+        scenario_param: list[str] = typer.Option(None, "--scenario-param",
+                                                 help="scenario argument KEY=VALUE, e.g. local_reward=designated"),
         out: Path = typer.Option(Path("runs"), help="parent folder of the run folder"),
         name: str = typer.Option(None, help="run folder name (default: derived from the setting)"),
         checkpoint_every: int = typer.Option(1000, help="checkpoint every this many episodes (0 = final only)"),
@@ -77,7 +79,8 @@ def register(app: typer.Typer) -> None:
                 scenario=scenario, algo=algo, defense=defense, attack=attack, malicious=malicious, agents=agents,
                 episodes=episodes, n_envs=n_envs, seed=seed, max_cycles=max_cycles, sensor_noise=sensor_noise,
                 algo_params=_kv(hp, "--hp"), attack_params=_kv(attack_param, "--attack-param"),
-                defense_params=_kv(defense_param, "--defense-param"), out_dir=str(out), run_name=name,
+                defense_params=_kv(defense_param, "--defense-param"), scenario_params=_kv(scenario_param, "--scenario-param"),
+                out_dir=str(out), run_name=name,
                 checkpoint_every=checkpoint_every, device=device, tensorboard=tensorboard, progress=progress,
             )
             if threads < 1:
@@ -128,6 +131,9 @@ def register(app: typer.Typer) -> None:
         backend: str = typer.Option("local", help="local | ray"),
         out: Path = typer.Option(Path("runs/experiments")),
         only: list[str] = typer.Option(None, "--only", help="run only settings whose label contains this (repeatable)"),
+        scenario_param: list[str] = typer.Option(
+            None, "--scenario-param",
+            help="scenario argument KEY=VALUE for every run, e.g. local_reward=designated (use another --out)"),
     ) -> None:
         """Run one of the paper's experiments; writes curves.png, table.md, results.json."""
         from agents.experiments import list_experiments, run_experiment
@@ -137,8 +143,9 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"{n:6s} {k:2d} settings  {title}")
             return
         try:
+            extra = {"scenario_params": _kv(scenario_param, "--scenario-param")} if scenario_param else None
             folder = run_experiment(name, quick=quick, seeds=seeds, episodes=episodes, workers=workers,
-                                    backend=backend, out_dir=out, only=tuple(only) if only else None)
+                                    backend=backend, out_dir=out, only=tuple(only) if only else None, extra=extra)
         except (ValueError, RuntimeError) as exc:
             _fail(str(exc))
         typer.echo(str(folder))

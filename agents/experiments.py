@@ -336,12 +336,15 @@ def report(name: str, folder: Path, jobs: list[tuple[str, int, TrainConfig]]) ->
             for key in ("reward_mean", "reward_final"):
                 gap = (results[s.label][key] - ref[key]) / abs(ref[key]) if ref[key] else float("nan")
                 results[s.label][f"gap_vs_clean_{key.split('_')[1]}"] = gap
-    ref = reference_returns(exp)
+    ref = reference_returns([cfg for _, _, cfg in jobs])
     (folder / "results.json").write_text(json.dumps({"experiment": name, "title": exp.title, "results": results,
                                                      "random_policy": ref["random"], "hover_policy": ref["hover"]},
                                                     indent=2))
-    _plot(folder / "curves.png", exp.title, curves, ref)
-    (folder / "table.md").write_text(_table(exp, results, ref))
+    changed = sorted({json.dumps(cfg.scenario_params, sort_keys=True) for _, _, cfg in jobs}
+                     - {json.dumps(exp.base.get("scenario_params", {}), sort_keys=True)})
+    note = f"Run with scenario_params {', '.join(changed)} (not the experiment's default)." if changed else ""
+    _plot(folder / "curves.png", exp.title + (" [" + ", ".join(changed) + "]" if changed else ""), curves, ref)
+    (folder / "table.md").write_text(_table(exp, results, ref, note))
     return folder
 
 
@@ -352,22 +355,23 @@ predator-prey the prey hovers too). A learner that ends near ``hover`` has learn
 more than to stop wandering."""
 
 
-def reference_returns(exp: Experiment, episodes: int = 256, seed: int = 0) -> dict[str, dict[str, float]]:
-    """Mean per-agent return of each :data:`REFERENCES` policy, attack-free, for each team size of ``exp``:
-    ``{"random": {"N=5": -34.8, ...}, "hover": {...}}``."""
+def reference_returns(cfgs, episodes: int = 256, seed: int = 0) -> dict[str, dict[str, float]]:
+    """Mean per-agent return of each :data:`REFERENCES` policy, attack-free, for each team size among
+    the runs ``cfgs`` (TrainConfigs, e.g. an experiment's jobs; their scenario and scenario_params
+    are kept): ``{"random": {"N=5": -34.8, ...}, "hover": {...}}``."""
     import torch
 
     from agents.policies import RandomPolicy
     from agents.train import build_env
 
     out: dict[str, dict[str, float]] = {k: {} for k in REFERENCES}
-    for s in exp.settings:
-        fields = {**exp.base, **s.overrides, "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
-                  "defense": "none", "n_envs": episodes, "progress": False}
-        cfg = TrainConfig.from_dict(fields)
-        key = f"N={cfg.agents}"
+    for run_cfg in cfgs:
+        key = f"N={run_cfg.agents}"
         if key in out["random"]:
             continue
+        fields = {**run_cfg.to_dict(), "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
+                  "defense": "none", "defense_params": {}, "n_envs": episodes, "progress": False}
+        cfg = TrainConfig.from_dict(fields)
         for kind in REFERENCES:
             env, team = build_env(cfg, torch.Generator().manual_seed(seed))
             rand = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed))
@@ -444,10 +448,11 @@ def _fmt(m: float, s: float) -> str:
     return f"{m:.1f} ± {s:.1f}"
 
 
-def _table(exp: Experiment, results: dict, ref: dict[str, dict[str, float]] | None = None) -> str:
+def _table(exp: Experiment, results: dict, ref: dict[str, dict[str, float]] | None = None, note: str = "") -> str:
     lines = [f"### {exp.title}", ""]
-    if exp.note:
-        lines += [exp.note, ""]
+    for text in (exp.note, note):
+        if text:
+            lines += [text, ""]
     lines += ["| setting | seeds | episodes | ours: mean over training | ours: last 10 % | paper (mean over training) | gap vs clean (mean / last 10 %) |",
               "|---|---|---|---|---|---|---|"]
     for s in exp.settings:

@@ -120,6 +120,7 @@ class TrainConfig:
         for name in ("algo_params", "attack_params", "defense_params", "scenario_params"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"TrainConfig.{name} must be a dict, got {type(getattr(self, name)).__name__}")
+        _check_scenario_params(self)
         # validate learner hyper-parameters now, not after the env is built
         config_from_dict(config_class(self.algo), self.algo_params, what=f"TrainConfig.algo_params ({self.algo})")
         if self.algo == "resilient" and self.defense == "none":
@@ -139,6 +140,24 @@ class TrainConfig:
     def default_run_name(self) -> str:
         att = "clean" if self.attack == "none" else f"{self.attack}{self.malicious}"
         return f"{self.scenario}__{self.algo}__{self.defense}__{att}__N{self.agents}__s{self.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _check_scenario_params(cfg: "TrainConfig") -> None:
+    """``scenario_params`` must be arguments of the scenario's config (other than the team size,
+    which ``agents`` sets) with valid values; checked before any env is built."""
+    from sim.scenarios import SCENARIOS as SCENARIO_CLASSES
+
+    cfg_cls = SCENARIO_CLASSES[cfg.scenario][1]
+    size = "n_agents" if cfg.scenario == "cooperative_navigation" else "num_adversaries"
+    known = sorted(set(cfg_cls.__dataclass_fields__) - {size})
+    unknown = sorted(set(cfg.scenario_params) - set(known))
+    if unknown:
+        hint = f" ({size} is set by TrainConfig.agents)" if size in unknown else ""
+        raise ValueError(f"TrainConfig.scenario_params: unknown field(s) {unknown} for {cfg.scenario}{hint}; valid fields: {known}")
+    try:
+        cfg_cls(**{**cfg.scenario_params, size: cfg.agents})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"TrainConfig.scenario_params: {exc}") from None
 
 
 RESILIENT_DEFAULT_DEFENSE = "geomed_su"

@@ -133,10 +133,10 @@ def test_reference_policies_match_a_direct_computation():
     """hover = the no-op action every step (agents move only where contact forces push them apart)."""
     import torch
 
-    from agents.experiments import EXPERIMENTS, reference_returns
+    from agents.experiments import EXPERIMENTS, plan, reference_returns
     from agents.train import TrainConfig, build_env
 
-    ref = reference_returns(EXPERIMENTS["fig7"], episodes=64, seed=3)
+    ref = reference_returns([c for _, _, c in plan("fig7")[1]], episodes=64, seed=3)
     assert set(ref) == {"random", "hover"} and set(ref["hover"]) == {"N=5"}
     cfg = TrainConfig.from_dict({**EXPERIMENTS["fig7"].base, "n_envs": 64, "progress": False})
     env, team = build_env(cfg, torch.Generator().manual_seed(3))

@@ -329,3 +329,21 @@ def test_generator_device_must_match_env_device():
             make_env("cooperative_navigation", device="cuda", generator=torch.Generator())
         with pytest.raises(ValueError, match="generator is on cuda"):
             make_env("cooperative_navigation", generator=torch.Generator(device="cuda"))
+
+
+def test_designated_local_reward():
+    """local_reward="designated": agent i also pays its distance to landmark i; the default is mpe2's."""
+    agents = torch.tensor([[[0.0, 0.0], [1.0, 0.0]]])
+    landmarks = torch.tensor([[[0.0, 1.0], [1.0, 0.0]]])
+    plain = make_env("cooperative_navigation", n_envs=1, n_agents=2)
+    des = make_env("cooperative_navigation", n_envs=1, n_agents=2, local_reward="designated")
+    # global: landmark 0 is 1 from agent 0, landmark 1 is on agent 1 -> -1; no collisions
+    assert plain.scenario.reward(agents, landmarks)[0].tolist() == [[-0.5, -0.5]]
+    assert des.scenario.reward(agents, landmarks)[0].tolist() == [[-1.0, -0.5]]
+    # the same landmarks in the other order: the global reward is the same, the designated one is not
+    swapped = landmarks.flip(1)
+    assert plain.scenario.reward(agents, swapped)[0].tolist() == [[-0.5, -0.5]]
+    r = des.scenario.reward(agents, swapped)[0]
+    assert r[0].tolist() == pytest.approx([-1.0, -0.5 - 0.5 * 2**0.5])
+    with pytest.raises(ValueError, match="local_reward must be one of"):
+        make_env("cooperative_navigation", n_envs=1, n_agents=2, local_reward="nearest")

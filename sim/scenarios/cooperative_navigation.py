@@ -6,6 +6,10 @@ N agents (size 0.15, colliding, accel 5, no speed limit) must cover N landmarks
 - Reward of agent i: ``global * (1 - local_ratio) + local_i * local_ratio`` with
   ``global = -sum_landmarks min_agents dist`` and ``local_i = -#{j != i colliding with i}``
   (distance < 0.3).
+- ``local_reward="designated"`` (not mpe2; an option for studying credit assignment): each
+  agent i is also told off for its distance to *its* landmark i,
+  ``local_i = -dist(agent i, landmark i) - #collisions_i`` ("navigate toward a designated
+  landmark"). The observations are unchanged; the default ``"collisions"`` is mpe2's.
 - Observation (6N): ``[self_vel(2), self_pos(2), landmark_rel(2N), other_rel(2(N-1)), comm(2(N-1)) = 0]``.
 - Extras in ``info``: ``occupied_landmarks (B,)`` (landmarks with an agent within 0.1, mpe2's
   benchmark), ``min_dists (B,)`` (sum of the min agent distances).
@@ -33,6 +37,11 @@ class CooperativeNavigationConfig:
     """N: number of agents and of landmarks (mpe2 ``N``), in [2, MAX_AGENTS = 1024]."""
     local_ratio: float = 0.5
     """Weight of the local (collision) reward; the global reward gets ``1 - local_ratio``. In [0, 1]."""
+    local_reward: str = "collisions"
+    """The local term: ``"collisions"`` (mpe2) or ``"designated"`` (collisions plus the distance of
+    agent i to landmark i)."""
+
+    LOCAL_REWARDS = ("collisions", "designated")
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or self.n_agents < 2:
@@ -41,6 +50,8 @@ class CooperativeNavigationConfig:
             raise ValueError(f"n_agents must be <= {MAX_AGENTS} (sim.scenarios.MAX_AGENTS), got {self.n_agents}")
         if not isinstance(self.local_ratio, (int, float)) or not math.isfinite(self.local_ratio) or not 0.0 <= self.local_ratio <= 1.0:
             raise ValueError(f"local_ratio must be in [0, 1], got {self.local_ratio!r}")
+        if self.local_reward not in self.LOCAL_REWARDS:
+            raise ValueError(f"local_reward must be one of {list(self.LOCAL_REWARDS)}, got {self.local_reward!r}")
 
 
 class CooperativeNavigation(Scenario):
@@ -92,7 +103,10 @@ class CooperativeNavigation(Scenario):
         d_aa = self._agent_distances(agent_pos)
         collisions = ((d_aa < self._coll_dist) & self._not_eye).sum(dim=-1)  # (B, N)
         lr = self.cfg.local_ratio
-        reward = (-min_dists).unsqueeze(1) * (1.0 - lr) - collisions.to(agent_pos.dtype) * lr
+        local = -collisions.to(agent_pos.dtype)
+        if self.cfg.local_reward == "designated":
+            local = local - torch.linalg.vector_norm(agent_pos - landmark_pos, dim=-1)  # agent i to landmark i
+        reward = (-min_dists).unsqueeze(1) * (1.0 - lr) + local * lr
         extras = {
             "occupied_landmarks": (min_d < self.CAPTURE_RADIUS).sum(dim=1),
             "min_dists": min_dists,
