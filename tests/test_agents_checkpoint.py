@@ -84,7 +84,12 @@ def test_cli_eval_and_errors(tiny_run):
     for args, msg in ((["train", "--algo", "ppo"], "algo"), (["train", "--attack", "bias"], "malicious"),
                       (["train", "--hp", "lr"], "KEY=VALUE"), (["train", "--hp", "nope=1"], "nope"),
                       (["train", "--malicious", "5", "--agents", "3", "--attack", "bias"], "exceed"),
-                      (["experiment", "fig9"], "unknown experiment"), (["eval", "/no/such/run"], "not a run folder")):
+                      (["experiment", "fig9"], "unknown experiment"), (["eval", "/no/such/run"], "not a run folder"),
+                      (["train", "--scenario-param", "nope=1"], "unknown field(s) ['nope']"),
+                      (["train", "--scenario-param", "local_reward=bogus"], "local_reward must be one of"),
+                      (["train", "--scenario", "predator_prey", "--scenario-param", "num_adversaries=2"],
+                       "set by TrainConfig.agents"),
+                      (["experiment", "fig7", "--quick", "--scenario-param", "nope=1"], "unknown field(s) ['nope']")):
         r = CliRunner().invoke(app, args)
         assert r.exit_code != 0, args
         assert msg in r.output, (args, r.output)
@@ -95,6 +100,22 @@ def test_cli_train_writes_run(tmp_path):
                                  "--name", "cli", "--no-progress", "--algo", "a2c", "--hp", "n_steps=5"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "cli" / "checkpoints" / "policy.pt").exists()
+
+
+def test_experiment_with_scenario_params(tmp_path):
+    """--scenario-param reaches every run and the references, and the table says so."""
+    r = CliRunner().invoke(app, ["experiment", "fig7", "--quick", "--episodes", "16", "--seeds", "1", "--workers", "1",
+                                 "--only", "clean", "--scenario-param", "local_reward=designated", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    folder = tmp_path / "fig7-quick"
+    cfg = json.loads((folder / "runs" / "clean__s0" / "config.json").read_text())["train"]
+    assert cfg["scenario_params"] == {"local_reward": "designated"}
+    assert 'scenario_params {"local_reward": "designated"}' in (folder / "table.md").read_text()
+    from agents.experiments import plan, reference_returns
+
+    jobs = [c for _, _, c in plan("fig7", quick=True, out_dir=tmp_path, extra={"scenario_params": {"local_reward": "designated"}})[1]]
+    des, plain = reference_returns(jobs[:1], episodes=32), reference_returns([plan("fig7")[1][0][2]], episodes=32)
+    assert des["hover"]["N=5"] < plain["hover"]["N=5"]  # the designated reward adds a distance penalty
 
 
 def test_experiment_grid_and_report(tmp_path):
