@@ -104,6 +104,9 @@ def register(app: typer.Typer) -> None:
         attack: str = typer.Option(None, help="evaluate under this attack instead of the run's"),
         malicious: int = typer.Option(None),
         defense: str = typer.Option(None, help="evaluate with this defense instead of the run's"),
+        scenario_param: list[str] = typer.Option(
+            None, "--scenario-param",
+            help="evaluate with this scenario argument KEY=VALUE (over the run's), e.g. local_reward=collisions"),
     ) -> None:
         """Evaluate a trained policy greedily beside a random policy; prints one JSON line."""
         import torch
@@ -116,6 +119,10 @@ def register(app: typer.Typer) -> None:
         if over.get("attack") == "none" and "malicious" not in over:
             over["malicious"] = 0
         try:
+            if scenario_param:
+                from agents.train import load_run_config
+
+                over["scenario_params"] = {**load_run_config(run).scenario_params, **_kv(scenario_param, "--scenario-param")}
             res = evaluate(run, episodes=episodes, seed=seed, checkpoint=checkpoint, overrides=over)
         except (ValueError, CheckpointError) as exc:
             _fail(str(exc))

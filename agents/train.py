@@ -508,7 +508,8 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
         out[f"{key}reward_std"] = float(r.std()) if r.numel() > 1 else 0.0
         out[f"{key}collisions"] = float(c.mean())
         out["episodes"] = int(r.numel())
-    out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents")}
+    out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents",
+                                                   "scenario_params", "sensor_noise")}
     return out
 
 

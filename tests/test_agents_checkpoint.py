@@ -81,6 +81,12 @@ def test_cli_eval_and_errors(tiny_run):
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["episodes"] == 16 and res["setting"]["attack"] == "none" and "random_reward" in res
+    r = CliRunner().invoke(app, ["eval", str(tiny_run), "--episodes", "16", "--attack", "none",
+                                 "--scenario-param", "local_reward=designated"])
+    assert r.exit_code == 0, r.output
+    des = json.loads(r.stdout.strip().splitlines()[-1])
+    assert des["setting"]["scenario_params"] == {"local_reward": "designated"}
+    assert des["reward"] < res["reward"]  # same policy, same episodes; the designated reward adds a distance penalty
     for args, msg in ((["train", "--algo", "ppo"], "algo"), (["train", "--attack", "bias"], "malicious"),
                       (["train", "--hp", "lr"], "KEY=VALUE"), (["train", "--hp", "nope=1"], "nope"),
                       (["train", "--malicious", "5", "--agents", "3", "--attack", "bias"], "exceed"),
