@@ -390,7 +390,7 @@ def make_env(
         comm_generator: torch RNG for liar draws, sensor noise and attack noise, on ``device``
             (default: seeded with ``comm_seed(generator.initial_seed())``). Kept apart from
             ``generator`` so an attack never changes where episodes start.
-        **scenario_kwargs: cooperative navigation: ``local_ratio``; predator-prey:
+        **scenario_kwargs: cooperative navigation: ``local_ratio``, ``local_reward``; predator-prey:
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
     Returns:

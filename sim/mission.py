@@ -15,7 +15,7 @@ numbers). Layout::
     seed = 0                       # optional, int >= 0: reset seed
 
     [scenario]                     # optional: the scenario's own arguments
-    local_ratio = 0.5              # cooperative_navigation
+    local_ratio = 0.5              # cooperative_navigation; local_reward = "collisions" | "designated"
     # num_good = 1, num_adversaries = 3, num_obstacles = 2   (predator_prey)
 
     [world]                        # optional
