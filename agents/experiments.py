@@ -469,7 +469,8 @@ def _table(exp: Experiment, results: dict, ref: dict[str, dict[str, float]] | No
     for kind, per_n in (ref or {}).items():
         for k, v in per_n.items():
             lines.append(f"| {names.get(kind, kind)}, {k}, no attack (reference) | – | – | {v:.1f} | {v:.1f} | – | – |")
-    lines += ["", "Rewards: team mean per-agent episode return, mpe2 conventions (± = std over seeds). "
+    conv = "the rewards of the scenario_params above" if note else "mpe2 conventions"
+    lines += ["", f"Rewards: team mean per-agent episode return, {conv} (± = std over seeds). "
               "The paper's reward convention is not stated; compare orderings and gaps, not absolute values.", ""]
     return "\n".join(lines)
 

@@ -116,7 +116,8 @@ def test_experiment_with_scenario_params(tmp_path):
     folder = tmp_path / "fig7-quick"
     cfg = json.loads((folder / "runs" / "clean__s0" / "config.json").read_text())["train"]
     assert cfg["scenario_params"] == {"local_reward": "designated"}
-    assert 'scenario_params {"local_reward": "designated"}' in (folder / "table.md").read_text()
+    table = (folder / "table.md").read_text()
+    assert 'scenario_params {"local_reward": "designated"}' in table and "mpe2 conventions" not in table
     from agents.experiments import plan, reference_returns
 
     jobs = [c for _, _, c in plan("fig7", quick=True, out_dir=tmp_path, extra={"scenario_params": {"local_reward": "designated"}})[1]]
