@@ -97,12 +97,13 @@ liars report positions drawn from it in place of the truth (``ReplacementAttack`
 
 
 def _grid_fig7(params: dict | None) -> tuple[Setting, ...]:
+    """Fig 7's grid; ``params`` = the replacement's attack_params (None: sim's default, no paper numbers)."""
     paper_base = {1: -72, 2: -85, 3: -59}
-    out = [Setting("clean", {"algo": "maddpg"}, -17 if params is not None else None)]
+    paper = params is not None
+    out = [Setting("clean", {"algo": "maddpg"}, -17 if paper else None)]
     for k in (1, 2, 3):
         att = {"attack": "replacement", "malicious": k, **({"attack_params": params} if params else {})}
         pct = 20 * k
-        paper = params is not None
         out.append(Setting(f"MADDPG, {pct}% liars", {**att, "algo": "maddpg"}, paper_base[k] if paper else None))
         out.append(Setting(f"resilient, {pct}% liars", {**att, "algo": "resilient"}, -17 if paper and k < 3 else None,
                            "clean" if k < 3 else None))
@@ -371,15 +372,15 @@ def reference_returns(cfgs, episodes: int = 256, seed: int = 0) -> dict[str, dic
             continue
         fields = {**run_cfg.to_dict(), "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
                   "defense": "none", "defense_params": {}, "n_envs": episodes, "progress": False}
-        cfg = TrainConfig.from_dict(fields)
+        env, team = build_env(TrainConfig.from_dict(fields), torch.Generator())
+        hover = torch.zeros(env.n_envs, env.n_agents, dtype=torch.int64)
+        policies = {"random": RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed)).act,
+                    "hover": lambda obs: hover}
         for kind in REFERENCES:
-            env, team = build_env(cfg, torch.Generator().manual_seed(seed))
-            rand = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed))
-            obs = env.reset(seed=seed)
+            obs = env.reset(seed=seed)  # reseeds the env: every reference plays the same episodes
             ret = torch.zeros(env.n_envs, env.n_agents)
             for _ in range(env.max_cycles):
-                act = rand.act(obs) if kind == "random" else torch.zeros(env.n_envs, env.n_agents, dtype=torch.int64)
-                obs, r, done, _ = env.step(act)
+                obs, r, done, _ = env.step(policies[kind](obs))
                 ret += r
             out[kind][key] = float(ret[:, team].mean())
     return out
