@@ -142,20 +142,30 @@ class TrainConfig:
         return f"{self.scenario}__{self.algo}__{self.defense}__{att}__N{self.agents}__s{self.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _scenario_size_field(scenario: str) -> str:
+    """The scenario argument ``TrainConfig.agents`` sets: coop-nav's N, predator-prey's predators."""
+    return "n_agents" if scenario == "cooperative_navigation" else "num_adversaries"
+
+
+def _scenario_kwargs(cfg: "TrainConfig") -> dict[str, Any]:
+    """The scenario arguments of ``cfg`` for ``sim.make_env``: its ``scenario_params`` plus the team size."""
+    return {**cfg.scenario_params, _scenario_size_field(cfg.scenario): cfg.agents}
+
+
 def _check_scenario_params(cfg: "TrainConfig") -> None:
     """``scenario_params`` must be arguments of the scenario's config (other than the team size,
     which ``agents`` sets) with valid values; checked before any env is built."""
     from sim.scenarios import SCENARIOS as SCENARIO_CLASSES
 
     cfg_cls = SCENARIO_CLASSES[cfg.scenario][1]
-    size = "n_agents" if cfg.scenario == "cooperative_navigation" else "num_adversaries"
+    size = _scenario_size_field(cfg.scenario)
     known = sorted(set(cfg_cls.__dataclass_fields__) - {size})
     unknown = sorted(set(cfg.scenario_params) - set(known))
     if unknown:
         hint = f" ({size} is set by TrainConfig.agents)" if size in unknown else ""
         raise ValueError(f"TrainConfig.scenario_params: unknown field(s) {unknown} for {cfg.scenario}{hint}; valid fields: {known}")
     try:
-        cfg_cls(**{**cfg.scenario_params, size: cfg.agents})
+        cfg_cls(**_scenario_kwargs(cfg))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"TrainConfig.scenario_params: {exc}") from None
 
@@ -199,14 +209,9 @@ def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | Non
     """``sim.make_env`` for ``cfg``; returns ``(env, team_index (T,) long)``."""
     import sim
 
-    kw = dict(cfg.scenario_params)
-    n_agents: int | None = cfg.agents
-    if cfg.scenario == "predator_prey":  # cfg.agents counts the predators (the swarm)
-        kw["num_adversaries"], n_agents = cfg.agents, None
     env = sim.make_env(
         cfg.scenario,
         n_envs=n_envs or cfg.n_envs,
-        n_agents=n_agents,
         max_cycles=cfg.max_cycles,
         continuous_actions=False,
         attack=attack,
@@ -214,7 +219,7 @@ def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | Non
         sensor_noise=cfg.sensor_noise,
         generator=generator,
         device=cfg.device,
-        **kw,
+        **_scenario_kwargs(cfg),  # cfg.agents: coop-nav's n_agents, predator-prey's num_adversaries
     )
     return env, team_index(env)
 
