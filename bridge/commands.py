@@ -70,6 +70,20 @@ def _gateway_cfg(defense: str, defense_params: str, max_age: float, sysids: str,
         raise ValueError(str(exc).replace("GatewayConfig.", "--").replace("_", "-")) from None
 
 
+def _signing(key_file: str | None, allow_unsigned: bool) -> Any:
+    """``--signing-key-file`` / ``--allow-unsigned`` -> a :class:`bridge.signing.SigningPolicy` (ValueError naming the flag)."""
+    from bridge.signing import SigningError, SigningPolicy
+
+    try:
+        return SigningPolicy.from_key_file(key_file, allow_unsigned=allow_unsigned)
+    except SigningError as exc:
+        raise ValueError(str(exc) if str(exc).startswith("--") else f"--signing-key-file: {exc}") from None
+
+
+_KEY_HELP = "MAVLink 2 signing key file (a passphrase line as MAVProxy's 'signing setup', 64 hex digits, or 32 raw bytes; docs/bridge.md): sign what is sent, drop unsigned/forged/replayed input."
+_UNSIGNED_HELP = "With --signing-key-file: accept unsigned packets too (counted as rx_unsigned); wrongly signed ones are still dropped."
+
+
 def _suspect_table(gw: Any, counters: dict[str, int], title: str):
     from rich.table import Table
 
@@ -95,7 +109,7 @@ def _suspect_table(gw: Any, counters: dict[str, int], title: str):
 
 
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
-              on_cycle: Any = None, tlog_speed: float = 1.0) -> dict:
+              on_cycle: Any = None, tlog_speed: float = 1.0, signing: Any = None) -> dict:
     import asyncio
 
     from rich.live import Live
@@ -104,7 +118,7 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
     from bridge.replay import TlogWriter
 
     rec = TlogWriter(tlog) if tlog else None
-    edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle, tlog_speed=tlog_speed)
+    edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle, tlog_speed=tlog_speed, signing=signing)
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
@@ -161,6 +175,8 @@ def register(app: typer.Typer) -> None:
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
         request_streams: bool = typer.Option(True, "--request-streams/--no-request-streams", help="Ask each vehicle for GLOBAL_POSITION_INT / HOME_POSITION (ArduPilot needs it)."),
         tlog_speed: float = typer.Option(1.0, "--tlog-speed", help=".tlog links: 1 = as recorded, 0 = as fast as possible."),
+        signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help=_KEY_HELP),
+        allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
         _one_thread()
@@ -178,6 +194,7 @@ def register(app: typer.Typer) -> None:
             if duration is not None and not (math.isfinite(duration) and duration > 0):
                 raise ValueError(f"--duration must be > 0, got {duration}")
             gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline))
+            signing = _signing(signing_key_file, allow_unsigned)
         except (ValueError, LinkError) as exc:
             _fail(console, str(exc))
         cycles: list = []
@@ -187,7 +204,7 @@ def register(app: typer.Typer) -> None:
 
             ctls = [StreamRequester(sysids=gw.cfg.sysids)] if request_streams else []
             counters = _run_edge(urls, gw, ctls, tlog, duration, f"swarmguard gateway ({defense})", console,
-                                 on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed)
+                                 on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed, signing=signing)
         except LinkError as exc:
             _fail(console, str(exc))
             return
@@ -212,6 +229,8 @@ def register(app: typer.Typer) -> None:
         origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (scenario (0,0))."),
         tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+        signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help=_KEY_HELP),
+        allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
     ) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED)."""
         _one_thread()
@@ -233,13 +252,15 @@ def register(app: typer.Typer) -> None:
             pol = CheckpointPolicy(checkpoint, fcfg) if checkpoint else ScriptedPolicy(fcfg)
             ids = parse_ids(sysids) if sysids else None
             ctl = FlightController(gw, pol, fcfg, sysids=ids or None)
+            signing = _signing(signing_key_file, allow_unsigned)
         except (ValueError, LinkError, CheckpointError) as exc:
             _fail(console, str(exc).replace("FlyConfig.", "--"))
             return
         try:
             from bridge.gateway import StreamRequester
 
-            counters = _run_edge(urls, gw, [StreamRequester(sysids=ids or None), ctl], tlog, duration, "swarmguard fly", console)
+            counters = _run_edge(urls, gw, [StreamRequester(sysids=ids or None), ctl], tlog, duration, "swarmguard fly", console,
+                                 signing=signing)
         except LinkError as exc:
             _fail(console, str(exc))
             return
@@ -307,6 +328,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Landmarks, liar draw and attack noise."),
         world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (about 2 lets a checkpoint see mpe2's dynamics)."),
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
+        signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help="MAVLink 2 signing key file: the SITL and the gateway both sign, and require signed input (docs/bridge.md)."),
+        allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
         _one_thread()
@@ -325,7 +348,8 @@ def register(app: typer.Typer) -> None:
                 d = {"mu": 500.0, "sigma": 1000.0, **d}
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
                              defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live,
-                             world_scale_m=world_scale)
+                             world_scale_m=world_scale, signing_key_file=signing_key_file, allow_unsigned=allow_unsigned)
+            _signing(signing_key_file, allow_unsigned)
             from sim.attacks import attack_from_dict
 
             attack_from_dict({"model": model, **d, "malicious": (0,)}, where="--attack")

@@ -73,6 +73,10 @@ class DemoConfig:
     """Seeds the landmark layout, the liar draw and the SITL's attack noise."""
     live: bool = True
     """Show the rich live view."""
+    signing_key_file: str | None = None
+    """MAVLink 2 signing key file (``bridge.signing.load_key``): the SITL and the gateway sign and require signatures."""
+    allow_unsigned: bool = False
+    """With a key: the gateway accepts unsigned packets too (counted)."""
 
     def __post_init__(self) -> None:
         from sim.attacks import ATTACK_MODELS
@@ -226,7 +230,13 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
     gw = Gateway(GatewayConfig(defense=cfg.defense, origin=origin, sysids=tuple(range(1, cfg.vehicles + 1))))
     ctl = FlightController(gw, policy, fly_cfg)
     recorder = TlogWriter(out / "traffic.tlog")
-    edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[StreamRequester(), ctl], recorder=recorder)
+    from bridge.signing import SigningPolicy, load_key
+
+    key = load_key(cfg.signing_key_file) if cfg.signing_key_file else None
+    if cfg.allow_unsigned and key is None:
+        raise ValueError("--allow-unsigned needs --signing-key-file")
+    edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[StreamRequester(), ctl], recorder=recorder,
+                signing=SigningPolicy(key, allow_unsigned=cfg.allow_unsigned))
     edge.keep_cycles = True
     try:
         await edge.start()
@@ -237,7 +247,7 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
         scfg = SitlConfig(n_vehicles=cfg.vehicles, autopilot="px4", speedup=cfg.speedup, udp_remote_base=port, udp_remote_stride=0,
                           udp_local_base=0, world_scale_m=cfg.world_scale_m, byzantine=liars, attack=attack, seed=cfg.seed,
                           landmarks_ned_m=lms, takeoff_alt_m=fly_cfg.takeoff_alt_m, truth_log=str(out / "truth.jsonl"))
-        with SitlThread(scfg) as sitl:
+        with SitlThread(scfg, signing=SigningPolicy(key)) as sitl:  # its own policy: the SITL verifies on its own
             view = asyncio.ensure_future(_live(cfg, edge, ctl, sitl, liars, lms, console))
             try:
                 await edge.run(duration_s=cfg.duration_s)

@@ -44,7 +44,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from bridge.identity import IdentityRegistry
 from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link
+from bridge.signing import SigningPolicy
 
 __all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "StreamRequester", "VehicleState", "config_from_dict",
            "gateway_config_from_dict", "entity_name"]
@@ -580,8 +582,13 @@ class Edge:
     """
 
     def __init__(self, urls: Iterable[str], gateway: Gateway, *, controllers: Iterable[Any] = (), recorder: Any = None,
-                 on_cycle: Callable[[CycleResult], None] | None = None, tick_hz: float = 50.0, tlog_speed: float = 1.0) -> None:
+                 on_cycle: Callable[[CycleResult], None] | None = None, tick_hz: float = 50.0, tlog_speed: float = 1.0,
+                 signing: SigningPolicy | None = None, identity: IdentityRegistry | None = None) -> None:
         self.urls = list(urls)
+        self.signing = signing if signing is not None else SigningPolicy()
+        """Signing policy shared by every link (one replay-protection state)."""
+        self.identity = identity if identity is not None else IdentityRegistry(gateway.cfg.sysids)
+        """Who is speaking, shared by every link: sysids bound to their source, conflicts (roster = ``cfg.sysids``)."""
         if not self.urls:
             raise LinkError("at least one link URL is needed")
         if not (isinstance(tick_hz, (int, float)) and math.isfinite(tick_hz) and tick_hz > 0):
@@ -603,9 +610,10 @@ class Edge:
     async def start(self) -> list[Link]:
         allowed = self.gateway.cfg.sysids
         try:
-            for u in self.urls:
+            for k, u in enumerate(self.urls):
                 self.links.append(await open_link(u, self._on_message, allowed_sysids=allowed, recorder=self.recorder,
-                                                  tlog_speed=self.tlog_speed))
+                                                  tlog_speed=self.tlog_speed, signing=self.signing, identity=self.identity,
+                                                  link_id=k % 256))
         except LinkError:
             self.close()
             raise
@@ -686,5 +694,7 @@ class Edge:
                 tot[k] = tot.get(k, 0) + v
         for k, v in self.gateway.counters.items():
             tot[f"gateway_{k}"] = v
+        for k, v in self.identity.counters.items():
+            tot[f"identity_{k}"] = v
         tot["edge_errors"] = self.errors
         return tot

@@ -15,16 +15,27 @@ URLs (MAVSDK-style; one link can carry one vehicle or a whole swarm):
 
 Port 0 in ``udpin``/``tcpin`` binds an ephemeral port (:attr:`Link.local_port`).
 
-:class:`Decoder` is the robust parser every link uses: bytes in, decoded
-messages out; malformed bytes, bad CRCs, truncated datagrams, unknown message
-ids, unknown sysids, our own echo and messages with NaN/inf float fields are
-dropped and counted per reason in :attr:`Decoder.counters` -- never raised.
+:class:`~bridge.decode.Decoder` (re-exported here) is the robust parser every link uses;
+malformed, unsigned / forged / replayed (per the ``signing`` policy), off-roster and
+identity-conflicting packets are dropped and counted per reason in :attr:`Link.counters`
+(:data:`~bridge.decode.COUNTER_NAMES`) -- never raised.
+
+Who is speaking: every link of an edge shares one
+:class:`~bridge.identity.IdentityRegistry` (``identity=``); a packet's *source* is
+``(link.name, address)`` -- the UDP peer address, the TCP connection's peer, or the
+.tlog record's link number -- and a sysid stays bound to the source it was first
+heard from. ``link.identities`` lists what was learned on this link.
+
+Signing: with a keyed :class:`~bridge.signing.SigningPolicy` (``signing=``) a link
+signs everything it sends (its own ``link_id``) and verifies what it receives.
 
 Links are asyncio objects (``await link.open()``; ``link.close()``); each
 decoded message is handed to ``on_message(msg, t_us, link)`` with its arrival
 time in microseconds since the Unix epoch (the tlog timestamp), and can be
-recorded with a :class:`bridge.replay.TlogWriter` (``link.recorder``), which
-logs what is received *and* what is sent.
+recorded with a :class:`bridge.tlog.TlogWriter` (``link.recorder``), which logs
+what was *admitted* (after every check) and what was sent, with the link's
+``link_id`` in the timestamp's low 2 bits (MAVProxy's convention; the same
+timestamp goes to ``on_message``, so a replay reproduces the live estimates).
 """
 
 from __future__ import annotations
@@ -39,6 +50,11 @@ from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
+from bridge.decode import COUNTER_NAMES, GCS_COMPID, GCS_SYSID, Decoder, dialect
+from bridge.identity import IdentityRegistry
+from bridge.signing import SigningPolicy
+from bridge.tlog import LINK_BITS, iter_tlog
+
 __all__ = [
     "COUNTER_NAMES",
     "GCS_COMPID",
@@ -48,43 +64,14 @@ __all__ = [
     "Link",
     "LinkError",
     "dialect",
+    "now_us",
     "open_link",
     "parse_url",
 ]
 
-GCS_SYSID = 255
-"""System id the bridge sends with (a ground station)."""
-GCS_COMPID = 190
-"""Component id the bridge sends with (MAV_COMP_ID_MISSIONPLANNER)."""
-
-COUNTER_NAMES = (
-    "rx_bytes",
-    "rx_packets",
-    "rx_ok",
-    "drop_malformed",
-    "drop_bad_crc",
-    "drop_truncated",
-    "drop_unknown_msg",
-    "drop_unknown_sysid",
-    "drop_own_echo",
-    "drop_nan",
-    "tx_packets",
-    "tx_bytes",
-    "tx_errors",
-    "tx_no_route",
-)
-"""Per-link counters: ``drop_*`` name why a packet was dropped."""
-
 
 class LinkError(ValueError):
     """A bad link URL or an endpoint that cannot be opened; the message names it."""
-
-
-def dialect() -> Any:
-    """The swarmguard pymavlink dialect module (``common`` + ``SWARM_PEER_REPORT``)."""
-    from sim.sitl import dialect as _d
-
-    return _d.load()
 
 
 @dataclass(frozen=True)
@@ -145,88 +132,6 @@ def parse_url(url: str) -> Endpoint:
     return Endpoint(kind, host, port)
 
 
-class Decoder:
-    """Robust MAVLink 2 decoding of one byte stream (one per TCP connection / UDP peer set).
-
-    ``feed(data, datagram=...)`` -> the good messages; everything else is counted.
-
-    Args:
-        allowed_sysids: sysids whose messages are accepted (None = any but our own).
-        own_sysid: our own sysid; its messages (an echo of what we sent) are dropped.
-        counters: dict to count into (shared by a link's decoders); a fresh one if None.
-    """
-
-    def __init__(self, allowed_sysids: Iterable[int] | None = None, own_sysid: int = GCS_SYSID, counters: dict[str, int] | None = None) -> None:
-        m = dialect()
-        self._m = m
-        self.parser = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
-        self.parser.robust_parsing = True
-        self.allowed = None if allowed_sysids is None else frozenset(int(s) for s in allowed_sysids)
-        self.own_sysid = own_sysid
-        self.counters = counters if counters is not None else dict.fromkeys(COUNTER_NAMES, 0)
-        self._float_fields: dict[type, tuple[str, ...]] = {}
-
-    def _finite(self, msg: Any) -> bool:
-        try:
-            for name in self._floats(type(msg)):
-                v = getattr(msg, name)
-                if not math.isfinite(sum(v) if isinstance(v, (list, tuple)) else v):
-                    return False
-        except (TypeError, ValueError, OverflowError):
-            return False
-        return True
-
-    def _floats(self, cls: type) -> tuple[str, ...]:
-        ff = self._float_fields.get(cls)
-        if ff is None:
-            ff = tuple(name for name, ftype in zip(cls.fieldnames, cls.fieldtypes) if ftype in ("float", "double"))
-            self._float_fields[cls] = ff
-        return ff
-
-    def _reset(self) -> None:
-        p = self.parser
-        p.buf, p.buf_index = bytearray(), 0
-        p.expected_length = self._m.HEADER_LEN_V1 + 2
-
-    def feed(self, data: bytes, datagram: bool = False) -> list[Any]:
-        """Parse ``data``; returns the accepted messages. ``datagram=True`` drops a partial packet at the end."""
-        c = self.counters
-        c["rx_bytes"] += len(data)
-        try:
-            msgs = self.parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raising despite robust parsing: resync, count
-            c["drop_malformed"] += 1
-            self._reset()
-            msgs = []
-        if datagram and self.parser.buf_len() > 0:
-            c["drop_truncated"] += 1
-            self._reset()
-        out = []
-        for msg in msgs:
-            c["rx_packets"] += 1
-            t = msg._type
-            if t == "BAD_DATA":
-                reason = str(getattr(msg, "reason", "")).upper()
-                c["drop_bad_crc" if "CRC" in reason else "drop_malformed"] += 1
-                continue
-            if t.startswith("UNKNOWN"):
-                c["drop_unknown_msg"] += 1
-                continue
-            sysid = msg._header.srcSystem
-            if sysid == self.own_sysid:
-                c["drop_own_echo"] += 1
-                continue
-            if self.allowed is not None and sysid not in self.allowed:
-                c["drop_unknown_sysid"] += 1
-                continue
-            if not self._finite(msg):
-                c["drop_nan"] += 1
-                continue
-            c["rx_ok"] += 1
-            out.append(msg)
-        return out
-
-
 def now_us() -> int:
     """Microseconds since the Unix epoch (the tlog clock)."""
     return time.time_ns() // 1000
@@ -238,22 +143,31 @@ OnMessage = Callable[[Any, int, "Link"], None]
 class Link:
     """One MAVLink endpoint (see module docstring). Create with :func:`open_link`.
 
-    Attributes: ``endpoint``, ``counters`` (see :data:`COUNTER_NAMES`), ``recorder``
-    (a :class:`bridge.replay.TlogWriter` or None), ``routes`` (sysid -> peer address,
-    UDP), ``local_port`` (after ``open``).
+    Attributes: ``endpoint``, ``name`` (its URL: the first item of its sources), ``counters`` (see
+    :data:`COUNTER_NAMES`), ``recorder`` (a :class:`bridge.tlog.TlogWriter` or None), ``routes``
+    (sysid -> peer address, admitted senders only), ``local_port`` (after ``open``), ``identity``
+    (the shared registry), ``signing`` (the policy), ``signer`` (None when not signing), ``link_id``.
     """
 
     def __init__(self, endpoint: Endpoint, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
-                 own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20, tlog_speed: float = 1.0) -> None:
+                 own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20, tlog_speed: float = 1.0,
+                 signing: SigningPolicy | None = None, identity: IdentityRegistry | None = None, link_id: int = 0) -> None:
         if not isinstance(tlog_speed, (int, float)) or isinstance(tlog_speed, bool) or not (0 <= tlog_speed < math.inf):
             raise LinkError(f"tlog_speed must be a finite number >= 0, got {tlog_speed!r}")
+        if not (isinstance(link_id, int) and 0 <= link_id <= 255):
+            raise LinkError(f"link_id must be 0..255, got {link_id!r}")
         self.endpoint = endpoint
+        self.name = endpoint.url
         self.on_message = on_message
         self.allowed_sysids = None if allowed_sysids is None else tuple(allowed_sysids)
         self.own_sysid = own_sysid
         self.recorder = recorder
         self.rcvbuf_bytes = rcvbuf_bytes
         self.tlog_speed = float(tlog_speed)
+        self.signing = signing if signing is not None else SigningPolicy()
+        self.identity = identity if identity is not None else IdentityRegistry(self.allowed_sysids)
+        self.link_id = link_id
+        self.signer = self.signing.signer(link_id)
         self.finished = False
         """True once a .tlog link has delivered its last record (live links: never)."""
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
@@ -269,15 +183,28 @@ class Link:
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
 
+    @property
+    def identities(self) -> dict[int, tuple[Any, tuple[int, ...]]]:
+        """``{sysid: (source, compids)}`` bound on this link (from the shared registry)."""
+        return self.identity.identities(self.name)
+
     def _decoder(self) -> Decoder:
-        return Decoder(self.allowed_sysids, self.own_sysid, self.counters)
+        return Decoder(self.allowed_sysids, self.own_sysid, self.counters, signing=self.signing, identity=self.identity)
+
+    def _stamp(self) -> int:
+        """Arrival time (µs since the epoch) with this link's id in the low 2 bits (the tlog record's link number)."""
+        return (now_us() & ~LINK_BITS) | (self.link_id & LINK_BITS)
 
     # ---- receive -----------------------------------------------------------------
-    def _deliver(self, dec: Decoder, data: bytes, datagram: bool, peer: Any) -> None:
-        t_us = now_us()
-        for msg in dec.feed(data, datagram=datagram):
+    def _deliver(self, dec: Decoder, data: bytes, datagram: bool, peer: Any, route: Any = None) -> None:
+        t_us = self._stamp()
+        for msg in dec.feed(data, datagram=datagram, source=(self.name, peer), now_s=t_us / 1e6):
             sysid = msg._header.srcSystem
-            self.routes[sysid] = peer
+            if route is None:
+                self.routes[sysid] = peer
+            else:
+                self._route_writer[sysid] = route
+                self.routes[sysid] = peer
             if self.recorder is not None:
                 self.recorder.write(t_us, msg.get_msgbuf())
             if self.on_message is not None:
@@ -294,7 +221,7 @@ class Link:
             def datagram_received(self, data: bytes, addr: Any) -> None:
                 dec = link._udp_decoders.get(addr)
                 if dec is None:
-                    if len(link._udp_decoders) > 1024:  # bound memory against address floods
+                    if len(link._udp_decoders) > 1024:  # bound memory against address floods (datagrams carry no state)
                         link._udp_decoders.clear()
                     dec = link._udp_decoders[addr] = link._decoder()
                 link._deliver(dec, data, True, addr)
@@ -318,11 +245,9 @@ class Link:
                 self._start_reader(reader, writer)
                 self.local_port = writer.get_extra_info("sockname")[1]
             elif ep.kind == "tlog":
-                from bridge.replay import iter_tlog
-
                 if not os.path.isfile(ep.path):
                     raise OSError(f"no such file: {ep.path}")
-                records = iter_tlog(ep.path, strict=False)
+                records = iter_tlog(ep.path, strict=False, with_link=True)
                 task = loop.create_task(self._play(records))
                 self._tasks.add(task)
                 task.add_done_callback(self._tasks.discard)
@@ -334,12 +259,14 @@ class Link:
         return self
 
     async def _play(self, records: Any) -> None:
-        """Deliver a log's records with their recorded timestamps, paced at ``tlog_speed``."""
+        """Deliver a log's records with their recorded timestamps, paced at ``tlog_speed``.
+
+        A record's source is ``(path, link number)`` (the timestamp's low 2 bits)."""
         dec = self._decoder()
         t0_log = None
         t0 = time.monotonic()
         try:
-            for k, (t_us, pkt) in enumerate(records):
+            for k, (t_us, pkt, link_no) in enumerate(records):
                 if self._closed:
                     break
                 if self.tlog_speed > 0:
@@ -349,7 +276,7 @@ class Link:
                         await asyncio.sleep(min(lag, 5.0))
                 elif k % 256 == 0:
                     await asyncio.sleep(0)
-                for msg in dec.feed(pkt, datagram=True):
+                for msg in dec.feed(pkt, datagram=True, source=(self.name, link_no), now_s=t_us / 1e6):
                     self.routes.setdefault(msg._header.srcSystem, None)
                     if self.recorder is not None:
                         self.recorder.write(t_us, msg.get_msgbuf())
@@ -372,6 +299,8 @@ class Link:
     def _start_reader(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         dec = self._decoder()
         self._writers[writer] = dec
+        peer = writer.get_extra_info("peername")
+        peer = tuple(peer[:2]) if isinstance(peer, tuple) else peer
 
         async def pump() -> None:
             try:
@@ -379,27 +308,17 @@ class Link:
                     data = await reader.read(65536)
                     if not data:
                         break
-                    self._deliver_tcp(dec, data, writer)
+                    self._deliver(dec, data, False, peer, route=writer)
             except (ConnectionError, OSError):
                 pass
             finally:
                 self._writers.pop(writer, None)
+                self.identity.release((self.name, peer))
                 writer.close()
 
         task = asyncio.get_running_loop().create_task(pump())
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
-
-    def _deliver_tcp(self, dec: Decoder, data: bytes, writer: asyncio.StreamWriter) -> None:
-        t_us = now_us()
-        for msg in dec.feed(data, datagram=False):
-            sysid = msg._header.srcSystem
-            self._route_writer[sysid] = writer
-            self.routes[sysid] = writer.get_extra_info("peername")
-            if self.recorder is not None:
-                self.recorder.write(t_us, msg.get_msgbuf())
-            if self.on_message is not None:
-                self.on_message(msg, t_us, self)
 
     def close(self) -> None:
         """Close sockets (idempotent)."""
@@ -418,9 +337,11 @@ class Link:
 
     # ---- send ------------------------------------------------------------------------
     def pack(self, msg: Any) -> bytes:
-        """Encode ``msg`` with this link's sysid/compid and sequence number."""
+        """Encode ``msg`` with this link's sysid/compid and sequence number (signed when a key is set)."""
         data = bytes(msg.pack(self.encoder))
         self.encoder.seq = (self.encoder.seq + 1) % 256
+        if self.signer is not None:
+            data = self.signer.sign(data, msg.crc_extra)
         return data
 
     def send(self, msg: Any, sysid: int | None = None) -> bool:
@@ -437,6 +358,7 @@ class Link:
         return self.send_bytes(data, sysid)
 
     def send_bytes(self, data: bytes, sysid: int | None = None) -> bool:
+        """Send already encoded bytes (sent as they are: sign them first where needed)."""
         c = self.counters
         sent = False
         if self.endpoint.kind == "tlog":
@@ -473,13 +395,17 @@ class Link:
             return False
         c["tx_packets"] += 1
         c["tx_bytes"] += len(data)
+        if len(data) > 25 and data[0] == 0xFD and data[2] & 0x01:
+            c["tx_signed"] += 1
         if self.recorder is not None:
-            self.recorder.write(now_us(), data)
+            self.recorder.write(self._stamp(), data)
         return True
 
 
 async def open_link(url: str, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
-                    recorder: Any = None, timeout_s: float = 5.0, tlog_speed: float = 1.0) -> Link:
+                    recorder: Any = None, timeout_s: float = 5.0, tlog_speed: float = 1.0, signing: SigningPolicy | None = None,
+                    identity: IdentityRegistry | None = None, link_id: int = 0) -> Link:
     """Parse ``url`` and open it (see :class:`Link`)."""
-    link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder, tlog_speed=tlog_speed)
+    link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder, tlog_speed=tlog_speed,
+                signing=signing, identity=identity, link_id=link_id)
     return await link.open(timeout_s)

@@ -1,4 +1,4 @@
-"""Telemetry logs (.tlog): our writer, a reader, and replay through the gateway.
+"""Telemetry logs (.tlog): replay through the gateway (the format itself is :mod:`bridge.tlog`).
 
 Format (MAVProxy/QGroundControl's): a sequence of records, each an 8-byte
 big-endian timestamp in microseconds since the Unix epoch followed by one raw
@@ -22,121 +22,19 @@ from __future__ import annotations
 
 import csv
 import os
-import struct
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 
 from bridge.gateway import CycleResult, Gateway, GatewayConfig, entity_name
-from bridge.links import GCS_SYSID, Decoder
+from bridge.decode import GCS_SYSID, Decoder
+from bridge.tlog import TlogError, TlogWriter, iter_tlog, read_tlog
 
 __all__ = ["TlogError", "TlogWriter", "ReplayResult", "iter_tlog", "read_tlog", "replay", "write_cycles_csv", "plot_cycles"]
-
-_TS = struct.Struct(">Q")
-_V1, _V2 = 0xFE, 0xFD
-
-
-class TlogError(ValueError):
-    """A .tlog that cannot be read; the message names the file and the offset."""
-
-
-class TlogWriter:
-    """Append ``(t_us, packet)`` records to a .tlog file.
-
-    ``TlogWriter(path)`` creates/truncates the file; use as a context manager or
-    call :meth:`close`. ``write`` never raises on a full disk: errors are counted
-    in ``errors`` and the record is dropped.
-    """
-
-    def __init__(self, path: str | os.PathLike, *, flush_every: int = 256) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: BinaryIO | None = open(self.path, "wb")
-        self.records = 0
-        self.errors = 0
-        self.flush_every = flush_every
-
-    def write(self, t_us: int, packet: bytes | bytearray) -> None:
-        """One record: ``t_us`` (int microseconds since the epoch) + the raw packet."""
-        if self._f is None:
-            self.errors += 1
-            return
-        try:
-            self._f.write(_TS.pack(int(t_us) & 0xFFFFFFFFFFFFFFFF))
-            self._f.write(packet)
-            self.records += 1
-            if self.records % self.flush_every == 0:
-                self._f.flush()
-        except (OSError, ValueError):
-            self.errors += 1
-
-    def close(self) -> None:
-        if self._f is not None:
-            try:
-                self._f.close()
-            except OSError:
-                self.errors += 1
-            self._f = None
-
-    def __enter__(self) -> "TlogWriter":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-
-def _packet_len(buf: bytes, off: int) -> int:
-    """Length of the packet starting at ``buf[off]`` (0 if not a packet start)."""
-    magic = buf[off]
-    if magic == _V2:
-        if off + 3 > len(buf):
-            return -1
-        n = 12 + buf[off + 1]
-        if buf[off + 2] & 0x01:
-            n += 13
-        return n
-    if magic == _V1:
-        if off + 2 > len(buf):
-            return -1
-        return 8 + buf[off + 1]
-    return 0
-
-
-def iter_tlog(path: str | os.PathLike, *, strict: bool = True) -> Iterator[tuple[int, bytes]]:
-    """Yield ``(t_us, packet bytes)`` records of a .tlog.
-
-    With ``strict`` (default) a record that is not a MAVLink packet, or a file cut
-    mid-record, raises :class:`TlogError` naming the offset; otherwise reading stops there.
-    """
-    p = Path(path)
-    try:
-        buf = p.read_bytes()
-    except OSError as exc:
-        raise TlogError(f"{p}: cannot read ({exc.strerror or exc})") from None
-    off, n = 0, len(buf)
-    while off < n:
-        if off + 9 > n:
-            if strict:
-                raise TlogError(f"{p}: truncated record at byte {off}")
-            return
-        (t_us,) = _TS.unpack_from(buf, off)
-        plen = _packet_len(buf, off + 8)
-        if plen <= 0 or off + 8 + plen > n:
-            if strict:
-                raise TlogError(f"{p}: no MAVLink packet at byte {off + 8} (record {off})")
-            return
-        yield t_us, buf[off + 8: off + 8 + plen]
-        off += 8 + plen
-
-
-def read_tlog(path: str | os.PathLike, *, strict: bool = True) -> list[tuple[int, bytes]]:
-    """All records of a .tlog (see :func:`iter_tlog`)."""
-    return list(iter_tlog(path, strict=strict))
-
 
 @dataclass
 class ReplayResult:

@@ -8,7 +8,7 @@ import pytest
 from pymavlink import mavutil
 
 from bridge.links import Decoder, LinkError, dialect, open_link, parse_url
-from bridge.replay import TlogError, TlogWriter, read_tlog
+from bridge.tlog import TlogError, TlogWriter, read_tlog
 
 m = dialect()
 
@@ -69,10 +69,14 @@ def test_decoder_counts_every_drop_reason():
     out += dec.feed(_pkt(_peer(math.inf), 2), datagram=True)  # inf inside an array field
     out += dec.feed(_pkt(_lpn(1.0), 2) + _pkt(_peer(3.0), 1), datagram=True)  # two good ones in one datagram
     c = dec.counters
-    assert [msg.get_type() for msg in out] == ["HEARTBEAT", "LOCAL_POSITION_NED", "SWARM_PEER_REPORT"]
+    # NaN/inf float fields are not a reason to drop a message any more (autopilots send NaN for
+    # "unknown"); the gateway checks the fields it uses
+    assert [msg.get_type() for msg in out] == ["HEARTBEAT", "LOCAL_POSITION_NED", "SWARM_PEER_REPORT", "LOCAL_POSITION_NED",
+                                               "SWARM_PEER_REPORT"]
+    assert math.isnan(out[1].x) and math.isinf(out[2].north_m[0])
     assert c["drop_bad_crc"] == 1 and c["drop_malformed"] >= 1 and c["drop_truncated"] == 1
-    assert c["drop_unknown_msg"] == 1 and c["drop_unknown_sysid"] == 1 and c["drop_own_echo"] == 1 and c["drop_nan"] == 2
-    assert c["rx_ok"] == 3
+    assert c["drop_unknown_msg"] == 1 and c["drop_unknown_sysid"] == 1 and c["drop_own_echo"] == 1
+    assert c["rx_ok"] == 5
 
 
 def test_decoder_stream_resyncs_after_garbage():

@@ -120,7 +120,8 @@ def test_junk_packets_are_counted_not_crashing(flight):
     assert c["drop_bad_crc"] >= n
     assert c["drop_malformed"] >= n
     assert c["drop_unknown_sysid"] >= n
-    assert c["drop_nan"] >= 2 * n
+    # the NaN packets claim sysid 1 from another source than vehicle 1's: identity conflicts, never fused
+    assert c["drop_identity_conflict"] >= 2 * n and c["identity_conflicts"] >= 1
     assert c["drop_truncated"] >= n
     assert c["edge_errors"] == 0
     assert c["gateway_cycles"] > 20  # the gateway kept fusing through it

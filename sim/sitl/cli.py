@@ -118,6 +118,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks) and of a .toml scenario's drawn landmarks."),
         max_distance: float = typer.Option(5000.0, "--max-distance", help="Metres from home: farther mission landmarks are an error, farther setpoint targets are dropped."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many wall seconds (default: until Ctrl-C)."),
+        signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help="MAVLink 2 signing key file (passphrase line, 64 hex digits or 32 raw bytes; docs/bridge.md): sign everything sent."),
+        require_signing: bool = typer.Option(False, "--require-signing", help="With --signing-key-file: drop unsigned input too (default: accept it, counted)."),
     ) -> None:
         """Start N simulated multirotors speaking MAVLink 2 on loopback (PX4 or ArduPilot flavour)."""
         from rich.console import Console
@@ -150,6 +152,14 @@ def register(app: typer.Typer) -> None:
                     attack_cfg = ms.attack
                     byz = mission_liars(ms.attack, n_vehicles, seed)
                     attack = f"{type(ms.attack.model).__name__} from {mission}"
+                from bridge.signing import SigningError, SigningPolicy
+
+                if require_signing and not signing_key_file:
+                    raise ValueError("--require-signing needs --signing-key-file")
+                try:
+                    signing = SigningPolicy.from_key_file(signing_key_file, allow_unsigned=not require_signing) if signing_key_file else None
+                except SigningError as exc:
+                    raise ValueError(f"--signing-key-file: {exc}") from None
                 cfg = SitlConfig(
                     n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
                     udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
@@ -167,10 +177,12 @@ def register(app: typer.Typer) -> None:
                     console.print(f"  {e}")
                 if byz:
                     console.print(f"  byzantine sysids {list(byz)}: {attack}")
+                if signing is not None:
+                    console.print(f"  MAVLink 2 signing: {signing.mode}")
                 console.print("Ctrl-C to stop.")
 
             try:
-                counters = serve(cfg, duration_s=duration, on_ready=ready)
+                counters = serve(cfg, duration_s=duration, on_ready=ready, signing=signing)
             except OSError as exc:
                 console.print(f"[red]error:[/red] cannot bind: {exc}")
                 raise typer.Exit(1) from None

@@ -13,6 +13,14 @@ datagrams/stream bytes are parsed as they arrive. Malformed bytes, bad CRCs,
 truncated packets, unknown message ids, wrong target sysids and NaN
 setpoints are dropped and counted (:attr:`SitlServer.counters`), never raised.
 
+Bytes are parsed by the bridge's :class:`bridge.decode.Decoder` (floor 2). With a
+keyed :class:`bridge.signing.SigningPolicy` (``signing=``) every vehicle signs what
+it sends (MAVLink 2 signing, link id 0) and verifies what it receives: unsigned
+input is dropped (``require``) or accepted and counted (``accept_unsigned``);
+frames with a bad signature, replayed or stale timestamps are always dropped
+(``rx_unsigned``, ``rx_bad_signature``, ``rx_replayed``, ``rx_stale_stream``). Only
+admitted packets can latch a PX4 vehicle's remote address.
+
 :class:`SitlServer` is the asyncio API; :class:`SitlThread` runs one in a
 background thread for synchronous callers (tests, MAVSDK's blocking API).
 """
@@ -24,6 +32,9 @@ import threading
 import time
 from typing import Any, TextIO
 
+from bridge.decode import COUNTER_NAMES as _DECODE_COUNTER_NAMES
+from bridge.decode import Decoder
+from bridge.signing import SigningPolicy
 from sim.sitl.config import SitlConfig
 from sim.sitl.vehicle import Swarm, m
 
@@ -36,6 +47,10 @@ EDGE_COUNTER_NAMES = (
     "rx_bad_crc",
     "rx_malformed",
     "rx_unknown_msg",
+    "rx_unsigned",
+    "rx_bad_signature",
+    "rx_replayed",
+    "rx_stale_stream",
     "rx_errors",
     "tx_packets",
     "tx_datagrams",
@@ -53,10 +68,15 @@ MAX_DATAGRAM = 1400
 """Largest UDP datagram the SITL sends (several MAVLink packets each, below a 1500-byte MTU)."""
 
 
-def _new_parser(sysid: int) -> Any:
-    p = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
-    p.robust_parsing = True
-    return p
+_RX_FROM_DECODER = (("rx_bad_crc", ("drop_bad_crc",)), ("rx_malformed", ("drop_malformed", "drop_truncated")),
+                    ("rx_unknown_msg", ("drop_unknown_msg",)), ("rx_unsigned", ("drop_unsigned",)),
+                    ("rx_bad_signature", ("drop_bad_signature",)), ("rx_replayed", ("drop_replayed",)),
+                    ("rx_stale_stream", ("drop_stale_stream",)))
+
+
+def _new_parser(server: "SitlServer") -> Decoder:
+    """A decoder for one byte stream (own_sysid -1: a vehicle drops nobody's sysid as an echo)."""
+    return Decoder(own_sysid=-1, counters=server.rx_counters, signing=server.signing)
 
 
 class _Link:
@@ -67,8 +87,9 @@ class _Link:
         self.index = index
         self.sysid = index + 1
         self.encoder = m.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
+        self.signer = server.signing.signer(0)
         self.udp: asyncio.DatagramTransport | None = None
-        self.udp_parser = _new_parser(self.sysid)
+        self.udp_parser = _new_parser(server)
         self.remote: tuple[str, int] | None = None
         self.latched = False
         """PX4 UDP: True once a valid packet fixed the remote (then kept unless ``udp_relearn_remote``)."""
@@ -81,6 +102,8 @@ class _Link:
         """Encode ``msg`` into the outgoing buffer (sent by :meth:`flush`)."""
         try:
             data = msg.pack(self.encoder)
+            if self.signer is not None:
+                data = self.signer.sign(data, msg.crc_extra)
         except Exception:  # a value out of its field's range: drop, count, go on
             self.server.counters["tx_errors"] += 1
             return
@@ -142,33 +165,19 @@ class _Link:
         c = srv.counters
         c["rx_bytes"] += len(data)
         try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:
+            msgs = parser.feed(data, datagram=datagram)
+        except Exception:  # the decoder never raises; belt and braces for the simulator
             c["rx_errors"] += 1
+            parser.reset()
             msgs = []
-            parser.buf, parser.buf_index = bytearray(), 0
-            parser.expected_length = m.HEADER_LEN_V1 + 2
-        if datagram and parser.buf_len() > 0:
-            c["rx_malformed"] += 1  # truncated packet at the end of a datagram
-            parser.buf, parser.buf_index = bytearray(), 0
-            parser.expected_length = m.HEADER_LEN_V1 + 2
+        srv.sync_rx_counters()
         now = srv.sim_now()
-        if addr is not None and (not self.latched or (addr != self.remote and srv.cfg.udp_relearn_remote)) and any(
-            x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN") for x in msgs
-        ):
+        if addr is not None and (not self.latched or (addr != self.remote and srv.cfg.udp_relearn_remote)) and msgs:
             # answer the first peer that sent a valid packet and keep it (PX4's mavlink module latches
             # its partner address); udp_relearn_remote: follow every new valid sender instead
             self.remote = addr
             self.latched = True
         for msg in msgs:
-            t = msg.get_type()
-            if t == "BAD_DATA":
-                reason = str(getattr(msg, "reason", ""))
-                c["rx_bad_crc" if "CRC" in reason.upper() else "rx_malformed"] += 1
-                continue
-            if t.startswith("UNKNOWN"):
-                c["rx_unknown_msg"] += 1
-                continue
             c["rx_packets"] += 1
             try:
                 replies = srv.swarm.handle(self.index, msg, now)
@@ -203,8 +212,13 @@ class SitlServer:
         await srv.run(stop_event)    # ticks until stop_event is set, then closes
     """
 
-    def __init__(self, cfg: SitlConfig, *, swarm: Swarm | None = None, truth_log: TextIO | None = None) -> None:
+    def __init__(self, cfg: SitlConfig, *, swarm: Swarm | None = None, truth_log: TextIO | None = None,
+                 signing: SigningPolicy | None = None) -> None:
         self.cfg = cfg
+        self.signing = signing if signing is not None else SigningPolicy()
+        """MAVLink 2 signing of every vehicle (off by default; see the module docstring)."""
+        self.rx_counters = dict.fromkeys(_DECODE_COUNTER_NAMES, 0)
+        """The decoders' own counters (summed into ``counters``' ``rx_*``)."""
         self._truth_file: TextIO | None = None
         if truth_log is None and cfg.truth_log:
             self._truth_file = open(cfg.truth_log, "w", encoding="utf-8", buffering=1)  # line-buffered: tail -f works
@@ -220,6 +234,12 @@ class SitlServer:
         self.record_lag = False
         self.busy_s = 0.0
         """Seconds spent inside ticks (stepping + encoding + sending)."""
+
+    def sync_rx_counters(self) -> None:
+        """Copy the decoders' drop counters into ``counters``' ``rx_*`` names."""
+        r, c = self.rx_counters, self.counters
+        for name, parts in _RX_FROM_DECODER:
+            c[name] = sum(r[p] for p in parts)
 
     def sim_now(self) -> float:
         """Simulated seconds since start (wall time x speedup)."""
@@ -265,7 +285,7 @@ class SitlServer:
 
     async def _client(self, link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         link.clients.add(writer)
-        parser = _new_parser(link.sysid)
+        parser = _new_parser(self)
         try:
             while True:
                 data = await reader.read(65536)
@@ -368,8 +388,10 @@ class SitlThread:
     wait). ``sitl.call(fn)`` runs ``fn(server)`` on the loop thread and returns its result.
     """
 
-    def __init__(self, cfg: SitlConfig, *, start_timeout_s: float = 10.0, truth_log: TextIO | None = None) -> None:
+    def __init__(self, cfg: SitlConfig, *, start_timeout_s: float = 10.0, truth_log: TextIO | None = None,
+                 signing: SigningPolicy | None = None) -> None:
         self.cfg = cfg
+        self.signing = signing
         self.start_timeout_s = start_timeout_s
         self._truth_log = truth_log
         self.server: SitlServer | None = None
@@ -394,7 +416,7 @@ class SitlThread:
 
     async def _amain(self) -> None:
         self._stop = asyncio.Event()
-        self.server = SitlServer(self.cfg, truth_log=self._truth_log)
+        self.server = SitlServer(self.cfg, truth_log=self._truth_log, signing=self.signing)
         try:
             self.endpoints = await self.server.start()
         except BaseException as exc:
@@ -439,7 +461,7 @@ async def _acall(fn: Any, server: SitlServer) -> Any:
 
 
 
-def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = None) -> dict[str, int]:
+def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = None, signing: SigningPolicy | None = None) -> dict[str, int]:
     """Run the SITL in this thread until Ctrl-C / SIGTERM (or ``duration_s``); returns the counters.
 
     ``on_ready(endpoints)`` is called once every endpoint is bound.
@@ -456,7 +478,7 @@ def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = N
                 installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
-        srv = SitlServer(cfg)
+        srv = SitlServer(cfg, signing=signing)
         try:
             eps = await srv.start()
             if on_ready is not None:

@@ -1,0 +1,364 @@
+"""Frames -> messages: framing, CRC, signature, counted drops, the fast path (floor 2).
+
+:class:`Decoder` is the robust parser every link (and replay, and the SITL's edge)
+uses: bytes in, decoded pymavlink messages out; malformed bytes, bad CRCs,
+truncated datagrams, unknown message ids, our own echo, unsigned / wrongly signed
+/ replayed frames (per the :class:`~bridge.signing.SigningPolicy`), sysids off the
+roster and identity conflicts (per the shared
+:class:`~bridge.identity.IdentityRegistry`) are dropped and counted per reason in
+:attr:`Decoder.counters` -- never raised. Float fields that are NaN/inf are *not*
+a reason to drop a message (real autopilots send NaN for "unknown", e.g.
+ArduPilot's HOME_POSITION ``q``): the gateway checks the fields it uses.
+
+**Framing** is pymavlink's, byte for byte (its robust ``parse_buffer``): a run of
+non-magic bytes is one malformed drop; a frame's length comes from its header and
+the whole frame is consumed even when it then fails its CRC.
+
+**Fast path**: MAVLink 2 frames of the messages that matter per gateway cycle
+(:data:`FAST_MESSAGES`) are decoded here -- CRC with the dialect's ``crc_extra``
+(native ``fastcrc``), one precompiled ``struct`` unpack, the message object built
+without pymavlink's per-field loops -- into instances of pymavlink's own message
+classes with the same ``__dict__`` pymavlink's ``decode`` gives (fields, ``_header``,
+``_msgbuf``, ``_payload``, ``_crc``, ``_signed``, ``_link_id``...). Everything else
+(MAVLink 1, other ids) goes through pymavlink's ``MAVLink.decode``. Tests pin the two
+equal on hypothesis-fuzzed streams and recordings; ``bench/decode.py`` measures it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from typing import Any
+
+from bridge.identity import IdentityRegistry
+from bridge.signing import SigningPolicy
+
+__all__ = ["COUNTER_NAMES", "FAST_MESSAGES", "GCS_COMPID", "GCS_SYSID", "Decoder", "dialect", "nonfinite_fields"]
+
+GCS_SYSID = 255
+"""System id the bridge sends with (a ground station)."""
+GCS_COMPID = 190
+"""Component id the bridge sends with (MAV_COMP_ID_MISSIONPLANNER)."""
+
+COUNTER_NAMES = (
+    "rx_bytes",
+    "rx_packets",
+    "rx_ok",
+    "rx_fast",
+    "rx_signed",
+    "rx_unsigned",
+    "drop_malformed",
+    "drop_bad_crc",
+    "drop_truncated",
+    "drop_unknown_msg",
+    "drop_own_echo",
+    "drop_unsigned",
+    "drop_bad_signature",
+    "drop_replayed",
+    "drop_stale_stream",
+    "drop_unknown_sysid",
+    "drop_identity_conflict",
+    "tx_packets",
+    "tx_bytes",
+    "tx_signed",
+    "tx_errors",
+    "tx_no_route",
+)
+"""Per-link counters. ``rx_packets``: frames framed (good or not); ``rx_ok``: messages delivered
+(``rx_fast`` of them by the fast path; ``rx_signed`` with a verified signature, ``rx_unsigned``
+accepted unsigned under ``accept_unsigned``). ``drop_*`` name why a frame was dropped, in the
+order checked: malformed (bad prefix / incompat flags / undecodable), bad CRC, truncated (a
+partial frame at a datagram's end), unknown message id, own echo (our sysid), unsigned, bad
+signature, replayed (timestamp not newer than its stream's), stale stream (a new stream more
+than a minute old), unknown sysid (not on the roster), identity conflict (a bound sysid from
+another source)."""
+
+FAST_MESSAGES = ("SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT", "HOME_POSITION",
+                 "GPS_RAW_INT", "COMMAND_ACK", "STATUSTEXT", "ATTITUDE", "SYS_STATUS")
+"""MAVLink 2 messages the fast path decodes (the rest go through pymavlink)."""
+
+try:
+    from fastcrc.crc16 import mcrf4xx as _crc16
+except ImportError:  # pragma: no cover - pymavlink's own fallback then is pure Python as well
+    _crc16 = None
+
+_SIG_REASON = {"unsigned": "drop_unsigned", "bad_signature": "drop_bad_signature", "replayed": "drop_replayed",
+               "stale_stream": "drop_stale_stream"}
+_ID_REASON = {"not_in_roster": "drop_unknown_sysid", "identity_conflict": "drop_identity_conflict"}
+
+
+def dialect() -> Any:
+    """The swarmguard pymavlink dialect module (``common`` + ``SWARM_PEER_REPORT``)."""
+    from sim.sitl import dialect as _d
+
+    return _d.load()
+
+
+class _Plan:
+    """How to build one message class from its payload (the fast path)."""
+
+    __slots__ = ("cls", "msgid", "crc_extra", "extra", "csize", "unpack_from", "scalars", "arrays", "base", "ctor", "zeros")
+
+    def __init__(self, m: Any, cls: type) -> None:
+        self.cls = cls
+        self.msgid = cls.id
+        self.crc_extra = cls.crc_extra
+        self.extra = bytes((cls.crc_extra,))
+        self.csize = cls.unpacker.size
+        self.unpack_from = cls.unpacker.unpack_from
+        self.zeros = bytes(self.csize)
+        wire_lens = cls.lengths
+        tips, acc = [], 0
+        for L in wire_lens:
+            tips.append(acc)
+            acc += L
+        scalars, arrays, ctor = [], [], []
+        for name, order, ftype in zip(cls.fieldnames, cls.orders, cls.fieldtypes):
+            tip, L = tips[order], wire_lens[order]
+            ctor.append((tip, L, ftype == "char"))
+            if ftype == "char":
+                continue
+            if L == 1:
+                scalars.append((name, tip))
+            else:
+                arrays.append((name, tip, tip + L))
+        has_char = any(ft == "char" for ft in cls.fieldtypes)
+        self.scalars = tuple(scalars)
+        self.arrays = tuple(arrays)
+        self.ctor = tuple(ctor) if has_char else None
+        # the attributes pymavlink's constructor sets that do not depend on the packet
+        proto = cls(*[b"" if is_char else ([0] * L if L > 1 else 0) for _, L, is_char in ctor])
+        per_packet = {"_header", "_payload", "_msgbuf", "_crc", "_signed", "_link_id", *cls.fieldnames}
+        self.base = {k: v for k, v in vars(proto).items() if k not in per_packet}
+        self.base.setdefault("_signed", False)
+        self.base.setdefault("_link_id", None)
+
+    def build(self, t: tuple) -> Any:
+        """Message object from the unpacked wire-order tuple ``t`` (no header attributes yet)."""
+        if self.ctor is not None:  # char fields: pymavlink's constructor (string handling) -- exact by construction
+            args = []
+            for tip, L, is_char in self.ctor:
+                v = t[tip]
+                if is_char or L == 1:
+                    args.append(v.rstrip(b"\x00") if isinstance(v, bytes) else v)
+                else:
+                    args.append(list(t[tip: tip + L]))
+            return self.cls(*args)
+        o = object.__new__(self.cls)
+        d = dict(self.base)
+        for name, tip in self.scalars:
+            d[name] = t[tip]
+        for name, a, b in self.arrays:
+            d[name] = list(t[a:b])
+        o.__dict__ = d
+        return o
+
+
+_PLANS: dict[int, dict[int, _Plan]] = {}
+
+
+def _plans(m: Any) -> dict[int, _Plan]:
+    key = id(m)
+    p = _PLANS.get(key)
+    if p is None:
+        p = {}
+        if _crc16 is not None:
+            for name in FAST_MESSAGES:
+                cls = getattr(m, f"MAVLink_{name.lower()}_message", None)
+                if cls is not None:
+                    p[cls.id] = _Plan(m, cls)
+        _PLANS[key] = p
+    return p
+
+
+def nonfinite_fields(msg: Any, names: Iterable[str] | None = None) -> tuple[str, ...]:
+    """Names of ``msg``'s float fields (``names`` only, if given) that are NaN/inf (arrays: any element)."""
+    import math
+
+    out = []
+    cls = type(msg)
+    for name, ftype in zip(getattr(cls, "fieldnames", ()), getattr(cls, "fieldtypes", ())):
+        if ftype not in ("float", "double") or (names is not None and name not in names):
+            continue
+        v = getattr(msg, name, None)
+        vals = v if isinstance(v, (list, tuple)) else (v,)
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in vals):
+            out.append(name)
+    return tuple(out)
+
+
+class Decoder:
+    """Robust MAVLink decoding of one byte stream (one per TCP connection / UDP peer).
+
+    ``feed(data, datagram=..., source=..., now_s=...)`` -> the admitted messages; everything else
+    is counted (see :data:`COUNTER_NAMES`).
+
+    Args:
+        allowed_sysids: roster of sysids accepted (None = any but our own; default the
+            identity registry's roster).
+        own_sysid: our own sysid; its messages (an echo of what we sent) are dropped.
+        counters: dict to count into (shared by a link's decoders); a fresh one if None.
+        signing: the edge's :class:`~bridge.signing.SigningPolicy` (None = off).
+        identity: the edge's :class:`~bridge.identity.IdentityRegistry` (None = no binding).
+        fast: use the fast path (False = pymavlink for every frame; same results).
+    """
+
+    def __init__(self, allowed_sysids: Iterable[int] | None = None, own_sysid: int = GCS_SYSID, counters: dict[str, int] | None = None, *,
+                 signing: SigningPolicy | None = None, identity: IdentityRegistry | None = None, fast: bool = True) -> None:
+        m = dialect()
+        self._m = m
+        self.parser = m.MAVLink(None, srcSystem=own_sysid, srcComponent=GCS_COMPID)
+        self.parser.robust_parsing = True
+        if allowed_sysids is None and identity is not None:
+            self.allowed = identity.roster
+        else:
+            self.allowed = None if allowed_sysids is None else frozenset(int(s) for s in allowed_sysids)
+        self.own_sysid = own_sysid
+        self.counters = counters if counters is not None else dict.fromkeys(COUNTER_NAMES, 0)
+        for k in COUNTER_NAMES:
+            self.counters.setdefault(k, 0)
+        self.signing = signing if signing is not None and signing.mode != "off" else None
+        self._verify = None if self.signing is None else self.signing.verifier.verify
+        self._allow_unsigned = self.signing is not None and self.signing.allow_unsigned
+        self.identity = identity
+        self._plans = _plans(m) if fast else {}
+        self._Header = m.MAVLink_header
+        self._Bad = m.MAVLink_bad_data
+        self._MAVError = m.MAVError
+        self._rest = b""
+
+    def reset(self) -> None:
+        """Forget a partial frame (resync)."""
+        self._rest = b""
+
+    def buf_len(self) -> int:
+        """Bytes of a partial frame waiting for more data."""
+        return len(self._rest)
+
+    def feed(self, data: bytes | bytearray, datagram: bool = False, source: Any = None, now_s: float | None = None) -> list[Any]:
+        """Parse ``data``; returns the admitted messages in order.
+
+        ``datagram=True`` drops (and counts) a partial frame at the end. ``source`` (the sender's
+        ``(link, address)``) and ``now_s`` (seconds; default the wall clock) are for the identity
+        registry.
+        """
+        c = self.counters
+        c["rx_bytes"] += len(data)
+        if self._rest:
+            buf = self._rest + bytes(data)
+            self._rest = b""
+        else:
+            buf = data if type(data) is bytes else bytes(data)
+        n = len(buf)
+        mv = memoryview(buf)
+        plans = self._plans
+        crc16 = _crc16
+        Header = self._Header
+        own = self.own_sysid
+        verify = self._verify
+        allowed = self.allowed
+        identity = self.identity
+        out: list[Any] = []
+        framed = fast = 0
+        i = 0
+        while i < n:
+            magic = buf[i]
+            if magic != 0xFD and magic != 0xFE:  # a run of garbage: one malformed drop (as pymavlink's robust parser)
+                j = i + 1
+                while j < n and buf[j] != 0xFD and buf[j] != 0xFE:
+                    j += 1
+                framed += 1
+                c["drop_malformed"] += 1
+                i = j
+                continue
+            if n - i < 3:
+                break
+            mlen = buf[i + 1]
+            if magic == 0xFD:
+                flags = buf[i + 2]
+                flen = mlen + (25 if flags & 0x01 else 12)
+            else:
+                flags = 0
+                flen = mlen + 8
+            if n - i < flen:
+                break
+            start = i
+            i += flen
+            framed += 1
+            if magic == 0xFD:
+                if flags & 0xFE:
+                    c["drop_malformed"] += 1
+                    continue
+                plan = plans.get(buf[start + 7] | (buf[start + 8] << 8) | (buf[start + 9] << 16))
+            else:
+                plan = None
+            if plan is not None:
+                end = start + 10 + mlen
+                crc = buf[end] | (buf[end + 1] << 8)
+                if crc16(plan.extra, crc16(mv[start + 1:end])) != crc:
+                    c["drop_bad_crc"] += 1
+                    continue
+                sysid = buf[start + 5]
+                if sysid == own:
+                    c["drop_own_echo"] += 1
+                    continue
+                if mlen >= plan.csize:
+                    msg = plan.build(plan.unpack_from(buf, start + 10))
+                else:
+                    msg = plan.build(plan.unpack_from(buf[start + 10:end] + plan.zeros[mlen:]))
+                mbuf = bytearray(mv[start:i])
+                msg._msgbuf = mbuf
+                msg._payload = mbuf[6:end - start]
+                msg._crc = crc
+                msg._header = Header(plan.msgid, flags, buf[start + 3], mlen, buf[start + 4], sysid, buf[start + 6])
+                fast += 1
+            else:
+                mbuf = bytearray(mv[start:i])
+                try:
+                    msg = self.parser.decode(mbuf)
+                except self._MAVError as exc:
+                    c["drop_bad_crc" if "CRC" in exc.message.upper() else "drop_malformed"] += 1
+                    continue
+                except Exception:  # pymavlink failing in an unexpected way: count, go on
+                    c["drop_malformed"] += 1
+                    continue
+                if msg._type.startswith("UNKNOWN"):
+                    c["drop_unknown_msg"] += 1
+                    continue
+                sysid = msg._header.srcSystem
+                if sysid == own:
+                    c["drop_own_echo"] += 1
+                    continue
+            if verify is not None:
+                if flags & 0x01:
+                    why = verify(mbuf)
+                    if why is not None:
+                        c[_SIG_REASON[why]] += 1
+                        continue
+                    msg._signed = True
+                    msg._link_id = mbuf[-13]
+                    c["rx_signed"] += 1
+                elif self._allow_unsigned:
+                    c["rx_unsigned"] += 1
+                else:
+                    c["drop_unsigned"] += 1
+                    continue
+            if allowed is not None and sysid not in allowed:
+                c["drop_unknown_sysid"] += 1
+                continue
+            if identity is not None:
+                why = identity.admit(sysid, mbuf[6] if magic == 0xFD else mbuf[4], source, time.time() if now_s is None else now_s)
+                if why is not None:
+                    c[_ID_REASON[why]] += 1
+                    continue
+            out.append(msg)
+        mv.release()
+        if i < n:
+            if datagram:
+                c["drop_truncated"] += 1
+            else:
+                self._rest = buf[i:]
+        c["rx_packets"] += framed
+        c["rx_fast"] += fast
+        c["rx_ok"] += len(out)
+        return out
