@@ -143,7 +143,8 @@ OnMessage = Callable[[Any, int, "Link"], None]
 class Link:
     """One MAVLink endpoint (see module docstring). Create with :func:`open_link`.
 
-    Attributes: ``endpoint``, ``name`` (its URL: the first item of its sources), ``counters`` (see
+    Attributes: ``endpoint``, ``name`` (its URL, with the bound port once open; the first item of its
+    sources), ``counters`` (see
     :data:`COUNTER_NAMES`), ``recorder`` (a :class:`bridge.tlog.TlogWriter` or None), ``routes``
     (sysid -> peer address, admitted senders only), ``local_port`` (after ``open``), ``identity``
     (the shared registry), ``signing`` (the policy), ``signer`` (None when not signing), ``link_id``.
@@ -256,6 +257,8 @@ class Link:
                 self.local_port = self._server.sockets[0].getsockname()[1]
         except (OSError, asyncio.TimeoutError) as exc:
             raise LinkError(f"cannot open {ep.url}: {type(exc).__name__}: {exc}") from None
+        if ep.kind in ("udpin", "tcpin") and ep.port == 0:  # the bound port names the link (two port-0 links differ)
+            self.name = f"{ep.kind}://{ep.host}:{self.local_port}"
         return self
 
     async def _play(self, records: Any) -> None:

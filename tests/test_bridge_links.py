@@ -183,3 +183,82 @@ def test_tlog_round_trip_byte_for_byte(tmp_path):
     assert read_tlog(cut, strict=False) == recs[:-1]
     with pytest.raises(TlogError, match="cannot read"):
         read_tlog(tmp_path / "missing.tlog")
+
+
+def test_tlog_link_bits_trailing_garbage_and_cuts(tmp_path):
+    from bridge.tlog import iter_tlog, record_link
+
+    p = tmp_path / "links.tlog"
+    t0 = 1_700_000_000_000_000
+    with TlogWriter(p) as w:
+        w.write(t0 + 5, _pkt(_hb(), 1), link=2)  # MAVProxy's link number in the low 2 bits
+        w.write(t0 + 1000, _pkt(_lpn(1.0), 2), link=1)
+        w.write(t0 + 2001, _pkt(_lpn(2.0), 3))  # no link given: the timestamp as is
+    recs = read_tlog(p, with_link=True)
+    assert [(t, k) for t, _, k in recs] == [(t0 + 6, 2), (t0 + 1001, 1), (t0 + 2001, 1)]
+    assert record_link(recs[0][0]) == 2
+    conn = mavutil.mavlink_connection(str(p), dialect="swarmguard")  # pymavlink reads the same link numbers
+    links = []
+    while (msg := conn.recv_match(blocking=False)) is not None:
+        links.append(conn._link)
+    assert links == [2, 1, 1]
+    # trailing garbage: strict names the byte, lenient keeps every whole record before it
+    junk = tmp_path / "junk.tlog"
+    junk.write_bytes(p.read_bytes() + b"\x00" * 8 + b"garbage!")
+    with pytest.raises(TlogError, match=f"byte {len(p.read_bytes()) + 8}"):
+        read_tlog(junk)
+    assert read_tlog(junk, strict=False) == read_tlog(p)
+    # cut inside the 8-byte timestamp and inside the header
+    data = p.read_bytes()
+    for cut in (len(data) - len(_pkt(_lpn(2.0), 3)) - 3, len(data) - len(_pkt(_lpn(2.0), 3)) + 2):
+        c = tmp_path / f"cut{cut}.tlog"
+        c.write_bytes(data[:cut])
+        with pytest.raises(TlogError):
+            read_tlog(c)
+        assert len(list(iter_tlog(c, strict=False))) == 2
+
+
+def test_links_record_what_was_admitted_and_sent_and_replay_binds_the_same(tmp_path):
+    """A udpin link's tlog holds the admitted packets (link number 0) and what it sent; played back
+    through a tlog link the same messages arrive with the same timestamps."""
+    p = tmp_path / "rec.tlog"
+
+    async def record():
+        got = []
+        with TlogWriter(p) as rec:
+            link = await open_link("udpin://127.0.0.1:0", lambda msg, t, lk: got.append((t, msg.get_type())), recorder=rec)
+            s1, s2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                s1.sendto(_pkt(_hb(), 4), ("127.0.0.1", link.local_port))
+                for _ in range(200):
+                    if got:
+                        break
+                    await asyncio.sleep(0.01)
+                s2.sendto(_pkt(_lpn(9.0), 4), ("127.0.0.1", link.local_port))  # sysid 4 from another socket: refused
+                s1.sendto(_pkt(_lpn(1.0), 4), ("127.0.0.1", link.local_port))
+                for _ in range(200):
+                    if len(got) >= 2 and link.counters["drop_identity_conflict"]:
+                        break
+                    await asyncio.sleep(0.01)
+                assert link.send(_lpn(3.0), 4)
+            finally:
+                s1.close()
+                s2.close()
+                link.close()
+        return got
+
+    async def play():
+        got = []
+        link = await open_link(str(p), lambda msg, t, lk: got.append((t, msg.get_type())), tlog_speed=0)
+        for _ in range(500):
+            if link.finished:
+                break
+            await asyncio.sleep(0.01)
+        assert link.counters["drop_own_echo"] == 1 and set(link.identities) == {4}
+        assert link.identities[4][0] == (str(p), 0)
+        return got
+
+    live = asyncio.run(asyncio.wait_for(record(), 10))
+    recs = read_tlog(p, with_link=True)
+    assert len(recs) == 3 and [r[2] for r in recs] == [0, 0, 0] and recs[-1][1][5] == 255
+    assert asyncio.run(asyncio.wait_for(play(), 10)) == live
