@@ -97,7 +97,7 @@ def dialect() -> Any:
 class _Plan:
     """How to build one message class from its payload (the fast path)."""
 
-    __slots__ = ("cls", "msgid", "crc_extra", "extra", "csize", "unpack_from", "scalars", "arrays", "base", "ctor", "zeros")
+    __slots__ = ("cls", "msgid", "crc_extra", "extra", "csize", "unpack_from", "scalars", "arrays", "base", "ctor", "zeros", "make", "order")
 
     def __init__(self, m: Any, cls: type) -> None:
         self.cls = cls
@@ -132,26 +132,43 @@ class _Plan:
         self.base = {k: v for k, v in vars(proto).items() if k not in per_packet}
         self.base.setdefault("_signed", False)
         self.base.setdefault("_link_id", None)
+        self.order = tuple(dict.fromkeys([*vars(proto), *self.base]))
+        """Attribute order of a pymavlink-built instance."""
 
-    def build(self, t: tuple) -> Any:
-        """Message object from the unpacked wire-order tuple ``t`` (no header attributes yet)."""
-        if self.ctor is not None:  # char fields: pymavlink's constructor (string handling) -- exact by construction
+        self.make = self._compile()
+
+    def _compile(self) -> Any:
+        """``make(t, mbuf, crc, header, payload_end)`` -> the message: generated source (like ``dataclasses``)
+        that stores each attribute on a bare instance -- CPython keeps them in the instance's inline values,
+        the cheapest way to fill an object; measured no slower than a dict display and ~3x faster than
+        pymavlink's decode loop."""
+        env: dict[str, Any] = {"_new": object.__new__, "_cls": self.cls, "_list": list}
+        if self.ctor is not None:  # char fields: pymavlink's constructor does the string handling -- exact by construction
             args = []
             for tip, L, is_char in self.ctor:
-                v = t[tip]
-                if is_char or L == 1:
-                    args.append(v.rstrip(b"\x00") if isinstance(v, bytes) else v)
+                if is_char:
+                    args.append(f"t[{tip}].rstrip(b'\\x00')")
+                elif L == 1:
+                    args.append(f"t[{tip}]")
                 else:
-                    args.append(list(t[tip: tip + L]))
-            return self.cls(*args)
-        o = object.__new__(self.cls)
-        d = dict(self.base)
-        for name, tip in self.scalars:
-            d[name] = t[tip]
-        for name, a, b in self.arrays:
-            d[name] = list(t[a:b])
-        o.__dict__ = d
-        return o
+                    args.append(f"_list(t[{tip}:{tip + L}])")
+            body = [f"o = _cls({', '.join(args)})"]
+            body += ["o._header = header", "o._msgbuf = mbuf", "o._payload = mbuf[6:payload_end]", "o._crc = crc"]
+        else:  # in pymavlink's own attribute order, so instances share the class's cached keys
+            per_packet = {"_header": "header", "_msgbuf": "mbuf", "_payload": "mbuf[6:payload_end]", "_crc": "crc"}
+            per_packet.update({name: f"t[{tip}]" for name, tip in self.scalars})
+            per_packet.update({name: f"_list(t[{a}:{b}])" for name, a, b in self.arrays})
+            body = ["o = _new(_cls)"]
+            for k, name in enumerate(self.order):
+                if name in per_packet:
+                    body.append(f"o.{name} = {per_packet[name]}")
+                else:
+                    env[f"_b{k}"] = self.base[name]
+                    body.append(f"o.{name} = _b{k}")
+        body.append("return o")
+        src = "def make(t, mbuf, crc, header, payload_end):\n" + "".join(f"    {line}\n" for line in body)
+        exec(compile(src, f"<bridge.decode fast path: {self.cls.msgname}>", "exec"), env)
+        return env["make"]
 
 
 _PLANS: dict[int, dict[int, _Plan]] = {}
@@ -227,6 +244,9 @@ class Decoder:
         self._MAVError = m.MAVError
         self._rest = b""
 
+        self._rest = b""
+        self.feed = self._make_feed()  # type: ignore[method-assign]  (a closure: no per-call attribute lookups)
+
     def reset(self) -> None:
         """Forget a partial frame (resync)."""
         self._rest = b""
@@ -240,125 +260,136 @@ class Decoder:
 
         ``datagram=True`` drops (and counts) a partial frame at the end. ``source`` (the sender's
         ``(link, address)``) and ``now_s`` (seconds; default the wall clock) are for the identity
-        registry.
+        registry. (Each instance replaces this method with the same code as a closure, see ``_make_feed``.)
         """
+        return self._make_feed()(data, datagram, source, now_s)
+
+    def _make_feed(self) -> Any:
+        dec = self
         c = self.counters
-        c["rx_bytes"] += len(data)
-        if self._rest:
-            buf = self._rest + bytes(data)
-            self._rest = b""
-        else:
-            buf = data if type(data) is bytes else bytes(data)
-        n = len(buf)
-        mv = memoryview(buf)
         plans = self._plans
         crc16 = _crc16
         Header = self._Header
+        MAVError = self._MAVError
+        decode = self.parser.decode
         own = self.own_sysid
         verify = self._verify
+        allow_unsigned = self._allow_unsigned
         allowed = self.allowed
-        identity = self.identity
-        out: list[Any] = []
-        framed = fast = 0
-        i = 0
-        while i < n:
-            magic = buf[i]
-            if magic != 0xFD and magic != 0xFE:  # a run of garbage: one malformed drop (as pymavlink's robust parser)
-                j = i + 1
-                while j < n and buf[j] != 0xFD and buf[j] != 0xFE:
-                    j += 1
+        admit = None if self.identity is None else self.identity.admit
+        clock = time.time
+        sig_reason, id_reason = _SIG_REASON, _ID_REASON
+
+        def feed(data: bytes | bytearray, datagram: bool = False, source: Any = None, now_s: float | None = None) -> list[Any]:
+            c["rx_bytes"] += len(data)
+            rest = dec._rest
+            if rest:
+                buf = rest + bytes(data)
+                dec._rest = b""
+            else:
+                buf = data if type(data) is bytes else bytes(data)
+            n = len(buf)
+            mv = memoryview(buf)
+            out: list[Any] = []
+            framed = fast = 0
+            i = 0
+            while i < n:
+                magic = buf[i]
+                if magic != 0xFD and magic != 0xFE:  # a run of garbage: one malformed drop (as pymavlink's robust parser)
+                    j = i + 1
+                    while j < n and buf[j] != 0xFD and buf[j] != 0xFE:
+                        j += 1
+                    framed += 1
+                    c["drop_malformed"] += 1
+                    i = j
+                    continue
+                if n - i < 3:
+                    break
+                mlen = buf[i + 1]
+                if magic == 0xFD:
+                    flags = buf[i + 2]
+                    flen = mlen + (25 if flags & 0x01 else 12)
+                else:
+                    flags = 0
+                    flen = mlen + 8
+                if n - i < flen:
+                    break
+                start = i
+                i += flen
                 framed += 1
-                c["drop_malformed"] += 1
-                i = j
-                continue
-            if n - i < 3:
-                break
-            mlen = buf[i + 1]
-            if magic == 0xFD:
-                flags = buf[i + 2]
-                flen = mlen + (25 if flags & 0x01 else 12)
-            else:
-                flags = 0
-                flen = mlen + 8
-            if n - i < flen:
-                break
-            start = i
-            i += flen
-            framed += 1
-            if magic == 0xFD:
-                if flags & 0xFE:
-                    c["drop_malformed"] += 1
-                    continue
-                plan = plans.get(buf[start + 7] | (buf[start + 8] << 8) | (buf[start + 9] << 16))
-            else:
-                plan = None
-            if plan is not None:
-                end = start + 10 + mlen
-                crc = buf[end] | (buf[end + 1] << 8)
-                if crc16(plan.extra, crc16(mv[start + 1:end])) != crc:
-                    c["drop_bad_crc"] += 1
-                    continue
-                sysid = buf[start + 5]
-                if sysid == own:
-                    c["drop_own_echo"] += 1
-                    continue
-                if mlen >= plan.csize:
-                    msg = plan.build(plan.unpack_from(buf, start + 10))
-                else:
-                    msg = plan.build(plan.unpack_from(buf[start + 10:end] + plan.zeros[mlen:]))
-                mbuf = bytearray(mv[start:i])
-                msg._msgbuf = mbuf
-                msg._payload = mbuf[6:end - start]
-                msg._crc = crc
-                msg._header = Header(plan.msgid, flags, buf[start + 3], mlen, buf[start + 4], sysid, buf[start + 6])
-                fast += 1
-            else:
-                mbuf = bytearray(mv[start:i])
-                try:
-                    msg = self.parser.decode(mbuf)
-                except self._MAVError as exc:
-                    c["drop_bad_crc" if "CRC" in exc.message.upper() else "drop_malformed"] += 1
-                    continue
-                except Exception:  # pymavlink failing in an unexpected way: count, go on
-                    c["drop_malformed"] += 1
-                    continue
-                if msg._type.startswith("UNKNOWN"):
-                    c["drop_unknown_msg"] += 1
-                    continue
-                sysid = msg._header.srcSystem
-                if sysid == own:
-                    c["drop_own_echo"] += 1
-                    continue
-            if verify is not None:
-                if flags & 0x01:
-                    why = verify(mbuf)
-                    if why is not None:
-                        c[_SIG_REASON[why]] += 1
+                if magic == 0xFD:
+                    if flags & 0xFE:
+                        c["drop_malformed"] += 1
                         continue
-                    msg._signed = True
-                    msg._link_id = mbuf[-13]
-                    c["rx_signed"] += 1
-                elif self._allow_unsigned:
-                    c["rx_unsigned"] += 1
+                    plan = plans.get(buf[start + 7] | (buf[start + 8] << 8) | (buf[start + 9] << 16))
                 else:
-                    c["drop_unsigned"] += 1
+                    plan = None
+                if plan is not None:
+                    end = start + 10 + mlen
+                    crc = buf[end] | (buf[end + 1] << 8)
+                    if crc16(plan.extra, crc16(mv[start + 1:end])) != crc:
+                        c["drop_bad_crc"] += 1
+                        continue
+                    sysid = buf[start + 5]
+                    if sysid == own:
+                        c["drop_own_echo"] += 1
+                        continue
+                    mbuf = bytearray(mv[start:i])
+                    msg = plan.make(plan.unpack_from(buf, start + 10) if mlen >= plan.csize else plan.unpack_from(buf[start + 10:end] + plan.zeros[mlen:]),
+                                    mbuf, crc, Header(plan.msgid, flags, buf[start + 3], mlen, buf[start + 4], sysid, buf[start + 6]), end - start)
+                    fast += 1
+                else:
+                    mbuf = bytearray(mv[start:i])
+                    try:
+                        msg = decode(mbuf)
+                    except MAVError as exc:
+                        c["drop_bad_crc" if "CRC" in exc.message.upper() else "drop_malformed"] += 1
+                        continue
+                    except Exception:  # pymavlink failing in an unexpected way: count, go on
+                        c["drop_malformed"] += 1
+                        continue
+                    if msg._type.startswith("UNKNOWN"):
+                        c["drop_unknown_msg"] += 1
+                        continue
+                    sysid = msg._header.srcSystem
+                    if sysid == own:
+                        c["drop_own_echo"] += 1
+                        continue
+                if verify is not None:
+                    if flags & 0x01:
+                        why = verify(mbuf)
+                        if why is not None:
+                            c[sig_reason[why]] += 1
+                            continue
+                        msg._signed = True
+                        msg._link_id = mbuf[-13]
+                        c["rx_signed"] += 1
+                    elif allow_unsigned:
+                        c["rx_unsigned"] += 1
+                    else:
+                        c["drop_unsigned"] += 1
+                        continue
+                if allowed is not None and sysid not in allowed:
+                    c["drop_unknown_sysid"] += 1
                     continue
-            if allowed is not None and sysid not in allowed:
-                c["drop_unknown_sysid"] += 1
-                continue
-            if identity is not None:
-                why = identity.admit(sysid, mbuf[6] if magic == 0xFD else mbuf[4], source, time.time() if now_s is None else now_s)
-                if why is not None:
-                    c[_ID_REASON[why]] += 1
-                    continue
-            out.append(msg)
-        mv.release()
-        if i < n:
-            if datagram:
-                c["drop_truncated"] += 1
-            else:
-                self._rest = buf[i:]
-        c["rx_packets"] += framed
-        c["rx_fast"] += fast
-        c["rx_ok"] += len(out)
-        return out
+                if admit is not None:
+                    why = admit(sysid, mbuf[6] if magic == 0xFD else mbuf[4], source, clock() if now_s is None else now_s)
+                    if why is not None:
+                        c[id_reason[why]] += 1
+                        continue
+                out.append(msg)
+            mv.release()
+            if i < n:
+                if datagram:
+                    c["drop_truncated"] += 1
+                else:
+                    dec._rest = buf[i:]
+            if framed:
+                c["rx_packets"] += framed
+                if fast:
+                    c["rx_fast"] += fast
+                if out:
+                    c["rx_ok"] += len(out)
+            return out
+
+        return feed
