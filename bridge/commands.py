@@ -70,12 +70,16 @@ def _gateway_cfg(defense: str, defense_params: str, max_age: float, sysids: str,
         raise ValueError(str(exc).replace("GatewayConfig.", "--").replace("_", "-")) from None
 
 
-def _signing(key_file: str | None, allow_unsigned: bool) -> Any:
-    """``--signing-key-file`` / ``--allow-unsigned`` -> a :class:`bridge.signing.SigningPolicy` (ValueError naming the flag)."""
+def _signing(key_file: str | None, allow_unsigned: bool, urls: list[str] | None = None) -> Any:
+    """``--signing-key-file`` / ``--allow-unsigned`` -> a :class:`bridge.signing.SigningPolicy` (ValueError naming the flag).
+
+    Only .tlog links: replay protection on the logs' own timeline (a log verified later is not "too old")."""
+    from bridge.links import parse_url
     from bridge.signing import SigningError, SigningPolicy
 
+    logs = bool(urls) and all(parse_url(u).kind == "tlog" for u in urls)
     try:
-        return SigningPolicy.from_key_file(key_file, allow_unsigned=allow_unsigned)
+        return SigningPolicy.from_key_file(key_file, allow_unsigned=allow_unsigned, timeline="log" if logs else "live")
     except SigningError as exc:
         raise ValueError(str(exc) if str(exc).startswith("--") else f"--signing-key-file: {exc}") from None
 
@@ -194,7 +198,7 @@ def register(app: typer.Typer) -> None:
             if duration is not None and not (math.isfinite(duration) and duration > 0):
                 raise ValueError(f"--duration must be > 0, got {duration}")
             gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline))
-            signing = _signing(signing_key_file, allow_unsigned)
+            signing = _signing(signing_key_file, allow_unsigned, urls)
         except (ValueError, LinkError) as exc:
             _fail(console, str(exc))
         cycles: list = []

@@ -152,7 +152,8 @@ class Link:
 
     def __init__(self, endpoint: Endpoint, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
                  own_sysid: int = GCS_SYSID, recorder: Any = None, rcvbuf_bytes: int = 4 << 20, tlog_speed: float = 1.0,
-                 signing: SigningPolicy | None = None, identity: IdentityRegistry | None = None, link_id: int = 0) -> None:
+                 signing: SigningPolicy | None = None, identity: IdentityRegistry | None = None, link_id: int = 0,
+                 tlog_link_bits: bool = True) -> None:
         if not isinstance(tlog_speed, (int, float)) or isinstance(tlog_speed, bool) or not (0 <= tlog_speed < math.inf):
             raise LinkError(f"tlog_speed must be a finite number >= 0, got {tlog_speed!r}")
         if not (isinstance(link_id, int) and 0 <= link_id <= 255):
@@ -168,6 +169,8 @@ class Link:
         self.signing = signing if signing is not None else SigningPolicy()
         self.identity = identity if identity is not None else IdentityRegistry(self.allowed_sysids)
         self.link_id = link_id
+        self.tlog_link_bits = bool(tlog_link_bits)
+        """.tlog links: a record's link number (low 2 timestamp bits) is its source; False = the whole file is one."""
         self.signer = self.signing.signer(link_id)
         self.finished = False
         """True once a .tlog link has delivered its last record (live links: never)."""
@@ -279,7 +282,8 @@ class Link:
                         await asyncio.sleep(min(lag, 5.0))
                 elif k % 256 == 0:
                     await asyncio.sleep(0)
-                for msg in dec.feed(pkt, datagram=True, source=(self.name, link_no), now_s=t_us / 1e6):
+                src = (self.name, link_no if self.tlog_link_bits else 0)
+                for msg in dec.feed(pkt, datagram=True, source=src, now_s=t_us / 1e6):
                     self.routes.setdefault(msg._header.srcSystem, None)
                     if self.recorder is not None:
                         self.recorder.write(t_us, msg.get_msgbuf())

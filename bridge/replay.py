@@ -32,6 +32,8 @@ import numpy as np
 
 from bridge.gateway import CycleResult, Gateway, GatewayConfig, entity_name
 from bridge.decode import GCS_SYSID, Decoder
+from bridge.identity import IdentityRegistry
+from bridge.signing import SigningPolicy
 from bridge.tlog import TlogError, TlogWriter, iter_tlog, read_tlog
 
 __all__ = ["TlogError", "TlogWriter", "ReplayResult", "iter_tlog", "read_tlog", "replay", "write_cycles_csv", "plot_cycles"]
@@ -47,27 +49,36 @@ class ReplayResult:
     counters: dict[str, int] = field(default_factory=dict)
     """Decoder counters (drops by reason) plus ``records``, ``own_packets``."""
     wall_s: float = 0.0
+    identity: IdentityRegistry | None = None
+    """Who was speaking in the log (bindings, conflicts)."""
 
 
 def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: float = 0.0,
            on_cycle: Callable[[CycleResult], None] | None = None, strict: bool = True,
            max_records: int | None = None, clock: Callable[[], float] = time.perf_counter,
-           sleep: Callable[[float], None] = time.sleep) -> ReplayResult:
+           sleep: Callable[[float], None] = time.sleep, signing: SigningPolicy | None = None,
+           link_bits: bool = True) -> ReplayResult:
     """Feed a .tlog through a fresh gateway; see the module docstring.
 
     ``speed``: 0 = as fast as possible, 1 = real time, 2 = twice as fast, ...
     Packets the bridge sent (sysid 255) are skipped and counted (``own_packets``).
     ``clock``/``sleep`` are the pacing clock (seconds) and sleep function.
+    ``signing``: verify a signed log (use ``timeline="log"``: replay protection on the log's own
+    timeline). Each record's source for the identity registry is ``(path, link number)``
+    (``ReplayResult.identity``), as a .tlog link of the live edge binds it; ``link_bits=False`` makes the
+    whole file one source (logs whose timestamps' low bits are not link numbers: older swarmguard logs).
     """
     if not isinstance(speed, (int, float)) or isinstance(speed, bool) or not speed >= 0 or speed == float("inf"):
         raise ValueError(f"replay: speed must be a finite number >= 0 (0 = as fast as possible), got {speed!r}")
     gw = Gateway(cfg)
-    dec = Decoder(allowed_sysids=gw.cfg.sysids, own_sysid=GCS_SYSID)
+    identity = IdentityRegistry(gw.cfg.sysids)
+    dec = Decoder(allowed_sysids=gw.cfg.sysids, own_sysid=GCS_SYSID, signing=signing, identity=identity)
+    name = str(path)
     cycles: list[CycleResult] = []
     t0_wall = clock()
     t0_log: int | None = None
     records = 0
-    for t_us, pkt in iter_tlog(path, strict=strict):
+    for t_us, pkt, link_no in iter_tlog(path, strict=strict, with_link=True):
         if max_records is not None and records >= max_records:
             break
         records += 1
@@ -78,7 +89,7 @@ def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: 
             lag = due - (clock() - t0_wall)
             if lag > 0:
                 sleep(min(lag, 5.0))
-        for msg in dec.feed(pkt, datagram=True):
+        for msg in dec.feed(pkt, datagram=True, source=(name, link_no if link_bits else 0), now_s=t_us / 1e6):
             for r in gw.handle(msg, t_us / 1e6):
                 cycles.append(r)
                 if on_cycle is not None:
@@ -86,7 +97,7 @@ def replay(path: str | os.PathLike, cfg: GatewayConfig | None = None, *, speed: 
     counters = dict(dec.counters)
     counters["records"] = records
     counters["own_packets"] = counters.get("drop_own_echo", 0)
-    return ReplayResult(cycles, gw, counters, clock() - t0_wall)
+    return ReplayResult(cycles, gw, counters, clock() - t0_wall, identity)
 
 
 # ---- outputs -------------------------------------------------------------------------------
