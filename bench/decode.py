@@ -270,10 +270,9 @@ def run_numba(pkts: list[bytes], key: bytes | None) -> int:
                 plan = plans[d[start + 7] | d[start + 8] << 8 | d[start + 9] << 16]
                 end = start + 10 + mlen
                 t = plan.unpack_from(d, start + 10) if mlen >= plan.csize else plan.unpack_from(d[start + 10:end] + plan.zeros[mlen:])
-                msg = plan.build(t)
                 mbuf = bytearray(d[start:start + flen])
-                msg._msgbuf, msg._payload, msg._crc = mbuf, mbuf[6:end - start], d[end] | d[end + 1] << 8
-                msg._header = Header(plan.msgid, d[start + 2], d[start + 3], mlen, d[start + 4], d[start + 5], d[start + 6])
+                plan.make(t, mbuf, d[end] | d[end + 1] << 8,
+                          Header(plan.msgid, d[start + 2], d[start + 3], mlen, d[start + 4], d[start + 5], d[start + 6]), end - start)
                 n += 1
             elif kind == 3:
                 try:
