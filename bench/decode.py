@@ -8,7 +8,9 @@ decoder per round):
   native CRC via fastcrc) -- what the bridge uses;
 - ``pymavlink_in_decoder``: the same Decoder with the fast path off (pymavlink per frame, our checks);
 - ``numba``: framing + CRC of every frame in one numba-compiled scan per datagram, then the same
-  message building as ``struct`` (numba is in the venv; skipped if missing);
+  message building as ``struct`` (numba is in the venv; skipped if missing), against
+  ``struct_minimal``: the very same loop with the framing and CRC in Python -- the two differ only
+  in that stage (neither has the Decoder's counters and checks, so compare them with each other);
 - ``libmav``: Auterion's compiled C++ parser (``pip install libmav``): its Python binding parses
   only inside its own UDP runtime, so it is timed on the same bytes sent to it over loopback UDP,
   with a Python callback taking ``to_dict()`` of each message (skipped if not installed).
@@ -283,6 +285,54 @@ def run_numba(pkts: list[bytes], key: bytes | None) -> int:
     return n
 
 
+def run_struct_minimal(pkts: list[bytes], key: bytes | None) -> int:
+    """The ``numba`` candidate's loop with the framing and CRC in Python (fastcrc): the two differ only
+    in that stage (neither counts, checks sysids or signatures as the Decoder does)."""
+    from bridge.decode import _crc16, _plans, dialect
+
+    m = dialect()
+    plans = _plans(m)
+    parser = m.MAVLink(None, 255, 190)
+    Header = m.MAVLink_header
+    n = 0
+    for d in pkts:
+        i, L = 0, len(d)
+        mv = memoryview(d)
+        while i < L:
+            b = d[i]
+            if b != 0xFD and b != 0xFE:
+                i += 1
+                while i < L and d[i] != 0xFD and d[i] != 0xFE:
+                    i += 1
+                continue
+            if L - i < 3:
+                break
+            mlen = d[i + 1]
+            flen = mlen + ((25 if d[i + 2] & 1 else 12) if b == 0xFD else 8)
+            if L - i < flen:
+                break
+            start, i = i, i + flen
+            plan = plans.get(d[start + 7] | d[start + 8] << 8 | d[start + 9] << 16) if b == 0xFD and not d[start + 2] & 0xFE else None
+            if plan is not None:
+                end = start + 10 + mlen
+                crc = d[end] | d[end + 1] << 8
+                if _crc16(plan.extra, _crc16(mv[start + 1:end])) != crc:
+                    continue
+                t = plan.unpack_from(d, start + 10) if mlen >= plan.csize else plan.unpack_from(d[start + 10:end] + plan.zeros[mlen:])
+                mbuf = bytearray(mv[start:i])
+                plan.make(t, mbuf, crc, Header(plan.msgid, d[start + 2], d[start + 3], mlen, d[start + 4], d[start + 5], d[start + 6]),
+                          end - start)
+                n += 1
+            elif b == 0xFE or not d[start + 2] & 0xFE:
+                try:
+                    msg = parser.decode(bytearray(mv[start:i]))
+                    n += not msg._type.startswith("UNKNOWN")
+                except Exception:
+                    pass
+        mv.release()
+    return n
+
+
 def run_libmav(pkts: list[bytes], key: bytes | None, timeout_s: float = 30.0) -> tuple[int, float] | None:
     """Send the packets to libmav's UDP runtime on loopback; (messages delivered to Python, seconds)."""
     try:
@@ -340,7 +390,7 @@ def run_libmav(pkts: list[bytes], key: bytes | None, timeout_s: float = 30.0) ->
 
 
 CANDIDATES = {"pymavlink": run_pymavlink, "struct": run_decoder, "pymavlink_in_decoder": lambda p, k: run_decoder(p, k, fast=False),
-              "numba": run_numba}
+              "struct_minimal": run_struct_minimal, "numba": run_numba}
 
 
 def main() -> None:
@@ -365,7 +415,7 @@ def main() -> None:
         for sig in (False, True):
             data = signed(pkts) if sig else pkts
             key = KEY if sig else None
-            names = [c for c in CANDIDATES if not (sig and c == "numba")]
+            names = [c for c in CANDIDATES if not (sig and c in ("numba", "struct_minimal"))]
             counts = {c: CANDIDATES[c](data[:200], key) for c in names}  # warm up + agreement on the accepted count
             times: dict[str, list[float]] = {c: [] for c in names}
             for r in range(rounds):

@@ -579,6 +579,9 @@ class Edge:
     replay reproduces the estimates exactly) and to every controller's
     ``handle(msg, now)``; controllers' ``tick(now)`` run at ``tick_hz``; what they
     return, ``[(sysid, msg), ...]``, is sent on the link that vehicle was heard on.
+    All links share ``identity`` (an :class:`~bridge.identity.IdentityRegistry`, roster =
+    ``gateway.cfg.sysids``) and ``signing`` (a :class:`~bridge.signing.SigningPolicy`; link k signs
+    with link id k).
     """
 
     def __init__(self, urls: Iterable[str], gateway: Gateway, *, controllers: Iterable[Any] = (), recorder: Any = None,

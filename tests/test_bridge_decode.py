@@ -256,3 +256,34 @@ def test_signed_frames_verify_and_forgeries_are_counted():
     c = dec.counters
     assert len(got) == 3 and all(g.get_signed() and g.get_link_id() == 2 for g in got)
     assert (c["drop_bad_signature"], c["drop_replayed"], c["drop_unsigned"], c["rx_signed"]) == (2, 1, 1, 3)
+
+
+def test_agrees_on_a_recording_of_the_live_sitl(tmp_path):
+    """Record what a udpin link admits from the project's SITL over loopback, then decode the recording both ways."""
+    import asyncio
+    import time
+
+    from bridge.links import open_link
+    from bridge.tlog import TlogWriter
+    from sim.sitl import SitlConfig, SitlThread
+
+    path = tmp_path / "sitl.tlog"
+
+    async def main():
+        with TlogWriter(path) as rec:
+            link = await open_link("udpin://127.0.0.1:0", recorder=rec)
+            try:
+                cfg = SitlConfig(n_vehicles=3, udp_remote_base=link.local_port, udp_remote_stride=0, udp_local_base=0,
+                                 landmarks_ned_m=((5.0, 0.0, -2.5),), peer_report_rate_hz=10.0)
+                with SitlThread(cfg):
+                    t_end = time.monotonic() + 10
+                    while link.counters["rx_ok"] < 150 and time.monotonic() < t_end:
+                        await asyncio.sleep(0.02)
+            finally:
+                link.close()
+
+    asyncio.run(asyncio.wait_for(main(), 30))
+    pkts = [pkt for _, pkt in iter_tlog(path)]
+    assert len(pkts) >= 150
+    got, dec = check_agreement(pkts, True)
+    assert {"SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "HEARTBEAT"} <= {g.get_type() for g in got}

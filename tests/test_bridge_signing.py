@@ -295,3 +295,27 @@ def test_gateway_link_and_signed_sitl_talk_and_a_signed_log_verifies_later(tmp_p
     assert n_live == 0 and n_log == len(vehicle_pkts) > 20 and n_wrong == 0
     assert live.counters["drop_stale_stream"] >= 1 and wrong.counters["drop_bad_signature"] == len(vehicle_pkts)
     assert struct.unpack("<B", bytes([recs[0][1][2] & 1]))[0] == 1  # recorded as signed frames
+
+
+# ---- flags -------------------------------------------------------------------------------------
+
+
+def test_signing_flags_are_checked_before_anything_starts(tmp_path):
+    from typer.testing import CliRunner
+
+    from bridge.cli import app
+
+    bad = _write(tmp_path, "bad.key", b"a b c\n")
+    good = _write(tmp_path, "good.key", PASS.encode())
+    r = CliRunner()
+    for args, word in [(["gateway", "udpin://127.0.0.1:0", "--signing-key-file", str(bad)], "whitespace"),
+                       (["gateway", "udpin://127.0.0.1:0", "--allow-unsigned"], "--allow-unsigned needs"),
+                       (["fly", "udpin://127.0.0.1:0", "--signing-key-file", str(tmp_path / "none.key")], "cannot read"),
+                       (["sitl", "--require-signing", "--udp-local-base", "0"], "--require-signing needs"),
+                       (["sitl", "--signing-key-file", str(bad), "--udp-local-base", "0"], "--signing-key-file")]:
+        res = r.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert word in " ".join(res.output.split()), (args, res.output)
+    res = r.invoke(app, ["sitl", "-n", "1", "--udp-local-base", "0", "--signing-key-file", str(good), "--require-signing", "--duration", "0.3"])
+    assert res.exit_code == 0, res.output
+    assert "MAVLink 2 signing: require" in res.output
