@@ -389,6 +389,41 @@ def run_libmav(pkts: list[bytes], key: bytes | None, timeout_s: float = 30.0) ->
         s.close()
 
 
+def profile() -> dict:
+    """Where the fast path's time goes for one GLOBAL_POSITION_INT and one SWARM_PEER_REPORT datagram:
+    µs of CPU per call of each stage (timeit, best of 5, process time), next to the whole ``feed`` and
+    pymavlink's ``parse_buffer`` of the same bytes."""
+    import timeit
+
+    from bridge.decode import Decoder, _crc16, _plans, dialect
+
+    m = dialect()
+    plans = _plans(m)
+    enc = m.MAVLink(None, 1, 1)
+    frames = {"GLOBAL_POSITION_INT": bytes(m.MAVLink_global_position_int_message(1, 473977420, 85455940, 488000, 2500, 1, 2, 3, 9000).pack(enc)),
+              "SWARM_PEER_REPORT": bytes(m.MAVLink_swarm_peer_report_message(5, 0, 0, 1, 16, list(range(16)), [1.5] * 16, [2.5] * 16,
+                                                                              [-0.5] * 16).pack(enc))}
+
+    def us(f, n: int = 20000) -> float:
+        return round(min(timeit.repeat(f, number=n, repeat=5, timer=time.process_time)) / n * 1e6, 3)
+
+    out = {}
+    for name, fr in frames.items():
+        plan = plans[fr[7] | fr[8] << 8 | fr[9] << 16]
+        mlen, end = fr[1], 10 + fr[1]
+        mv = memoryview(fr)
+        t = plan.unpack_from(fr[10:end] + plan.zeros[mlen:])
+        mb = bytearray(fr)
+        dec = Decoder()
+        p = m.MAVLink(None, 255, 190)
+        p.robust_parsing = True
+        out[name] = {"feed_total": us(lambda: dec.feed(fr, True)), "pymavlink_parse_buffer": us(lambda: p.parse_buffer(fr)),
+                     "call_overhead_empty_feed": us(lambda: dec.feed(b"", True)), "crc": us(lambda: _crc16(plan.extra, _crc16(mv[1:end]))),
+                     "unpack": us(lambda: plan.unpack_from(fr[10:end] + plan.zeros[mlen:])), "build_object": us(lambda: plan.make(t, mb, 5, None, end)),
+                     "header_object": us(lambda: m.MAVLink_header(33, 0, 0, mlen, 1, 1, 1)), "frame_copy": us(lambda: bytearray(mv[0:len(fr)]))}
+    return out
+
+
 CANDIDATES = {"pymavlink": run_pymavlink, "struct": run_decoder, "pymavlink_in_decoder": lambda p, k: run_decoder(p, k, fast=False),
               "struct_minimal": run_struct_minimal, "numba": run_numba}
 
@@ -397,7 +432,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer packets and rounds")
     ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 5 quick, 11 full)")
+    ap.add_argument("--profile", action="store_true", help="only the per-stage profile of the fast path (one JSON line)")
     args = ap.parse_args()
+    if args.profile:
+        print(json.dumps({"bench": "decode_profile", "unit": "us of CPU per call (best of 5)", "results": profile()}))
+        return
     rounds = args.rounds or (5 if args.quick else 11)
     secs = 0.5 if args.quick else 2.0
     try:
