@@ -287,3 +287,12 @@ def test_agrees_on_a_recording_of_the_live_sitl(tmp_path):
     assert len(pkts) >= 150
     got, dec = check_agreement(pkts, True)
     assert {"SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "HEARTBEAT"} <= {g.get_type() for g in got}
+
+
+def test_nonfinite_fields_names_the_nan_fields():
+    from bridge.decode import nonfinite_fields
+
+    home = m.MAVLink_home_position_message(1, 2, 3, 0.0, math.inf, 0.0, [math.nan] * 4, 0.0, 0.0, 0.0)
+    assert nonfinite_fields(home) == ("y", "q")
+    assert nonfinite_fields(home, names=("latitude", "x")) == ()
+    assert nonfinite_fields(m.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)) == ()
