@@ -411,8 +411,8 @@ class Link:
 
 async def open_link(url: str, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
                     recorder: Any = None, timeout_s: float = 5.0, tlog_speed: float = 1.0, signing: SigningPolicy | None = None,
-                    identity: IdentityRegistry | None = None, link_id: int = 0) -> Link:
+                    identity: IdentityRegistry | None = None, link_id: int = 0, tlog_link_bits: bool = True) -> Link:
     """Parse ``url`` and open it (see :class:`Link`)."""
     link = Link(parse_url(url), on_message, allowed_sysids=allowed_sysids, recorder=recorder, tlog_speed=tlog_speed,
-                signing=signing, identity=identity, link_id=link_id)
+                signing=signing, identity=identity, link_id=link_id, tlog_link_bits=tlog_link_bits)
     return await link.open(timeout_s)
