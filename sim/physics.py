@@ -15,9 +15,29 @@ same two functions, so their motion is identical.
 
 Defaults are mpe2's: ``DT = 0.1``, ``DAMPING = 0.25``, ``CONTACT_FORCE = 100``,
 ``CONTACT_MARGIN = 1e-3``, mass 1.
+
+Multirotor dynamics (``dynamics="multirotor"`` in ``sim.make_env``): the action is a
+horizontal velocity setpoint in m/s, tracked the way a flight controller's velocity loop
+in guided/offboard mode does, by :func:`velocity_loop` with the parameters of one frozen
+:class:`MultirotorConfig` (defaults from ArduCopter/PX4, sources in docs/sim.md). The
+continuous-time model, per vehicle::
+
+    v_sp' = v_sp * min(1, max_speed / |v_sp|)                      (speed cap)
+    dv/dt = (v_sp' - v) / tau, its norm capped at max_accel          (first order, accel limit)
+    dp/dt = v
+
+:func:`velocity_loop` integrates it *exactly* over a step with a constant setpoint, so
+stepping 0.1 s once or 0.02 s five times gives the same state (to float rounding): the
+batched env (one step per 0.1 s control period) and a simulator stepping its physics
+faster with the same setpoint sequence agree by construction.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -40,9 +60,11 @@ __all__ = [
     "DAMPING",
     "DT",
     "MASS",
+    "MultirotorConfig",
     "contact_forces",
     "integrate",
     "pairwise_delta",
+    "velocity_loop",
 ]
 
 
@@ -177,3 +199,107 @@ def pairwise_delta(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     dr = torch.view_as_real(delta)
     dist = (dr[..., 0].square() + dr[..., 1].square()).sqrt()
     return delta, dist
+
+
+# ---- multirotor velocity loop ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MultirotorConfig:
+    """Parameters of the multirotor dynamics (velocity setpoints tracked by a flight
+    controller's velocity loop). Sources of the defaults: docs/sim.md ("Multirotor dynamics").
+    Bad values raise ``ValueError`` naming the field; :meth:`from_dict` rejects unknown keys."""
+
+    tau_s: float = 0.5
+    """Time constant of the first-order velocity response, s (1 / velocity P gain:
+    ArduCopter PSC_NE_VEL_P = 2.0 -> 0.5 s; PX4 MPC_XY_VEL_P_ACC = 1.8 -> 0.56 s)."""
+    max_accel_m_s2: float = 2.5
+    """Horizontal acceleration limit, m/s^2 (ArduCopter WPNAV_ACCEL = 250 cm/s^2, which guided
+    velocity control uses; PX4 MPC_ACC_HOR = 3)."""
+    max_speed_m_s: float = 5.0
+    """Horizontal speed cap applied to the setpoint, m/s; also the bound of the continuous
+    action box (PX4 MPC_XY_CRUISE = 5; below WPNAV_SPEED = 10 and MPC_XY_VEL_MAX = 12)."""
+    control_dt_s: float = 0.1
+    """Control period: one env step = one setpoint held this long (the bridge's
+    FlyConfig.policy_rate_hz = 10 Hz)."""
+    world_scale_m: float = 10.0
+    """Metres per scenario unit (the bridge's and the SITL's ``world_scale_m``): the
+    scenario's positions, sizes, rewards and observations stay in scenario units."""
+
+    def __post_init__(self) -> None:
+        from sim.checks import check_number
+
+        for f in dataclasses.fields(self):
+            check_number(f"MultirotorConfig.{f.name}", getattr(self, f.name), 0.0, low_open=True)
+        for name, hi in (("tau_s", 60.0), ("max_accel_m_s2", 1e3), ("max_speed_m_s", 1e3), ("control_dt_s", 60.0),
+                         ("world_scale_m", 1e6)):
+            check_number(f"MultirotorConfig.{name}", getattr(self, name), high=hi)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None) -> "MultirotorConfig":
+        """Build from a mapping of field values (numbers); unknown keys are a ``ValueError``."""
+        values = dict(values or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"MultirotorConfig: unknown field(s) {unknown}; valid fields: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def velocity_loop(
+    pos: Tensor,
+    vel: Tensor,
+    setpoint: Tensor,
+    cfg: MultirotorConfig | None = None,
+    *,
+    dt_s: float | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Track a velocity setpoint for ``dt_s`` seconds, exactly (see the module docstring).
+
+    With ``e = v_sp' - v`` (capped setpoint minus velocity) the velocity moves along the
+    straight line to the setpoint: while ``|e| > max_accel * tau`` at the acceleration limit
+    (``|e|`` falls at ``max_accel``), then exponentially (``|e|`` decays with ``tau``).
+    Position integrates the velocity in closed form. Because the solution is exact for a
+    setpoint held constant over the step, ``k`` steps of ``dt / k`` equal one step of ``dt``.
+    The law is rotation invariant, so any horizontal frame works (the env passes (east,
+    north), a NED simulator may pass (north, east)); ``|v|`` never exceeds
+    ``max(|v_0|, max_speed)`` and ``|dv| <= max_accel * dt``.
+
+    Args:
+        pos: ``(*batch, d)`` positions, m (d = 2 for the horizontal plane).
+        vel: ``(*batch, d)`` velocities, m/s.
+        setpoint: ``(*batch, d)`` commanded velocities, m/s (finite; capped at ``max_speed_m_s``).
+        cfg: the loop's parameters (default :class:`MultirotorConfig()`).
+        dt_s: step length, s (default ``cfg.control_dt_s``), > 0.
+
+    Returns:
+        ``(new_pos, new_vel)``, both ``(*batch, d)``; inputs are not modified.
+    """
+    cfg = cfg or _DEFAULT_MULTIROTOR
+    if pos.shape != vel.shape or pos.shape != setpoint.shape:
+        raise ValueError(f"pos, vel and setpoint must have the same shape, got {tuple(pos.shape)}, {tuple(vel.shape)}, {tuple(setpoint.shape)}")
+    dt = cfg.control_dt_s if dt_s is None else dt_s
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt_s must be a finite number > 0, got {dt_s!r}")
+    tau, acc, vmax = cfg.tau_s, cfg.max_accel_m_s2, cfg.max_speed_m_s
+    sp_norm = torch.linalg.vector_norm(setpoint, dim=-1, keepdim=True)
+    sp = setpoint * torch.clamp(vmax / torch.clamp(sp_norm, min=1e-30), max=1.0)
+    d0 = sp - vel
+    e0 = torch.linalg.vector_norm(d0, dim=-1, keepdim=True)  # (*batch, 1)
+    moving = e0 > 0
+    u = torch.where(moving, d0 / torch.where(moving, e0, torch.ones_like(e0)), torch.zeros_like(d0))
+    t_lin = torch.clamp(e0 / acc - tau, min=0.0, max=float(dt))  # time spent at the acceleration limit
+    e_mid = e0 - acc * t_lin
+    t_exp = dt - t_lin
+    one_minus_decay = -torch.expm1(-t_exp / tau)
+    e_end = e_mid * (1.0 - one_minus_decay)
+    integral = e0 * t_lin - 0.5 * acc * t_lin * t_lin + e_mid * tau * one_minus_decay  # integral of |e| over the step
+    new_vel = sp - e_end * u
+    new_pos = pos + sp * dt - u * integral
+    return new_pos, new_vel
+
+
+_DEFAULT_MULTIROTOR = MultirotorConfig()
