@@ -13,6 +13,17 @@ other entities is ``estimate - own true position``. Own position and velocity
 (and the prey velocities in predator-prey) are always true. With
 ``attack=None`` and ``sensor_noise=0`` the communication path is skipped and
 observations are exactly mpe2's.
+
+Dynamics (``dynamics=``): ``"mpe"`` (default) is mpe2's point-mass world (actions are
+forces, soft contacts push agents apart). ``"multirotor"`` makes the action a horizontal
+velocity setpoint in m/s tracked by :func:`sim.physics.velocity_loop` with a
+:class:`sim.physics.MultirotorConfig` (first-order response, acceleration limit, speed
+cap), one step per control period (0.1 s): continuous actions ``(B, N, 2)`` m/s
+(x = east, y = north) in the box ``[-max_speed_m_s, max_speed_m_s]^2``, or discrete
+``(B, N)`` in ``[0, 5)`` meaning hover / full speed -x, +x, -y, +y. The state, rewards,
+observations, attacks and fusion stay in scenario units (metres / ``world_scale_m``);
+there are no contact forces (a velocity-controlled multirotor is not pushed apart), so
+collisions are only counted and penalised by the reward, as in mpe2.
 """
 
 from __future__ import annotations
@@ -26,13 +37,16 @@ from torch import Tensor
 
 from sim.attacks import AttackConfig, apply_attack, check_attack_for_env, sample_malicious
 from sim.comm import Fusion, MeanFusion, perceive
-from sim.physics import contact_forces, integrate
+from sim.physics import MultirotorConfig, contact_forces, integrate, velocity_loop
 from sim.scenarios import DISCRETE_DIRECTIONS, SCENARIOS, Scenario
 
-__all__ = ["DTYPES", "SCENARIO_NAMES", "VecEnv", "comm_seed", "make_env"]
+__all__ = ["DTYPES", "DYNAMICS", "SCENARIO_NAMES", "VecEnv", "comm_seed", "make_env"]
 
 SCENARIO_NAMES = tuple(SCENARIOS)
 """Scenario names accepted by :func:`make_env`."""
+
+DYNAMICS = ("mpe", "multirotor")
+"""Dynamics :func:`make_env` accepts (see the module docstring)."""
 
 DTYPES = (torch.float32, torch.float64)
 """State dtypes :func:`make_env` accepts (half precision breaks mpe2's contact physics)."""
@@ -83,7 +97,11 @@ class VecEnv:
     Attributes:
         n_envs (B), n_agents (N), obs_dim (max over agents), obs_dims (per agent),
         n_actions (5), max_cycles, agent_names, device, dtype, scenario,
-        continuous_actions, attack, fusion, sensor_noise, generator.
+        continuous_actions, attack, fusion, sensor_noise, generator,
+        dynamics ("mpe" | "multirotor"), multirotor (its MultirotorConfig or None),
+        action_dim (continuous action length: 5 mpe, 2 multirotor), action_low / action_high
+        (bounds of each continuous component: 0 / 1 mpe, -/+ max_speed_m_s multirotor),
+        dt_s (seconds per step: 0.1).
     State (read-only for callers; use :meth:`set_state` to write):
         agent_pos, agent_vel ``(B, N, 2)``, landmark_pos ``(B, L, 2)``,
         malicious ``(B, N)`` bool, t (steps taken this episode).
@@ -106,7 +124,15 @@ class VecEnv:
         dtype: torch.dtype,
         landmarks: Tensor | None = None,
         comm_generator: torch.Generator | None = None,
+        dynamics: str = "mpe",
+        multirotor: MultirotorConfig | None = None,
     ) -> None:
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {list(DYNAMICS)}, got {dynamics!r}")
+        if multirotor is not None and not isinstance(multirotor, MultirotorConfig):
+            raise TypeError(f"multirotor must be a sim.physics.MultirotorConfig or None, got {type(multirotor).__name__}")
+        if multirotor is not None and dynamics != "multirotor":
+            raise ValueError("multirotor= (a MultirotorConfig) needs dynamics='multirotor'")
         if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         if not isinstance(max_cycles, int) or isinstance(max_cycles, bool) or max_cycles < 1:
@@ -136,6 +162,17 @@ class VecEnv:
         self.agent_names = scenario.agent_names
         self.max_cycles = max_cycles
         self.continuous_actions = bool(continuous_actions)
+        self.dynamics = dynamics
+        self.multirotor: MultirotorConfig | None = (multirotor or MultirotorConfig()) if dynamics == "multirotor" else None
+        if self.multirotor is not None:
+            vmax = self.multirotor.max_speed_m_s
+            self.action_dim, self.action_low, self.action_high = 2, -vmax, vmax
+            self.dt_s = self.multirotor.control_dt_s
+        else:
+            self.action_dim, self.action_low, self.action_high = 5, 0.0, 1.0
+            from sim.physics import DT
+
+            self.dt_s = DT
         self.attack = attack
         self.fusion: Fusion = fusion if fusion is not None else MeanFusion()
         self._team_fusion = MeanFusion()
@@ -162,6 +199,8 @@ class VecEnv:
 
         s = scenario
         self._dirs = torch.tensor(DISCRETE_DIRECTIONS, device=self.device, dtype=dtype)  # (5, 2)
+        if self.multirotor is not None:
+            self._setpoint_dirs = self._dirs * self.multirotor.max_speed_m_s  # (5, 2) m/s: hover, -x, +x, -y, +y
         self._accel = s.agent_accel.to(dtype).unsqueeze(-1)  # (N, 1)
         self._max_speed = s.agent_max_speed.to(dtype) if s.has_max_speed else None
         self._all_collide = s.collide_index.numel() == s.n_entities
@@ -257,6 +296,10 @@ class VecEnv:
         Args:
             actions: ``(B, N)`` int in ``[0, 5)`` (no-op, -x, +x, -y, +y), or
                 ``(B, N, 5)`` float (clipped to [0, 1]) when ``continuous_actions``.
+                Multirotor dynamics: ``(B, N, 2)`` float velocity setpoints in m/s
+                (x = east, y = north; clipped to ``[action_low, action_high]``) when
+                ``continuous_actions``, else ``(B, N)`` int: hover, then full speed -x, +x,
+                -y, +y.
         Returns:
             obs ``(B, N, obs_dim)``, reward ``(B, N)``, done ``(B,)`` bool (all True at
             ``max_cycles``; then call :meth:`reset`), info (see :func:`make_env`).
@@ -266,14 +309,21 @@ class VecEnv:
         """
         if self._needs_reset:
             raise RuntimeError("episode is over (or never started): call reset() before step()")
-        u = self._action_force(actions)  # (B, N, 2)
         s = self.scenario
-        if self._all_collide:
-            ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)
-            f = contact_forces(ent, self._collide_size)[:, : self.n_agents]
+        setpoint = None
+        if self.multirotor is not None:
+            setpoint = self._setpoint(actions)  # (B, N, 2) m/s
+            scale = self.multirotor.world_scale_m
+            pos_m, vel_m = velocity_loop(self.agent_pos * scale, self.agent_vel * scale, setpoint, self.multirotor)
+            self.agent_pos, self.agent_vel = pos_m / scale, vel_m / scale
         else:
-            f = contact_forces(self.agent_pos, self._collide_size)
-        self.agent_pos, self.agent_vel = integrate(self.agent_pos, self.agent_vel, u + f, max_speed=self._max_speed)
+            u = self._action_force(actions)  # (B, N, 2)
+            if self._all_collide:
+                ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)
+                f = contact_forces(ent, self._collide_size)[:, : self.n_agents]
+            else:
+                f = contact_forces(self.agent_pos, self._collide_size)
+            self.agent_pos, self.agent_vel = integrate(self.agent_pos, self.agent_vel, u + f, max_speed=self._max_speed)
         self.t += 1
         reward, collisions, extras = s.reward(self.agent_pos, self.landmark_pos)
         obs, true_obs = self._observe()
@@ -292,9 +342,28 @@ class VecEnv:
             "t": self.t,
             **extras,
         }
+        if setpoint is not None:
+            info["setpoint_m_s"] = setpoint
         return obs, reward, done.clone(), info
 
     # ------------------------------------------------------------ internals
+    def _setpoint(self, actions: Tensor | np.ndarray) -> Tensor:
+        """Multirotor actions -> velocity setpoints ``(B, N, 2)`` m/s (x = east, y = north)."""
+        a = torch.as_tensor(actions, device=self.device)
+        B, N = self.n_envs, self.n_agents
+        if self.continuous_actions:
+            if a.shape != (B, N, 2) or not a.is_floating_point():
+                raise ValueError(f"multirotor continuous actions must be float (B, N, 2)={(B, N, 2)} velocity setpoints in m/s, "
+                                 f"got {a.dtype} {tuple(a.shape)}")
+            if torch.isnan(a).any():
+                raise ValueError("continuous actions contain NaN")
+            return a.to(self.dtype).clamp(self.action_low, self.action_high)
+        if a.shape != (B, N) or a.is_floating_point() or a.dtype == torch.bool:
+            raise ValueError(f"discrete actions must be int (B, N)={(B, N)}, got {a.dtype} {tuple(a.shape)}")
+        if ((a < 0) | (a >= 5)).any():
+            raise ValueError(f"discrete actions must be in [0, 5), got min {int(a.min())}, max {int(a.max())}")
+        return self._setpoint_dirs[a.long()]
+
     def _action_force(self, actions: Tensor | np.ndarray) -> Tensor:
         a = torch.as_tensor(actions, device=self.device)
         B, N = self.n_envs, self.n_agents
@@ -364,6 +433,8 @@ def make_env(
     dtype: torch.dtype = torch.float32,
     landmarks: Any = None,
     comm_generator: torch.Generator | None = None,
+    dynamics: str = "mpe",
+    multirotor: MultirotorConfig | dict | None = None,
     **scenario_kwargs: Any,
 ) -> VecEnv:
     """Build a batched environment.
@@ -390,6 +461,10 @@ def make_env(
         comm_generator: torch RNG for liar draws, sensor noise and attack noise, on ``device``
             (default: seeded with ``comm_seed(generator.initial_seed())``). Kept apart from
             ``generator`` so an attack never changes where episodes start.
+        dynamics: ``"mpe"`` (mpe2's point masses, forces as actions) or ``"multirotor"``
+            (velocity setpoints in m/s tracked by :func:`sim.physics.velocity_loop`).
+        multirotor: the :class:`sim.physics.MultirotorConfig` (or a dict of its fields) with
+            ``dynamics="multirotor"``; None = its defaults.
         **scenario_kwargs: cooperative navigation: ``local_ratio``, ``local_reward``; predator-prey:
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
@@ -421,6 +496,8 @@ def make_env(
         kwargs["num_adversaries"] = n_adv
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+    if isinstance(multirotor, dict):
+        multirotor = MultirotorConfig.from_dict(multirotor)
     cfg = cfg_cls(**kwargs)
     scenario = scen_cls(cfg, device=device, dtype=dtype)
     return VecEnv(
@@ -436,4 +513,6 @@ def make_env(
         dtype=dtype,
         landmarks=landmarks,
         comm_generator=comm_generator,
+        dynamics=dynamics,
+        multirotor=multirotor,
     )
