@@ -5,7 +5,8 @@
 - :class:`RolloutBuffer` — on-policy storage ``(T, B, ...)`` for A2C.
 
 Field shapes (C = capacity, N = agents, D = obs_dim):
-``obs (C, N, D)`` float32, ``actions (C, N)`` int64, ``rewards (C, N)``,
+``obs (C, N, D)`` float32, ``actions (C, N)`` int64 (or ``(C, N, A)`` float32 with
+``action_dim=A``: continuous actions), ``rewards (C, N)``,
 ``next_obs (C, N, D)``, ``dones (C,)`` the *terminal* flags (1 = do not bootstrap
 from ``next_obs``; a time-limit end is not terminal, see :mod:`agents.learners.common`).
 """
@@ -23,7 +24,7 @@ class Batch:
     """A sampled minibatch; S = batch size."""
 
     obs: Tensor  # (S, N, D)
-    actions: Tensor  # (S, N) int64
+    actions: Tensor  # (S, N) int64, or (S, N, A) float32 (continuous)
     rewards: Tensor  # (S, N)
     next_obs: Tensor  # (S, N, D)
     dones: Tensor  # (S,) float 0/1, terminal (no bootstrap)
@@ -32,15 +33,22 @@ class Batch:
 class ReplayBuffer:
     """Circular replay memory of ``capacity`` transitions of an N-agent team."""
 
-    def __init__(self, capacity: int, n_agents: int, obs_dim: int, *, device: str | torch.device = "cpu") -> None:
+    def __init__(self, capacity: int, n_agents: int, obs_dim: int, *, device: str | torch.device = "cpu",
+                 action_dim: int | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"ReplayBuffer: capacity must be >= 1, got {capacity}")
+        if action_dim is not None and action_dim < 1:
+            raise ValueError(f"ReplayBuffer: action_dim must be >= 1 or None, got {action_dim}")
         self.capacity, self.n_agents, self.obs_dim = capacity, n_agents, obs_dim
+        self.action_dim = action_dim
         self.device = torch.device(device)
         kw = {"device": self.device}
         self.obs = torch.zeros(capacity, n_agents, obs_dim, **kw)
         self.next_obs = torch.zeros(capacity, n_agents, obs_dim, **kw)
-        self.actions = torch.zeros(capacity, n_agents, dtype=torch.int64, **kw)
+        if action_dim is None:
+            self.actions = torch.zeros(capacity, n_agents, dtype=torch.int64, **kw)
+        else:
+            self.actions = torch.zeros(capacity, n_agents, action_dim, dtype=torch.float32, **kw)
         self.rewards = torch.zeros(capacity, n_agents, **kw)
         self.dones = torch.zeros(capacity, **kw)
         self.pos = 0
@@ -51,7 +59,8 @@ class ReplayBuffer:
         return self.size
 
     def add(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor) -> int:
-        """Store B transitions: obs/next_obs ``(B, N, D)``, actions/rewards ``(B, N)``, dones ``(B,)``.
+        """Store B transitions: obs/next_obs ``(B, N, D)``, actions/rewards ``(B, N)`` (continuous
+        actions ``(B, N, A)``), dones ``(B,)``.
 
         Rows with a non-finite value are dropped and counted in ``dropped``.
         Returns the number stored.
@@ -60,15 +69,19 @@ class ReplayBuffer:
         expect = (b, self.n_agents, self.obs_dim)
         if tuple(obs.shape) != expect or tuple(next_obs.shape) != expect:
             raise ValueError(f"ReplayBuffer.add: obs/next_obs must be {expect}, got {tuple(obs.shape)}, {tuple(next_obs.shape)}")
-        if tuple(actions.shape) != (b, self.n_agents) or tuple(rewards.shape) != (b, self.n_agents):
+        act_shape = (b, self.n_agents) if self.action_dim is None else (b, self.n_agents, self.action_dim)
+        if tuple(actions.shape) != act_shape or tuple(rewards.shape) != (b, self.n_agents):
             raise ValueError(
-                f"ReplayBuffer.add: actions/rewards must be {(b, self.n_agents)}, got {tuple(actions.shape)}, {tuple(rewards.shape)}"
+                f"ReplayBuffer.add: actions must be {act_shape} and rewards {(b, self.n_agents)}, "
+                f"got {tuple(actions.shape)}, {tuple(rewards.shape)}"
             )
         ok = (
             torch.isfinite(obs).flatten(1).all(1)
             & torch.isfinite(next_obs).flatten(1).all(1)
             & torch.isfinite(rewards).all(1)
         )
+        if self.action_dim is not None:
+            ok = ok & torch.isfinite(actions).flatten(1).all(1)
         if not bool(ok.all()):
             self.dropped += int((~ok).sum())
             obs, actions, rewards, next_obs, dones = obs[ok], actions[ok], rewards[ok], next_obs[ok], dones[ok]
@@ -81,7 +94,7 @@ class ReplayBuffer:
         idx = (self.pos + torch.arange(b, device=self.device)) % self.capacity
         self.obs[idx] = obs.to(self.device, torch.float32)
         self.next_obs[idx] = next_obs.to(self.device, torch.float32)
-        self.actions[idx] = actions.to(self.device, torch.int64)
+        self.actions[idx] = actions.to(self.device, self.actions.dtype)
         self.rewards[idx] = rewards.to(self.device, torch.float32)
         self.dones[idx] = dones.to(self.device, torch.float32)
         self.pos = (self.pos + b) % self.capacity

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from agents.learners.a2c import A2C, A2CConfig
-from agents.learners.common import Learner, config_from_dict
+from agents.learners.common import DISCRETE5, ActionSpace, Learner, config_from_dict
 from agents.learners.ddpg import DDPG, DDPGConfig
 from agents.learners.maddpg import MADDPG
 from agents.learners.resilient import Resilient, ResilientConfig
@@ -40,12 +40,21 @@ def make_learner(
     n_envs: int = 1,
     generator: torch.Generator | None = None,
     device: str | torch.device = "cpu",
+    actions: ActionSpace | None = None,
 ) -> Learner:
-    """Build learner ``algo`` with hyper-parameter overrides ``params`` (unknown keys are errors)."""
+    """Build learner ``algo`` with hyper-parameter overrides ``params`` (unknown keys are errors).
+
+    ``actions``: the :class:`ActionSpace` (default mpe2's 5 discrete actions); continuous
+    actions work with ddpg, maddpg and resilient, not a2c."""
     cls = _cls(algo)
     cfg = config_from_dict(cls.Config, params, what=f"{algo} params")
-    return cls(n_agents, obs_dim, cfg, n_envs=n_envs, generator=generator, device=device)
+    return cls(n_agents, obs_dim, cfg, n_envs=n_envs, generator=generator, device=device, actions=actions)
 
 
-__all__ = ["A2C", "A2CConfig", "ALGOS", "DDPG", "DDPGConfig", "Learner", "MADDPG", "Resilient", "ResilientConfig",
-           "config_class", "make_learner"]
+def supports_continuous(algo: str) -> bool:
+    """Whether learner ``algo`` can act with continuous actions (the DDPG family)."""
+    return _cls(algo).supports_continuous
+
+
+__all__ = ["A2C", "A2CConfig", "ALGOS", "DDPG", "DDPGConfig", "DISCRETE5", "ActionSpace", "Learner", "MADDPG", "Resilient",
+           "ResilientConfig", "config_class", "make_learner", "supports_continuous"]

@@ -84,10 +84,13 @@ class A2C(Learner):
     """Synchronous advantage actor-critic over B envs, N agents."""
 
     algo = "a2c"
+    supports_continuous = False
     Config = A2CConfig
 
     def __init__(self, n_agents: int, obs_dim: int, cfg: A2CConfig | None = None, **kw) -> None:
         super().__init__(n_agents, obs_dim, **kw)
+        if self.continuous:
+            raise ValueError("a2c supports discrete actions only (multirotor dynamics: actions='discrete', the setpoint directions)")
         self.cfg = cfg = cfg or A2CConfig()
         g, dev = self.generator, self.device
         self.actor = AgentMLP(n_agents, obs_dim, self.n_actions, hidden=cfg.hidden, n_layers=cfg.n_layers,

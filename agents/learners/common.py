@@ -2,7 +2,8 @@
 explicit generator, Polyak averaging, guarded optimiser steps and config parsing.
 
 Every learner acts on a team of N agents over B batched environments:
-``act(obs (B, N, D), explore) -> actions (B, N) int64`` and
+``act(obs (B, N, D), explore) -> actions (B, N) int64`` (discrete; with a continuous
+:class:`ActionSpace`, ``(B, N, A)`` float in ``[-high, high]``) and
 ``observe(obs, actions, rewards, next_obs, dones, terminated=None) -> {metric: value}``
 (the losses of any update that step triggered; empty when none ran).
 
@@ -28,6 +29,45 @@ from torch import Tensor, nn
 from agents.networks import AgentMLP
 
 N_ACTIONS = 5  # mpe2 discrete: no-op, -x, +x, -y, +y
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionSpace:
+    """What a learner's actions are: ``discrete`` (``n`` choices, int64 ``(B, N)``) or
+    ``continuous`` (``dim`` floats per agent in ``[-high, high]``, ``(B, N, dim)``; the
+    multirotor velocity setpoints: dim 2, high = max_speed_m_s in m/s).
+
+    Continuous actors output ``high * tanh(logits)``; their critics see ``action / high``.
+    """
+
+    kind: str = "discrete"
+    """``"discrete"`` or ``"continuous"``."""
+    n: int = N_ACTIONS
+    """Discrete: number of actions."""
+    dim: int = 2
+    """Continuous: action components per agent."""
+    high: float = 1.0
+    """Continuous: symmetric bound of every component (env units, e.g. m/s)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("discrete", "continuous"):
+            raise ValueError(f"ActionSpace.kind must be 'discrete' or 'continuous', got {self.kind!r}")
+        if self.n < 1 or self.dim < 1:
+            raise ValueError(f"ActionSpace.n and .dim must be >= 1, got {self.n}, {self.dim}")
+        if not (self.high > 0 and self.high < float("inf")):
+            raise ValueError(f"ActionSpace.high must be a finite number > 0, got {self.high}")
+
+    @property
+    def continuous(self) -> bool:
+        return self.kind == "continuous"
+
+    @property
+    def width(self) -> int:
+        """Length of the action vector a critic sees: one-hot ``n`` or ``dim``."""
+        return self.dim if self.continuous else self.n
+
+
+DISCRETE5 = ActionSpace()
 
 
 def config_from_dict(cls: type, values: dict[str, Any] | None, *, what: str | None = None):
@@ -188,18 +228,26 @@ class Learner:
     """
 
     algo: str = "?"
+    supports_continuous: bool = False
+    """Whether the learner can act with a continuous :class:`ActionSpace`."""
     actor: AgentMLP
 
     def __init__(self, n_agents: int, obs_dim: int, *, n_actions: int = N_ACTIONS, n_envs: int = 1,
-                 generator: torch.Generator | None = None, device: str | torch.device = "cpu") -> None:
-        self.n_agents, self.obs_dim, self.n_actions, self.n_envs = n_agents, obs_dim, n_actions, n_envs
+                 generator: torch.Generator | None = None, device: str | torch.device = "cpu",
+                 actions: ActionSpace | None = None) -> None:
+        self.actions = actions if actions is not None else ActionSpace(n=n_actions)
+        if not isinstance(self.actions, ActionSpace):
+            raise TypeError(f"actions must be an ActionSpace, got {type(self.actions).__name__}")
+        self.continuous = self.actions.continuous
+        self.n_agents, self.obs_dim, self.n_envs = n_agents, obs_dim, n_envs
+        self.n_actions = self.actions.width  # actor outputs per agent: logits (discrete) or components (continuous)
         self.device = torch.device(device)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.n_updates = 0
         self.skipped_updates = 0  # updates refused because of non-finite losses/gradients
 
     def act(self, obs: Tensor, explore: bool = True) -> Tensor:  # pragma: no cover - interface
-        """obs ``(B, N, D)`` -> actions ``(B, N)`` int64."""
+        """obs ``(B, N, D)`` -> actions ``(B, N)`` int64 (continuous: ``(B, N, A)`` float)."""
         raise NotImplementedError
 
     def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
@@ -214,5 +262,9 @@ class Learner:
 
     @torch.no_grad()
     def greedy(self, obs: Tensor) -> Tensor:
-        """Deterministic policy: argmax of the actor's logits, ``(B, N)``."""
-        return self.actor(obs.to(self.device)).argmax(-1)
+        """Deterministic policy: argmax of the actor's logits, ``(B, N)`` (continuous:
+        ``high * tanh(actor(obs))``, ``(B, N, A)``)."""
+        out = self.actor(obs.to(self.device))
+        if self.continuous:
+            return self.actions.high * torch.tanh(out)
+        return out.argmax(-1)

@@ -1,4 +1,4 @@
-"""DDPG for a team of discrete-action agents (independent learners, Lillicrap et al. [37]).
+"""DDPG for a team of agents (independent learners, Lillicrap et al. [37]), discrete or continuous actions.
 
 Each agent i has a deterministic actor ``pi_i(o_i) -> logits`` (relaxed to a
 one-hot action with Gumbel-softmax, straight-through) and its own critic
@@ -14,6 +14,12 @@ through their end, as in openai/maddpg.)
     L_Q   = mean_i (Q_i(o_i, a_i) - y_i)^2                  (eq. 3-4 of the paper)
     L_pi  = -mean_i Q_i(o_i, gumbel_softmax(pi_i(o_i))) + reg * mean(logits^2)
     theta' <- (1 - tau) theta' + tau theta                 (Polyak targets)
+
+Continuous actions (``ActionSpace(kind="continuous", dim, high)``, e.g. the multirotor
+velocity setpoints): the actor is ``a = high * tanh(pi_i(o_i))`` (the original DDPG),
+exploration adds Gaussian noise ``N(0, (noise_std * high)^2)`` clipped to the bounds,
+the critics see ``a / high``, the target uses ``tanh(pi'_i(o'_i))`` and the actor loss is
+``-mean_i Q_i(o_i, tanh(pi_i(o_i))) + reg * mean(pre-tanh^2)``.
 
 :mod:`agents.learners.maddpg` changes only what the critic sees (every agent's
 observation and action); everything else is this file.
@@ -69,11 +75,13 @@ class DDPGConfig:
     actor_reg: float = 1e-3
     """Weight of the squared-logit penalty on the actor (keeps logits bounded)."""
     gumbel_tau: float = 1.0
-    """Temperature of the Gumbel-softmax relaxation in the actor loss."""
+    """Temperature of the Gumbel-softmax relaxation in the actor loss (discrete actions)."""
+    noise_std: float = 0.2
+    """Continuous actions: std of the Gaussian exploration noise, as a fraction of the action bound."""
 
     def __post_init__(self) -> None:
         check_positive(self, "lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every", "hidden", "gumbel_tau")
-        check_positive(self, "learning_starts", "max_grad_norm", "actor_reg", "n_layers", allow_zero=True)
+        check_positive(self, "learning_starts", "max_grad_norm", "actor_reg", "n_layers", "noise_std", allow_zero=True)
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"{type(self).__name__}.gamma must be in [0, 1], got {self.gamma}")
         if self.tau > 1.0:
@@ -81,9 +89,10 @@ class DDPGConfig:
 
 
 class DDPG(Learner):
-    """Independent DDPG learners for N agents with discrete actions."""
+    """Independent DDPG learners for N agents (discrete or continuous actions)."""
 
     algo = "ddpg"
+    supports_continuous = True
     centralized_critic = False
     Config = DDPGConfig
 
@@ -98,7 +107,7 @@ class DDPG(Learner):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self._actor_params, self._critic_params = list(self.actor.parameters()), list(self.critic.parameters())
-        self.buffer = ReplayBuffer(cfg.buffer_size, N, obs_dim, device=dev)
+        self.buffer = ReplayBuffer(cfg.buffer_size, N, obs_dim, device=dev, action_dim=A if self.continuous else None)
         self._since_update = 0
         self._eye = torch.eye(N, device=dev)
 
@@ -118,9 +127,17 @@ class DDPG(Learner):
     # --- acting -----------------------------------------------------------------
     @torch.no_grad()
     def act(self, obs: Tensor, explore: bool = True) -> Tensor:
-        """obs ``(B, N, D)`` -> actions ``(B, N)`` int64; exploring = sampling from the logits."""
-        logits = self.actor(obs.to(self.device))
-        return sample_actions(logits, self.generator) if explore else logits.argmax(-1)
+        """obs ``(B, N, D)`` -> actions ``(B, N)`` int64; exploring = sampling from the logits.
+        Continuous: ``(B, N, A)`` = ``high * tanh(actor)``, plus clipped Gaussian noise when exploring."""
+        out = self.actor(obs.to(self.device))
+        if self.continuous:
+            high = self.actions.high
+            a = high * torch.tanh(out)
+            if explore and self.cfg.noise_std > 0:
+                noise = torch.randn(a.shape, generator=self.generator).to(a.device)
+                a = (a + self.cfg.noise_std * high * noise).clamp(-high, high)
+            return a
+        return sample_actions(out, self.generator) if explore else out.argmax(-1)
 
     # --- learning ---------------------------------------------------------------
     def observe(self, obs: Tensor, actions: Tensor, rewards: Tensor, next_obs: Tensor, dones: Tensor,
@@ -146,9 +163,15 @@ class DDPG(Learner):
         weights), then the Polyak step of the targets."""
         cfg, A = self.cfg, self.n_actions
         b = self.buffer.sample(cfg.batch_size, self.generator)
-        act = torch.nn.functional.one_hot(b.actions, A).float()  # (S, N, A)
+        if self.continuous:
+            act = b.actions / self.actions.high  # (S, N, A) in [-1, 1]
+        else:
+            act = torch.nn.functional.one_hot(b.actions, A).float()  # (S, N, A)
         with torch.no_grad():
-            next_a = torch.nn.functional.one_hot(self.target_actor(b.next_obs).argmax(-1), A).float()
+            if self.continuous:
+                next_a = torch.tanh(self.target_actor(b.next_obs))
+            else:
+                next_a = torch.nn.functional.one_hot(self.target_actor(b.next_obs).argmax(-1), A).float()
             x, sh = self.critic_input(b.next_obs, next_a, next_a)
             q_next = self.target_critic(x, shared=sh).squeeze(-1)  # (S, N)
             y = b.rewards + cfg.gamma * (1.0 - b.dones).unsqueeze(-1) * q_next
@@ -157,8 +180,11 @@ class DDPG(Learner):
         q = self.critic(x, shared_proj=proj).squeeze(-1)
         critic_loss = torch.mean((q - y) ** 2)
 
-        logits = self.actor(b.obs)  # (S, N, A)
-        pi = gumbel_softmax(logits, tau=cfg.gumbel_tau, hard=True, generator=self.generator)
+        logits = self.actor(b.obs)  # (S, N, A): logits, or pre-tanh actions when continuous
+        if self.continuous:
+            pi = torch.tanh(logits)
+        else:
+            pi = gumbel_softmax(logits, tau=cfg.gumbel_tau, hard=True, generator=self.generator)
         x_pi, _ = self.critic_input(b.obs, pi, act)
         self.critic.requires_grad_(False)  # the actor loss needs gradients w.r.t. actions only
         q_pi = self.critic(x_pi, shared_proj=None if proj is None else proj.detach()).squeeze(-1)
