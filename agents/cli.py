@@ -1,4 +1,5 @@
-"""``swarmguard train | eval | experiment``: thin typer commands over agents.train / agents.experiments.
+"""``swarmguard train | eval | experiment | policies | export``: thin typer commands over agents.train /
+agents.experiments / agents.checkpoint / agents.export.
 
 Bad flags exit with status 2 and a message naming the flag/field; heavy
 imports happen inside the commands.
@@ -53,7 +54,7 @@ def register(app: typer.Typer) -> None:
         episodes: int = typer.Option(5000, help="training episodes (summed over parallel envs)"),
         n_envs: int = typer.Option(32, "--n-envs", help="environments stepped together"),
         seed: int = typer.Option(0),
-        max_cycles: int = typer.Option(25, help="episode length"),
+        max_cycles: int = typer.Option(None, help="episode length in steps (default 25 mpe, 60 multirotor)"),
         sensor_noise: float = typer.Option(0.0, help="perception noise std (world units)"),
         hp: list[str] = typer.Option(None, "--hp", help="learner hyper-parameter KEY=VALUE (repeatable)"),
         attack_param: list[str] = typer.Option(None, "--attack-param", help="attack model field KEY=VALUE, e.g. mu=500"),
@@ -68,6 +69,11 @@ def register(app: typer.Typer) -> None:
         tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard",
                                                 help="TensorBoard events in RUN/tb (default: when tensorboard is installed)"),
         progress: bool = typer.Option(True, help="show a progress bar"),
+        dynamics: str = typer.Option("mpe", help="mpe (mpe2 point masses) | multirotor (velocity setpoints in m/s)"),
+        dynamics_param: list[str] = typer.Option(None, "--dynamics-param",
+                                                 help="multirotor parameter KEY=VALUE: tau_s, max_accel_m_s2, max_speed_m_s, "
+                                                      "control_dt_s, world_scale_m"),
+        actions: str = typer.Option("auto", help="auto | discrete | continuous (multirotor setpoints; ddpg/maddpg/resilient)"),
     ) -> None:
         """Train one learner; prints the run folder and its summary."""
         import torch
@@ -82,6 +88,7 @@ def register(app: typer.Typer) -> None:
                 defense_params=_kv(defense_param, "--defense-param"), scenario_params=_kv(scenario_param, "--scenario-param"),
                 out_dir=str(out), run_name=name,
                 checkpoint_every=checkpoint_every, device=device, tensorboard=tensorboard, progress=progress,
+                dynamics=dynamics, dynamics_params=_kv(dynamics_param, "--dynamics-param"), actions=actions,
             )
             if threads < 1:
                 raise ValueError(f"--threads must be >= 1, got {threads}")
@@ -97,7 +104,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("eval")
     def eval_cmd(
-        run: Path = typer.Argument(..., help="a run folder written by `swarmguard train`"),
+        run: str = typer.Argument(..., help="a run folder written by `swarmguard train`, a checkpoint file, or a shipped "
+                                            "policy's name (`swarmguard policies`)"),
         episodes: int = typer.Option(100),
         seed: int = typer.Option(12345),
         checkpoint: Path = typer.Option(None, help="a checkpoint file (default: the run's final policy.pt)"),
@@ -107,15 +115,21 @@ def register(app: typer.Typer) -> None:
         scenario_param: list[str] = typer.Option(
             None, "--scenario-param",
             help="evaluate with this scenario argument KEY=VALUE (over the run's), e.g. local_reward=collisions"),
+        reference: list[str] = typer.Option(
+            None, "--reference",
+            help="reference policy on the same episodes (repeatable; default random): random | hover | scripted_greedy | "
+                 "scripted_index | scripted_nearest (scripted: multirotor cooperative navigation)"),
+        sensor_noise: float = typer.Option(None, help="evaluate with this perception noise instead of the run's"),
     ) -> None:
-        """Evaluate a trained policy greedily beside a random policy; prints one JSON line."""
+        """Evaluate a trained policy greedily beside reference policies; prints one JSON line."""
         import torch
 
         from agents.checkpoint import CheckpointError
         from agents.train import evaluate
 
         torch.set_num_threads(1)
-        over = {k: v for k, v in (("attack", attack), ("malicious", malicious), ("defense", defense)) if v is not None}
+        over = {k: v for k, v in (("attack", attack), ("malicious", malicious), ("defense", defense),
+                                  ("sensor_noise", sensor_noise)) if v is not None}
         if over.get("attack") == "none" and "malicious" not in over:
             over["malicious"] = 0
         try:
@@ -123,7 +137,8 @@ def register(app: typer.Typer) -> None:
                 from agents.train import load_run_config
 
                 over["scenario_params"] = {**load_run_config(run).scenario_params, **_kv(scenario_param, "--scenario-param")}
-            res = evaluate(run, episodes=episodes, seed=seed, checkpoint=checkpoint, overrides=over)
+            res = evaluate(run, episodes=episodes, seed=seed, checkpoint=checkpoint, overrides=over,
+                           references=tuple(reference) if reference else ("random",))
         except (ValueError, CheckpointError) as exc:
             _fail(str(exc))
         typer.echo(json.dumps(res))
@@ -157,3 +172,51 @@ def register(app: typer.Typer) -> None:
             _fail(str(exc))
         typer.echo(str(folder))
         typer.echo((folder / "table.md").read_text())
+
+    @app.command("policies")
+    def policies_cmd(
+        as_json: bool = typer.Option(False, "--json", help="print the sidecars as one JSON line"),
+    ) -> None:
+        """List the shipped policies (names for eval / export / fly --checkpoint) with their evaluation figures."""
+        from agents.checkpoint import shipped_policies
+
+        items = shipped_policies()
+        if as_json:
+            typer.echo(json.dumps({p["name"]: p["sidecar"] for p in items}, default=str))
+            return
+        if not items:
+            typer.echo("no shipped policies")
+            return
+        for p in items:
+            side = p["sidecar"]
+            ev = side.get("evaluation", {})
+            typer.echo(f"{p['name']:32s} {side.get('description', '')}")
+            for setting, figs in ev.get("settings", {}).items():
+                typer.echo(f"    {setting:24s} reward {figs.get('reward', float('nan')):8.1f}   "
+                           f"final coverage {figs.get('final_coverage_m', float('nan')):5.2f} m")
+
+    @app.command("export")
+    def export_cmd(
+        policy: str = typer.Argument(..., help="a run folder, a checkpoint file or a shipped policy's name"),
+        fmt: str = typer.Option("torchscript", "--format", help="torchscript | onnx"),
+        out: Path = typer.Option(None, help="model file to write (default: <name>.pt / <name>.onnx here)"),
+    ) -> None:
+        """Write the policy's actor alone (TorchScript or ONNX) and a sidecar JSON of its observation layout,
+        units, action bounds and provenance."""
+        import torch
+
+        from agents.checkpoint import CheckpointError
+        from agents.export import FORMATS, export_policy
+
+        torch.set_num_threads(1)
+        if fmt not in FORMATS:
+            _fail(f"--format must be one of {list(FORMATS)}, got {fmt!r}")
+        if out is None:
+            stem = Path(policy).name if Path(policy).exists() else policy
+            out = Path(f"{Path(stem).stem}.{'pt' if fmt == 'torchscript' else 'onnx'}")
+        try:
+            model, side = export_policy(policy, out, fmt)
+        except (ValueError, CheckpointError, RuntimeError) as exc:
+            _fail(str(exc))
+        typer.echo(str(model))
+        typer.echo(str(side))

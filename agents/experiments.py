@@ -238,6 +238,8 @@ def _reusable(cfg: TrainConfig) -> bool:
     want = {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
     try:
         have = json.loads((run / "config.json").read_text())["train"]
+        # through TrainConfig: fields an older config.json lacks take their defaults
+        have = json.loads(json.dumps(TrainConfig.from_dict(have).to_dict(), default=str))
         have = {k: v for k, v in have.items() if k not in _NOT_RESULT_FIELDS}
     except (OSError, ValueError, KeyError, TypeError):
         have = None

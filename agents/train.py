@@ -21,6 +21,14 @@ the resilient learner, ``consensus/beta``.
 
 The team whose reward is reported is every agent for cooperative navigation
 and the predators (``adversary_*``) for predator-prey.
+
+Dynamics: ``dynamics="multirotor"`` trains in the multirotor world of
+:func:`sim.make_env` (velocity setpoints in m/s tracked by
+:func:`sim.physics.velocity_loop`, parameters ``dynamics_params`` =
+:class:`sim.physics.MultirotorConfig` fields); ``actions="auto"`` then means continuous
+setpoints for ddpg / maddpg / resilient and the 5 discrete setpoint directions for a2c,
+and ``max_cycles`` defaults to :data:`MULTIROTOR_MAX_CYCLES`. The resolved values are
+recorded in ``config.json`` and in the checkpoint (``dynamics``, ``actions``).
 """
 
 from __future__ import annotations
@@ -43,6 +51,17 @@ from agents.learners.common import config_from_dict
 
 SCENARIOS = ("cooperative_navigation", "predator_prey")
 ATTACKS = ("none", "bias", "replacement", "colluding", "stealthy", "on_off", "self_position")
+DYNAMICS = ("mpe", "multirotor")
+ACTIONS = ("auto", "discrete", "continuous")
+MPE_MAX_CYCLES = 25
+"""Episode length with mpe dynamics (mpe2's default, 2.5 s at 0.1 s per step)."""
+MULTIROTOR_MAX_CYCLES = 60
+"""Default episode length with multirotor dynamics: 6 s at 10 Hz. Flying straight to its landmark at
+the default limits (5 m/s, 2.5 m/s^2) from the scenario's random starts, 99 % of vehicles arrive
+within 5.4 s (median 3.1 s; corner to corner of the 20 m x 20 m arena, 28 m, takes 6.7 s;
+``python bench/episode_length.py``); mpe2's 25 steps (2.5 s) would end most episodes in mid-flight.
+The time limit is not terminal (learners bootstrap through it), so policies learn to keep
+station at the landmarks beyond it."""
 
 
 @dataclass(frozen=True)
@@ -72,8 +91,8 @@ class TrainConfig:
     """Training episodes in total (summed over the B parallel envs)."""
     n_envs: int = 32
     """B: environments stepped together."""
-    max_cycles: int = 25
-    """Episode length (paper: 25)."""
+    max_cycles: int | None = None
+    """Episode length in steps; None = 25 (mpe, the paper's) or ``MULTIROTOR_MAX_CYCLES`` (multirotor)."""
     seed: int = 0
     """Seeds the env's and the learner's generators."""
     algo_params: dict = field(default_factory=dict)
@@ -95,8 +114,18 @@ class TrainConfig:
     tensorboard: bool | None = None
     """Also write TensorBoard events to ``tb/``: None = when the optional ``tensorboard`` package
     is installed, True = required (an error if it is missing), False = never."""
+    dynamics: str = "mpe"
+    """World the agents fly in: "mpe" (mpe2's point masses, forces as actions) or "multirotor"
+    (velocity setpoints in m/s tracked by a flight controller's velocity loop)."""
+    dynamics_params: dict = field(default_factory=dict)
+    """Multirotor only: fields of ``sim.physics.MultirotorConfig`` (tau_s, max_accel_m_s2, max_speed_m_s,
+    control_dt_s, world_scale_m); resolved to all of them (defaults filled in)."""
+    actions: str = "auto"
+    """"discrete", "continuous" (multirotor velocity setpoints; ddpg/maddpg/resilient) or "auto":
+    continuous for the DDPG family in multirotor dynamics, discrete otherwise. Resolved."""
 
     def __post_init__(self) -> None:
+        _resolve_dynamics(self)
         if self.scenario not in SCENARIOS:
             raise ValueError(f"TrainConfig.scenario must be one of {list(SCENARIOS)}, got {self.scenario!r}")
         if self.algo not in ALGOS:
@@ -139,7 +168,65 @@ class TrainConfig:
 
     def default_run_name(self) -> str:
         att = "clean" if self.attack == "none" else f"{self.attack}{self.malicious}"
-        return f"{self.scenario}__{self.algo}__{self.defense}__{att}__N{self.agents}__s{self.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+        dyn = "" if self.dynamics == "mpe" else f"{self.dynamics}__"
+        return f"{self.scenario}__{dyn}{self.algo}__{self.defense}__{att}__N{self.agents}__s{self.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+    def multirotor(self):
+        """The run's ``sim.physics.MultirotorConfig`` (None with mpe dynamics)."""
+        if self.dynamics != "multirotor":
+            return None
+        from sim.physics import MultirotorConfig
+
+        return MultirotorConfig.from_dict(self.dynamics_params)
+
+    def action_space(self):
+        """The learners' ``ActionSpace``: mpe2's discrete 5, or continuous setpoints bounded by max_speed_m_s."""
+        from agents.learners import DISCRETE5, ActionSpace
+
+        if self.actions == "continuous":
+            return ActionSpace(kind="continuous", dim=2, high=self.multirotor().max_speed_m_s)
+        return DISCRETE5
+
+
+def _resolve_dynamics(cfg: "TrainConfig") -> None:
+    """Validate ``dynamics`` / ``dynamics_params`` / ``actions`` and fill in their resolved values
+    (and ``max_cycles``'s default) before anything is built."""
+    from agents.learners import supports_continuous
+
+    if cfg.dynamics not in DYNAMICS:
+        raise ValueError(f"TrainConfig.dynamics must be one of {list(DYNAMICS)}, got {cfg.dynamics!r}")
+    if not isinstance(cfg.dynamics_params, dict):
+        raise ValueError(f"TrainConfig.dynamics_params must be a dict, got {type(cfg.dynamics_params).__name__}")
+    if cfg.actions not in ACTIONS:
+        raise ValueError(f"TrainConfig.actions must be one of {list(ACTIONS)}, got {cfg.actions!r}")
+    if cfg.algo not in ALGOS:
+        raise ValueError(f"TrainConfig.algo must be one of {list(ALGOS)}, got {cfg.algo!r}")
+    if cfg.dynamics == "mpe":
+        if cfg.dynamics_params:
+            raise ValueError(f"TrainConfig.dynamics_params {sorted(cfg.dynamics_params)} need dynamics='multirotor'")
+        if cfg.actions == "continuous":
+            raise ValueError("TrainConfig.actions='continuous' needs dynamics='multirotor' (the learners act on mpe2's "
+                             "discrete actions)")
+        actions = "discrete"
+    else:
+        from sim.physics import MultirotorConfig
+
+        try:
+            params = MultirotorConfig.from_dict(cfg.dynamics_params).to_dict()
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"TrainConfig.dynamics_params: {exc}") from None
+        object.__setattr__(cfg, "dynamics_params", params)
+        actions = cfg.actions
+        if actions == "auto":
+            actions = "continuous" if supports_continuous(cfg.algo) else "discrete"
+        if actions == "continuous" and not supports_continuous(cfg.algo):
+            raise ValueError(f"TrainConfig.actions='continuous': {cfg.algo} supports discrete actions only "
+                             "(use actions='discrete' or a DDPG-family learner)")
+    object.__setattr__(cfg, "actions", actions)
+    if cfg.max_cycles is None:
+        object.__setattr__(cfg, "max_cycles", MPE_MAX_CYCLES if cfg.dynamics == "mpe" else MULTIROTOR_MAX_CYCLES)
+    if isinstance(cfg.max_cycles, bool) or not isinstance(cfg.max_cycles, int):
+        raise ValueError(f"TrainConfig.max_cycles must be an int >= 1, got {cfg.max_cycles!r}")
 
 
 def _scenario_size_field(scenario: str) -> str:
@@ -213,7 +300,9 @@ def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | Non
         cfg.scenario,
         n_envs=n_envs or cfg.n_envs,
         max_cycles=cfg.max_cycles,
-        continuous_actions=False,
+        continuous_actions=cfg.actions == "continuous",
+        dynamics=cfg.dynamics,
+        multirotor=cfg.multirotor(),
         attack=attack,
         fusion=fusion,
         sensor_noise=cfg.sensor_noise,
@@ -256,7 +345,8 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     else:
         team = team_index(env)
     B, N = env.n_envs, env.n_agents
-    learner = make_learner(cfg.algo, N, env.obs_dim, cfg.algo_params, n_envs=B, generator=learn_gen, device=cfg.device)
+    learner = make_learner(cfg.algo, N, env.obs_dim, cfg.algo_params, n_envs=B, generator=learn_gen, device=cfg.device,
+                           actions=cfg.action_space())
     after_step = getattr(learner, "after_step", None)
     if hasattr(learner, "attach_defense"):
         learner.attach_defense(defense, estimator)
@@ -276,6 +366,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     next_ckpt = cfg.checkpoint_every or None
     progress = _progress(cfg.progress)
     meta = _ckpt_meta(cfg, env, learner)
+    ck_kw = {"actions": learner.actions, "dynamics": cfg.multirotor()}
     try:
         with progress:
             task = progress.add_task(f"{cfg.algo} {cfg.scenario} N={N}", total=n_batches * B, reward=float("nan"), sps=0.0)
@@ -327,7 +418,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                         for key, v in logs.items():
                             tb.add_scalar(key, v, episodes_done)
                 if next_ckpt is not None and episodes_done >= next_ckpt:
-                    save_checkpoint(run / "checkpoints" / f"policy_ep{episodes_done}.pt", learner, meta)
+                    save_checkpoint(run / "checkpoints" / f"policy_ep{episodes_done}.pt", learner, meta, **ck_kw)
                     while next_ckpt <= episodes_done:
                         next_ckpt += cfg.checkpoint_every
                 progress.update(task, completed=episodes_done, reward=row["reward"], sps=env_steps / max(wall, 1e-9))
@@ -335,7 +426,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
         metrics_f.close()
         if tb is not None:
             tb.close()
-    save_checkpoint(run / "checkpoints" / "policy.pt", learner, meta)
+    save_checkpoint(run / "checkpoints" / "policy.pt", learner, meta, **ck_kw)
     wall = time.perf_counter() - t0
     summary = summarize(rows)
     summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / wall, 1),
@@ -367,6 +458,7 @@ def _ckpt_meta(cfg: TrainConfig, env, learner) -> dict[str, Any]:
     return {"algo": cfg.algo, "scenario": cfg.scenario, "defense": cfg.defense, "attack": cfg.attack,
             "malicious": cfg.malicious, "seed": cfg.seed, "agent_names": list(env.agent_names),
             "obs_dims": list(getattr(env, "obs_dims", [env.obs_dim] * env.n_agents)), "max_cycles": cfg.max_cycles,
+            "dynamics": cfg.dynamics, "scenario_params": dict(cfg.scenario_params), "sensor_noise": cfg.sensor_noise,
             "train_config": cfg.to_dict()}
 
 
@@ -448,38 +540,85 @@ def plot_curve(rows: list[dict[str, Any]], path: Path, *, title: str = "") -> No
 
 
 # --- evaluation ---------------------------------------------------------------------------------
+REFERENCES = ("random", "hover", "scripted_greedy", "scripted_index", "scripted_nearest")
+"""Reference policies :func:`evaluate` can play beside the trained one on the same episodes:
+uniform random actions, hover (no-op / zero setpoint), and (multirotor cooperative navigation)
+the scripted go-to-landmark policies of :class:`agents.policies.GoToLandmarkPolicy`."""
+
+
 def load_run_config(run: str | Path) -> TrainConfig:
-    """The TrainConfig stored in a run folder's ``config.json``."""
+    """The TrainConfig stored in a run folder's ``config.json`` (or, for a checkpoint file or a
+    shipped policy's name, in the checkpoint's ``meta.train_config``)."""
     path = Path(run) / "config.json"
-    if not path.is_file():
+    if path.is_file():
+        return TrainConfig.from_dict(json.loads(path.read_text())["train"])
+    if Path(run).is_dir():
         raise ValueError(f"{run}: not a run folder (no config.json)")
-    return TrainConfig.from_dict(json.loads(path.read_text())["train"])
+    from agents.checkpoint import CheckpointError, read_checkpoint
+
+    try:
+        ck = read_checkpoint(run)
+    except CheckpointError as exc:
+        raise ValueError(f"{run}: not a run folder, checkpoint or shipped policy ({exc})") from None
+    tc = ck.get("meta", {}).get("train_config")
+    if not isinstance(tc, dict):
+        raise ValueError(f"{run}: the checkpoint records no train_config")
+    return TrainConfig.from_dict(tc)
+
+
+def reference_policy(name: str, cfg: TrainConfig, n_agents: int, seed: int):
+    """The ``act`` of reference ``name`` (one of :data:`REFERENCES`) for runs of ``cfg``."""
+    from agents.policies import GoToLandmarkPolicy, HoverPolicy, RandomPolicy
+
+    cont = cfg.actions == "continuous"
+    mr = cfg.multirotor()
+    if name == "random":
+        return RandomPolicy(n_agents, generator=torch.Generator().manual_seed(seed), high=mr.max_speed_m_s if cont else None).act
+    if name == "hover":
+        return HoverPolicy(n_agents, continuous=cont).act
+    if name.startswith("scripted_"):
+        if mr is None or cfg.scenario != "cooperative_navigation":
+            raise ValueError(f"reference {name!r} needs multirotor cooperative navigation")
+        return GoToLandmarkPolicy(n_agents, assignment=name[len("scripted_"):], max_speed_m_s=mr.max_speed_m_s,
+                                  world_scale_m=mr.world_scale_m, discrete=not cont).act
+    raise ValueError(f"unknown reference {name!r}; choose from {list(REFERENCES)}")
 
 
 @torch.no_grad()
 def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpoint: str | Path | None = None,
-             overrides: dict[str, Any] | None = None, n_envs: int | None = None) -> dict[str, Any]:
-    """Greedy evaluation of a run's final policy (or ``checkpoint``) beside a random policy.
+             overrides: dict[str, Any] | None = None, n_envs: int | None = None,
+             references: tuple[str, ...] = ("random",)) -> dict[str, Any]:
+    """Greedy evaluation of a run's final policy (or ``checkpoint``) beside reference policies.
 
-    ``overrides`` changes the run's setting (e.g. ``{"attack": "bias", "malicious": 2}``
-    or ``{"defense": "geomed_su"}``) to test the policy elsewhere.  Returns the
-    team's mean per-agent episode return ``reward`` (± ``reward_std`` over
-    episodes), ``collisions`` per agent per episode, and the same for a uniform
-    random policy on identical episodes (``random_reward``).
+    ``run``: a run folder, or a checkpoint file / shipped policy name (its recorded train
+    config is the setting). ``overrides`` changes the run's setting (e.g. ``{"attack": "bias",
+    "malicious": 2}`` or ``{"defense": "geomed_su"}``) to test the policy elsewhere. Returns the
+    team's mean per-agent episode return ``reward`` (± ``reward_std`` over episodes),
+    ``collisions`` per agent per episode, ``final_coverage`` (mean over landmarks of the nearest
+    agent's distance at the episode's end, scenario units; ``final_coverage_m`` in metres with
+    multirotor dynamics; cooperative navigation), and the same prefixed ``<reference>_`` for
+    every reference (:data:`REFERENCES`; default the uniform random policy), all on identical
+    episodes (same starts, liars and noise).
     """
     from agents.checkpoint import load_policy
-    from agents.policies import RandomPolicy
 
     cfg = load_run_config(run)
     if overrides:
         cfg = TrainConfig.from_dict({**cfg.to_dict(), **overrides})
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    policy = load_policy(checkpoint or (Path(run) / "checkpoints" / "policy.pt"), device=cfg.device)
+    for r in references:
+        if r not in REFERENCES:
+            raise ValueError(f"unknown reference {r!r}; choose from {list(REFERENCES)}")
+    ck = checkpoint or (Path(run) / "checkpoints" / "policy.pt" if Path(run).is_dir() else run)
+    policy = load_policy(ck, device=cfg.device)
+    if (policy.dynamics["kind"] != cfg.dynamics) or (policy.continuous != (cfg.actions == "continuous")):
+        raise ValueError(f"policy acts in {policy.dynamics['kind']} dynamics with {policy.actions['kind']} actions; "
+                         f"the setting is {cfg.dynamics} with {cfg.actions} actions")
     B = n_envs or min(episodes, 64)
     out: dict[str, Any] = {"run": str(run), "episodes": 0}
-    makers = {"policy": lambda: policy.act,
-              "random": lambda: RandomPolicy(policy.n_agents, generator=torch.Generator().manual_seed(seed)).act}
+    makers = {"policy": lambda: policy.act, **{r: (lambda r=r: reference_policy(r, cfg, policy.n_agents, seed)) for r in references}}
+    scale = cfg.multirotor().world_scale_m if cfg.dynamics == "multirotor" else None
     for name, make in makers.items():
         defense, estimator = build_defense(replace_n_envs(cfg, B), team_size(cfg))
         env, team = build_env(cfg, torch.Generator().manual_seed(seed), n_envs=B, fusion=defense,
@@ -488,7 +627,7 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
             raise ValueError(f"policy is for {policy.n_agents} agents / obs_dim {policy.obs_dim}; "
                              f"the env has {env.n_agents} / {env.obs_dim}")
         act = make()
-        rets, cols = [], []
+        rets, cols, covs = [], [], []
         n_batches = math.ceil(episodes / B)
         obs = env.reset(seed=seed)
         for _ in range(n_batches):
@@ -505,16 +644,23 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
                     break
             rets.append(ep_ret[:, team].mean(-1))
             cols.append(ep_col[:, team].mean(-1))
+            if cfg.scenario == "cooperative_navigation":
+                covs.append(torch.cdist(env.landmark_pos.double(), env.agent_pos.double()).min(-1).values.mean(-1))
             obs = env.reset()
         r = torch.cat(rets)[:episodes]
         c = torch.cat(cols)[:episodes]
-        key = "" if name == "policy" else "random_"
+        key = "" if name == "policy" else f"{name}_"
         out[f"{key}reward"] = float(r.mean())
         out[f"{key}reward_std"] = float(r.std()) if r.numel() > 1 else 0.0
         out[f"{key}collisions"] = float(c.mean())
+        if covs:
+            cov = float(torch.cat(covs)[:episodes].mean())
+            out[f"{key}final_coverage"] = cov
+            if scale is not None:
+                out[f"{key}final_coverage_m"] = cov * scale
         out["episodes"] = int(r.numel())
     out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents",
-                                                   "scenario_params", "sensor_noise")}
+                                                   "scenario_params", "sensor_noise", "dynamics", "actions", "max_cycles")}
     return out
 
 

@@ -3,7 +3,9 @@
 Cases: cooperative navigation N=3 and N=9 (mpe2 simple_spread_v3), predator-prey
 3 predators + 1 prey (simple_tag_v3), cooperative navigation N=9 with the paper's
 bias attack on 3 liars (our communication path; mpe2 has none, so its baseline is
-plain simple_spread N=9), and our PettingZoo adapter (B=1) at N=9.
+plain simple_spread N=9), cooperative navigation N=9 in multirotor dynamics (continuous
+velocity setpoints through sim.physics.velocity_loop; its row also carries our mpe-mode
+N=9 figure from the same run, ``vs_mpe_mode``), and our PettingZoo adapter (B=1) at N=9.
 
 One env-step = one environment advanced by one step (B envs stepped together
 count B). Random actions are generated before timing; episode resets (every 25
@@ -63,12 +65,19 @@ def bench_mpe2(scenario: str, n: int, steps: int, seed: int = 0) -> float:
     return _time_parallel_env(_mpe2_env(scenario, n), steps, seed)
 
 
-def bench_ours(scenario: str, n: int, n_envs: int, steps: int, attack=None, seed: int = 0, device: str = "cpu") -> float:
-    """Batched env-steps/s (n_envs envs stepped together, resets when done)."""
+def bench_ours(scenario: str, n: int, n_envs: int, steps: int, attack=None, seed: int = 0, device: str = "cpu",
+               dynamics: str = "mpe") -> float:
+    """Batched env-steps/s (n_envs envs stepped together, resets when done); multirotor dynamics
+    steps continuous setpoints drawn uniformly in the action box."""
     g = torch.Generator(device=device).manual_seed(seed)
-    env = sim.make_env(scenario, n_envs=n_envs, n_agents=n, attack=attack, generator=g, device=device)
+    cont = dynamics == "multirotor"
+    env = sim.make_env(scenario, n_envs=n_envs, n_agents=n, attack=attack, generator=g, device=device, dynamics=dynamics,
+                       continuous_actions=cont, max_cycles=25)
     env.reset(seed=seed)
-    acts = torch.randint(0, 5, (min(steps, 64), n_envs, n), generator=g, device=device)
+    if cont:
+        acts = (torch.rand((min(steps, 64), n_envs, n, 2), generator=g, device=device) * 2 - 1) * env.action_high
+    else:
+        acts = torch.randint(0, 5, (min(steps, 64), n_envs, n), generator=g, device=device)
     for i in range(5):  # warm-up
         env.step(acts[i])
     env.reset(seed=seed)
@@ -97,24 +106,25 @@ def main(argv: list[str] | None = None) -> dict:
     pz_steps = 300 if args.quick else 2000
     bias3 = AttackConfig(BiasAttack(mu=500.0, sigma=1000.0), malicious=(0, 1, 2))
     cases = [
-        # name, scenario, N, attack, mpe2 N
-        ("coop_nav_n3", "cooperative_navigation", 3, None),
-        ("coop_nav_n9", "cooperative_navigation", 9, None),
-        ("predator_prey_3v1", "predator_prey", 4, None),
-        ("coop_nav_n9_bias_attack", "cooperative_navigation", 9, bias3),
+        # name, scenario, N, attack, dynamics
+        ("coop_nav_n3", "cooperative_navigation", 3, None, "mpe"),
+        ("coop_nav_n9", "cooperative_navigation", 9, None, "mpe"),
+        ("predator_prey_3v1", "predator_prey", 4, None, "mpe"),
+        ("coop_nav_n9_bias_attack", "cooperative_navigation", 9, bias3, "mpe"),
+        ("coop_nav_n9_multirotor", "cooperative_navigation", 9, None, "multirotor"),
     ]
     console = Console(stderr=True)
     results: dict[str, dict] = {}
     mpe_cache: dict[tuple[str, int], float] = {}
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("sim throughput", total=len(cases) + 1)
-        for name, scen, n, attack in cases:
+        for name, scen, n, attack, dyn in cases:
             progress.update(task, description=f"{name}: mpe2")
             if (scen, n) not in mpe_cache:
                 mpe_cache[(scen, n)] = bench_mpe2(scen, n, mpe_steps)
             base = mpe_cache[(scen, n)]
             progress.update(task, description=f"{name}: ours B={args.n_envs}")
-            ours = bench_ours(scen, n, args.n_envs, our_steps, attack=attack, device=args.device)
+            ours = bench_ours(scen, n, args.n_envs, our_steps, attack=attack, device=args.device, dynamics=dyn)
             results[name] = {
                 "unit": "env-steps/s",
                 "ours": round(ours, 1),
@@ -124,6 +134,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "n_agents": n,
                 "device": args.device,
             }
+            if dyn != "mpe":
+                mpe_mode = results["coop_nav_n9"]["ours"]
+                results[name].update({"dynamics": dyn, "ours_mpe_mode": mpe_mode, "vs_mpe_mode": round(ours / mpe_mode, 2)})
             progress.advance(task)
         progress.update(task, description="pettingzoo adapter")
         pz = bench_pettingzoo("cooperative_navigation", 9, pz_steps)

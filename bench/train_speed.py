@@ -80,6 +80,24 @@ class NaiveMADDPG:
             polyak(tgt, src, self.tau)
 
 
+def time_continuous_update(n: int, d: int, batch: int, reps: int) -> float:
+    """ms per update of MADDPG with continuous actions (multirotor velocity setpoints), same data sizes."""
+    from agents.learners import ActionSpace
+
+    g = torch.Generator().manual_seed(0)
+    size = 4096
+    learner = make_learner("maddpg", n, d, {"batch_size": batch}, generator=torch.Generator().manual_seed(1),
+                           actions=ActionSpace(kind="continuous", dim=2, high=5.0))
+    learner.buffer.add(torch.randn(size, n, d, generator=g), (torch.rand(size, n, 2, generator=g) * 2 - 1) * 5,
+                       torch.randn(size, n, generator=g), torch.randn(size, n, d, generator=g), torch.zeros(size))
+    for _ in range(3):
+        learner.update()
+    t = time.perf_counter()
+    for _ in range(reps):
+        learner.update()
+    return (time.perf_counter() - t) / reps * 1e3
+
+
 def time_updates(n: int, d: int, batch: int, reps: int) -> tuple[float, float]:
     """(batched ms/update, naive ms/update) on identical random replay data."""
     g = torch.Generator().manual_seed(0)
@@ -142,6 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         res[f"naive_loop_update_ms_batch{batch}"] = round(naive_ms, 2)
         res[f"update_speedup_vs_naive_batch{batch}"] = round(naive_ms / fast_ms, 2)
         print(f"batch {batch}: stacked {fast_ms:.1f} ms/update, naive per-agent loop {naive_ms:.1f} ms/update", file=sys.stderr)
+        if batch == 256:
+            # interleaved with the discrete figure: the continuous (multirotor) learner's update, same sizes
+            cont_ms = time_continuous_update(n, d, batch, reps)
+            res["update_ms_batch256_continuous"] = round(cont_ms, 2)
+            res["continuous_over_discrete_update_batch256"] = round(cont_ms / fast_ms, 2)
+            print(f"batch {batch}: continuous-action MADDPG {cont_ms:.1f} ms/update", file=sys.stderr)
     episodes = 640 if args.quick else 5000
     with tempfile.TemporaryDirectory() as tmp:
         tr = time_training(episodes, n, Path(tmp))

@@ -1,0 +1,146 @@
+"""Train, evaluate and package the shipped policies with the project's own ``swarmguard train``.
+
+    nice -n 5 python -m agents.shipped.build --runs /work/runs-dynamics/shipped [--only coop_nav_n5]
+
+For each recipe below: runs ``swarmguard train ...`` (the exact command is recorded), evaluates
+the final policy greedily with :func:`agents.train.evaluate` on :data:`EVAL_EPISODES` episodes
+(seed :data:`EVAL_SEED`) in each of its evaluation settings beside the references (random,
+hover, the scripted go-to-landmark policies), copies ``checkpoints/policy.pt`` to
+``agents/shipped/NAME.pt`` and writes ``NAME.json``: description, command, git commit, seed,
+train config, training summary, evaluation figures and the file's SHA-256. ``--eval-only``
+re-evaluates existing runs without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SHIPPED_DIR = Path(__file__).resolve().parent
+EVAL_EPISODES = 256
+EVAL_SEED = 20261217
+REFERENCES = ("random", "hover", "scripted_greedy", "scripted_index")
+
+#: what every shipped run shares: multirotor dynamics, the designated local reward (the learners
+#: do not learn mpe2's shared reward at N >= 5, docs/learning.md), perception noise 0.05 units
+#: (0.5 m), the paper's bias attack N(500, 1000) on floor(0.4 N) liars (the demo's default)
+COMMON = ["--scenario", "cooperative_navigation", "--dynamics", "multirotor", "--scenario-param", "local_reward=designated",
+          "--sensor-noise", "0.05", "--attack", "bias", "--attack-param", "mu=500", "--attack-param", "sigma=1000",
+          "--seed", "0", "--checkpoint-every", "0", "--no-tensorboard", "--no-progress"]
+HP = ["--hp", "gamma=0.98", "--hp", "update_every=8"]
+
+RECIPES: dict[str, dict] = {
+    "coop_nav_n3": {
+        "description": "defended (resilient: geometric median + state update), N=3, 1 liar, multirotor",
+        "args": ["--algo", "resilient", "--agents", "3", "--malicious", "1", "--episodes", "2048", *HP],
+    },
+    "coop_nav_n5": {
+        "description": "defended (resilient: geometric median + state update), N=5, 2 liars, multirotor",
+        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", "--episodes", "2048", *HP],
+    },
+    "coop_nav_n9": {
+        "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "2048", *HP],
+    },
+    "coop_nav_n5_maddpg_undefended": {
+        "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
+        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "2048", *HP],
+    },
+}
+
+#: evaluation settings: overrides of the run's own setting (the training attack)
+SETTINGS: dict[str, dict] = {
+    "attack": {},
+    "clean": {"attack": "none", "malicious": 0},
+}
+EXTRA_SETTINGS: dict[str, dict[str, dict]] = {
+    # the defended policies flown with mean fusion (no defense), and the undefended one with the defense
+    "coop_nav_n3": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
+    "coop_nav_n5": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
+    "coop_nav_n9": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
+    "coop_nav_n5_maddpg_undefended": {"attack_geomed_su": {"defense": "geomed_su"}},
+}
+
+
+def _git_commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=SHIPPED_DIR, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=SHIPPED_DIR, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def train_command(name: str, runs: Path) -> list[str]:
+    return ["swarmguard", "train", *COMMON, *RECIPES[name]["args"], "--out", str(runs), "--name", name]
+
+
+def evaluate_run(name: str, run: Path) -> dict:
+    from agents.train import evaluate
+
+    out = {"episodes": EVAL_EPISODES, "seed": EVAL_SEED, "references": list(REFERENCES), "settings": {}}
+    for label, over in {**SETTINGS, **EXTRA_SETTINGS.get(name, {})}.items():
+        res = evaluate(run, episodes=EVAL_EPISODES, seed=EVAL_SEED, overrides=over or None, references=REFERENCES)
+        out["settings"][label] = {"overrides": over, **{k: v for k, v in res.items() if k not in ("run",)}}
+        print(f"{name} {label}: reward {res['reward']:.1f} (scripted_greedy {res['scripted_greedy_reward']:.1f}, "
+              f"hover {res['hover_reward']:.1f}, random {res['random_reward']:.1f}), final coverage "
+              f"{res['final_coverage_m']:.2f} m", file=sys.stderr)
+    return out
+
+
+def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
+    cmd = train_command(name, runs)
+    run = runs / name
+    if not eval_only:
+        if run.exists():
+            run.rename(run.with_name(f"{run.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
+        print("$", shlex.join(cmd), file=sys.stderr)
+        subprocess.run(cmd, check=True)
+    commit = _git_commit()
+    config = json.loads((run / "config.json").read_text())
+    summary = json.loads((run / "summary.json").read_text())
+    evaluation = evaluate_run(name, run)
+    pt = SHIPPED_DIR / f"{name}.pt"
+    shutil.copyfile(run / "checkpoints" / "policy.pt", pt)
+    side = {
+        "name": name,
+        "file": pt.name,
+        "description": RECIPES[name]["description"],
+        "command": shlex.join(cmd),
+        "git_commit": commit,
+        "seed": config["train"]["seed"],
+        "train_config": config["train"],
+        "algo_config": config["algo_config"],
+        "training": summary,
+        "evaluation": evaluation,
+        "built": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+    }
+    (SHIPPED_DIR / f"{name}.json").write_text(json.dumps(side, indent=2, default=str) + "\n")
+    return pt
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, required=True, help="folder for the training runs (outside git)")
+    ap.add_argument("--only", action="append", choices=sorted(RECIPES), help="build only this one (repeatable)")
+    ap.add_argument("--eval-only", action="store_true", help="re-evaluate and re-package existing runs")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    for name in args.only or list(RECIPES):
+        print(build(name, args.runs, eval_only=args.eval_only))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
