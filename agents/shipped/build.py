@@ -99,12 +99,12 @@ def evaluate_run(name: str, run: Path) -> dict:
 def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
     cmd = train_command(name, runs)
     run = runs / name
+    commit = _git_commit()  # the code the training runs (recorded before it starts)
     if not eval_only:
         if run.exists():
             run.rename(run.with_name(f"{run.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
         print("$", shlex.join(cmd), file=sys.stderr)
         subprocess.run(cmd, check=True)
-    commit = _git_commit()
     config = json.loads((run / "config.json").read_text())
     summary = json.loads((run / "summary.json").read_text())
     evaluation = evaluate_run(name, run)
@@ -115,7 +115,7 @@ def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
         "file": pt.name,
         "description": RECIPES[name]["description"],
         "command": shlex.join(cmd),
-        "git_commit": commit,
+        "git_commit": commit if not eval_only else f"{commit} (evaluated; trained earlier)",
         "seed": config["train"]["seed"],
         "train_config": config["train"],
         "algo_config": config["algo_config"],
