@@ -27,7 +27,8 @@ def test_checkpoint_round_trip(tmp_path):
     L = make_learner("maddpg", 3, 18, generator=torch.Generator().manual_seed(0))
     path = save_checkpoint(tmp_path / "p.pt", L, {"algo": "maddpg", "note": "x"})
     raw = torch.load(path, weights_only=True)  # readable without swarmguard code
-    assert raw["format"] == "swarmguard.policy" and raw["version"] == 1 and raw["arch"]["n_agents"] == 3
+    assert raw["format"] == "swarmguard.policy" and raw["version"] == 2 and raw["arch"]["n_agents"] == 3
+    assert raw["actions"] == {"kind": "discrete5"} and raw["dynamics"] == {"kind": "mpe"}
     assert raw["actor"]["weights.0"].shape == (3, 18, 64)
     pol = load_policy(path)
     obs = torch.randn(16, 3, 18, generator=torch.Generator().manual_seed(1))
