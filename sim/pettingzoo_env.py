@@ -79,7 +79,9 @@ class SwarmParallelEnv(ParallelEnv):
             a: spaces.Box(low=-np.inf, high=np.inf, shape=(dims[i],), dtype=np.float32) for i, a in enumerate(self.possible_agents)
         }
         if self.continuous_actions:
-            self.action_spaces = {a: spaces.Box(low=0.0, high=1.0, shape=(5,), dtype=np.float32) for a in self.possible_agents}
+            e = self._env  # mpe: Box(0, 1, (5,)); multirotor: velocity setpoints Box(-v, v, (2,)) m/s
+            self.action_spaces = {a: spaces.Box(low=e.action_low, high=e.action_high, shape=(e.action_dim,), dtype=np.float32)
+                                  for a in self.possible_agents}
         else:
             self.action_spaces = {a: spaces.Discrete(5) for a in self.possible_agents}
         self.state_space = spaces.Box(low=-np.inf, high=np.inf, shape=(sum(dims),), dtype=np.float32)
@@ -135,11 +137,12 @@ class SwarmParallelEnv(ParallelEnv):
         if unknown:
             raise ValueError(f"action given for unknown agent {unknown[0]!r}")
         if self.continuous_actions:
-            arr = np.zeros((1, len(self.possible_agents), 5), dtype=np.float32)
+            k = self._env.action_dim
+            arr = np.zeros((1, len(self.possible_agents), k), dtype=np.float32)
             for a, act in actions.items():
                 v = np.asarray(act, dtype=np.float32).reshape(-1)
-                if v.shape != (5,):
-                    raise ValueError(f"action for {a!r} must have 5 values, got shape {np.shape(act)}")
+                if v.shape != (k,):
+                    raise ValueError(f"action for {a!r} must have {k} values, got shape {np.shape(act)}")
                 arr[0, self._index[a]] = v
         else:
             arr = np.zeros((1, len(self.possible_agents)), dtype=np.int64)
@@ -179,7 +182,8 @@ def parallel_env(name: str, **kwargs: Any) -> SwarmParallelEnv:
 
     kwargs: ``n_agents``, ``max_cycles`` (25), ``continuous_actions``, ``attack``
     (:class:`sim.attacks.AttackConfig` or a mapping as in scenario files), ``fusion``,
-    ``sensor_noise``, ``device``, ``landmarks`` (fixed positions) and the scenario's own
-    arguments (see ``sim.make_env``).
+    ``sensor_noise``, ``device``, ``landmarks`` (fixed positions), ``dynamics`` / ``multirotor``
+    (multirotor continuous actions are ``Box(-max_speed_m_s, max_speed_m_s, (2,))`` m/s) and the
+    scenario's own arguments (see ``sim.make_env``).
     """
     return SwarmParallelEnv(name, **kwargs)

@@ -205,3 +205,14 @@ def test_env_same_starts_attacks_and_fusion_as_mpe():
     pp.reset(seed=0)
     obs, rew, done, info = pp.step(torch.zeros(2, 4, 2))
     assert obs.shape == (2, 4, 16) and rew.shape == (2, 4)
+
+
+def test_pettingzoo_multirotor_passes_api_test():
+    from pettingzoo.test import parallel_api_test
+
+    env = sim.parallel_env("cooperative_navigation", n_agents=3, dynamics="multirotor", continuous_actions=True, max_cycles=20)
+    assert env.action_space("agent_0").shape == (2,) and env.action_space("agent_0").high.tolist() == [5.0, 5.0]
+    parallel_api_test(env, num_cycles=30)
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="must have 2 values"):
+        env.step({a: [0.0] * 5 for a in env.agents})
