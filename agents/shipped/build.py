@@ -47,7 +47,9 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n9": {
         "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
-        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "2048", *HP],
+        # half the episodes of the others: one N=9 update costs ~1.6x an N=5 one, and the 2-core machine
+        # it was built on was shared with other training runs (docs/learning.md gives the figures)
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "1024", *HP],
     },
     "coop_nav_n5_maddpg_undefended": {
         "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
@@ -128,12 +130,35 @@ def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
     return pt
 
 
+def table() -> str:
+    """The shipped policies' evaluation figures (from their sidecars) as a markdown table."""
+    from agents.checkpoint import shipped_policies
+
+    head = ["policy", "setting", "policy reward", "scripted greedy", "scripted by-index", "hover", "random",
+            "final coverage (m)", "collisions / agent / episode"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for item in shipped_policies():
+        ev = item["sidecar"].get("evaluation", {}).get("settings", {})
+        for label, r in ev.items():
+            vals = [r.get(c, float("nan")) for c in ("reward", "scripted_greedy_reward", "scripted_index_reward", "hover_reward",
+                                                      "random_reward")]
+            lines.append(f"| {item['name']} | {label} | " + " | ".join(f"{v:.1f}" for v in vals)
+                         + f" | {r.get('final_coverage_m', float('nan')):.2f} | {r.get('collisions', float('nan')):.1f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=Path, required=True, help="folder for the training runs (outside git)")
+    ap.add_argument("--table", action="store_true", help="print the shipped policies' evaluation table and exit")
+    ap.add_argument("--runs", type=Path, help="folder for the training runs (outside git)")
     ap.add_argument("--only", action="append", choices=sorted(RECIPES), help="build only this one (repeatable)")
     ap.add_argument("--eval-only", action="store_true", help="re-evaluate and re-package existing runs")
     args = ap.parse_args(argv)
+    if args.table:
+        print(table())
+        return 0
+    if args.runs is None:
+        ap.error("--runs is required")
     import torch
 
     torch.set_num_threads(1)
