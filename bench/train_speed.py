@@ -149,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run (< ~60 s): 640 training episodes, projected")
     p.add_argument("--agents", type=int, default=9)
+    p.add_argument("--updates-only", action="store_true", help="time the updates only (no training run)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     n, d = args.agents, 6 * args.agents
@@ -166,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
             res["update_ms_batch256_continuous"] = round(cont_ms, 2)
             res["continuous_over_discrete_update_batch256"] = round(cont_ms / fast_ms, 2)
             print(f"batch {batch}: continuous-action MADDPG {cont_ms:.1f} ms/update", file=sys.stderr)
+    if args.updates_only:
+        print(json.dumps(res))
+        return 0
     episodes = 640 if args.quick else 5000
     with tempfile.TemporaryDirectory() as tmp:
         tr = time_training(episodes, n, Path(tmp))

@@ -47,13 +47,14 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n9": {
         "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
-        # half the episodes of the others: one N=9 update costs ~1.6x an N=5 one, and the 2-core machine
-        # it was built on was shared with other training runs (docs/learning.md gives the figures)
-        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "1024", *HP],
+        # fewer episodes than N=3/5: one N=9 update costs ~1.6x an N=5 one, and the 2-core machine the
+        # shipped policies were built on ran at a load of ~13 (docs/learning.md gives the figures)
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "768", *HP],
     },
     "coop_nav_n5_maddpg_undefended": {
         "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
-        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "2048", *HP],
+        # 1024 episodes (the defended N=5 had 2048; same machine-load reason as N=9)
+        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "1024", *HP],
     },
 }
 
