@@ -53,8 +53,8 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n5_maddpg_undefended": {
         "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
-        # 1024 episodes (the defended N=5 had 2048; same machine-load reason as N=9)
-        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "1024", *HP],
+        # 768 episodes (the defended N=5 had 2048; same machine-load reason as N=9)
+        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "768", *HP],
     },
 }
 
