@@ -1,4 +1,9 @@
-"""Geometric median: exactness vs the scipy reference, edge cases, dtype/IO, and properties (hypothesis)."""
+"""Geometric median: exactness vs the scipy reference, edge cases, dtype/IO, and properties (hypothesis).
+
+Tests of the public behaviour run through both solvers behind ``geometric_median``: the
+torch solvers (``torch``) and the compiled kernel that small CPU problems are dispatched to
+(``kernel``, agents.consensus.kernels); tests of a torch solver's own code paths pin
+``torch``. Kernel-specific tests: tests/test_consensus_kernels.py."""
 
 from __future__ import annotations
 
@@ -13,6 +18,28 @@ from hypothesis.extra.numpy import arrays
 
 from agents.consensus import c_alpha, coordinate_median, geometric_median
 from agents.consensus.reference import scipy_geometric_median
+
+
+@pytest.fixture(params=["torch", "kernel"])
+def solver(request, monkeypatch):
+    """Run the test through the torch solvers or through the compiled kernel."""
+    import agents.consensus.geomedian as gm
+
+    if request.param == "kernel":
+        pytest.importorskip("numba")
+        monkeypatch.setattr(gm, "KERNEL_DISPATCH", True)
+        monkeypatch.setattr(gm, "KERNEL_MAX_WORK", 1 << 40)
+    else:
+        monkeypatch.setattr(gm, "KERNEL_DISPATCH", False)
+    return request.param
+
+
+@pytest.fixture
+def torch_solver(monkeypatch):
+    """Pin the torch solvers (the test is about their code paths)."""
+    import agents.consensus.geomedian as gm
+
+    monkeypatch.setattr(gm, "KERNEL_DISPATCH", False)
 
 
 def workload(B, N, d, rng, frac=0.4):
@@ -36,6 +63,7 @@ def objective(X, y):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("N,d", [(3, 2), (5, 4), (9, 2), (17, 2), (33, 4)])
+@pytest.mark.usefixtures("solver")
 def test_matches_scipy_reference_on_benchmark_workload(N, d, dtype):
     rng = np.random.default_rng(N * 10 + d)
     X = workload(3, N, d, rng)[:40]
@@ -53,6 +81,7 @@ def test_matches_scipy_reference_on_benchmark_workload(N, d, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.usefixtures("solver")
 def test_matches_scipy_with_small_sensor_noise(dtype):
     """The simulator's case: honest spread 0.01 (not 1) next to liars ~1e3 away. float32 F
     cannot tell close data points apart there; the solver must still land on the exact one."""
@@ -67,6 +96,7 @@ def test_matches_scipy_with_small_sensor_noise(dtype):
     assert rel_err(y.double().numpy(), ref, Xr).max() <= 1e-5
 
 
+@pytest.mark.usefixtures("solver")
 def test_median_on_a_data_point_is_exact():
     # 5 honest points at the same place + 4 liars: the median is that point, bit-exact
     X = torch.tensor([[[0.3, -0.7]] * 5 + [[500.0, 20.0], [-800.0, 3.0], [1.0, 900.0], [40.0, 40.0]]], dtype=torch.float64)
@@ -77,6 +107,7 @@ def test_median_on_a_data_point_is_exact():
     assert torch.equal(geometric_median(X)[0], X[0, 0])
 
 
+@pytest.mark.usefixtures("solver")
 def test_small_and_degenerate_sets_are_finite():
     assert torch.equal(geometric_median(torch.tensor([[1.5, -2.0]])), torch.tensor([1.5, -2.0]))
     two = torch.tensor([[0.0, 0.0], [2.0, 2.0]], dtype=torch.float64)
@@ -96,6 +127,7 @@ def test_small_and_degenerate_sets_are_finite():
     torch.testing.assert_close(geometric_median(vast) / 1e38, geometric_median(vast.double() / 1e38).float())
 
 
+@pytest.mark.usefixtures("solver")
 def test_mask_weights_and_batch_dims():
     rng = np.random.default_rng(0)
     X = torch.tensor(rng.normal(size=(2, 3, 7, 2)))
@@ -120,6 +152,7 @@ def test_mask_weights_and_batch_dims():
     assert isinstance(out, np.ndarray) and np.isfinite(out).all()
 
 
+@pytest.mark.usefixtures("solver")
 def test_bad_input_gives_clear_errors():
     with pytest.raises(ValueError, match="every reporter masked"):
         geometric_median(torch.zeros(2, 3, 2), mask=torch.zeros(2, 3, dtype=torch.bool))
@@ -165,6 +198,7 @@ def _unique(X):
 
 @settings(max_examples=40, deadline=None)
 @given(point_sets(3, 9), st.randoms(use_true_random=False))
+@pytest.mark.usefixtures("solver")
 def test_permutation_invariance(X, rnd):
     perm = list(range(len(X)))
     rnd.shuffle(perm)
@@ -178,6 +212,7 @@ def test_permutation_invariance(X, rnd):
 
 @settings(max_examples=40, deadline=None)
 @given(point_sets(3, 9), arrays(np.float64, (2,), elements=coords), st.floats(0, 2 * math.pi))
+@pytest.mark.usefixtures("solver")
 def test_translation_and_rotation_equivariance(X, t, theta):
     Rm = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     a = geometric_median(X)
@@ -189,6 +224,7 @@ def test_translation_and_rotation_equivariance(X, t, theta):
 
 @settings(max_examples=40, deadline=None)
 @given(point_sets(3, 12))
+@pytest.mark.usefixtures("solver")
 def test_agrees_with_scipy_reference(X):
     y = geometric_median(X)
     ref = scipy_geometric_median(X)
@@ -204,6 +240,7 @@ def test_agrees_with_scipy_reference(X):
     st.integers(0, 2**31 - 1),
     st.floats(1.0, 1e4),
 )
+@pytest.mark.usefixtures("solver")
 def test_lemma1_breakdown(n, alpha, seed, far):
     """Fewer than alpha*n arbitrary outliers: the median stays within C_alpha * r of a ball
     B(z, r) holding the rest (Lemma 1, contrapositive)."""
@@ -222,6 +259,7 @@ def test_lemma1_breakdown(n, alpha, seed, far):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.usefixtures("torch_solver")
 def test_large_batch_paths_agree_with_small_batches(dtype, masked):
     """Big batches take other code paths (sorting-network scale, pairwise medoid loop,
     loop one-hot); they must give the same exact medians as small batches and scipy."""
@@ -285,6 +323,7 @@ def _adversarial_2d(rng, offset):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.usefixtures("torch_solver")
 def test_fast_2d_path_agrees_with_general_path_and_scipy(dtype, monkeypatch):
     """Equal weights in 2-D take their own solver (FAST_2D); it must give the general
     solver's exact medians, and scipy's, on the benchmark workload and on hard sets."""
@@ -319,6 +358,7 @@ def test_fast_2d_path_agrees_with_general_path_and_scipy(dtype, monkeypatch):
             assert rel_err(fr, gr, Xr[unique]).max() <= 2e-5, n
 
 
+@pytest.mark.usefixtures("torch_solver")
 def test_fast_2d_path_data_points_warm_start_and_uniform_weights():
     # a median on a coincident cluster is returned bit-exact
     X = torch.tensor([[[0.3, -0.7]] * 3 + [[500.0, 20.0], [-800.0, 3.0]]], dtype=torch.float32)
@@ -348,6 +388,7 @@ def test_argmin_point_is_exact_and_takes_the_first_minimum():
 
 
 @pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.usefixtures("torch_solver")
 def test_mispicked_medoid_is_corrected_by_the_data_point_test(fast, monkeypatch):
     """float32 F cannot tell the two honest data points 1e-4 apart (far liars dominate it),
     so the medoid is the wrong one; the minimiser is the single point at index 2. The
@@ -371,6 +412,7 @@ def test_mispicked_medoid_is_corrected_by_the_data_point_test(fast, monkeypatch)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.usefixtures("torch_solver")
 def test_masked_equal_weight_2d_groups_agree_with_general_path(dtype, monkeypatch):
     """Masked 2-D problems (suspects excluded) go to the 2-D path grouped by their count of
     valid reporters (one count, or many problems per count); same medians as the general

@@ -55,6 +55,37 @@ STEPS = (1.0, 0.5, 0.25, 0.1)
 #: the rate are noisy, so this is far below the accuracy we promise)
 QUAD_TOL = 1e-10
 
+# The solver's constants, named once: the torch solvers here and the compiled kernels of
+# agents.consensus.kernels (which receive them as arguments) read these definitions.
+#: default ``tol`` (step below ``tol`` x the problem's scale = converged), by dtype
+DEFAULT_TOL = {torch.float32: 1e-6, torch.float64: 1e-10}
+#: relative slack of the data-point certificate ``|R| <= eta (1 + slack)``, by dtype
+CERT_SLACK = {torch.float32: 2e-5, torch.float64: 1e-9}
+#: coordinates beyond this (or nonzero below its inverse) are rescaled by a power of two
+RESCALE_LIMIT = {torch.float32: 1e15, torch.float64: 1e150}
+#: points closer than ``COINCIDE_ULPS * eps * (max|c| + scale)`` count as the same point
+COINCIDE_ULPS = 64
+#: 2-D Newton system singular when ``det H <= NEWTON2_DET_RTOL * trace(H)^2`` (~1e-12 S^2)
+NEWTON2_DET_RTOL = 2.5e-13
+#: d > 2 Newton system not positive definite when a Cholesky pivot is ``<= SPD_PIVOT_RTOL * S``
+SPD_PIVOT_RTOL = 1e-12
+#: the first step's local model (2-D) is degenerate when ``det(H + lam I) <= LEAVE_DET_RTOL * S^2``;
+#: its secular equation starts at ``lam = LEAVE_LAM0 * S`` and takes LEAVE_NEWTON_ITERS Newton steps
+LEAVE_DET_RTOL = 1e-12
+LEAVE_LAM0 = 1e-12
+LEAVE_NEWTON_ITERS = 4
+#: stuck test: points within ``STUCK_MERGE`` x the nearest distance are merged; stuck when
+#: ``|R| > eta (1 + STUCK_RTOL) + STUCK_ATOL * sum w``
+STUCK_MERGE = 4.0
+STUCK_RTOL = 1e-3
+STUCK_ATOL = 1e-6
+#: the data point nearest to the iterate is tested at iterations ``it % TEST_PERIOD == TEST_PERIOD - 1``
+TEST_PERIOD = 3
+#: observed quadratic convergence needs two full Newton steps with ``s2 / s1^2 * s2 <= QUAD_CONTRACT``
+QUAD_CONTRACT = 0.25
+#: weighted median: the half-weight point is found with this relative tolerance, by dtype
+WMEDIAN_REL = {torch.float32: 1e-6, torch.float64: 1e-12}
+
 
 @dataclass(frozen=True)
 class GeoMedInfo:
@@ -157,7 +188,7 @@ def weighted_median_1d(v: Tensor, w: Tensor) -> Tensor:
     cw = torch.cumsum(ws, dim=-1)
     half = 0.5 * cw[..., -1:]
     # lower: first index with cum >= half; upper: first index with cum > half
-    rel = 1e-12 if v.dtype == torch.float64 else 1e-6
+    rel = WMEDIAN_REL.get(v.dtype, WMEDIAN_REL[torch.float32])
     lo = torch.searchsorted(cw, half * (1 - rel))
     hi = torch.searchsorted(cw, half * (1 + rel), right=True)
     n = v.shape[-1]
@@ -201,7 +232,8 @@ def geometric_median(
             median distance of the points from their coordinate-wise median);
             default ``1e-6`` (float32) / ``1e-10`` (float64).
         max_iter: cap on iterations (never reached on the benchmark workload).
-        init: optional ``(..., d)`` warm start (e.g. last step's median).
+        init: optional ``(..., d)`` warm start (e.g. last step's median); rows with
+            NaN/inf start cold. Used where the medoid fails its certificate.
         device: compute on this device (default: the input's).
         return_info: also return a :class:`GeoMedInfo`.
 
@@ -216,13 +248,19 @@ def geometric_median(
     Xf = X.reshape(-1, n, d)
     wf = w.reshape(-1, n)
     init_t = None if init is None else _init(init, X, bshape, d)
+    if kernel_dispatch(Xf):
+        y, info = _solve_kernel(Xf, wf, init_t, tol, max_iter)
+        out = y.reshape(*bshape, d)
+        if is_np:
+            out = out.numpy()
+        return (out, info) if return_info else out
     # keep squared distances inside the float range: rescale by a power of two if needed
     if Xf.numel():
         lo_, hi_ = torch.aminmax(Xf)
         amax = max(-float(lo_), float(hi_))
     else:
         amax = 0.0
-    lim = 1e15 if Xf.dtype == torch.float32 else 1e150
+    lim = RESCALE_LIMIT.get(Xf.dtype, RESCALE_LIMIT[torch.float64])
     k = 0
     if amax > lim or 0.0 < amax < 1.0 / lim:
         k = int(np.floor(np.log2(amax)))
@@ -236,6 +274,41 @@ def geometric_median(
     if is_np:
         out = out.cpu().numpy()
     return (out, info) if return_info else out
+
+
+#: send small CPU problems to the compiled kernel (agents.consensus.kernels; tests switch it off
+#: to exercise the torch solvers): it runs the general solver's algorithm problem by problem,
+#: free of the ~5 us per-op overhead that bounds the torch solvers on small batches
+KERNEL_DISPATCH = True
+#: the kernel runs problems with at most this many ``problems x reporters`` (measured
+#: crossover with 1 torch thread, see docs/consensus.md); larger batches stay with torch
+KERNEL_MAX_WORK = 1 << 30
+
+
+def kernel_dispatch(Xf: Tensor) -> bool:
+    """Does ``geometric_median`` send ``Xf (M, n, d)`` to the compiled kernel? CPU, float32 or
+    float64, ``KERNEL_DISPATCH`` on, numba installed, and ``M * n <= KERNEL_MAX_WORK``."""
+    if not KERNEL_DISPATCH or Xf.device.type != "cpu" or Xf.dtype not in (torch.float32, torch.float64):
+        return False
+    if Xf.shape[0] * Xf.shape[1] > KERNEL_MAX_WORK or Xf.shape[0] == 0:
+        return False
+    from . import kernels
+
+    return kernels.available()
+
+
+def _solve_kernel(Xf: Tensor, wf: Tensor, init_t: Tensor | None, tol, max_iter: int) -> tuple[Tensor, GeoMedInfo]:
+    """:func:`_solve`'s algorithm in the compiled kernel: Xf (M, n, d), wf (M, n) -> (M, d)."""
+    from . import kernels
+
+    dtype = np.float32 if Xf.dtype == torch.float32 else np.float64
+    Xn = np.ascontiguousarray(Xf.detach().numpy(), dtype=np.float64)
+    Wn = np.ascontiguousarray(wf.detach().numpy(), dtype=np.float64)
+    In = None if init_t is None else np.ascontiguousarray(init_t.detach().numpy(), dtype=np.float64)
+    out, iters, kinds = kernels._solve_arrays(Xn, Wn, In, dtype, tol, max_iter)
+    info = GeoMedInfo(int(iters.max()) if iters.size else 0, int((kinds == kernels.KIND_DATAPOINT).sum()),
+                      int((kinds == kernels.KIND_UNCONVERGED).sum()))
+    return torch.from_numpy(out).to(Xf.dtype), info
 
 
 def _init(init, X: Tensor, bshape, d: int) -> Tensor:
@@ -375,7 +448,7 @@ def _spd_solve_planes(pR: Tensor, u: Tensor, S: Tensor, R: Tensor) -> tuple[Tens
         acc = h[j][j]
         for k in range(j):
             acc = acc - L[j][k] * L[j][k]
-        ok = ok & (acc > 1e-12 * S)
+        ok = ok & (acc > SPD_PIVOT_RTOL * S)
         L[j][j] = acc.clamp_min(tiny).sqrt()
         for i in range(j + 1, d):
             a = h[j][i]
@@ -415,7 +488,7 @@ def _newton_2d(D: Tensor, q: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     h00, h01, h11 = _hess_2d(D, q)
     det = h00 * h11 - h01 * h01
     tr = h00 + h11
-    ok = det > (tr * tr) * 2.5e-13  # as det > 1e-12 S^2 with S = tr (sum w/d)
+    ok = det > (tr * tr) * NEWTON2_DET_RTOL  # as det > 1e-12 S^2 with S = tr (sum w/d)
     det = torch.where(ok, det, 1.0)
     p = torch.stack([h11 * R[0] - h01 * R[1], h00 * R[1] - h01 * R[0]]).div_(det)
     return p, ok
@@ -457,7 +530,7 @@ def _step_blm(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor) -> tuple[Tensor
     return p, vz
 
 
-def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_iters: int = 4) -> Tensor:
+def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_iters: int = LEAVE_NEWTON_ITERS) -> Tensor:
     """First step away from a data point that failed the certificate (2-D only).
 
     Minimises the local model ``eta ||s|| - R.s + 1/2 s^T H s`` (eta: weight sitting at
@@ -478,7 +551,7 @@ def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_i
     a, b, c = _hess_2d(D, inv.div_(ds * ds))
     r = _norm_planes(R)
     vz = R * ((1 - eta / r.clamp_min(tiny)).clamp_min(0) / S)
-    lam = torch.zeros_like(S) + 1e-12 * S
+    lam = torch.zeros_like(S) + LEAVE_LAM0 * S
     etac = eta.clamp_min(tiny)
     for _ in range(newton_iters):
         ap, cp = a + lam, c + lam
@@ -495,7 +568,7 @@ def _leave_datapoint(D: Tensor, dist: Tensor, w: Tensor, delta: Tensor, newton_i
         lam = (lam - psi / dpsi).clamp_min(0)
     ap, cp = a + lam, c + lam
     det = ap * cp - b * b
-    ok = (det > (S * S) * 1e-12) & (eta > 0) & (r > eta)
+    ok = (det > (S * S) * LEAVE_DET_RTOL) & (eta > 0) & (r > eta)
     det = torch.where(ok, det, 1.0)
     s = torch.stack([(cp * R[0] - b * R[1]) / det, (ap * R[1] - b * R[0]) / det])
     ok = ok & torch.isfinite(s).all(0)
@@ -639,7 +712,7 @@ def _step_unit_2d(D: Tensor, dist: Tensor, delta: Tensor, any_co: bool) -> tuple
     T, m = _hess_unit(u, inv)
     det = torch.addcmul(T[0] * T[1], m, m, value=-1)
     tr = T.sum(0)
-    ok = det > tr.square_().mul_(2.5e-13)
+    ok = det > tr.square_().mul_(NEWTON2_DET_RTOL)
     if any_co:
         ok &= eta == 0
         vz = R * ((1 - eta / _norm_planes(R).clamp_min_(tiny)).clamp_min_(0) / S)
@@ -674,7 +747,7 @@ def _leave_unit_2d(Z, dc, inv, eta, R, r, S, newton_iters: int = LEAVE_ITERS):
         lam = (lam - psi.div_(dpsi)).clamp_min_(0)
     Tl = T + lam
     det = (Tl[0] * Tl[1]).sub_(m2)
-    ok = (det > (S * S) * 1e-12) & (eta > 0) & (r > eta)
+    ok = (det > (S * S) * LEAVE_DET_RTOL) & (eta > 0) & (r > eta)
     s = _solve_2x2(Tl, m, torch.where(ok, det, 1.0), R)
     ok &= torch.isfinite(s).all(0)
     s = torch.where(ok, s, vz)
@@ -718,7 +791,7 @@ def _solve_unit_2d(
     scale = _median_all_valid(dc)
     scale = torch.where(scale > 0, scale, dc.amax(0))
     scale = torch.where(scale > 0, scale, 1.0)
-    delta = (c.abs().amax(0) + scale).mul_(64 * eps)
+    delta = (c.abs().amax(0) + scale).mul_(COINCIDE_ULPS * eps)
     co = _le_f(dc, delta)
     eta = co.sum(0)
     inv = (1 - co).div_(torch.maximum(dc, delta))
@@ -735,6 +808,10 @@ def _solve_unit_2d(
         Z, dc, inv, eta, R, r, delta, scale = (_take(t, active) for t in (Z, dc, inv, eta, R, r, delta, scale))
     if init is not None:
         y = _take(init.T.contiguous() - result, active)
+        cold = ~torch.isfinite(y).all(0)  # NaN/inf init rows start cold
+        if bool(cold.any()):
+            yc, _, _ = _leave_unit_2d(Z, dc, inv, eta, R, r, inv.sum(0).clamp_min_(tiny))
+            y = torch.where(cold, yc, y)
         D = Z - y[:, None, :]
         dist = _norm_planes(D)
     else:
@@ -791,7 +868,7 @@ def _solve_unit_2d(
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         Ls = step / prev.square().clamp_min_(tiny)
         Ls.mul_(step)
-        clean = acc & prev_full & (Ls <= 0.25)  # two full Newton steps, contracting
+        clean = acc & prev_full & (Ls <= QUAD_CONTRACT)  # two full Newton steps, contracting
         quad = clean & (Ls.mul_(step) <= quad_tol * tsc)
         conv = (step <= tsc) | quad
         if frozen is not None:
@@ -804,7 +881,7 @@ def _solve_unit_2d(
         # 2. test the data point nearest to the iterate: for the converged (in batches),
         # and every third step for the others not in clean quadratic convergence (Newton
         # bounces near a data point that is the minimiser, so those are the candidates)
-        if it % 3 == 2:
+        if it % TEST_PERIOD == TEST_PERIOD - 1:
             test = pend | ~(done | clean)
             n_test = int(test.sum())
         elif n_pend and (n_pend >= 0.25 * A or n_done + n_pend == A or it == max_iter):
@@ -831,13 +908,13 @@ def _solve_unit_2d(
             if n_pend_t:
                 # 3. a converged iterate stuck beside a cluster of near-coincident points?
                 # (see _solve) Tested with the points within 4x the nearest distance merged
-                dl = torch.maximum(delt, 4 * dtt.amin(0))
+                dl = torch.maximum(delt, STUCK_MERGE * dtt.amin(0))
                 wco = _le_f(dtt, dl)
                 eta_c = wco.sum(0)
                 inv_c = (1 - wco).div_(torch.maximum(dtt, dl))
                 Rc = (inv_c * Dt).sum(1)
                 rc = _norm_planes(Rc)
-                stuck = (rc > eta_c * (1 + 1e-3) + 1e-6 * n) & pendt
+                stuck = (rc > eta_c * (1 + STUCK_RTOL) + STUCK_ATOL * n) & pendt
                 n_stuck = int(stuck.sum())
                 if n_stuck:
                     sl = torch.nonzero(stuck).squeeze(-1)
@@ -920,8 +997,8 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     eps = torch.finfo(dtype).eps
     big = torch.finfo(dtype).max
     if tol is None:
-        tol = 1e-10 if dtype == torch.float64 else 1e-6
-    slack = 1e-9 if dtype == torch.float64 else 2e-5
+        tol = DEFAULT_TOL.get(dtype, DEFAULT_TOL[torch.float32])
+    slack = CERT_SLACK.get(dtype, CERT_SLACK[torch.float32])
     if n == 1:
         return X[:, 0, :].clone(), GeoMedInfo(0, M, 0)
     Xt = X.permute(2, 1, 0).contiguous()  # (d, n, M)
@@ -971,7 +1048,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
     scale = torch.where(scale > 0, scale, far)
     scale = torch.where(scale > 0, scale, 1.0)
     # points closer than this are the same point (rounding of the centring included)
-    delta = 64 * eps * (c.abs().amax(0) + scale)
+    delta = COINCIDE_ULPS * eps * (c.abs().amax(0) + scale)
     result = torch.empty(d, M, dtype=dtype, device=dev)
     n_dp = 0
     # 1. data-point certificate at the start candidate (medoid, or the point nearest the coordinate median)
@@ -984,6 +1061,10 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         Z, wt, delta, scale, invalid_pen, dc = (_take(t, active) for t in (Z, wt, delta, scale, invalid_pen, dc))
     if init is not None:
         y = _take(init.T.contiguous() - c, active)
+        cold = ~torch.isfinite(y).all(0)  # NaN/inf init rows start cold
+        if bool(cold.any()):
+            yc = _leave_datapoint(Z, dc, wt, delta) if d == 2 else _step_blm(Z, dc, wt, delta)[1]
+            y = torch.where(cold, yc, y)
         D = Z - y[:, None, :]
         dist = _norm_planes(D)
     else:
@@ -1052,7 +1133,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         # converged: a step below tol, or observed quadratic convergence (two full Newton
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         L = step / prev.square().clamp_min(torch.finfo(dtype).tiny)
-        quad = acc & prev_full & (L * step <= 0.25) & (L * step.square() <= QUAD_TOL * scale)
+        quad = acc & prev_full & (L * step <= QUAD_CONTRACT) & (L * step.square() <= QUAD_TOL * scale)
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
         if bool(conv.any()):
@@ -1063,13 +1144,13 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             # cluster by the merged Vardi-Zhang step and keep iterating.
             ci = torch.nonzero(conv).squeeze(-1)
             Dc, dcc, wc = _take(D, ci), _take(dist, ci), _take(wt, ci)
-            dl = torch.maximum(_take(delta, ci), 4 * (dcc + _take(invalid_pen, ci)).amin(0))
+            dl = torch.maximum(_take(delta, ci), STUCK_MERGE * (dcc + _take(invalid_pen, ci)).amin(0))
             wco = wc * _le_f(dcc, dl)
             eta_c = wco.sum(0)
             inv_c = (wc - wco) / torch.maximum(dcc, dl)
             Rc = torch.stack([(inv_c * Dc[j]).sum(0) for j in range(d)])
             rc = _norm_planes(Rc)
-            stuck = rc > eta_c * (1 + 1e-3) + 1e-6 * wc.sum(0)
+            stuck = rc > eta_c * (1 + STUCK_RTOL) + STUCK_ATOL * wc.sum(0)
             if bool(stuck.any()):
                 si = ci[stuck]
                 Sc = inv_c[:, stuck].sum(0).clamp_min(torch.finfo(dtype).tiny)
@@ -1083,7 +1164,7 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         # 2. test the data point nearest to the iterate: now and then for all, always for
         # the converged (also catches a medoid mis-picked because float32 F cannot tell
         # close data points apart when far liars dominate F)
-        test = ~done if it % 3 == 2 else conv
+        test = ~done if it % TEST_PERIOD == TEST_PERIOD - 1 else conv
         n_test = int(test.sum())
         if n_test:
             if n_test == test.numel():  # everyone: no gathers

@@ -1,0 +1,1289 @@
+"""Compiled kernels (numba) for small consensus problems: the gateway's cycle in a few calls.
+
+The torch solvers of :mod:`agents.consensus.geomedian` are batched over problems; on a
+small batch (the MAVLink gateway's 18 entities of one cycle, an RL rollout's few hundred
+medians) they are bound by the ~5 us cost of each of their ~900 torch calls, not by the
+arithmetic. These kernels run the same algorithms problem by problem in compiled loops:
+
+- :func:`geometric_median_np` — the exact geometric median of
+  :func:`agents.consensus.geomedian.geometric_median`'s general solver (``_solve``):
+  the medoid start and its data-point certificate, the first step off the medoid (the
+  local model's secular equation in 2-D, the Vardi-Zhang step otherwise), Newton steps
+  with the batched backtracking (``STEPS``, the Vardi-Zhang step as the last resort),
+  every candidate judged by the cancellation-free change of F, the stopping rules (a
+  step below ``tol`` x scale, observed quadratic convergence), the stuck-beside-a-cluster
+  test and the nearest-data-point test every ``TEST_PERIOD``-th iteration and at
+  convergence; any d, masks and weights; optional warm start; each problem stops on its
+  own. Its constants are geomedian's (``STEPS``, ``QUAD_TOL``, ``DEFAULT_TOL``, ...),
+  passed in as arguments so one definition drives both. ``geometric_median`` itself
+  dispatches small CPU problems here (see ``geomedian.kernel_dispatch``).
+- :func:`state_update_np` — Algorithm 1 line 21 (``resilience.state_update``).
+- :class:`ResidualState`, :func:`residual_update_np`, :func:`residual_suspects_np` —
+  ``resilience.ResidualScorer.update`` / ``suspects`` / ``score`` for one swarm (the
+  Lemma-1 flags, both CUSUMs, the drift sums and the drift test), same float32 CUSUM
+  arithmetic.
+- :func:`fuse_cycle` — one gateway cycle in one compiled call: per entity the median of
+  the finite claims, the residual update and suspects, the state update per receiver,
+  the plain-mean baseline.
+
+numba is imported and the kernels compiled on first use (never at ``import agents``),
+with ``cache=True``: the first call in a fresh checkout compiles (tens of seconds on this
+machine, see docs/consensus.md), later processes load the cache. The cache lives in
+``__pycache__`` beside this file, or numba's user-wide cache when that is not writable,
+or ``$TMPDIR/swarmguard-numba-<uid>`` when neither is (``NUMBA_CACHE_DIR`` overrides).
+:func:`compile_kernels` compiles (or loads) everything up front, e.g. at gateway start.
+
+Arithmetic is float64, single-threaded and free of fast-math, so results are
+deterministic. The kernels hold the GIL-free parts (``nogil``) and keep no state
+between calls except what the caller passes (:class:`ResidualState`): calls on
+different arrays may run in parallel threads; one ``ResidualState`` must not be updated
+from two threads at once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "available",
+    "compile_kernels",
+    "geometric_median_np",
+    "state_update_np",
+    "ResidualState",
+    "residual_update_np",
+    "residual_suspects_np",
+    "CycleFusion",
+    "fuse_cycle",
+    "KIND_INTERIOR",
+    "KIND_DATAPOINT",
+    "KIND_UNCONVERGED",
+    "KIND_EMPTY",
+]
+
+#: per-problem outcome codes (``return_info=True``): converged off the data points,
+KIND_INTERIOR = 0
+#: certified to be a data point,
+KIND_DATAPOINT = 1
+#: hit ``max_iter``,
+KIND_UNCONVERGED = 2
+#: no valid point (median NaN).
+KIND_EMPTY = 3
+
+# ============================================================================ kernel sources
+# Plain Python over numpy arrays, compiled by numba on first use (``_compile``). Shapes in
+# the comments: m valid points of one problem, d coordinates. Names follow the torch
+# functions of geomedian.py they compute (``_test_at`` -> _k_certify, ``_step_blm`` ->
+# _k_step, ``_delta_f`` -> _k_delta_f, ``_leave_datapoint`` -> _k_leave_2d).
+
+# indices into the float parameter vector (built by _gm_params from geomedian's constants)
+_P_TOL, _P_SLACK, _P_EPS, _P_TINY, _P_QUAD_TOL, _P_COINCIDE, _P_DET2, _P_SPD = 0, 1, 2, 3, 4, 5, 6, 7
+_P_LEAVE_DET, _P_LEAVE_LAM0, _P_STUCK_MERGE, _P_STUCK_RTOL, _P_STUCK_ATOL, _P_QUAD_CONTRACT = 8, 9, 10, 11, 12, 13
+_P_WMED_REL, _P_LIM = 14, 15
+_N_PARAMS = 16
+# indices into the int parameter vector
+_I_MAX_ITER, _I_TEST_PERIOD, _I_LEAVE_ITERS = 0, 1, 2
+
+
+def _k_dists(D, m, d, out):
+    """out[i] = |D[i]| for i < m."""
+    for i in range(m):
+        s = D[i, 0] * D[i, 0]
+        for j in range(1, d):
+            s += D[i, j] * D[i, j]
+        out[i] = math.sqrt(s)
+
+
+def _k_certify(Z, w, m, d, k, delta, slack, G):
+    """Is data point k (k < 0: the origin) the minimiser? The sub-gradient certificate
+    ``|| sum_{x_i != x_k} w_i u_ik || <= sum_{x_i == x_k} w_i`` (points within delta of
+    x_k count as x_k). Z (m, d) centred points, w (m,), G (d,) scratch."""
+    for j in range(d):
+        G[j] = 0.0
+    mult = 0.0
+    for i in range(m):
+        s = 0.0
+        for j in range(d):
+            t = Z[i, j] - Z[k, j] if k >= 0 else Z[i, j]
+            s += t * t
+        di = math.sqrt(s)
+        if di <= delta:
+            mult += w[i]
+        else:
+            inv = w[i] / di
+            for j in range(d):
+                t = Z[i, j] - Z[k, j] if k >= 0 else Z[i, j]
+                G[j] += inv * t
+    g = 0.0
+    for j in range(d):
+        g += G[j] * G[j]
+    return math.sqrt(g) <= mult * (1.0 + slack)
+
+
+def _k_argmin(v, m):
+    """First index of the least v[:m]."""
+    k = 0
+    for i in range(1, m):
+        if v[i] < v[k]:
+            k = i
+    return k
+
+
+def _k_sort(v, m):
+    """In-place insertion sort of v[:m] (m is small)."""
+    for i in range(1, m):
+        x = v[i]
+        j = i - 1
+        while j >= 0 and v[j] > x:
+            v[j + 1] = v[j]
+            j -= 1
+        v[j + 1] = x
+
+
+def _k_median(v, m, tmp):
+    """Median of v[:m], the middle two averaged (``_median_uniform``)."""
+    for i in range(m):
+        tmp[i] = v[i]
+    _k_sort(tmp, m)
+    return 0.5 * (tmp[(m - 1) // 2] + tmp[m // 2])
+
+
+def _k_wmedian(v, w, m, rel, tmp, order):
+    """Weighted median of v[:m] (``weighted_median_1d``): the two values where the
+    cumulative weight crosses half (within ``rel``) averaged."""
+    for i in range(m):
+        tmp[i] = v[i]
+        order[i] = i
+    for i in range(1, m):  # insertion argsort (stable)
+        x, o = tmp[i], order[i]
+        j = i - 1
+        while j >= 0 and tmp[j] > x:
+            tmp[j + 1] = tmp[j]
+            order[j + 1] = order[j]
+            j -= 1
+        tmp[j + 1] = x
+        order[j + 1] = o
+    tot = 0.0
+    for i in range(m):
+        tot += w[order[i]]
+    half = 0.5 * tot
+    lo_t, hi_t = half * (1.0 - rel), half * (1.0 + rel)
+    lo, hi = m - 1, m - 1
+    cw = 0.0
+    found_lo = False
+    for i in range(m):
+        cw += w[order[i]]
+        if not found_lo and cw >= lo_t:
+            lo = i
+            found_lo = True
+        if cw > hi_t:
+            hi = i
+            break
+    return 0.5 * (tmp[lo] + tmp[hi])
+
+
+def _k_step(D, dist, w, m, d, delta, prm, p, vz, R, inv, H, L, z):
+    """Newton direction (the Vardi-Zhang step where Newton is undefined) into p and the
+    Vardi-Zhang step into vz (``_step_blm``); returns (R = minus the smooth gradient in R, S)."""
+    tiny = prm[_P_TINY]
+    any_co = False
+    for i in range(m):
+        if dist[i] <= delta:
+            any_co = True
+            break
+    eta = 0.0
+    S = 0.0
+    for j in range(d):
+        R[j] = 0.0
+    for i in range(m):
+        ds = max(dist[i], delta)
+        if any_co and dist[i] <= delta:
+            eta += w[i]
+            inv[i] = 0.0
+        else:
+            inv[i] = w[i] / ds
+        S += inv[i]
+        for j in range(d):
+            R[j] += inv[i] * D[i, j]
+    S = max(S, tiny)
+    if any_co:
+        rn = 0.0
+        for j in range(d):
+            rn += R[j] * R[j]
+        fac = max(1.0 - eta / max(math.sqrt(rn), tiny), 0.0)
+        for j in range(d):
+            vz[j] = R[j] * (fac / S)
+    else:
+        for j in range(d):
+            vz[j] = R[j] / S
+    ok = True
+    if d == 2:
+        # H = sum q (|D|^2 I - D D^T), q = inv / ds^2 (= sum inv (I - u u^T)); Cramer's rule
+        h00 = 0.0
+        h01 = 0.0
+        h11 = 0.0
+        for i in range(m):
+            ds = max(dist[i], delta)
+            q = inv[i] / (ds * ds)
+            t0 = q * D[i, 0]
+            t1 = q * D[i, 1]
+            h11 += t0 * D[i, 0]
+            h01 += t0 * D[i, 1]
+            h00 += t1 * D[i, 1]
+        h01 = -h01
+        det = h00 * h11 - h01 * h01
+        tr = h00 + h11
+        ok = det > (tr * tr) * prm[_P_DET2]
+        if any_co:
+            ok = ok and eta == 0.0
+        if ok:
+            p[0] = (h11 * R[0] - h01 * R[1]) / det
+            p[1] = (h00 * R[1] - h01 * R[0]) / det
+    else:
+        # H = S I - sum inv u u^T, u = D / ds; unrolled Cholesky (``_spd_solve_planes``)
+        for a in range(d):
+            for b in range(a, d):
+                H[a, b] = 0.0
+        for i in range(m):
+            ds = max(dist[i], delta)
+            for a in range(d):
+                pr = inv[i] * (D[i, a] / ds)
+                for b in range(a, d):
+                    H[a, b] -= pr * (D[i, b] / ds)
+        for a in range(d):
+            H[a, a] += S
+        for j in range(d):
+            acc = H[j, j]
+            for k in range(j):
+                acc = acc - L[j, k] * L[j, k]
+            ok = ok and acc > prm[_P_SPD] * S
+            L[j, j] = math.sqrt(max(acc, tiny))
+            for i in range(j + 1, d):
+                a_ = H[j, i]
+                for k in range(j):
+                    a_ = a_ - L[i, k] * L[j, k]
+                L[i, j] = a_ / L[j, j]
+        for i in range(d):
+            a_ = R[i]
+            for k in range(i):
+                a_ = a_ - L[i, k] * z[k]
+            z[i] = a_ / L[i, i]
+        for i in range(d - 1, -1, -1):
+            a_ = z[i]
+            for k in range(i + 1, d):
+                a_ = a_ - L[k, i] * p[k]
+            p[i] = a_ / L[i, i]
+        for j in range(d):
+            ok = ok and math.isfinite(p[j])
+        if any_co:
+            ok = ok and eta == 0.0
+    if not ok:
+        for j in range(d):
+            p[j] = vz[j]
+    return S
+
+
+def _k_delta_f(w, D, dist, m, d, p, Dn, dn, tiny):
+    """F(y + p) - F(y) without cancellation (``_delta_f``), D = Z - y; writes D' = D - p
+    into Dn and |D'| into dn."""
+    p2 = 0.0
+    for j in range(d):
+        p2 += p[j] * p[j]
+    dF = 0.0
+    for i in range(m):
+        s = 0.0
+        num = 0.0
+        for j in range(d):
+            t = D[i, j] - p[j]
+            Dn[i, j] = t
+            s += t * t
+            num += D[i, j] * p[j]
+        dn[i] = math.sqrt(s)
+        num = num * 2.0 - p2
+        den = max(dist[i] + dn[i], tiny)
+        dF += (num * w[i]) / den
+    return -dF
+
+
+def _k_leave_2d(D, dist, w, m, delta, prm, leave_iters, s, vz, R, Dn, dn):
+    """First step off a data point that failed the certificate, 2-D (``_leave_datapoint``):
+    the minimiser of ``eta |s| - R.s + 1/2 s^T H s`` by Newton on its secular equation,
+    the Vardi-Zhang step where the model is degenerate or does not decrease F. -> s (2,)."""
+    tiny = prm[_P_TINY]
+    eta = 0.0
+    S = 0.0
+    R[0] = 0.0
+    R[1] = 0.0
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    for i in range(m):
+        ds = max(dist[i], delta)
+        if dist[i] <= delta:
+            eta += w[i]
+            continue
+        inv = w[i] / ds
+        S += inv
+        R[0] += inv * D[i, 0]
+        R[1] += inv * D[i, 1]
+        q = inv / (ds * ds)
+        t0 = q * D[i, 0]
+        t1 = q * D[i, 1]
+        c += t0 * D[i, 0]
+        b += t0 * D[i, 1]
+        a += t1 * D[i, 1]
+    b = -b
+    S = max(S, tiny)
+    r = math.sqrt(R[0] * R[0] + R[1] * R[1])
+    fac = max(1.0 - eta / max(r, tiny), 0.0)
+    vz[0] = R[0] * (fac / S)
+    vz[1] = R[1] * (fac / S)
+    lam = 0.0 + prm[_P_LEAVE_LAM0] * S
+    etac = max(eta, tiny)
+    for _ in range(leave_iters):
+        ap = a + lam
+        cp = c + lam
+        det = max(ap * cp - b * b, tiny)
+        s0 = (cp * R[0] - b * R[1]) / det
+        s1 = (ap * R[1] - b * R[0]) / det
+        ns2 = max(s0 * s0 + s1 * s1, tiny)
+        ns = math.sqrt(ns2)
+        q0 = (cp * s0 - b * s1) / det
+        q1 = (ap * s1 - b * s0) / det
+        sMs = s0 * q0 + s1 * q1
+        psi = 1.0 / ns - lam / etac
+        dpsi = sMs / (ns2 * ns) - 1.0 / etac
+        lam = max(lam - psi / dpsi, 0.0)
+    ap = a + lam
+    cp = c + lam
+    det = ap * cp - b * b
+    ok = det > (S * S) * prm[_P_LEAVE_DET] and eta > 0.0 and r > eta
+    if ok:
+        s[0] = (cp * R[0] - b * R[1]) / det
+        s[1] = (ap * R[1] - b * R[0]) / det
+        ok = math.isfinite(s[0]) and math.isfinite(s[1])
+    if not ok:
+        s[0] = vz[0]
+        s[1] = vz[1]
+    if not _k_delta_f(w, D, dist, m, 2, s, Dn, dn, tiny) < 0.0:
+        s[0] = vz[0]
+        s[1] = vz[1]
+
+
+def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, D, Dn, dist, dn, dc, F, tmp, order,
+                 inv, c, y, p, vz, R, G, H, L, z, cand):
+    """The geometric median of one problem: xs (m, d) valid points, w (m,) > 0 weights.
+    Writes out_row (d,); returns (iterations, KIND_*). Mirrors geomedian._solve."""
+    tol = prm[_P_TOL]
+    slack = prm[_P_SLACK]
+    tiny = prm[_P_TINY]
+    max_iter = iprm[_I_MAX_ITER]
+    period = iprm[_I_TEST_PERIOD]
+    if m == 1:
+        for j in range(d):
+            out_row[j] = xs[0, j]
+        return 0, KIND_DATAPOINT
+    uniform = True
+    wsum = 0.0
+    for i in range(m):
+        wsum += w[i]
+        if w[i] != w[0]:
+            uniform = False
+    # 1. the medoid: F at every data point from the distance of each pair once
+    for i in range(m):
+        F[i] = 0.0
+    for i in range(m - 1):
+        for k in range(i + 1, m):
+            s = 0.0
+            for j in range(d):
+                t = xs[k, j] - xs[i, j]
+                s += t * t
+            s = math.sqrt(s)
+            if uniform:
+                F[k] += s
+                F[i] += s
+            else:
+                F[k] += s * w[i]
+                F[i] += s * w[k]
+    kc = _k_argmin(F, m)
+    cmax = 0.0
+    for j in range(d):
+        c[j] = xs[kc, j]
+        cmax = max(cmax, abs(c[j]))
+    for i in range(m):
+        for j in range(d):
+            Z[i, j] = xs[i, j] - c[j]
+    _k_dists(Z, m, d, dc)
+    # scale: the (weighted) median distance to the medoid
+    if uniform:
+        scale = _k_median(dc, m, tmp)
+    else:
+        scale = _k_wmedian(dc, w, m, prm[_P_WMED_REL], tmp, order)
+    if not scale > 0.0:
+        far = 0.0
+        for i in range(m):
+            far = max(far, dc[i])
+        scale = far if far > 0.0 else 1.0
+    delta = prm[_P_COINCIDE] * prm[_P_EPS] * (cmax + scale)
+    if _k_certify(Z, w, m, d, -1, delta, slack, G):
+        for j in range(d):
+            out_row[j] = c[j]
+        return 0, KIND_DATAPOINT
+    # 2. the start: warm (init - c), else the first step off the medoid
+    warm = use_init
+    if warm:
+        for j in range(d):
+            warm = warm and math.isfinite(init_row[j])
+    if warm:
+        for j in range(d):
+            y[j] = init_row[j] - c[j]
+    elif d == 2:
+        _k_leave_2d(Z, dc, w, m, delta, prm, iprm[_I_LEAVE_ITERS], y, vz, R, Dn, dn)
+    else:
+        _k_step(Z, dc, w, m, d, delta, prm, p, vz, R, inv, H, L, z)
+        for j in range(d):
+            y[j] = vz[j]
+    for i in range(m):
+        for j in range(d):
+            D[i, j] = Z[i, j] - y[j]
+    _k_dists(D, m, d, dist)
+    tsc = tol * scale
+    prev = 0.0
+    prev_full = False
+    kind = KIND_UNCONVERGED
+    it = 0
+    while it < max_iter:
+        it += 1
+        _k_step(D, dist, w, m, d, delta, prm, p, vz, R, inv, H, L, z)
+        dF = _k_delta_f(w, D, dist, m, d, p, Dn, dn, tiny)
+        acc = dF < 0.0
+        take = acc  # the full step is taken: D' (in Dn, dn) becomes D
+        if not acc:
+            p2 = 0.0
+            for j in range(d):
+                p2 += p[j] * p[j]
+            if p2 <= tsc * tsc:  # a rejected step below tol is float noise at the optimum
+                for j in range(d):
+                    p[j] = 0.0
+                acc = True
+                # D, dist stay (D' = D)
+            else:
+                # backtracking along the Newton direction, the Vardi-Zhang step as the last resort
+                best = 0.0
+                kbest = -1
+                nk = steps.shape[0]
+                for kk in range(nk):
+                    for j in range(d):
+                        cand[j] = steps[kk] * p[j] if kk < nk - 1 else vz[j]
+                    fk = 0.0
+                    for i in range(m):
+                        s = 0.0
+                        num = 0.0
+                        for j in range(d):
+                            t = D[i, j] - cand[j]
+                            s += t * t
+                            num += cand[j] * (D[i, j] + t)
+                        den = max(dist[i] + math.sqrt(s), tiny)
+                        fk += (w[i] * num) / den
+                    fk = -fk
+                    if kbest < 0 or fk < best:
+                        best = fk
+                        kbest = kk
+                for j in range(d):
+                    bs = steps[kbest] * p[j] if kbest < nk - 1 else vz[j]
+                    p[j] = bs * (1.0 if best < 0.0 else 0.0)
+                for i in range(m):
+                    for j in range(d):
+                        D[i, j] = D[i, j] - p[j]
+                _k_dists(D, m, d, dist)
+        if take:
+            D, Dn = Dn, D
+            dist, dn = dn, dist
+        s = 0.0
+        for j in range(d):
+            y[j] += p[j]
+            s += p[j] * p[j]
+        step = math.sqrt(s)
+        # converged: a step below tol, or observed quadratic convergence (two full Newton
+        # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
+        Lr = step / max(prev * prev, tiny)
+        quad = acc and prev_full and Lr * step <= prm[_P_QUAD_CONTRACT] and Lr * (step * step) <= prm[_P_QUAD_TOL] * scale
+        conv = step <= tsc or quad
+        prev = step
+        prev_full = acc
+        if conv:
+            # 3. stuck beside a cluster of near-coincident points? test with them merged
+            dmin = dist[0]
+            for i in range(1, m):
+                dmin = min(dmin, dist[i])
+            dl = max(delta, prm[_P_STUCK_MERGE] * dmin)
+            eta_c = 0.0
+            Sc = 0.0
+            for j in range(d):
+                R[j] = 0.0
+            for i in range(m):
+                if dist[i] <= dl:
+                    eta_c += w[i]
+                else:
+                    ic = w[i] / max(dist[i], dl)
+                    Sc += ic
+                    for j in range(d):
+                        R[j] += ic * D[i, j]
+            rc = 0.0
+            for j in range(d):
+                rc += R[j] * R[j]
+            rc = math.sqrt(rc)
+            if rc > eta_c * (1.0 + prm[_P_STUCK_RTOL]) + prm[_P_STUCK_ATOL] * wsum:
+                Sc = max(Sc, tiny)
+                f = (1.0 - eta_c / rc) / Sc
+                for j in range(d):
+                    jump = R[j] * f
+                    y[j] += jump
+                    for i in range(m):
+                        D[i, j] = D[i, j] - jump
+                _k_dists(D, m, d, dist)
+                conv = False
+                prev = 0.0
+        # 2. the data point nearest to the iterate: every period-th step and at convergence
+        if it % period == period - 1 or conv:
+            kn = _k_argmin(dist, m)
+            if _k_certify(Z, w, m, d, kn, delta, slack, G):
+                for j in range(d):
+                    y[j] = Z[kn, j]
+                conv = True
+                kind = KIND_DATAPOINT
+        if conv:
+            if kind != KIND_DATAPOINT:
+                kind = KIND_INTERIOR
+            break
+    for j in range(d):
+        out_row[j] = c[j] + y[j]
+    return it, kind
+
+
+def _k_new_work(N, d):
+    """Scratch buffers for _k_solve_one (one set per call)."""
+    return (np.empty((N, d)), np.empty((N, d)), np.empty((N, d)), np.empty(N), np.empty(N), np.empty(N),
+            np.empty(N), np.empty(N), np.empty(N, np.int64), np.empty(N), np.empty(d), np.empty(d), np.empty(d),
+            np.empty(d), np.empty(d), np.empty(d), np.empty((d, d)), np.empty((d, d)), np.empty(d), np.empty(d))
+
+
+def _k_rescale(amax, lim):
+    """Power-of-two exponent k so that coordinates / 2^k keep squared distances in range (0: none)."""
+    if amax > lim or (0.0 < amax < 1.0 / lim):
+        return int(math.floor(math.log2(amax)))
+    return 0
+
+
+def _k_geomed_batch(X, W, init, use_init, prm, iprm, steps, out, iters, kinds):
+    """All problems: X (P, N, d), W (P, N) weights (0 = unused), init (P, d) (NaN rows: cold),
+    -> out (P, d), iters (P,), kinds (P,). Returns the count of unused-weight-free points
+    that are NaN/inf (the caller raises; nothing is solved then)."""
+    P, N, d = X.shape
+    amax = 0.0
+    bad = 0
+    for q in range(P):
+        for i in range(N):
+            if W[q, i] > 0.0:
+                for j in range(d):
+                    v = X[q, i, j]
+                    if not math.isfinite(v):
+                        bad += 1
+                        break
+                    amax = max(amax, abs(v))
+    if bad:
+        return bad
+    k = _k_rescale(amax, prm[_P_LIM])
+    fac = math.ldexp(1.0, -k)
+    back = math.ldexp(1.0, k)
+    (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R, G, H, L, z, cand) = _k_new_work(N, d)
+    xs = np.empty((N, d))
+    ws = np.empty(N)
+    irow = np.empty(d)
+    for q in range(P):
+        m = 0
+        for i in range(N):
+            if W[q, i] > 0.0:
+                for j in range(d):
+                    xs[m, j] = X[q, i, j] * fac if k != 0 else X[q, i, j]
+                ws[m] = W[q, i]
+                m += 1
+        if m == 0:
+            for j in range(d):
+                out[q, j] = np.nan
+            iters[q] = 0
+            kinds[q] = KIND_EMPTY
+            continue
+        if use_init:
+            for j in range(d):
+                irow[j] = init[q, j] * fac if k != 0 else init[q, j]
+        it, kind = _k_solve_one(xs, ws, m, d, irow, use_init, prm, iprm, steps, out[q], Z, D, Dn, dist, dn, dc, F,
+                                tmp, order, inv, c, y, p, vz, R, G, H, L, z, cand)
+        if k != 0:
+            for j in range(d):
+                out[q, j] = out[q, j] * back
+        iters[q] = it
+        kinds[q] = kind
+    return 0
+
+
+def _k_state_update(own, cons, beta, n, out):
+    """Algorithm 1 line 21 per (receiver, entity): own (R, E, d), cons (E, d), n (E,) float,
+    beta float -> out (R, E, d). (``resilience.state_update``: beta clamped to
+    [0, min(N/2, N-1)], w_own = (1 + beta) / max(N, 1).)"""
+    R, E, d = own.shape
+    for e in range(E):
+        ne = n[e]
+        hi = min(ne / 2.0, max(ne - 1.0, 0.0))
+        b = max(min(beta, hi), 0.0)
+        w_own = (1.0 + b) / max(ne, 1.0)
+        w_c = 1.0 - w_own
+        for r in range(R):
+            for j in range(d):
+                out[r, e, j] = w_own * own[r, e, j] + w_c * cons[e, j]
+
+
+def _k_residual_update(reports, median, valid, thr, a32, b32, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_,
+                       flag):
+    """ResidualScorer.update for one swarm: reports (R, E, d), median (E, d), valid (R, E)
+    -> flag (R, E); updates llr (R,) f32, llr_e (R, E) f32, flags, checks (R,) i64,
+    rsum (R, E, d), rcnt (R, E), steps_ (R,) i64 in place (same float32 CUSUM arithmetic)."""
+    R, E, d = reports.shape
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for r in range(R):
+        nf = 0
+        nc = 0
+        for e in range(E):
+            v = valid[r, e]
+            s = 0.0
+            for j in range(d):
+                t = reports[r, e, j] - median[e, j]
+                s += t * t
+            fl = v and math.sqrt(s) > thr
+            flag[r, e] = fl
+            if v:
+                nc += 1
+            if fl:
+                nf += 1
+            fe = one if fl else zero
+            ve = one if v else zero
+            x = llr_e[r, e] + (a32 * fe + b32 * (ve - fe))
+            llr_e[r, e] = x if x > zero else zero
+            if drift and v and not fl:
+                for j in range(d):
+                    rsum[r, e, j] += reports[r, e, j] - median[e, j]
+                rcnt[r, e] += 1.0
+        x = llr[r] + (a32 * np.float32(nf) + b32 * np.float32(nc - nf))
+        llr[r] = x if x > zero else zero
+        flags[r] += nf
+        checks[r] += nc
+        if drift and nc > 0:
+            steps_[r] += 1
+
+
+def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, zq, min_steps, sus, score, stat,
+                         thr_out):
+    """ResidualScorer.suspects / score / drift_stat for one swarm -> sus (R,) bool,
+    score (R,) f64, stat (R,), thr_out (R,)."""
+    R, E, d = rsum.shape
+    col = np.empty(R)
+    for r in range(R):
+        stat[r] = 0.0
+    if drift:
+        for e in range(E):
+            for j in range(d):
+                nv = 0
+                for r in range(R):
+                    if rcnt[r, e] > 0.0:
+                        col[nv] = rsum[r, e, j] / max(rcnt[r, e], 1.0)
+                        nv += 1
+                if nv == 0:
+                    continue
+                _k_sort(col, nv)
+                centre = 0.5 * (col[(nv - 1) // 2] + col[nv // 2])
+                for r in range(R):
+                    cnt = rcnt[r, e]
+                    if cnt > 0.0:
+                        dv = (rsum[r, e, j] / max(cnt, 1.0) - centre) * (math.sqrt(cnt) / sigma)
+                        stat[r] += dv * dv
+    for r in range(R):
+        m = llr[r]
+        for e in range(E):
+            if llr_e[r, e] > m:
+                m = llr_e[r, e]
+        s = llr[r] > alarm32 or m > alarm32
+        sc = np.float64(m)
+        if drift:
+            nh = 0
+            for e in range(E):
+                if rcnt[r, e] > 0.0:
+                    nh += 1
+            k = max(float(nh * d), 1.0)
+            t = 1.0 - 2.0 / (9.0 * k) + zq * math.sqrt(2.0 / (9.0 * k))
+            thr = k * (t * t * t)
+            thr_out[r] = thr
+            s = s or (stat[r] > thr and steps_[r] >= min_steps)
+            sc += max(stat[r] / thr - 1.0, 0.0)
+        else:
+            thr_out[r] = np.inf
+        sus[r] = s
+        score[r] = sc
+
+
+def _k_fuse_cycle(claims, mask, init, use_init, prm, iprm, steps, beta, do_su, thr, a32, b32, drift, alarm32, sigma,
+                  zq, min_steps, llr, llr_e, flags, checks, rsum, rcnt, steps_, med, fused, mean, flag, valid, n,
+                  sus, score, stat, thr_out, iters, kinds):
+    """One gateway cycle (see fuse_cycle). claims (R, E, d), mask (R, E) bool."""
+    R, E, d = claims.shape
+    # validity and the batch-wide rescale of the median solver
+    amax = 0.0
+    for r in range(R):
+        for e in range(E):
+            ok = mask[r, e]
+            if ok:
+                for j in range(d):
+                    if not math.isfinite(claims[r, e, j]):
+                        ok = False
+            valid[r, e] = ok
+            if ok:
+                for j in range(d):
+                    amax = max(amax, abs(claims[r, e, j]))
+    k = _k_rescale(amax, prm[_P_LIM])
+    fac = math.ldexp(1.0, -k)
+    back = math.ldexp(1.0, k)
+    (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand) = _k_new_work(R, d)
+    xs = np.empty((R, d))
+    ws = np.ones(R)
+    irow = np.empty(d)
+    sm = np.empty(d)
+    for e in range(E):
+        m = 0
+        for j in range(d):
+            sm[j] = 0.0
+        for r in range(R):
+            if valid[r, e]:
+                for j in range(d):
+                    xs[m, j] = claims[r, e, j] * fac if k != 0 else claims[r, e, j]
+                    sm[j] += claims[r, e, j]
+                m += 1
+        n[e] = m
+        if m == 0:
+            for j in range(d):
+                med[e, j] = np.nan
+                mean[e, j] = np.nan
+            iters[e] = 0
+            kinds[e] = KIND_EMPTY
+            continue
+        for j in range(d):
+            mean[e, j] = sm[j] / m
+        if use_init:
+            for j in range(d):
+                irow[j] = init[e, j] * fac if k != 0 else init[e, j]
+        it, kind = _k_solve_one(xs, ws, m, d, irow, use_init, prm, iprm, steps, med[e], Z, D, Dn, dist, dn, dc, F,
+                                tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand)
+        if k != 0:
+            for j in range(d):
+                med[e, j] = med[e, j] * back
+        iters[e] = it
+        kinds[e] = kind
+    # residuals against the median (0 where an entity has no claim: nothing is valid there)
+    refc = np.zeros((E, d))
+    for e in range(E):
+        if n[e] > 0:
+            for j in range(d):
+                refc[e, j] = med[e, j]
+    _k_residual_update(claims, refc, valid, thr, a32, b32, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_, flag)
+    _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, zq, min_steps, sus, score, stat,
+                         thr_out)
+    for r in range(R):
+        anyv = False
+        for e in range(E):
+            if valid[r, e]:
+                anyv = True
+        sus[r] = sus[r] and anyv
+    # per receiver: own claim (the median where it has none), state update where the entity has claims
+    for e in range(E):
+        ne = float(n[e])
+        hi = min(ne / 2.0, max(ne - 1.0, 0.0))
+        b = max(min(beta, hi), 0.0)
+        w_own = (1.0 + b) / max(ne, 1.0)
+        w_c = 1.0 - w_own
+        for r in range(R):
+            for j in range(d):
+                own = claims[r, e, j] if valid[r, e] else med[e, j]
+                if n[e] == 0 or not do_su:
+                    fused[r, e, j] = own if n[e] == 0 else med[e, j]
+                else:
+                    fused[r, e, j] = w_own * own + w_c * med[e, j]
+
+
+_SOURCES = (
+    "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
+    "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
+    "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
+)
+#: the plain Python sources (slow, but the same code: tests may run them uncompiled)
+PY_SOURCES = {name: globals()[name] for name in _SOURCES}
+
+# ============================================================================ lazy compilation
+
+_LOCK = threading.RLock()
+_COMPILED = False
+_AVAILABLE: bool | None = None
+
+
+def available() -> bool:
+    """True when numba can be imported (the kernels can run)."""
+    global _AVAILABLE
+    if _AVAILABLE is None:
+        import importlib.util
+
+        _AVAILABLE = importlib.util.find_spec("numba") is not None
+    return _AVAILABLE
+
+
+def _writable(path: str) -> bool:
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(path, os.W_OK | os.X_OK)
+
+
+def _cache_dir_fallback() -> None:
+    """Point numba's cache somewhere writable when neither its in-tree ``__pycache__`` nor
+    its user-wide cache is (``NUMBA_CACHE_DIR`` set by the user wins)."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
+    if _writable(here):
+        return
+    user = os.path.join(os.path.expanduser("~"), ".cache", "numba")
+    if _writable(user):
+        return
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"swarmguard-numba-{os.getuid()}")
+
+
+def _compile() -> None:
+    """Replace the kernel sources in this module by numba dispatchers (once, thread-safe).
+    numba compiles each on its first call (or loads it from the cache)."""
+    global _COMPILED
+    if _COMPILED:
+        return
+    with _LOCK:
+        if _COMPILED:
+            return
+        if not available():
+            raise RuntimeError("agents.consensus.kernels needs numba (pip install numba); it is not installed")
+        _cache_dir_fallback()
+        import numba
+
+        if os.environ.get("NUMBA_CACHE_DIR") and not numba.config.CACHE_DIR:
+            numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+        g = globals()
+        for name in _SOURCES:
+            g[name] = numba.njit(cache=True, nogil=True, error_model="numpy")(PY_SOURCES[name])
+        _COMPILED = True
+
+
+def compile_kernels() -> float:
+    """Compile (or load from the cache) every kernel for the signatures the API uses, now;
+    returns the seconds it took. Call it at start-up so the first real call is fast."""
+    import time
+
+    t = time.perf_counter()
+    pts = np.zeros((2, 3, 3))
+    pts[:, 1] = 1.0
+    for dd in (2, 3):
+        geometric_median_np(pts[..., :dd].copy(), np.ones((2, 3), bool), init=np.zeros((2, dd)))
+    st = ResidualState.zeros(3, 2, 3)
+    fuse_cycle(pts.transpose(1, 0, 2).copy(), state=st)
+    state_update_np(pts.transpose(1, 0, 2).copy(), pts[0, :2], 1.0, np.ones(2))
+    residual_suspects_np(st, _default_cfg())
+    return time.perf_counter() - t
+
+
+# ============================================================================ numpy API
+
+
+def _gm_params(dtype, tol, max_iter):
+    """The parameter vectors of the median kernel from geomedian's constants for ``dtype``
+    (float32 inputs are solved with float32's tol/slack/eps, in float64 arithmetic)."""
+    import torch
+
+    from . import geomedian as gm
+
+    tdt = torch.float32 if dtype == np.float32 else torch.float64
+    fi = np.finfo(np.float32 if dtype == np.float32 else np.float64)
+    prm = np.empty(_N_PARAMS)
+    prm[_P_TOL] = gm.DEFAULT_TOL[tdt] if tol is None else float(tol)
+    prm[_P_SLACK] = gm.CERT_SLACK[tdt]
+    prm[_P_EPS] = float(fi.eps)
+    prm[_P_TINY] = float(fi.tiny)
+    prm[_P_QUAD_TOL] = gm.QUAD_TOL
+    prm[_P_COINCIDE] = gm.COINCIDE_ULPS
+    prm[_P_DET2] = gm.NEWTON2_DET_RTOL
+    prm[_P_SPD] = gm.SPD_PIVOT_RTOL
+    prm[_P_LEAVE_DET] = gm.LEAVE_DET_RTOL
+    prm[_P_LEAVE_LAM0] = gm.LEAVE_LAM0
+    prm[_P_STUCK_MERGE] = gm.STUCK_MERGE
+    prm[_P_STUCK_RTOL] = gm.STUCK_RTOL
+    prm[_P_STUCK_ATOL] = gm.STUCK_ATOL
+    prm[_P_QUAD_CONTRACT] = gm.QUAD_CONTRACT
+    prm[_P_WMED_REL] = gm.WMEDIAN_REL[tdt]
+    prm[_P_LIM] = gm.RESCALE_LIMIT[tdt]
+    iprm = np.array([int(max_iter), gm.TEST_PERIOD, gm.LEAVE_NEWTON_ITERS], dtype=np.int64)
+    steps = np.array(list(gm.STEPS[1:]) + [0.0])  # the last candidate is the Vardi-Zhang step
+    return prm, iprm, steps
+
+
+_PARAM_CACHE: dict = {}
+
+
+def _params(dtype, tol, max_iter):
+    key = (np.dtype(dtype).type, tol, max_iter)
+    got = _PARAM_CACHE.get(key)
+    if got is None:
+        got = _PARAM_CACHE[key] = _gm_params(np.dtype(dtype).type, tol, max_iter)
+    return got
+
+
+def _check_tol_iter(tol, max_iter, where: str) -> None:
+    if tol is not None and (isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 < tol < 1)):
+        raise ValueError(f"{where}: tol must be a number in (0, 1) or None, got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"{where}: max_iter must be an int >= 1, got {max_iter!r}")
+
+
+def _float_array(x, name: str, where: str) -> np.ndarray:
+    if not isinstance(x, np.ndarray):
+        raise TypeError(f"{where}: {name} must be a numpy array, got {type(x).__name__}")
+    if x.dtype.kind in "iub":
+        x = x.astype(np.float64)
+    elif x.dtype not in (np.float32, np.float64):
+        raise ValueError(f"{where}: {name} must be float64 (or float32), got {x.dtype}")
+    return x
+
+
+def _solve_arrays(X: np.ndarray, W: np.ndarray, init: np.ndarray | None, dtype, tol, max_iter):
+    """X (P, N, d) float64 C-contiguous, W (P, N) float64 >= 0 (0 = unused), init (P, d)
+    float64 or None -> (out (P, d) float64, iters (P,) int32, kinds (P,) int8). Raises
+    ValueError when a used point is NaN/inf."""
+    _compile()
+    prm, iprm, steps = _params(dtype, tol, max_iter)
+    P, N, d = X.shape
+    out = np.empty((P, d))
+    iters = np.empty(P, np.int32)
+    kinds = np.empty(P, np.int8)
+    use_init = init is not None
+    ini = init if use_init else np.empty((0, d))
+    bad = _k_geomed_batch(X, W, ini, use_init, prm, iprm, steps, out, iters, kinds)
+    if bad:
+        raise ValueError(
+            f"geometric_median: {bad} unmasked points are NaN/inf; mask them out "
+            "(the defenses in agents.consensus.defenses drop and count such reports)"
+        )
+    return out, iters, kinds
+
+
+def geometric_median_np(points, valid=None, init=None, *, weights=None, tol=None, max_iter: int = 200,
+                        return_info: bool = False):
+    """Exact geometric medians of many small problems, compiled (same algorithm and numbers
+    as :func:`agents.consensus.geometric_median`).
+
+    Args:
+        points: ``(P, N, d)`` float64 (float32 is solved with float32's tolerances and
+            returned as float32; integers become float64), any units (m in the gateway).
+        valid: ``(P, N)`` bool, True = use that point (default: all). Points not valid may
+            hold anything (NaN included); a *valid* NaN/inf point raises ``ValueError``.
+        init: ``(P, d)`` warm start (e.g. the previous cycle's medians) or None; rows with
+            NaN/inf start cold. Warm and cold starts converge to the same median.
+        weights: ``(P, N)`` non-negative weights (default equal); weight 0 = not valid.
+        tol: relative step tolerance (default 1e-10 float64, 1e-6 float32).
+        max_iter: iteration cap per problem (each problem stops on its own).
+        return_info: also return ``(iterations (P,) int32, kinds (P,) int8)``, kinds one
+            of ``KIND_INTERIOR``, ``KIND_DATAPOINT``, ``KIND_UNCONVERGED``, ``KIND_EMPTY``.
+
+    Returns ``(P, d)`` medians; problems with no valid point give NaN (``KIND_EMPTY``).
+    """
+    where = "geometric_median_np"
+    _check_tol_iter(tol, max_iter, where)
+    X = _float_array(points, "points", where)
+    if X.ndim != 3 or X.shape[1] < 1 or X.shape[2] < 1:
+        raise ValueError(f"{where}: points must have shape (P, N, d) with N, d >= 1, got {X.shape}")
+    dtype = X.dtype.type
+    P, N, d = X.shape
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    W = np.ones((P, N))
+    if weights is not None:
+        w = _float_array(np.asarray(weights), "weights", where)
+        if w.shape != (P, N):
+            raise ValueError(f"{where}: weights must have shape {(P, N)}, got {w.shape}")
+        if not np.isfinite(w).all() or (w < 0).any():
+            raise ValueError(f"{where}: weights must be finite and >= 0")
+        W = np.ascontiguousarray(w, dtype=np.float64)
+    if valid is not None:
+        v = np.asarray(valid)
+        if v.dtype != np.bool_:
+            raise ValueError(f"{where}: valid must be a bool array (True = use that point), got {v.dtype}")
+        if v.shape != (P, N):
+            raise ValueError(f"{where}: valid must have shape {(P, N)}, got {v.shape}")
+        W = np.where(v, W, 0.0)
+    ini = None
+    if init is not None:
+        ini = _float_array(np.asarray(init), "init", where)
+        if ini.shape != (P, d):
+            raise ValueError(f"{where}: init must have shape {(P, d)}, got {ini.shape}")
+        ini = np.ascontiguousarray(ini, dtype=np.float64)
+    out, iters, kinds = _solve_arrays(X, W, ini, dtype, tol, max_iter)
+    if dtype == np.float32:
+        out = out.astype(np.float32)
+    return (out, iters, kinds) if return_info else out
+
+
+def state_update_np(own, consensus, beta: float, n) -> np.ndarray:
+    """Algorithm 1 line 21, compiled: ``(1+beta)/N * own + (N-beta-1)/N * consensus``.
+
+    own ``(R, E, d)`` float64 (each receiver's own claim), consensus ``(E, d)`` float64,
+    beta a float >= 0 (clamped to ``[0, min(N/2, N-1)]`` per entity), n ``(E,)`` the
+    number of claims N per entity (0 allowed: weight 1 on own). -> ``(R, E, d)`` float64.
+    Equal to ``resilience.state_update(own[None], consensus[None, None], beta, n[None, None, :, None])[0]``.
+    """
+    where = "state_update_np"
+    own = np.ascontiguousarray(_float_array(own, "own", where), dtype=np.float64)
+    cons = np.ascontiguousarray(_float_array(consensus, "consensus", where), dtype=np.float64)
+    if own.ndim != 3:
+        raise ValueError(f"{where}: own must be (R, E, d), got {own.shape}")
+    R, E, d = own.shape
+    if cons.shape != (E, d):
+        raise ValueError(f"{where}: consensus must be (E, d)={(E, d)}, got {cons.shape}")
+    nn = np.ascontiguousarray(np.broadcast_to(np.asarray(n, dtype=np.float64), (E,)))
+    b = float(beta)
+    if not math.isfinite(b) or b < 0:
+        raise ValueError(f"{where}: beta must be finite and >= 0, got {beta!r}")
+    _compile()
+    out = np.empty((R, E, d))
+    _k_state_update(own, cons, b, nn, out)
+    return out
+
+
+@dataclass
+class ResidualState:
+    """One swarm's :class:`~agents.consensus.resilience.ResidualScorer` state (numpy; the
+    scorer's tensors without the batch dim). Updated in place by :func:`residual_update_np`
+    and :func:`fuse_cycle`; not thread-safe (one updater at a time)."""
+
+    llr: np.ndarray
+    """(R,) float32 per-reporter Lemma-1 CUSUM (nats)."""
+    llr_entity: np.ndarray
+    """(R, E) float32 per-(reporter, entity) CUSUM."""
+    flags: np.ndarray
+    """(R,) int64 cumulative flagged (reporter, entity) pairs."""
+    checks: np.ndarray
+    """(R,) int64 cumulative tested pairs."""
+    rsum: np.ndarray
+    """(R, E, d) float64 sum of unflagged residual vectors (drift test)."""
+    rcnt: np.ndarray
+    """(R, E) float64 count of unflagged residuals."""
+    steps: np.ndarray
+    """(R,) int64 cycles with at least one valid report."""
+
+    @classmethod
+    def zeros(cls, R: int, E: int, d: int = 3) -> "ResidualState":
+        return cls(np.zeros(R, np.float32), np.zeros((R, E), np.float32), np.zeros(R, np.int64),
+                   np.zeros(R, np.int64), np.zeros((R, E, d)), np.zeros((R, E)), np.zeros(R, np.int64))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.rsum.shape
+
+    def reset(self) -> None:
+        for a in (self.llr, self.llr_entity, self.flags, self.checks, self.rsum, self.rcnt, self.steps):
+            a[...] = 0
+
+    def _check(self, R: int, E: int, d: int, where: str) -> None:
+        want = {"llr": ((R,), np.float32), "llr_entity": ((R, E), np.float32), "flags": ((R,), np.int64),
+                "checks": ((R,), np.int64), "rsum": ((R, E, d), np.float64), "rcnt": ((R, E), np.float64),
+                "steps": ((R,), np.int64)}
+        for name, (shape, dt) in want.items():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dt or not a.flags.c_contiguous:
+                raise ValueError(f"{where}: state.{name} must be a C-contiguous {np.dtype(dt).name} array of shape "
+                                 f"{shape} (ResidualState.zeros(R={R}, E={E}, d={d})), got "
+                                 f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
+
+
+def _default_cfg():
+    from .resilience import ResidualConfig
+
+    return ResidualConfig()
+
+
+def _residual_consts(cfg, d: int):
+    """Constants of ResidualScorer for ``cfg`` (its own definitions)."""
+    from .resilience import ResidualConfig, ResidualScorer
+
+    if not isinstance(cfg, ResidualConfig):
+        raise ValueError(f"cfg must be a ResidualConfig, got {type(cfg).__name__}")
+    key = (cfg, d)
+    got = _RES_CACHE.get(key)
+    if got is None:
+        sc = ResidualScorer(cfg)
+        got = _RES_CACHE[key] = (
+            float(cfg.threshold(d)), np.float32(sc._a), np.float32(sc._b), bool(cfg.drift), np.float32(cfg.alarm),
+            float(max(cfg.sensor_noise, cfg.r_min)), float(sc._zq), int(cfg.drift_min_steps),
+        )
+    return got
+
+
+_RES_CACHE: dict = {}
+
+
+def residual_update_np(state: ResidualState, reports, median, valid, cfg=None) -> np.ndarray:
+    """``ResidualScorer.update`` for one swarm, compiled: reports ``(R, E, d)`` float64,
+    median ``(E, d)`` float64 (the consensus the residuals are measured against), valid
+    ``(R, E)`` bool (which reports take part; invalid entries may hold NaN), cfg a
+    ``ResidualConfig`` (default ``ResidualConfig()``). Updates ``state`` in place and
+    returns this step's flags ``(R, E)`` bool. A valid report or a median of an entity with
+    a valid report that is NaN/inf raises ``ValueError``."""
+    where = "residual_update_np"
+    cfg = cfg if cfg is not None else _default_cfg()
+    rep = np.ascontiguousarray(_float_array(reports, "reports", where), dtype=np.float64)
+    if rep.ndim != 3:
+        raise ValueError(f"{where}: reports must be (R, E, d), got {rep.shape}")
+    R, E, d = rep.shape
+    med = np.ascontiguousarray(_float_array(median, "median", where), dtype=np.float64)
+    if med.shape != (E, d):
+        raise ValueError(f"{where}: median must be (E, d)={(E, d)}, got {med.shape}")
+    v = np.asarray(valid)
+    if v.dtype != np.bool_ or v.shape != (R, E):
+        raise ValueError(f"{where}: valid must be a bool (R, E)={(R, E)} array, got {v.dtype} {v.shape}")
+    v = np.ascontiguousarray(v)
+    if not (np.isfinite(rep).all(-1) | ~v).all() or not (np.isfinite(med).all(-1) | ~v.any(0)).all():
+        raise ValueError(f"{where}: a valid report (or the median of an entity with one) is NaN/inf")
+    state._check(R, E, d, where)
+    thr, a32, b32, drift, _, _, _, _ = _residual_consts(cfg, d)
+    _compile()
+    flag = np.empty((R, E), np.bool_)
+    _k_residual_update(rep, med, v, thr, a32, b32, drift, state.llr, state.llr_entity, state.flags, state.checks,
+                       state.rsum, state.rcnt, state.steps, flag)
+    return flag
+
+
+def residual_suspects_np(state: ResidualState, cfg=None) -> tuple[np.ndarray, np.ndarray]:
+    """``ResidualScorer.suspects()`` and ``score()`` for one swarm, compiled:
+    -> ``(suspects (R,) bool, score (R,) float64)`` (CUSUM alarms or the drift test)."""
+    cfg = cfg if cfg is not None else _default_cfg()
+    R, E, d = state.shape
+    state._check(R, E, d, "residual_suspects_np")
+    _, _, _, drift, alarm32, sigma, zq, min_steps = _residual_consts(cfg, d)
+    _compile()
+    sus = np.empty(R, np.bool_)
+    score = np.empty(R)
+    stat = np.empty(R)
+    thr = np.empty(R)
+    _k_residual_suspects(state.llr, state.llr_entity, state.rsum, state.rcnt, state.steps, alarm32, drift, sigma, zq,
+                         min_steps, sus, score, stat, thr)
+    return sus, score
+
+
+@dataclass(frozen=True)
+class CycleFusion:
+    """What :func:`fuse_cycle` returns (numpy arrays; units those of the claims, e.g. m)."""
+
+    median: np.ndarray
+    """(E, d) float64 geometric median of each entity's valid claims; NaN where none."""
+    fused: np.ndarray
+    """(R, E, d) float64 each receiver's fused estimate: the state update of its own claim
+    (the median where it has none) and the median (``state_update=False``: the median);
+    NaN where the entity has no valid claim."""
+    mean: np.ndarray
+    """(E, d) float64 plain mean of the valid claims (the no-defense baseline); NaN where none."""
+    flags: np.ndarray
+    """(R, E) bool this cycle's Lemma-1 flags (residual above the threshold)."""
+    suspects: np.ndarray
+    """(R,) bool reporters with an alarm (either CUSUM or the drift test) that reported this cycle."""
+    scores: np.ndarray
+    """(R,) float64 ``ResidualScorer.score()``: CUSUM nats + drift excess."""
+    valid: np.ndarray
+    """(R, E) bool the claims used (finite and not masked)."""
+    n: np.ndarray
+    """(E,) int64 valid claims per entity (the state update's N)."""
+    iterations: np.ndarray
+    """(E,) int32 solver iterations per entity (0: the medoid was certified)."""
+    kinds: np.ndarray
+    """(E,) int8 KIND_* per entity."""
+
+
+def fuse_cycle(claims, valid=None, *, state: ResidualState, cfg=None, beta: float = 0.0, state_update: bool = True,
+               init=None, tol=None, max_iter: int = 200) -> CycleFusion:
+    """One gateway cycle in one compiled call (the gateway's ``_fuse_arrays`` for the
+    ``geomed`` / ``geomed_su`` defenses with a fixed beta).
+
+    Args:
+        claims: ``(R, E, d)`` float64: reporter r's absolute claim of entity e (m, swarm
+            frame); NaN/inf = no claim (dropped, like the defenses do).
+        valid: optional ``(R, E)`` bool, False masks a claim out as well (e.g. stale).
+        state: the swarm's :class:`ResidualState` (``ResidualState.zeros(R, E, d)``),
+            updated in place (flags, CUSUMs, drift sums).
+        cfg: ``ResidualConfig`` of the residual scorer (default ``ResidualConfig()``).
+        beta: the state update's beta (>= 0; clamped per entity to ``[0, min(N/2, N-1)]``).
+        state_update: False = every receiver gets the median (the ``geomed`` defense).
+        init: ``(E, d)`` warm start, e.g. the previous cycle's ``median`` (NaN rows: cold).
+        tol, max_iter: as :func:`geometric_median_np`.
+
+    Returns a :class:`CycleFusion`. Entities with no valid claim give NaN medians, means and
+    fused estimates and take no part in the residual test; nothing raises on NaN claims.
+    """
+    where = "fuse_cycle"
+    _check_tol_iter(tol, max_iter, where)
+    cfg = cfg if cfg is not None else _default_cfg()
+    X = np.ascontiguousarray(_float_array(claims, "claims", where), dtype=np.float64)
+    if X.ndim != 3 or X.shape[2] < 1:
+        raise ValueError(f"{where}: claims must be (R, E, d), got {X.shape}")
+    R, E, d = X.shape
+    if valid is None:
+        mask = np.ones((R, E), np.bool_)
+    else:
+        mask = np.asarray(valid)
+        if mask.dtype != np.bool_ or mask.shape != (R, E):
+            raise ValueError(f"{where}: valid must be a bool (R, E)={(R, E)} array, got {mask.dtype} {mask.shape}")
+        mask = np.ascontiguousarray(mask)
+    if not isinstance(state, ResidualState):
+        raise ValueError(f"{where}: state must be a ResidualState, got {type(state).__name__}")
+    state._check(R, E, d, where)
+    b = float(beta)
+    if not math.isfinite(b) or b < 0:
+        raise ValueError(f"{where}: beta must be finite and >= 0, got {beta!r}")
+    use_init = init is not None
+    if use_init:
+        ini = np.ascontiguousarray(_float_array(np.asarray(init), "init", where), dtype=np.float64)
+        if ini.shape != (E, d):
+            raise ValueError(f"{where}: init must have shape {(E, d)}, got {ini.shape}")
+    else:
+        ini = np.empty((0, d))
+    prm, iprm, steps = _params(np.float64, tol, max_iter)
+    thr, a32, b32, drift, alarm32, sigma, zq, min_steps = _residual_consts(cfg, d)
+    _compile()
+    med = np.empty((E, d))
+    fused = np.empty((R, E, d))
+    mean = np.empty((E, d))
+    flag = np.empty((R, E), np.bool_)
+    vout = np.empty((R, E), np.bool_)
+    n = np.empty(E, np.int64)
+    sus = np.empty(R, np.bool_)
+    score = np.empty(R)
+    stat = np.empty(R)
+    thr_out = np.empty(R)
+    iters = np.empty(E, np.int32)
+    kinds = np.empty(E, np.int8)
+    _k_fuse_cycle(X, mask, ini, use_init, prm, iprm, steps, b, bool(state_update), thr, a32, b32, drift, alarm32,
+                  sigma, zq, min_steps, state.llr, state.llr_entity, state.flags, state.checks, state.rsum, state.rcnt,
+                  state.steps, med, fused, mean, flag, vout, n, sus, score, stat, thr_out, iters, kinds)
+    return CycleFusion(med, fused, mean, flag, sus, score, vout, n, iters, kinds)
