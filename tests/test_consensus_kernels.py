@@ -443,3 +443,19 @@ def test_fuse_cycle_equals_the_gateway_torch_cycle(do_su, beta):
     Xm[0] = np.nan
     b = K.fuse_cycle(Xm, state=K.ResidualState.zeros(R, E, d), cfg=cfg)
     np.testing.assert_array_equal(np.nan_to_num(a.median), np.nan_to_num(b.median))
+
+
+def test_quadratic_stop_waits_for_the_local_regime():
+    """4 liars among 8 claims (losses left half): the median-distance scale is ~750 m, and
+    the rate measured from a first Newton step outside the quadratic regime predicted 1e-11 m
+    where the next step was 2e-6 m. The stop now waits for a step small next to the nearest
+    data point: torch (general and fast paths) and the kernel land on scipy's median."""
+    pts = np.array([[1063.85708467, 771.71841536, -136.75816639], [346.52147275, -189.67161478, 1637.53564164],
+                    [1989.09113228, -188.74394471, -287.01405546], [-638.53642398, 2678.75302147, -611.51082514],
+                    [-32.35628036, -77.68855086, -34.83938549], [-32.20670168, -77.9374274, -35.07675303],
+                    [-32.34537768, -77.91222038, -34.83419972], [-32.02404988, -77.61276431, -34.97207697]])
+    ref = scipy_geometric_median(pts)
+    for P in (pts[None], pts[None, :, :2]):
+        r = ref if P.shape[-1] == 3 else scipy_geometric_median(P[0])
+        for y in (K.geometric_median_np(P), torch_general(P), torch_default(P)):
+            assert np.abs(y[0] - r).max() <= 1e-8, np.abs(y[0] - r).max()

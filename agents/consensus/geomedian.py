@@ -83,6 +83,11 @@ STUCK_ATOL = 1e-6
 TEST_PERIOD = 3
 #: observed quadratic convergence needs two full Newton steps with ``s2 / s1^2 * s2 <= QUAD_CONTRACT``
 QUAD_CONTRACT = 0.25
+#: ... and a last step ``s2 <= QUAD_LOCAL_STEP * (distance to the nearest data point)``: Newton's
+#: quadratic regime is local to the nearest points (F's curvature changes at them); a rate L = s2/s1^2
+#: measured from a first step outside it predicted 1e-11 m where the next step was 2e-6 m (d = 3,
+#: 4 liars among 8 claims: the median-distance scale was ~750 m, so the relative stop alone was loose)
+QUAD_LOCAL_STEP = 1e-4
 #: weighted median: the half-weight point is found with this relative tolerance, by dtype
 WMEDIAN_REL = {torch.float32: 1e-6, torch.float64: 1e-12}
 
@@ -869,7 +874,7 @@ def _solve_unit_2d(
         Ls = step / prev.square().clamp_min_(tiny)
         Ls.mul_(step)
         clean = acc & prev_full & (Ls <= QUAD_CONTRACT)  # two full Newton steps, contracting
-        quad = clean & (Ls.mul_(step) <= quad_tol * tsc)
+        quad = clean & (Ls.mul_(step) <= quad_tol * tsc) & (step <= dist.amin(0).mul_(QUAD_LOCAL_STEP))
         conv = (step <= tsc) | quad
         if frozen is not None:
             conv &= ~frozen
@@ -1133,7 +1138,8 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
         # converged: a step below tol, or observed quadratic convergence (two full Newton
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         L = step / prev.square().clamp_min(torch.finfo(dtype).tiny)
-        quad = acc & prev_full & (L * step <= QUAD_CONTRACT) & (L * step.square() <= QUAD_TOL * scale)
+        quad = (acc & prev_full & (L * step <= QUAD_CONTRACT) & (L * step.square() <= QUAD_TOL * scale)
+                & (step <= (dist + invalid_pen).amin(0) * QUAD_LOCAL_STEP))
         conv = ((step <= tol * scale) | quad) & ~done
         prev, prev_full = step, acc
         if bool(conv.any()):

@@ -84,8 +84,8 @@ KIND_EMPTY = 3
 # indices into the float parameter vector (built by _gm_params from geomedian's constants)
 _P_TOL, _P_SLACK, _P_EPS, _P_TINY, _P_QUAD_TOL, _P_COINCIDE, _P_DET2, _P_SPD = 0, 1, 2, 3, 4, 5, 6, 7
 _P_LEAVE_DET, _P_LEAVE_LAM0, _P_STUCK_MERGE, _P_STUCK_RTOL, _P_STUCK_ATOL, _P_QUAD_CONTRACT = 8, 9, 10, 11, 12, 13
-_P_WMED_REL, _P_LIM = 14, 15
-_N_PARAMS = 16
+_P_WMED_REL, _P_LIM, _P_QUAD_LOCAL = 14, 15, 16
+_N_PARAMS = 17
 # indices into the int parameter vector
 _I_MAX_ITER, _I_TEST_PERIOD, _I_LEAVE_ITERS = 0, 1, 2
 
@@ -370,7 +370,7 @@ def _k_leave_2d(D, dist, w, m, delta, prm, leave_iters, s, vz, R, Dn, dn):
     if not ok:
         s[0] = vz[0]
         s[1] = vz[1]
-    if not _k_delta_f(w, D, dist, m, 2, s, Dn, dn, tiny) < 0.0:
+    if not _k_delta_f(w, D, dist, m, D.shape[1], s, Dn, dn, tiny) < 0.0:
         s[0] = vz[0]
         s[1] = vz[1]
 
@@ -430,7 +430,7 @@ def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, 
             far = max(far, dc[i])
         scale = far if far > 0.0 else 1.0
     delta = prm[_P_COINCIDE] * prm[_P_EPS] * (cmax + scale)
-    if _k_certify(Z, w, m, d, -1, delta, slack, G):
+    if _k_certify(Z, w, m, d, np.int64(-1), delta, slack, G):
         for j in range(d):
             out_row[j] = c[j]
         return 0, KIND_DATAPOINT
@@ -513,6 +513,11 @@ def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, 
         # steps s1, s2 with L = s2/s1^2) predicting the next step L*s2^2 below QUAD_TOL
         Lr = step / max(prev * prev, tiny)
         quad = acc and prev_full and Lr * step <= prm[_P_QUAD_CONTRACT] and Lr * (step * step) <= prm[_P_QUAD_TOL] * scale
+        if quad:  # ... and only inside the quadratic regime of the nearest data point
+            dmin = dist[0]
+            for i in range(1, m):
+                dmin = min(dmin, dist[i])
+            quad = step <= prm[_P_QUAD_LOCAL] * dmin
         conv = step <= tsc or quad
         prev = step
         prev_full = acc
@@ -606,7 +611,7 @@ def _k_geomed_batch(X, W, init, use_init, prm, iprm, steps, out, iters, kinds):
     ws = np.empty(N)
     irow = np.empty(d)
     for q in range(P):
-        m = 0
+        m = np.int64(0)  # not a literal: numba would compile the callees for Literal[int](0) too
         for i in range(N):
             if W[q, i] > 0.0:
                 for j in range(d):
@@ -698,7 +703,7 @@ def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, 
     if drift:
         for e in range(E):
             for j in range(d):
-                nv = 0
+                nv = np.int64(0)
                 for r in range(R):
                     if rcnt[r, e] > 0.0:
                         col[nv] = rsum[r, e, j] / max(rcnt[r, e], 1.0)
@@ -763,7 +768,7 @@ def _k_fuse_cycle(claims, mask, init, use_init, prm, iprm, steps, beta, do_su, t
     irow = np.empty(d)
     sm = np.empty(d)
     for e in range(E):
-        m = 0
+        m = np.int64(0)  # not a literal: numba would compile the callees for Literal[int](0) too
         for j in range(d):
             sm[j] = 0.0
         for r in range(R):
@@ -828,6 +833,8 @@ _SOURCES = (
     "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
     "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
 )
+#: the kernels called from Python (the rest are helpers called only from compiled code)
+_ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle")
 #: the plain Python sources (slow, but the same code: tests may run them uncompiled)
 PY_SOURCES = {name: globals()[name] for name in _SOURCES}
 
@@ -888,7 +895,9 @@ def _compile() -> None:
             numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
         g = globals()
         for name in _SOURCES:
-            g[name] = numba.njit(cache=True, nogil=True, error_model="numpy")(PY_SOURCES[name])
+            # internal helpers are only called from compiled code: no Python wrapper (faster compile)
+            internal = name not in _ENTRY_POINTS
+            g[name] = numba.njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=internal)(PY_SOURCES[name])
         _COMPILED = True
 
 
@@ -938,6 +947,7 @@ def _gm_params(dtype, tol, max_iter):
     prm[_P_QUAD_CONTRACT] = gm.QUAD_CONTRACT
     prm[_P_WMED_REL] = gm.WMEDIAN_REL[tdt]
     prm[_P_LIM] = gm.RESCALE_LIMIT[tdt]
+    prm[_P_QUAD_LOCAL] = gm.QUAD_LOCAL_STEP
     iprm = np.array([int(max_iter), gm.TEST_PERIOD, gm.LEAVE_NEWTON_ITERS], dtype=np.int64)
     steps = np.array(list(gm.STEPS[1:]) + [0.0])  # the last candidate is the Vardi-Zhang step
     return prm, iprm, steps
