@@ -285,17 +285,23 @@ def geometric_median(
 #: to exercise the torch solvers): it runs the general solver's algorithm problem by problem,
 #: free of the ~5 us per-op overhead that bounds the torch solvers on small batches
 KERNEL_DISPATCH = True
-#: the kernel runs problems with at most this many ``problems x reporters`` (measured
-#: crossover with 1 torch thread, see docs/consensus.md); larger batches stay with torch
-KERNEL_MAX_WORK = 1 << 30
+#: the kernel runs batches of at most this many ``problems x reporters``: the largest measured
+#: (bench/consensus.py --sections crossover, 1 torch thread: the kernel was faster up to it for
+#: every N, d tried); larger batches stay with torch
+KERNEL_MAX_WORK = 1 << 21
+#: ... and, for d = 2, at most this many problems: torch's equal-weight 2-D path overtakes the
+#: kernel between 4096 problems (kernel 0.55-0.76x torch's time) and 16384 (1.20-1.27x, float32)
+KERNEL_MAX_PROBLEMS_2D = 8192
 
 
 def kernel_dispatch(Xf: Tensor) -> bool:
     """Does ``geometric_median`` send ``Xf (M, n, d)`` to the compiled kernel? CPU, float32 or
-    float64, ``KERNEL_DISPATCH`` on, numba installed, and ``M * n <= KERNEL_MAX_WORK``."""
+    float64, ``KERNEL_DISPATCH`` on, numba installed, ``M * n <= KERNEL_MAX_WORK`` and, for
+    d = 2, ``M <= KERNEL_MAX_PROBLEMS_2D``. GPU tensors and big batches stay with torch."""
     if not KERNEL_DISPATCH or Xf.device.type != "cpu" or Xf.dtype not in (torch.float32, torch.float64):
         return False
-    if Xf.shape[0] * Xf.shape[1] > KERNEL_MAX_WORK or Xf.shape[0] == 0:
+    M, n, d = Xf.shape
+    if M == 0 or M * n > KERNEL_MAX_WORK or (d == 2 and M > KERNEL_MAX_PROBLEMS_2D):
         return False
     from . import kernels
 
