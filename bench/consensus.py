@@ -277,19 +277,22 @@ def bench_gateway(args, progress) -> list[dict]:
         torch_cycle(cyc[0], ResidualScorer(GATEWAY_CFG), make_defense("mean"))
         gm.KERNEL_DISPATCH = True
         t_ours, t_torch, ratios, med_diff, fused_diff, iters = [], [], [], 0.0, 0.0, []
+        cpu_ours, cpu_torch = [], []
         for _ in range(args.rounds):
             gm.KERNEL_DISPATCH = False
             sc, mean_def, tt, ref = ResidualScorer(GATEWAY_CFG), make_defense("mean"), [], []
             for c in cyc:
-                t = time.perf_counter()
+                t, tc = time.perf_counter(), time.process_time()
                 ref.append(torch_cycle(c, sc, mean_def))
                 tt.append(time.perf_counter() - t)
+                cpu_torch.append(time.process_time() - tc)
             gm.KERNEL_DISPATCH = True
             st, prev, to = kernels.ResidualState.zeros(R, E, 3), None, []
             for c, (rm, rf) in zip(cyc, ref):
-                t = time.perf_counter()
+                t, tc = time.perf_counter(), time.process_time()
                 out = kernels.fuse_cycle(c, state=st, cfg=GATEWAY_CFG, beta=GATEWAY_BETA, init=prev)
                 to.append(time.perf_counter() - t)
+                cpu_ours.append(time.process_time() - tc)
                 prev = out.median
                 med_diff = max(med_diff, float(np.nanmax(np.abs(out.median - rm))))
                 fused_diff = max(fused_diff, float(np.nanmax(np.abs(out.fused - rf))))
@@ -303,6 +306,7 @@ def bench_gateway(args, progress) -> list[dict]:
             "R": R, "E": E, "d": 3, "attack": attack, "cycles": args.cycles, "rounds": args.rounds,
             "ours_cycle_ms": ours_ms, "ours_cycle_p99_ms": 1e3 * float(np.percentile(t_ours, 99)),
             "torch_cycle_ms": torch_ms, "torch_cycle_p99_ms": 1e3 * float(np.percentile(t_torch, 99)),
+            "ours_cycle_cpu_ms": 1e3 * float(np.median(cpu_ours)), "torch_cycle_cpu_ms": 1e3 * float(np.median(cpu_torch)),
             "ratio_vs_torch": float(np.median(ratios)), "ratio_vs_torch_min": min(ratios), "ratio_vs_torch_max": max(ratios),
             "ours_medians_per_s": E / (ours_ms / 1e3), "torch_medians_per_s": E / (torch_ms / 1e3),
             "max_abs_median_diff_m": med_diff, "max_abs_fused_diff_m": fused_diff,
@@ -320,7 +324,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
     rows = []
     settings = [(N, d, dt) for N, d in args.crossover_settings for dt in ("f32", "f64")]
     task = progress.add_task("dispatch crossover", total=len(settings))
-    old = gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_2D
+    old = gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N
     for N, d, dt in settings:
         tdt = torch.float32 if dt == "f32" else torch.float64
         row = {"n": N, "d": d, "dtype": dt, "M": [], "kernel_us_per_median": [], "torch_us_per_median": [],
@@ -332,7 +336,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
             X = torch.tensor(workload(B, N, d, rng).reshape(-1, N, d)[:M], dtype=tdt)
             ks, ts = [], []
             for disp, acc in ((True, ks), (False, ts)):
-                gm.KERNEL_DISPATCH, gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_2D = disp, 1 << 62, 1 << 62
+                gm.KERNEL_DISPATCH, gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N = disp, 1 << 62, 1 << 62
                 geometric_median(X)
             el = time.perf_counter()
             geometric_median(X)
@@ -354,7 +358,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
         rows.append(row)
         progress.advance(task)
     gm.KERNEL_DISPATCH = True
-    gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_2D = old
+    gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N = old
     return rows
 
 
@@ -501,12 +505,12 @@ def main(argv=None) -> int:
     if gw:
         t3 = Table(title=f"gateway cycle (median + residuals + state update + mean), ms per cycle; medians of "
                    f"{args.rounds} interleaved rounds x {args.cycles} cycles; ours = kernels.fuse_cycle, baseline = torch path")
-        for col in ("R x E x d", "attack", "ours ms", "ours p99", "torch ms", "ratio (min-max)", "ours medians/s",
-                    "max |dmedian| m", "max |dfused| m", "iters"):
+        for col in ("R x E x d", "attack", "ours ms", "ours p99", "ours cpu ms", "torch ms", "torch cpu ms",
+                    "ratio (min-max)", "ours medians/s", "max |dmedian| m", "max |dfused| m", "iters"):
             t3.add_column(col, justify="right")
         for r in gw:
             t3.add_row(f"{r['R']}x{r['E']}x3", r["attack"], f"{r['ours_cycle_ms']:.3f}", f"{r['ours_cycle_p99_ms']:.3f}",
-                       f"{r['torch_cycle_ms']:.2f}",
+                       f"{r['ours_cycle_cpu_ms']:.3f}", f"{r['torch_cycle_ms']:.2f}", f"{r['torch_cycle_cpu_ms']:.2f}",
                        f"{r['ratio_vs_torch']:.0f}x ({r['ratio_vs_torch_min']:.0f}-{r['ratio_vs_torch_max']:.0f})",
                        f"{r['ours_medians_per_s']:,.0f}", f"{r['max_abs_median_diff_m']:.1e}",
                        f"{r['max_abs_fused_diff_m']:.1e}", f"{r['mean_iterations']:.2f}")
@@ -550,7 +554,8 @@ def main(argv=None) -> int:
             "baseline": "the gateway's cycle from the torch functions (geometric_median torch solvers, ResidualScorer, state_update, mean)",
             "method": f"median of {args.rounds} interleaved rounds x {args.cycles} cycles",
             "ours_cycle_ms": round(g["ours_cycle_ms"], 4), "ours_cycle_p99_ms": round(g["ours_cycle_p99_ms"], 4),
-            "torch_cycle_ms": round(g["torch_cycle_ms"], 3),
+            "ours_cycle_cpu_ms": round(g["ours_cycle_cpu_ms"], 4), "torch_cycle_ms": round(g["torch_cycle_ms"], 3),
+            "torch_cycle_cpu_ms": round(g["torch_cycle_cpu_ms"], 3),
             "ratio_vs_torch": round(g["ratio_vs_torch"], 1), "ratio_vs_torch_min": round(g["ratio_vs_torch_min"], 1),
             "ratio_vs_torch_max": round(g["ratio_vs_torch_max"], 1),
             "ours_medians_per_s": round(g["ours_medians_per_s"]), "torch_medians_per_s": round(g["torch_medians_per_s"]),
