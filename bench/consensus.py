@@ -324,7 +324,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
     rows = []
     settings = [(N, d, dt) for N, d in args.crossover_settings for dt in ("f32", "f64")]
     task = progress.add_task("dispatch crossover", total=len(settings))
-    old = gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N
+    old = gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_F32
     for N, d, dt in settings:
         tdt = torch.float32 if dt == "f32" else torch.float64
         row = {"n": N, "d": d, "dtype": dt, "M": [], "kernel_us_per_median": [], "torch_us_per_median": [],
@@ -336,7 +336,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
             X = torch.tensor(workload(B, N, d, rng).reshape(-1, N, d)[:M], dtype=tdt)
             ks, ts = [], []
             for disp, acc in ((True, ks), (False, ts)):
-                gm.KERNEL_DISPATCH, gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N = disp, 1 << 62, 1 << 62
+                gm.KERNEL_DISPATCH, gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_F32 = disp, 1 << 62, 1 << 62
                 geometric_median(X)
             el = time.perf_counter()
             geometric_median(X)
@@ -358,7 +358,7 @@ def bench_crossover(args, rng, progress) -> list[dict]:
         rows.append(row)
         progress.advance(task)
     gm.KERNEL_DISPATCH = True
-    gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_SMALL_N = old
+    gm.KERNEL_MAX_WORK, gm.KERNEL_MAX_PROBLEMS_F32 = old
     return rows
 
 

@@ -29,7 +29,7 @@ def solver(request, monkeypatch):
         pytest.importorskip("numba")
         monkeypatch.setattr(gm, "KERNEL_DISPATCH", True)
         monkeypatch.setattr(gm, "KERNEL_MAX_WORK", 1 << 40)
-        monkeypatch.setattr(gm, "KERNEL_MAX_PROBLEMS_SMALL_N", 1 << 40)
+        monkeypatch.setattr(gm, "KERNEL_MAX_PROBLEMS_F32", 1 << 40)
     else:
         monkeypatch.setattr(gm, "KERNEL_DISPATCH", False)
     return request.param

@@ -317,7 +317,8 @@ def test_geometric_median_dispatches_small_cpu_problems_to_the_kernel(monkeypatc
     assert gm.kernel_dispatch(X.reshape(-1, 9, 3)[:1]) and not gm.kernel_dispatch(X.reshape(-1, 9, 3))
     monkeypatch.setattr(gm, "KERNEL_MAX_WORK", 1 << 21)
     assert gm.kernel_dispatch(torch.zeros(8192, 9, 2)) and not gm.kernel_dispatch(torch.zeros(8193, 9, 3))
-    assert gm.kernel_dispatch(torch.zeros(16384, 33, 3)) and not gm.kernel_dispatch(torch.zeros(1 << 17, 17, 3))
+    assert gm.kernel_dispatch(torch.zeros(16384, 33, 3, dtype=torch.float64))
+    assert not gm.kernel_dispatch(torch.zeros(1 << 17, 17, 3, dtype=torch.float64))
     assert not gm.kernel_dispatch(torch.zeros(4, 9, 3, dtype=torch.float16))
     assert not gm.kernel_dispatch(torch.zeros(4, 9, 3, device="meta"))  # not CPU (GPU tensors): torch
 

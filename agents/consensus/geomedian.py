@@ -289,23 +289,20 @@ KERNEL_DISPATCH = True
 #: (bench/consensus.py --sections crossover, 1 torch thread: the kernel was faster up to it for
 #: every N, d tried); larger batches stay with torch
 KERNEL_MAX_WORK = 1 << 21
-#: ... and, for problems of at most KERNEL_SMALL_N reporters, at most this many problems: there
-#: torch's batched solvers catch up between 4096 problems (kernel 0.3-0.76x torch's time) and
-#: 16384 (0.6-1.3x; 1.2-1.3x for float32 d = 2, torch's 2-D path); with more reporters the
-#: kernel stayed faster up to KERNEL_MAX_WORK (0.3-0.9x at 16384 problems)
-KERNEL_MAX_PROBLEMS_SMALL_N = 8192
-KERNEL_SMALL_N = 16
+#: ... and, for float32, at most this many problems: torch's float32 solvers catch up between
+#: 4096 problems (kernel 0.4-1.0x torch's time) and 16384 (0.6-1.5x, mostly > 1 for n <= 33; the
+#: kernel computes in float64); for float64 the kernel stayed faster (0.25-0.98x at 16384)
+KERNEL_MAX_PROBLEMS_F32 = 8192
 
 
 def kernel_dispatch(Xf: Tensor) -> bool:
     """Does ``geometric_median`` send ``Xf (M, n, d)`` to the compiled kernel? CPU, float32 or
     float64, ``KERNEL_DISPATCH`` on, numba installed, ``M * n <= KERNEL_MAX_WORK`` and, for
-    ``n <= KERNEL_SMALL_N``, ``M <= KERNEL_MAX_PROBLEMS_SMALL_N``. GPU tensors and big batches
-    stay with torch."""
+    float32, ``M <= KERNEL_MAX_PROBLEMS_F32``. GPU tensors and big batches stay with torch."""
     if not KERNEL_DISPATCH or Xf.device.type != "cpu" or Xf.dtype not in (torch.float32, torch.float64):
         return False
     M, n, d = Xf.shape
-    if M == 0 or M * n > KERNEL_MAX_WORK or (n <= KERNEL_SMALL_N and M > KERNEL_MAX_PROBLEMS_SMALL_N):
+    if M == 0 or M * n > KERNEL_MAX_WORK or (Xf.dtype == torch.float32 and M > KERNEL_MAX_PROBLEMS_F32):
         return False
     from . import kernels
 

@@ -653,12 +653,14 @@ def _k_state_update(own, cons, beta, n, out):
                 out[r, e, j] = w_own * own[r, e, j] + w_c * cons[e, j]
 
 
-def _k_residual_update(reports, median, valid, thr, a32, b32, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_,
+def _k_residual_update(reports, median, valid, thr, a, b_, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_,
                        flag):
     """ResidualScorer.update for one swarm: reports (R, E, d), median (E, d), valid (R, E)
     -> flag (R, E); updates llr (R,) f32, llr_e (R, E) f32, flags, checks (R,) i64,
     rsum (R, E, d), rcnt (R, E), steps_ (R,) i64 in place (same float32 CUSUM arithmetic)."""
     R, E, d = reports.shape
+    a32 = np.float32(a)
+    b32 = np.float32(b_)
     zero = np.float32(0.0)
     one = np.float32(1.0)
     for r in range(R):
@@ -692,11 +694,12 @@ def _k_residual_update(reports, median, valid, thr, a32, b32, drift, llr, llr_e,
             steps_[r] += 1
 
 
-def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, zq, min_steps, sus, score, stat,
+def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm, drift, sigma, zq, min_steps, sus, score, stat,
                          thr_out):
     """ResidualScorer.suspects / score / drift_stat for one swarm -> sus (R,) bool,
     score (R,) f64, stat (R,), thr_out (R,)."""
     R, E, d = rsum.shape
+    alarm32 = np.float32(alarm)
     col = np.empty(R)
     for r in range(R):
         stat[r] = 0.0
@@ -741,16 +744,21 @@ def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, 
         score[r] = sc
 
 
-def _k_fuse_cycle(claims, mask, init, use_init, prm, iprm, steps, beta, do_su, thr, a32, b32, drift, alarm32, sigma,
-                  zq, min_steps, llr, llr_e, flags, checks, rsum, rcnt, steps_, med, fused, mean, flag, valid, n,
+def _k_fuse_cycle(claims, mask, use_mask, init, use_init, prm, iprm, steps, beta, do_su, thr, a, b_, drift, alarm,
+                  sigma, zq, min_steps, llr, llr_e, flags, checks, rsum, rcnt, steps_, med, fused, mean, flag, valid, n,
                   sus, score, stat, thr_out, iters, kinds):
-    """One gateway cycle (see fuse_cycle). claims (R, E, d), mask (R, E) bool."""
+    """One gateway cycle (see fuse_cycle). claims (R, E, d), mask (R, E) bool (read if use_mask);
+    a, b_, alarm: the CUSUM constants, rounded to float32 here (float64 arguments: numba types
+    numpy float32 scalars on its slow path, ~us each call)."""
     R, E, d = claims.shape
+    a32 = np.float32(a)
+    b32 = np.float32(b_)
+    alarm32 = np.float32(alarm)
     # validity and the batch-wide rescale of the median solver
     amax = 0.0
     for r in range(R):
         for e in range(E):
-            ok = mask[r, e]
+            ok = mask[r, e] if use_mask else True
             if ok:
                 for j in range(d):
                     if not math.isfinite(claims[r, e, j]):
@@ -803,8 +811,8 @@ def _k_fuse_cycle(claims, mask, init, use_init, prm, iprm, steps, beta, do_su, t
         if n[e] > 0:
             for j in range(d):
                 refc[e, j] = med[e, j]
-    _k_residual_update(claims, refc, valid, thr, a32, b32, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_, flag)
-    _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm32, drift, sigma, zq, min_steps, sus, score, stat,
+    _k_residual_update(claims, refc, valid, thr, a, b_, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_, flag)
+    _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm, drift, sigma, zq, min_steps, sus, score, stat,
                          thr_out)
     for r in range(R):
         anyv = False
@@ -1117,7 +1125,13 @@ class ResidualState:
         for a in (self.llr, self.llr_entity, self.flags, self.checks, self.rsum, self.rcnt, self.steps):
             a[...] = 0
 
+    def __setattr__(self, name, value) -> None:
+        object.__setattr__(self, "_checked", None)  # a field changed: check again
+        object.__setattr__(self, name, value)
+
     def _check(self, R: int, E: int, d: int, where: str) -> None:
+        if self.__dict__.get("_checked") == (R, E, d):
+            return
         want = {"llr": ((R,), np.float32), "llr_entity": ((R, E), np.float32), "flags": ((R,), np.int64),
                 "checks": ((R,), np.int64), "rsum": ((R, E, d), np.float64), "rcnt": ((R, E), np.float64),
                 "steps": ((R,), np.int64)}
@@ -1127,6 +1141,7 @@ class ResidualState:
                 raise ValueError(f"{where}: state.{name} must be a C-contiguous {np.dtype(dt).name} array of shape "
                                  f"{shape} (ResidualState.zeros(R={R}, E={E}, d={d})), got "
                                  f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
+        object.__setattr__(self, "_checked", (R, E, d))
 
 
 def _default_cfg():
@@ -1145,14 +1160,16 @@ def _residual_consts(cfg, d: int):
     got = _RES_CACHE.get(key)
     if got is None:
         sc = ResidualScorer(cfg)
+        # a, b, alarm: float64 here, rounded to float32 inside the kernels (the scorer's float32 CUSUM)
         got = _RES_CACHE[key] = (
-            float(cfg.threshold(d)), np.float32(sc._a), np.float32(sc._b), bool(cfg.drift), np.float32(cfg.alarm),
+            float(cfg.threshold(d)), float(sc._a), float(sc._b), bool(cfg.drift), float(cfg.alarm),
             float(max(cfg.sensor_noise, cfg.r_min)), float(sc._zq), int(cfg.drift_min_steps),
         )
     return got
 
 
 _RES_CACHE: dict = {}
+_NO_MASK = np.ones((0, 0), np.bool_)
 
 
 def residual_update_np(state: ResidualState, reports, median, valid, cfg=None) -> np.ndarray:
@@ -1178,10 +1195,10 @@ def residual_update_np(state: ResidualState, reports, median, valid, cfg=None) -
     if not (np.isfinite(rep).all(-1) | ~v).all() or not (np.isfinite(med).all(-1) | ~v.any(0)).all():
         raise ValueError(f"{where}: a valid report (or the median of an entity with one) is NaN/inf")
     state._check(R, E, d, where)
-    thr, a32, b32, drift, _, _, _, _ = _residual_consts(cfg, d)
+    thr, a, b_, drift, _, _, _, _ = _residual_consts(cfg, d)
     _compile()
     flag = np.empty((R, E), np.bool_)
-    _k_residual_update(rep, med, v, thr, a32, b32, drift, state.llr, state.llr_entity, state.flags, state.checks,
+    _k_residual_update(rep, med, v, thr, a, b_, drift, state.llr, state.llr_entity, state.flags, state.checks,
                        state.rsum, state.rcnt, state.steps, flag)
     return flag
 
@@ -1192,13 +1209,13 @@ def residual_suspects_np(state: ResidualState, cfg=None) -> tuple[np.ndarray, np
     cfg = cfg if cfg is not None else _default_cfg()
     R, E, d = state.shape
     state._check(R, E, d, "residual_suspects_np")
-    _, _, _, drift, alarm32, sigma, zq, min_steps = _residual_consts(cfg, d)
+    _, _, _, drift, alarm, sigma, zq, min_steps = _residual_consts(cfg, d)
     _compile()
     sus = np.empty(R, np.bool_)
     score = np.empty(R)
     stat = np.empty(R)
     thr = np.empty(R)
-    _k_residual_suspects(state.llr, state.llr_entity, state.rsum, state.rcnt, state.steps, alarm32, drift, sigma, zq,
+    _k_residual_suspects(state.llr, state.llr_entity, state.rsum, state.rcnt, state.steps, alarm, drift, sigma, zq,
                          min_steps, sus, score, stat, thr)
     return sus, score
 
@@ -1259,7 +1276,7 @@ def fuse_cycle(claims, valid=None, *, state: ResidualState, cfg=None, beta: floa
         raise ValueError(f"{where}: claims must be (R, E, d), got {X.shape}")
     R, E, d = X.shape
     if valid is None:
-        mask = np.ones((R, E), np.bool_)
+        mask = _NO_MASK
     else:
         mask = np.asarray(valid)
         if mask.dtype != np.bool_ or mask.shape != (R, E):
@@ -1279,7 +1296,7 @@ def fuse_cycle(claims, valid=None, *, state: ResidualState, cfg=None, beta: floa
     else:
         ini = np.empty((0, d))
     prm, iprm, steps = _params(np.float64, tol, max_iter)
-    thr, a32, b32, drift, alarm32, sigma, zq, min_steps = _residual_consts(cfg, d)
+    thr, a, b_, drift, alarm, sigma, zq, min_steps = _residual_consts(cfg, d)
     _compile()
     med = np.empty((E, d))
     fused = np.empty((R, E, d))
@@ -1293,7 +1310,7 @@ def fuse_cycle(claims, valid=None, *, state: ResidualState, cfg=None, beta: floa
     thr_out = np.empty(R)
     iters = np.empty(E, np.int32)
     kinds = np.empty(E, np.int8)
-    _k_fuse_cycle(X, mask, ini, use_init, prm, iprm, steps, b, bool(state_update), thr, a32, b32, drift, alarm32,
-                  sigma, zq, min_steps, state.llr, state.llr_entity, state.flags, state.checks, state.rsum, state.rcnt,
+    _k_fuse_cycle(X, mask, valid is not None, ini, use_init, prm, iprm, steps, b, bool(state_update), thr, a, b_,
+                  drift, alarm, sigma, zq, min_steps, state.llr, state.llr_entity, state.flags, state.checks, state.rsum, state.rcnt,
                   state.steps, med, fused, mean, flag, vout, n, sus, score, stat, thr_out, iters, kinds)
     return CycleFusion(med, fused, mean, flag, sus, score, vout, n, iters, kinds)
