@@ -2,33 +2,57 @@
 
 :class:`Gateway` is a plain class driven by ``handle(msg, now) -> [CycleResult]``
 (tests and :mod:`bridge.replay` drive it without sockets); :class:`Edge` is its
-asyncio edge over :mod:`bridge.links`.
+asyncio edge over :mod:`bridge.links`. ``now`` is the gateway clock in seconds
+(the links' arrival time, the tlog timestamp), so a replay reproduces a live run.
 
-What it does, message by message:
+What it does, message by message (docs/bridge.md and docs/reliability.md have the rules
+and the figures):
 
-- tracks every vehicle's own position in one common frame, **the swarm frame:
-  local NED metres from** ``origin`` (lat, lon, alt AMSL; default the first
-  HOME_POSITION or GLOBAL_POSITION_INT heard), from
-  GLOBAL_POSITION_INT (preferred) or LOCAL_POSITION_NED + that vehicle's
-  HOME_POSITION (each vehicle's local frame has its own origin);
-- reassembles each vehicle's report cycle (SWARM_PEER_REPORT chunks with the same
-  ``time_boot_ms``) and turns every offset into an absolute claim: the reporter's
-  own position, extrapolated to the report's ``time_boot_ms`` with its velocity,
-  plus the offset;
-- fuses a cycle when every active reporter has delivered a new report (or
-  ``cycle_timeout_s`` after the cycle's first one): for every entity (vehicles by
-  sysid, then landmarks by index) all reporters' claims go through the defense
-  (``agents.consensus.make_defense(defense)``: geometric median, state update,
-  any aggregator), which gives each *receiving* vehicle its fused estimate
-  (the state update mixes in the receiver's own claim). Reports older than
-  ``max_report_age_s`` are masked out; missing entities are NaN (dropped by the
-  defenses). A ``baseline`` fusion (plain mean) runs on the same reports;
-- scores reporters with the residual (Lemma 1) CUSUM of
-  ``agents.consensus.ResidualScorer`` against the geometric median: ``suspects``
-  and their scores.
+- **membership**: a roster (``sysids``, from ``--sysids`` or a mission file) admits those
+  sysids on their first vehicle HEARTBEAT and nothing else; without one an unknown sysid
+  is admitted only after it behaves like a vehicle for ``admit_after_s`` (HEARTBEATs of a
+  vehicle MAV_TYPE from compid 1, its own position, and, once the swarm reports vehicles,
+  ``admit_witnesses`` admitted reporters that see it where it says it is), at most
+  ``max_vehicles`` of them. Vehicles not heard for ``member_timeout_s``, reporters silent
+  for ``active_age_s`` and landmarks nobody claims for ``entity_timeout_s`` leave;
+- **swarm frame**: local NED metres from ``origin`` (config / mission file), else from the
+  first *valid* home of an admitted vehicle: HOME_POSITION with a real lat/lon (its ``q``
+  is ignored; ArduPilot sends NaN) or a GLOBAL_POSITION_INT after the GPS fix (GPS_RAW_INT
+  ``fix_type >= 3`` where the vehicle sends it; never lat = lon = 0). Set once: the frame
+  stays put when an autopilot moves its home. Own positions from GLOBAL_POSITION_INT, or
+  LOCAL_POSITION_NED + that vehicle's HOME_POSITION when no GLOBAL_POSITION_INT is fresh;
+  positions farther than ``max_own_distance_m`` from the origin are absurd and dropped;
+- **reassembly**: SWARM_PEER_REPORT chunks per (sysid, kind, time_boot_ms), at most
+  ``max_pending_reports`` in progress per (sysid, kind); malformed chunks (bad kind,
+  ``n_chunks`` out of range, chunk index >= n_chunks, a count that does not fit) and
+  chunks that contradict a report in progress are dropped and counted, never displacing it.
+  A complete report's offsets become absolute claims: the reporter's own position,
+  extrapolated to the report's ``time_boot_ms`` with its velocity, plus the offset; entries
+  with a NaN/inf offset or one farther than ``max_claim_distance_m`` are dropped and counted;
+- **cycles**: a cycle is one report tick. Each report's tick is placed with the reporter's
+  clock (see :meth:`Gateway._relation`): reports with the same ``time_boot_ms`` are one
+  tick; vehicles seen sharing one clock (the SITL, time-synchronised companions) are
+  ordered by ``time_boot_ms``; other clocks are mapped to the gateway clock by a per-vehicle
+  offset (minimum arrival - stamp) onto a grid of ticks one report period long, cut in the
+  largest gap between the vehicles' report phases. A cycle is fused as soon as every
+  expected reporter's report of that tick is in (expected: admitted vehicles that reported
+  within ``active_age_s``, and newcomers once; the very first cycle waits for the whole
+  roster), when a report of a later tick arrives, or ``cycle_timeout_s`` after its tick's
+  end; ticks are never mixed; a vehicle that sends no peer reports holds nothing back;
+- **fusion** (:meth:`Gateway._fuse_claims`, the one call to swap for compiled kernels):
+  per entity the masked geometric median of the claims (warm-started from the previous
+  cycle), and each receiver's fused estimate with the defense (``make_defense(defense)``;
+  the state update mixes in the receiver's own claim); a ``baseline`` (plain mean) on the
+  same claims;
+- **scores and the majority verdict**: reporters are scored with the residual (Lemma 1)
+  CUSUM of ``agents.consensus.ResidualScorer`` against the median, state kept per sysid.
+  A cycle has *no trustworthy majority* when more than half of its reporters would be
+  suspects, or when the consensus contradicts vehicles' own telemetry (their
+  GLOBAL_POSITION_INT about themselves) that another reporter confirms; then nobody is
+  named and no score moves (``fly`` holds).
 
-Everything is float64 torch on ``device`` with the batch dimension first
-(B = 1 swarm, R reporters, E entities, d = 3).
+Everything numeric is float64; assembly in preallocated numpy arrays, fusion in torch on
+``device`` (B = 1 swarm, R reporters, E entities, d = 3).
 """
 
 from __future__ import annotations
@@ -46,8 +70,8 @@ import torch
 
 from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link
 
-__all__ = ["CycleResult", "Edge", "Gateway", "GatewayConfig", "StreamRequester", "VehicleState", "config_from_dict",
-           "gateway_config_from_dict", "entity_name"]
+__all__ = ["CycleResult", "Edge", "GATEWAY_COUNTERS", "Gateway", "GatewayConfig", "StreamRequester", "VehicleState",
+           "config_from_dict", "entity_name", "gateway_config_from_dict", "report_latencies", "SUMMARY_SCHEMA"]
 
 _m = dialect()
 _PEER = _m.MAVLINK_MSG_ID_SWARM_PEER_REPORT
@@ -55,23 +79,73 @@ _GPI = _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _LPN = _m.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _HOME = _m.MAVLINK_MSG_ID_HOME_POSITION
 _HB = _m.MAVLINK_MSG_ID_HEARTBEAT
+_GPS = _m.MAVLINK_MSG_ID_GPS_RAW_INT
 _VEH = _m.SWARM_ENTITY_VEHICLE
 _LM = _m.SWARM_ENTITY_LANDMARK
+_PER_CHUNK = 16
+_EARTH_RADIUS_M = 6378137.0
+SUMMARY_SCHEMA = "swarmguard.summary/1"
+"""``schema`` value of :meth:`Gateway.summary` (docs/bridge.md documents the fields)."""
+
+
+def _vehicle_types() -> frozenset[int]:
+    """MAV_TYPE values of things that fly, drive or swim (not GCS, gimbals, cameras, ADS-B, ...)."""
+    names = ("FIXED_WING", "QUADROTOR", "COAXIAL", "HELICOPTER", "AIRSHIP", "FREE_BALLOON", "ROCKET", "GROUND_ROVER",
+             "SURFACE_BOAT", "SUBMARINE", "HEXAROTOR", "OCTOROTOR", "TRICOPTER", "FLAPPING_WING", "KITE",
+             "VTOL_TAILSITTER_DUOROTOR", "VTOL_TAILSITTER_QUADROTOR", "VTOL_TILTROTOR", "VTOL_FIXEDROTOR",
+             "VTOL_TAILSITTER", "VTOL_TILTWING", "PARAFOIL", "DODECAROTOR", "DECAROTOR", "GENERIC_MULTIROTOR")
+    return frozenset(getattr(_m, f"MAV_TYPE_{n}") for n in names if hasattr(_m, f"MAV_TYPE_{n}"))
+
+
+VEHICLE_MAV_TYPES = _vehicle_types()
+"""HEARTBEAT ``type`` values that count as a vehicle for admission."""
 
 GATEWAY_COUNTERS = (
     "messages",
+    "messages_bad",
+    "messages_not_in_roster",
+    "telemetry_not_autopilot",
+    "heartbeats",
+    "heartbeats_not_vehicle",
+    "vehicles_admitted",
+    "vehicles_left",
+    "vehicles_over_cap",
     "positions",
+    "positions_no_fix",
+    "positions_absurd",
+    "positions_bad_time",
+    "positions_no_origin",
+    "homes",
+    "homes_invalid",
+    "fields_nan",
+    "fields_absurd",
     "report_chunks",
+    "chunks_not_admitted",
+    "chunks_bad",
+    "chunks_mismatch",
+    "chunks_duplicate",
+    "chunks_no_slot",
     "reports_complete",
-    "reports_superseded",
-    "reports_bad_chunk",
+    "reports_incomplete",
+    "reports_duplicate",
     "reports_no_own_position",
-    "report_entries_unknown_entity",
+    "reports_bad_time",
+    "reports_late",
+    "claims",
+    "claims_nan",
+    "claims_too_far",
+    "claims_unknown_entity",
+    "landmarks_added",
+    "landmarks_removed",
     "cycles",
     "cycles_by_timeout",
-    "stale_reports_masked",
+    "cycles_untrusted",
+    "cycles_ambiguous",
+    "clock_resets",
+    "relayouts",
     "defense_dropped",
 )
+"""The gateway's counters (``Gateway.counters``); docs/reliability.md says what each counts."""
 
 
 def _pos_num(name: str, v: Any, low: float | None = 0.0, strict: bool = True) -> float:
@@ -80,6 +154,12 @@ def _pos_num(name: str, v: Any, low: float | None = 0.0, strict: bool = True) ->
     if low is not None and (v < low or (strict and v == low)):
         raise ValueError(f"GatewayConfig.{name} must be {'>' if strict else '>='} {low}, got {v!r}")
     return float(v)
+
+
+def _int_in(name: str, v: Any, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ValueError(f"GatewayConfig.{name} must be an int in {lo}..{hi}, got {v!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -93,17 +173,45 @@ class GatewayConfig:
     baseline: str | None = "mean"
     """A second fusion computed from the same reports for comparison (None = off)."""
     max_report_age_s: float = 0.5
-    """A reporter's last report older than this (gateway clock, s) is masked out of the fusion."""
+    """A report (or own position) older than this (gateway clock, s) is not used; pending chunks expire after it."""
     cycle_timeout_s: float = 0.05
-    """Fuse this long after a cycle's first new report even if some active reporters have not reported."""
+    """Fuse a cycle at most this long after its tick's end (or after it opened), even if expected reporters are missing."""
     active_age_s: float = 2.0
-    """A vehicle heard within this many seconds counts as active (the cycle waits for it)."""
+    """A vehicle that delivered a report within this many seconds is waited for (a newcomer: in one cycle)."""
+    report_period_s: float = 0.1
+    """Report period assumed until the vehicles' own are measured (s; the first tick grid of unsynchronised clocks)."""
     sysids: tuple[int, ...] | None = None
-    """Vehicle sysids accepted; None = any (except the bridge's own 255)."""
+    """The roster: only these vehicle sysids are admitted (on their first vehicle HEARTBEAT). None = admission by behaviour."""
+    landmark_ids: tuple[int, ...] | None = None
+    """Landmark ids of the mission (e.g. from a mission file); claims of other ids are dropped. None = any id < max_landmarks."""
     max_landmarks: int = 256
-    """Landmark ids >= this in a report are dropped and counted."""
+    """Landmark ids >= this in a report are dropped and counted (and at most this many landmarks are tracked)."""
+    landmark_quorum: float = 0.5
+    """Without ``landmark_ids``, a landmark id is fused once more than this fraction of a cycle's reporters claimed it."""
     origin: tuple[float, float, float] | None = None
-    """Swarm-frame origin (lat_deg, lon_deg, alt_amsl_m); None = the first HOME_POSITION or GLOBAL_POSITION_INT heard."""
+    """Swarm-frame origin (lat_deg, lon_deg, alt_amsl_m); None = the first valid home of an admitted vehicle."""
+    max_claim_distance_m: float = 3000.0
+    """Claims (offsets) farther than this from their reporter are dropped and counted."""
+    max_own_distance_m: float = 20000.0
+    """Own positions farther than this from the swarm-frame origin are absurd: dropped and counted."""
+    max_vehicles: int = 32
+    """Without a roster, at most this many vehicles are admitted."""
+    admit_after_s: float = 3.0
+    """Without a roster, an unknown sysid must behave like a vehicle this long before it is admitted."""
+    admit_witnesses: int = 1
+    """Without a roster, once admitted vehicles report other vehicles, a newcomer needs this many of them to see it
+    within ``telemetry_tolerance_m`` of where it says it is (0 = off)."""
+    member_timeout_s: float = 5.0
+    """A vehicle not heard for this long leaves the layout (a roster vehicle comes back on its next HEARTBEAT)."""
+    entity_timeout_s: float = 5.0
+    """A landmark not claimed for this long leaves the layout."""
+    max_pending_reports: int = 4
+    """Reports in reassembly per (vehicle, entity kind); chunks of a further one are dropped and counted."""
+    telemetry_tolerance_m: float = 5.0
+    """Majority verdict: a claim about a vehicle (or the consensus) farther than this from the vehicle's own telemetry
+    contradicts it."""
+    majority_check: bool = True
+    """Compute the majority verdict (off: every cycle is trusted)."""
     residual_noise_m: float = 0.0
     """Std-dev (m) of honest reporters' sensing noise, for the residual threshold."""
     residual_r_min_m: float = 0.5
@@ -125,19 +233,31 @@ class GatewayConfig:
         if not isinstance(self.defense_params, Mapping):
             raise ValueError(f"GatewayConfig.defense_params must be a mapping, got {type(self.defense_params).__name__}")
         object.__setattr__(self, "defense_params", dict(self.defense_params))
-        _pos_num("max_report_age_s", self.max_report_age_s)
-        _pos_num("cycle_timeout_s", self.cycle_timeout_s)
-        _pos_num("active_age_s", self.active_age_s)
+        for name in ("max_report_age_s", "cycle_timeout_s", "active_age_s", "report_period_s", "max_claim_distance_m",
+                     "max_own_distance_m", "member_timeout_s", "entity_timeout_s", "telemetry_tolerance_m", "residual_r_min_m",
+                     "residual_alarm"):
+            _pos_num(name, getattr(self, name))
+        _pos_num("admit_after_s", self.admit_after_s, strict=False)
         _pos_num("residual_noise_m", self.residual_noise_m, strict=False)
-        _pos_num("residual_r_min_m", self.residual_r_min_m)
-        _pos_num("residual_alarm", self.residual_alarm)
+        q = _pos_num("landmark_quorum", self.landmark_quorum, strict=False)
+        if q >= 1.0:
+            raise ValueError(f"GatewayConfig.landmark_quorum must be in [0, 1), got {self.landmark_quorum!r}")
         if self.sysids is not None:
             ids = tuple(self.sysids)
             if not ids or not all(isinstance(s, int) and not isinstance(s, bool) and 1 <= s <= 254 for s in ids):
                 raise ValueError(f"GatewayConfig.sysids must be sysids in 1..254, got {self.sysids!r}")
             object.__setattr__(self, "sysids", tuple(sorted(set(ids))))
-        if isinstance(self.max_landmarks, bool) or not isinstance(self.max_landmarks, int) or not 0 <= self.max_landmarks <= 65535:
-            raise ValueError(f"GatewayConfig.max_landmarks must be an int in 0..65535, got {self.max_landmarks!r}")
+        _int_in("max_landmarks", self.max_landmarks, 0, 65535)
+        if self.landmark_ids is not None:
+            ids = tuple(self.landmark_ids)
+            if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 65535 for s in ids):
+                raise ValueError(f"GatewayConfig.landmark_ids must be ids in 0..65535, got {self.landmark_ids!r}")
+            object.__setattr__(self, "landmark_ids", tuple(sorted(set(ids))))
+        _int_in("max_vehicles", self.max_vehicles, 1, 254)
+        _int_in("admit_witnesses", self.admit_witnesses, 0, 254)
+        _int_in("max_pending_reports", self.max_pending_reports, 1, 64)
+        if not isinstance(self.majority_check, bool):
+            raise ValueError(f"GatewayConfig.majority_check must be a bool, got {self.majority_check!r}")
         if self.origin is not None:
             o = tuple(self.origin)
             if len(o) != 3:
@@ -174,51 +294,141 @@ def entity_name(key: tuple[int, int]) -> str:
     return f"veh{key[1]}" if key[0] == _VEH else f"lm{key[1]}"
 
 
-@dataclass
-class VehicleState:
-    """What the gateway knows of one vehicle (swarm frame, NED metres)."""
+# ==== per-vehicle state ====================================================================
 
-    sysid: int
-    pos_ned_m: np.ndarray | None = None
-    """(3,) last position."""
-    vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    """(3,) last velocity."""
-    pos_boot_ms: int = 0
-    """time_boot_ms of the last position."""
-    pos_t: float = -math.inf
-    """Gateway clock (s) of the last position."""
-    gpi_t: float = -math.inf
-    """Gateway clock of the last GLOBAL_POSITION_INT."""
-    home_geo: tuple[float, float, float] | None = None
-    """(lat, lon, alt AMSL) of its HOME_POSITION."""
-    home_local: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """HOME_POSITION x, y, z (home in its local frame)."""
-    last_seen: float = -math.inf
-    autopilot: int | None = None
-    base_mode: int = 0
-    custom_mode: int = 0
-    # report reassembly: kind -> [time_boot_ms, n_chunks, {chunk: msg}]
-    pending: dict = field(default_factory=dict)
-    # completed reports: kind -> (t_recv, time_boot_ms, ids (k,) int, abs (k, 3))
-    reports: dict = field(default_factory=dict)
-    new_kinds: set = field(default_factory=set)
-    kinds_seen: set = field(default_factory=set)
+
+class _Pending:
+    """One report in reassembly: (kind, time_boot_ms), its chunk mask and entries."""
+
+    __slots__ = ("tb", "n", "got", "first_t", "ids", "rel", "count")
+
+    def __init__(self, tb: int, n: int, now: float) -> None:
+        self.tb, self.n, self.got, self.first_t = tb, n, 0, now
+        self.ids = np.zeros(n * _PER_CHUNK, dtype=np.int64)
+        self.rel = np.zeros((n * _PER_CHUNK, 3), dtype=np.float64)
+        self.count = np.zeros(n, dtype=np.int64)
+
+
+class VehicleState:
+    """What the gateway knows of one sysid (swarm frame, NED metres; times on the gateway clock, s)."""
+
+    __slots__ = ("sysid", "state", "admitted", "admitted_t", "first_heard", "last_heard", "rx", "mean_dt_s",
+                 "mav_type", "autopilot", "base_mode", "custom_mode", "hb_count", "first_hb_t",
+                 "geo", "geo_t", "fix_type", "pos_ned_m", "vel_ned_m_s", "pos_boot_ms", "pos_t", "gpi_t", "positions",
+                 "home_geo", "home_local", "home_t", "clock_off", "clock_t", "clock_votes", "clock_vote_s", "clock_group",
+                 "report_period_s", "last_report_T", "last_report_tb", "last_report_t", "reports", "kinds_expect",
+                 "last_done", "last_fused_tb", "pending", "witnesses")
+
+    def __init__(self, sysid: int, now: float = -math.inf, period_s: float = 0.1) -> None:
+        self.sysid = sysid
+        self.state = "heard"
+        """heard (no vehicle HEARTBEAT yet) | candidate | admitted | refused (over the cap) | left (timed out)."""
+        self.admitted = False
+        self.admitted_t = -math.inf
+        self.first_heard = now
+        self.last_heard = now
+        self.rx = 0
+        """Messages handled from this sysid."""
+        self.mean_dt_s = math.inf
+        """EMA of the time between its messages (rate = 1 / this)."""
+        self.mav_type: int | None = None
+        self.autopilot: int | None = None
+        self.base_mode = 0
+        self.custom_mode = 0
+        self.hb_count = 0
+        self.first_hb_t: float | None = None
+        self.geo: tuple[float, float, float] | None = None
+        """Last valid (lat_deg, lon_deg, alt_amsl_m) from GLOBAL_POSITION_INT."""
+        self.geo_t = -math.inf
+        self.fix_type: int | None = None
+        """GPS_RAW_INT fix_type (None = never sent)."""
+        self.pos_ned_m: np.ndarray | None = None
+        """(3,) last own position in the swarm frame."""
+        self.vel_ned_m_s = np.zeros(3)
+        """(3,) last own velocity."""
+        self.pos_boot_ms = 0
+        """time_boot_ms of the last own position."""
+        self.pos_t = -math.inf
+        """Gateway clock of the last own position."""
+        self.gpi_t = -math.inf
+        """Gateway clock of the last GLOBAL_POSITION_INT used."""
+        self.positions = 0
+        self.home_geo: tuple[float, float, float] | None = None
+        """(lat, lon, alt AMSL) of its HOME_POSITION."""
+        self.home_local: tuple[float, float, float] | None = None
+        """HOME_POSITION x, y, z (home in its local frame; None when NaN)."""
+        self.home_t = -math.inf
+        self.clock_off: float | None = None
+        """Gateway clock minus its time_boot_ms (s): the minimum seen, creeping up slowly."""
+        self.clock_t = -math.inf
+        self.clock_votes = 0
+        self.clock_vote_s = 0.0
+        self.clock_group: int | None = None
+        """Vehicles seen stamping reports with one clock share a group (the sysid that anchored it)."""
+        self.report_period_s = period_s
+        """Measured report period (gateway clock, EMA)."""
+        self.last_report_T = -math.inf
+        self.last_report_tb = -1
+        self.last_report_t = -math.inf
+        """Gateway clock of its last complete report (activity)."""
+        self.reports = 0
+        self.kinds_expect = 0b11
+        """Entity kinds (bit 0 vehicles, bit 1 landmarks) its report of a tick is expected to hold."""
+        self.last_done: dict[int, int] = {}
+        self.last_fused_tb = -1
+        self.pending: dict[int, list[_Pending]] = {_VEH: [], _LM: []}
+        self.witnesses: set[int] = set()
+        """Admitted reporters that saw it where it says it is (admission without a roster)."""
+
+    @property
+    def rate_hz(self) -> float:
+        """Its message rate (EMA)."""
+        return 0.0 if not self.mean_dt_s > 0 or math.isinf(self.mean_dt_s) else 1.0 / self.mean_dt_s
+
+
+class _Contrib:
+    __slots__ = ("tb", "kinds", "done", "t")
+
+    def __init__(self, tb: int, t: float) -> None:
+        self.tb, self.kinds, self.done, self.t = tb, 0, False, t
+
+
+class _Anchor:
+    __slots__ = ("sysid", "tb", "T", "group")
+
+    def __init__(self, sysid: int, tb: int, T: float, group: int | None) -> None:
+        self.sysid, self.tb, self.T, self.group = sysid, tb, T, group
+
+
+class _Cycle:
+    """The open cycle: its anchor (first report), contributors, expected reporters, deadline."""
+
+    __slots__ = ("anchor", "k", "contrib", "expected", "n_done", "deadline", "opened_t")
+
+    def __init__(self, anchor: _Anchor, k: int, expected: set[int], opened_t: float, deadline: float) -> None:
+        self.anchor = anchor
+        self.k = k
+        self.contrib: dict[int, _Contrib] = {}
+        self.expected = expected
+        self.n_done = 0
+        self.opened_t = opened_t
+        self.deadline = deadline
 
 
 @dataclass
 class CycleResult:
-    """One fused report cycle. R reporters (= receivers), E entities, NED metres in the swarm frame."""
+    """One fused report cycle (tick). R reporters (= receivers), E entities, NED metres in the swarm frame."""
 
     t: float
     """Gateway clock (s) of the fusion."""
     time_boot_ms: int
-    """Latest report time_boot_ms in the cycle (the SITL stamps a cycle with one value)."""
+    """The tick's time_boot_ms (its first report's; every report of a shared-clock tick carries it)."""
     sysids: tuple[int, ...]
-    """(R,) reporter/receiver sysids, ascending."""
+    """(R,) reporter/receiver sysids, ascending: the expected reporters and every one that contributed."""
     entities: tuple[tuple[int, int], ...]
-    """(E,) entity keys ``(kind, id)``: vehicles (kind 0, sysid) then landmarks (kind 1, index)."""
+    """(E,) entity keys ``(kind, id)``: admitted vehicles (kind 0, sysid) then fused landmarks (kind 1, id)."""
     reports: np.ndarray
-    """(R, E, 3) absolute claims (NaN = not reported / stale)."""
+    """(R, E, 3) absolute claims of this tick (NaN = not reported)."""
     fused: np.ndarray
     """(R, E, 3) each receiver's fused estimate (defense)."""
     baseline: np.ndarray | None
@@ -226,20 +436,48 @@ class CycleResult:
     reference: np.ndarray
     """(E, 3) geometric median of the valid claims (the residual reference)."""
     suspects: np.ndarray
-    """(R,) bool, reporters whose residual CUSUM is above the alarm."""
+    """(R,) bool, reporters whose residual CUSUM is above the alarm (all False without a trustworthy majority)."""
     scores: np.ndarray
     """(R,) residual CUSUM (nats)."""
     flags: np.ndarray
     """(R,) entities flagged in this cycle per reporter."""
     mask: np.ndarray
-    """(R,) bool, reporters that took part."""
+    """(R,) bool, reporters whose report of this tick is in."""
     own_pos: np.ndarray
-    """(R, 3) each vehicle's own position (telemetry)."""
+    """(R, 3) each vehicle's own position (telemetry; NaN = none)."""
     own_vel: np.ndarray
     """(R, 3) each vehicle's own velocity (telemetry)."""
+    trusted: bool = True
+    """The majority verdict: False = no trustworthy majority (nobody named; ``fly`` holds)."""
+    verdict: str = "ok"
+    """Why: ``ok``, or the reason there is no trustworthy majority (or an ambiguity note)."""
+    disputed: tuple[int, ...] = ()
+    """Vehicles whose own telemetry the consensus contradicts."""
+    report_t: np.ndarray | None = None
+    """(R,) gateway clock at which each reporter's report of this tick was complete (NaN = none)."""
+    compute_s: float = 0.0
+    """Wall seconds the fusion and scoring of this cycle took (perf_counter)."""
+    tick: int = 0
+    """Index of this cycle (0, 1, ...)."""
 
     def entity_index(self) -> dict[tuple[int, int], int]:
         return {k: i for i, k in enumerate(self.entities)}
+
+
+def report_latencies(cycle: CycleResult) -> np.ndarray:
+    """Seconds from each included report's arrival to its fused estimate: ``t - report_t + compute_s`` over ``mask``."""
+    if cycle.report_t is None:
+        return np.zeros(0)
+    return (cycle.t - cycle.report_t[cycle.mask]) + cycle.compute_s
+
+
+# ==== the gateway =========================================================================
+
+
+_CLOCK_JUMP_S = 1.0
+"""A time_boot_ms more than this off its vehicle's clock is believed only when 3 messages in a row agree (a reboot)."""
+_CLOCK_CREEP = 0.2
+"""How fast (s per s) a vehicle's clock offset may grow (delay changes, a slower clock); it drops at once."""
 
 
 class Gateway:
@@ -248,7 +486,8 @@ class Gateway:
     ``handle(msg, now)`` -> list of :class:`CycleResult` fused at this message
     (usually empty); ``poll(now)`` fuses an overdue cycle without a message.
     Attributes: ``vehicles`` (sysid -> :class:`VehicleState`), ``last`` (the
-    latest CycleResult), ``counters``, ``origin``.
+    latest CycleResult), ``counters``, ``origin`` (+ ``origin_source``),
+    ``members()``, ``landmarks()``; :meth:`summary` for ``--summary-json``.
     """
 
     def __init__(self, cfg: GatewayConfig | None = None) -> None:
@@ -258,224 +497,810 @@ class Gateway:
         c = self.cfg
         self.device = torch.device(c.device)
         self.defense = make_defense(c.defense, **c.defense_params)
-        self.baseline = make_defense(c.baseline) if c.baseline is not None else None
+        self.baseline = make_defense(c.baseline) if c.baseline not in (None, "none") else None
         self.scorer = ResidualScorer(ResidualConfig(sensor_noise=c.residual_noise_m, r_min=c.residual_r_min_m, alarm=c.residual_alarm))
+        self._thr = float(self.scorer.cfg.threshold(3))
         self.allowed = None if c.sysids is None else frozenset(c.sysids)
+        self._lm_allowed = None if c.landmark_ids is None else frozenset(c.landmark_ids)
         self.origin: tuple[float, float, float] | None = c.origin
+        self.origin_source: str | None = "config" if c.origin is not None else None
+        self._set_geo_ref()
         self.vehicles: dict[int, VehicleState] = {}
+        self._vs: list[VehicleState | None] = [None] * 256
         self.counters = dict.fromkeys(GATEWAY_COUNTERS, 0)
         self.last: CycleResult | None = None
-        self.cycle_open_t: float | None = None
-        self._layout: tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]] | None = None
+        self.last_trusted_t = -math.inf
+        self.untrusted_since: float | None = None
+        self._n_admitted = 0
+        self._last_veh_report_t = -math.inf
+        self._next_maint = -math.inf
+        self._tick = 0
+        self._t0: float | None = None
+        self._cyc: _Cycle | None = None
+        self._last_anchor: _Anchor | None = None
+        self._last_contrib: set[int] = set()
+        self._prev_open_t = -math.inf
+        self._last_T = -math.inf
+        self._grid_P = self.cfg.report_period_s
+        self._grid_C: float | None = None
+        self._max_chunks = -(-max(254, c.max_landmarks, max(c.landmark_ids or (0,)) + 1) // _PER_CHUNK)
+        # layout: admitted vehicles (sorted; they are the rows too) and tracked landmarks (sorted)
+        self._veh: list[int] = []
+        self._lms: list[int] = []
         self._veh_col = np.full(256, -1, dtype=np.int64)
         self._lm_col = np.full(65536, -1, dtype=np.int64)
-        self._score_sysids: tuple[int, ...] = ()
+        self._claims = np.zeros((0, 0, 3))
+        self._valid = np.zeros((0, 0), dtype=bool)
+        self._far = np.zeros((0, 0), dtype=bool)
+        self._warm = np.zeros((0, 3))
+        self._lm_est = np.zeros(0, dtype=bool)
+        self._lm_seen_t = np.zeros(0)
+        # residual-score state per sysid (rows 0..255) and layout column
+        self._s_llr = np.zeros(256, dtype=np.float32)
+        self._s_flags = np.zeros(256, dtype=np.int64)
+        self._s_checks = np.zeros(256, dtype=np.int64)
+        self._s_steps = np.zeros(256, dtype=np.int64)
+        self._s_llre = np.zeros((256, 0), dtype=np.float32)
+        self._s_rsum = np.zeros((256, 0, 3), dtype=np.float64)
+        self._s_rcnt = np.zeros((256, 0), dtype=np.float64)
+        if self.allowed is not None:  # the roster's vehicles are entities from the start (rows once admitted)
+            self._relayout(sorted(self.allowed), [])
+        self._dispatch = {_HB: self._on_heartbeat, _GPI: self._on_gpi, _LPN: self._on_lpn, _HOME: self._on_home,
+                          _GPS: self._on_gps, _PEER: self._on_peer}
 
     # ---- helpers --------------------------------------------------------------------
-    def _vehicle(self, sysid: int) -> VehicleState | None:
-        if sysid == GCS_SYSID or (self.allowed is not None and sysid not in self.allowed) or not 1 <= sysid <= 254:
+    def _set_geo_ref(self) -> None:
+        o = self.origin
+        if o is None:
+            self._lat0 = self._lon0 = self._alt0 = self._k_n = self._k_e = 0.0
+            return
+        self._lat0, self._lon0, self._alt0 = o
+        self._k_n = math.pi / 180.0 * _EARTH_RADIUS_M
+        self._k_e = self._k_n * math.cos(math.radians(o[0]))
+
+    def _to_ned(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        """The swarm frame (flat earth about the origin, as ``sim.sitl.geo.geodetic_to_ned``)."""
+        return (lat - self._lat0) * self._k_n, (lon - self._lon0) * self._k_e, self._alt0 - alt
+
+    def _set_origin(self, geo: tuple[float, float, float], source: str) -> None:
+        self.origin, self.origin_source = geo, source
+        self._set_geo_ref()
+
+    @staticmethod
+    def _geo_ok(lat_e7: int, lon_e7: int) -> bool:
+        return not (lat_e7 == 0 and lon_e7 == 0) and -900000000 <= lat_e7 <= 900000000 and -1800000000 <= lon_e7 <= 1800000000
+
+    def _new_vehicle(self, sysid: Any, now: float) -> VehicleState | None:
+        if not isinstance(sysid, int) or not 1 <= sysid <= 254:
+            self.counters["messages_bad"] += 1
             return None
-        v = self.vehicles.get(sysid)
-        if v is None:
-            v = self.vehicles[sysid] = VehicleState(sysid)
+        if self.allowed is not None and sysid not in self.allowed:
+            self.counters["messages_not_in_roster"] += 1
+            return None
+        v = VehicleState(sysid, now, self.cfg.report_period_s)
+        self.vehicles[sysid] = self._vs[sysid] = v
         return v
 
-    def _to_ned(self, lat: float, lon: float, alt: float) -> np.ndarray:
-        from sim.sitl.geo import geodetic_to_ned
+    def members(self) -> tuple[int, ...]:
+        """Admitted sysids, ascending (the layout's vehicles are these and, with a roster, the whole roster)."""
+        return tuple(s for s in self._veh if self._vs[s] is not None and self._vs[s].admitted)
 
-        assert self.origin is not None
-        return np.array(geodetic_to_ned(lat, lon, alt, *self.origin), dtype=np.float64)
+    def landmarks(self) -> tuple[int, ...]:
+        """Landmark ids currently fused (established), ascending."""
+        return tuple(i for k, i in enumerate(self._lms) if self._lm_est[k])
+
+    def _clock(self, v: VehicleState, tb_ms: int, now: float) -> bool:
+        """Track ``v``'s clock offset (gateway clock - time_boot_ms); False = an implausible stamp (dropped)."""
+        s = now - tb_ms * 1e-3
+        off = v.clock_off
+        if off is None:
+            v.clock_off, v.clock_t = s, now
+            return True
+        d = s - off
+        if d < -_CLOCK_JUMP_S or d > _CLOCK_JUMP_S:
+            # a stamp far in the future (d < 0) or past (d > 0, e.g. a reboot): believe it only when it repeats
+            if v.clock_votes and abs(s - v.clock_vote_s) < 0.5 * _CLOCK_JUMP_S:
+                v.clock_votes += 1
+            else:
+                v.clock_votes, v.clock_vote_s = 1, s
+            if v.clock_votes < 3:
+                return False
+            self.counters["clock_resets"] += 1
+            v.clock_off, v.clock_t, v.clock_votes, v.clock_group = s, now, 0, None
+            v.last_done.clear()
+            v.last_fused_tb = v.last_report_tb = -1
+            v.last_report_T = -math.inf
+            return True
+        v.clock_votes = 0
+        if d < 0.0:
+            v.clock_off = s
+        else:
+            v.clock_off = off + min(d, _CLOCK_CREEP * max(0.0, now - v.clock_t))
+        v.clock_t = now
+        return True
 
     # ---- messages ---------------------------------------------------------------------
     def handle(self, msg: Any, now: float) -> list[CycleResult]:
         """One decoded message received at gateway time ``now`` (s); returns the cycles fused now."""
-        self.counters["messages"] += 1
+        c = self.counters
+        c["messages"] += 1
         out: list[CycleResult] = []
-        if self.cycle_open_t is not None and now - self.cycle_open_t >= self.cfg.cycle_timeout_s:
-            self.counters["cycles_by_timeout"] += 1
-            out.extend(self._fuse(now))
+        cyc = self._cyc
+        if cyc is not None and now >= cyc.deadline:
+            c["cycles_by_timeout"] += 1
+            out = self._fuse(now)
+        if now >= self._next_maint:
+            self._maintain(now)
         try:
             sysid = msg.get_srcSystem()
             mid = msg.get_msgId()
         except Exception:
+            c["messages_bad"] += 1
             return out
-        v = self._vehicle(sysid)
+        v = self._vs[sysid] if isinstance(sysid, int) and 0 <= sysid < 256 else None
         if v is None:
-            return out
-        v.last_seen = now
-        if mid == _PEER:
-            if self._peer(v, msg, now):
-                if self.cycle_open_t is None:
-                    self.cycle_open_t = now
-                if self._all_reported(now):
-                    out.extend(self._fuse(now))
-        elif mid == _GPI:
-            if self.origin is None:
-                self.origin = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-            v.pos_ned_m = self._to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-            v.vel_ned_m_s = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) * 0.01
-            v.pos_boot_ms, v.pos_t, v.gpi_t = msg.time_boot_ms, now, now
-            self.counters["positions"] += 1
-        elif mid == _LPN:
-            if v.home_geo is not None and self.origin is not None and now - v.gpi_t > self.cfg.max_report_age_s:
-                base = self._to_ned(*v.home_geo) - np.asarray(v.home_local)
-                v.pos_ned_m = base + np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-                v.vel_ned_m_s = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-                v.pos_boot_ms, v.pos_t = msg.time_boot_ms, now
-                self.counters["positions"] += 1
-        elif mid == _HOME:
-            v.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
-            v.home_local = (float(msg.x), float(msg.y), float(msg.z))
-            if self.origin is None:
-                self.origin = v.home_geo
-        elif mid == _HB:
-            v.autopilot, v.base_mode, v.custom_mode = msg.autopilot, msg.base_mode, msg.custom_mode
+            v = self._new_vehicle(sysid, now)
+            if v is None:
+                return out
+        dt = now - v.last_heard
+        v.mean_dt_s = dt if math.isinf(v.mean_dt_s) else v.mean_dt_s + 0.05 * (min(dt, 10.0) - v.mean_dt_s)
+        v.last_heard = now
+        v.rx += 1
+        h = self._dispatch.get(mid)
+        if h is not None:
+            try:
+                r = h(v, msg, now)
+            except (AttributeError, TypeError, ValueError, OverflowError, IndexError):
+                c["messages_bad"] += 1  # a message object that does not quack like pymavlink's
+                return out
+            if r:
+                out.extend(r)
         return out
 
     def poll(self, now: float) -> list[CycleResult]:
-        """Fuse the open cycle if it is overdue (call from a timer when traffic may stop)."""
-        if self.cycle_open_t is not None and now - self.cycle_open_t >= self.cfg.cycle_timeout_s:
+        """Fuse the open cycle if it is overdue (call from a timer when traffic may stop); run the timeouts."""
+        out: list[CycleResult] = []
+        if self._cyc is not None and now >= self._cyc.deadline:
             self.counters["cycles_by_timeout"] += 1
-            return self._fuse(now)
-        return []
+            out = self._fuse(now)
+        if now >= self._next_maint:
+            self._maintain(now)
+        return out
 
-    def _peer(self, v: VehicleState, msg: Any, now: float) -> bool:
-        """Reassemble chunks; returns True when a (vehicle, kind) report completed."""
+    def _on_heartbeat(self, v: VehicleState, msg: Any, now: float) -> None:
+        c = self.counters
+        if msg.get_srcComponent() != 1:
+            c["telemetry_not_autopilot"] += 1
+            return
+        c["heartbeats"] += 1
+        v.mav_type, v.autopilot, v.base_mode, v.custom_mode = msg.type, msg.autopilot, msg.base_mode, msg.custom_mode
+        if msg.type not in VEHICLE_MAV_TYPES:
+            c["heartbeats_not_vehicle"] += 1
+            return
+        if v.first_hb_t is None:
+            v.first_hb_t = now
+            if v.state in ("heard", "left"):
+                v.state = "candidate"
+        v.hb_count += 1
+        if not v.admitted:
+            self._try_admit(v, now)
+
+    def _try_admit(self, v: VehicleState, now: float) -> None:
+        cfg = self.cfg
+        if self.allowed is None:
+            if v.hb_count < (2 if cfg.admit_after_s > 0 else 1) or v.first_hb_t is None or now - v.first_hb_t < cfg.admit_after_s:
+                return
+            if now - v.geo_t > max(1.0, cfg.max_report_age_s) and now - v.pos_t > max(1.0, cfg.max_report_age_s):
+                return  # no own position lately
+            if self._n_admitted >= cfg.max_vehicles:
+                if v.state != "refused":
+                    v.state = "refused"
+                    self.counters["vehicles_over_cap"] += 1
+                return
+            if cfg.admit_witnesses and now - self._last_veh_report_t <= cfg.active_age_s and len(v.witnesses) < cfg.admit_witnesses:
+                return  # the swarm reports vehicles and nobody admitted sees this one where it says it is
+        self._admit(v, now)
+
+    def _admit(self, v: VehicleState, now: float) -> None:
+        v.admitted, v.state, v.admitted_t = True, "admitted", now
+        v.last_report_t, v.kinds_expect = -math.inf, 0b11
+        self._n_admitted += 1
+        self.counters["vehicles_admitted"] += 1
+        if self.origin is None:
+            if v.home_geo is not None:
+                self._set_origin(v.home_geo, f"HOME_POSITION of sysid {v.sysid}")
+            elif v.geo is not None and now - v.geo_t <= self.cfg.max_report_age_s and (v.fix_type is None or v.fix_type >= 3):
+                self._set_origin(v.geo, f"GLOBAL_POSITION_INT of sysid {v.sysid} after GPS fix")
+        if v.sysid not in self._veh:
+            self._relayout(sorted(self._veh + [v.sysid]), self._lms)
+        if self._cyc is not None:
+            self._cyc.expected.add(v.sysid)
+
+    def _leave(self, v: VehicleState) -> None:
+        v.admitted, v.state = False, "left"
+        v.first_hb_t, v.hb_count = None, 0
+        v.witnesses.clear()
+        for slots in v.pending.values():
+            slots.clear()
+        self._n_admitted -= 1
+        self.counters["vehicles_left"] += 1
+
+    def _on_gps(self, v: VehicleState, msg: Any, now: float) -> None:
+        if msg.get_srcComponent() == 1:
+            v.fix_type = int(msg.fix_type)
+
+    def _on_gpi(self, v: VehicleState, msg: Any, now: float) -> None:
+        c = self.counters
+        if msg.get_srcComponent() != 1:
+            c["telemetry_not_autopilot"] += 1
+            return
+        lat_e7, lon_e7 = msg.lat, msg.lon
+        if lat_e7 == 0 and lon_e7 == 0:
+            c["positions_no_fix"] += 1  # ArduPilot before its GPS fix: all zeros
+            return
+        if not self._geo_ok(lat_e7, lon_e7):
+            c["positions_absurd"] += 1
+            return
+        tb = msg.time_boot_ms
+        if not self._clock(v, tb, now):
+            c["positions_bad_time"] += 1
+            return
+        lat, lon, alt = lat_e7 * 1e-7, lon_e7 * 1e-7, msg.alt * 1e-3
+        v.geo, v.geo_t = (lat, lon, alt), now
+        if self.origin is None:
+            if v.admitted and (v.fix_type is None or v.fix_type >= 3):
+                self._set_origin(v.geo, f"GLOBAL_POSITION_INT of sysid {v.sysid} after GPS fix")
+            else:
+                c["positions_no_origin"] += 1
+                return
+        n, e, d = self._to_ned(lat, lon, alt)
+        lim = self.cfg.max_own_distance_m
+        if n * n + e * e + d * d > lim * lim:
+            c["positions_absurd"] += 1
+            return
+        v.pos_ned_m = np.array((n, e, d))
+        v.vel_ned_m_s = np.array((msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
+        v.pos_boot_ms, v.pos_t, v.gpi_t = tb, now, now
+        v.positions += 1
+        c["positions"] += 1
+
+    def _on_lpn(self, v: VehicleState, msg: Any, now: float) -> None:
+        c = self.counters
+        if msg.get_srcComponent() != 1:
+            c["telemetry_not_autopilot"] += 1
+            return
+        x, y, z = msg.x, msg.y, msg.z
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            c["fields_nan"] += 1
+            return
+        if now - v.gpi_t <= self.cfg.max_report_age_s or v.home_geo is None or v.home_local is None or self.origin is None:
+            return  # GLOBAL_POSITION_INT is fresh, or no home to place its local frame
+        tb = msg.time_boot_ms
+        if not self._clock(v, tb, now):
+            c["positions_bad_time"] += 1
+            return
+        hn, he, hd = self._to_ned(*v.home_geo)
+        hx, hy, hz = v.home_local
+        n, e, d = hn - hx + x, he - hy + y, hd - hz + z
+        lim = self.cfg.max_own_distance_m
+        if not n * n + e * e + d * d <= lim * lim:
+            c["positions_absurd"] += 1
+            return
+        vx, vy, vz = msg.vx, msg.vy, msg.vz
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+            c["fields_nan"] += 1
+            vx = vy = vz = 0.0
+        elif vx * vx + vy * vy + vz * vz > 400.0 ** 2:
+            c["fields_absurd"] += 1
+            vx = vy = vz = 0.0
+        v.pos_ned_m = np.array((n, e, d))
+        v.vel_ned_m_s = np.array((vx, vy, vz))
+        v.pos_boot_ms, v.pos_t = tb, now
+        v.positions += 1
+        c["positions"] += 1
+
+    def _on_home(self, v: VehicleState, msg: Any, now: float) -> None:
+        c = self.counters
+        if msg.get_srcComponent() != 1:
+            c["telemetry_not_autopilot"] += 1
+            return
+        lat_e7, lon_e7 = msg.latitude, msg.longitude
+        if not self._geo_ok(lat_e7, lon_e7):
+            c["homes_invalid"] += 1
+            return
+        c["homes"] += 1
+        v.home_geo, v.home_t = (lat_e7 * 1e-7, lon_e7 * 1e-7, msg.altitude * 1e-3), now
+        x, y, z = msg.x, msg.y, msg.z  # its q (ArduPilot: NaN) is not used
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            v.home_local = (float(x), float(y), float(z))
+        else:
+            v.home_local = None
+            c["fields_nan"] += 1
+        if self.origin is None and v.admitted:
+            self._set_origin(v.home_geo, f"HOME_POSITION of sysid {v.sysid}")
+
+    # ---- reassembly -------------------------------------------------------------------
+    def _on_peer(self, v: VehicleState, msg: Any, now: float) -> list[CycleResult] | None:
         c = self.counters
         c["report_chunks"] += 1
-        kind, chunk, n_chunks, count = msg.entity_kind, msg.chunk, msg.n_chunks, msg.count
-        if kind not in (_VEH, _LM) or n_chunks < 1 or chunk >= n_chunks or count > 16:
-            c["reports_bad_chunk"] += 1
-            return False
-        pend = v.pending.get(kind)
-        if pend is None or pend[0] != msg.time_boot_ms or pend[1] != n_chunks:
-            if pend is not None and pend[2]:
-                c["reports_superseded"] += 1
-            pend = v.pending[kind] = [msg.time_boot_ms, n_chunks, {}]
-        pend[2][chunk] = msg
-        if len(pend[2]) < n_chunks:
-            return False
-        del v.pending[kind]
-        if v.pos_ned_m is None or now - v.pos_t > self.cfg.max_report_age_s:
-            c["reports_no_own_position"] += 1
-            return False
-        tb = pend[0]
-        ids, rel = [], []
-        for k in range(n_chunks):
-            mm = pend[2][k]
-            n = mm.count
-            ids.extend(mm.ids[:n])
-            rel.append(np.stack([mm.north_m[:n], mm.east_m[:n], mm.down_m[:n]], axis=-1) if n else np.zeros((0, 3)))
-        rel_a = np.concatenate(rel, axis=0).astype(np.float64) if rel else np.zeros((0, 3))
-        dt = (tb - v.pos_boot_ms) * 1e-3
-        if abs(dt) > self.cfg.max_report_age_s:
-            dt = 0.0
-        own = v.pos_ned_m + v.vel_ned_m_s * dt
-        v.reports[kind] = (now, tb, np.asarray(ids, dtype=np.int64), own[None, :] + rel_a)
-        v.new_kinds.add(kind)
-        v.kinds_seen.add(kind)
-        c["reports_complete"] += 1
-        return True
+        if not v.admitted:
+            c["chunks_not_admitted"] += 1
+            return None
+        kind, chunk, n, count, tb = msg.entity_kind, msg.chunk, msg.n_chunks, msg.count, msg.time_boot_ms
+        if (kind != _VEH and kind != _LM) or not 1 <= n <= self._max_chunks or not 0 <= chunk < n \
+                or not 0 <= count <= _PER_CHUNK or (chunk < n - 1 and count != _PER_CHUNK):
+            c["chunks_bad"] += 1
+            return None
+        if v.last_done.get(kind) == tb:
+            c["chunks_duplicate"] += 1  # the report of this tick is already complete
+            return None
+        slots = v.pending[kind]
+        slot = None
+        for s in slots:
+            if s.tb == tb:
+                slot = s
+                break
+        if slot is None:
+            age = self.cfg.max_report_age_s
+            if slots and now - slots[0].first_t > age:
+                kept = [s for s in slots if now - s.first_t <= age]
+                c["reports_incomplete"] += len(slots) - len(kept)
+                slots[:] = kept
+            if len(slots) >= self.cfg.max_pending_reports:
+                c["chunks_no_slot"] += 1
+                return None
+            slot = _Pending(tb, n, now)
+            slots.append(slot)
+        elif slot.n != n:
+            c["chunks_mismatch"] += 1  # contradicts the report in progress: dropped, the report is kept
+            return None
+        bit = 1 << chunk
+        if slot.got & bit:
+            c["chunks_duplicate"] += 1
+            return None
+        k0 = chunk * _PER_CHUNK
+        if count:
+            slot.ids[k0:k0 + count] = msg.ids[:count]
+            rel = slot.rel
+            rel[k0:k0 + count, 0] = msg.north_m[:count]
+            rel[k0:k0 + count, 1] = msg.east_m[:count]
+            rel[k0:k0 + count, 2] = msg.down_m[:count]
+        slot.count[chunk] = count
+        slot.got |= bit
+        if slot.got != (1 << n) - 1:
+            return None
+        slots.remove(slot)
+        return self._report(v, kind, slot, now)
 
-    def _all_reported(self, now: float) -> bool:
-        for v in self.vehicles.values():
-            if now - v.last_seen > self.cfg.active_age_s or not v.kinds_seen:
-                continue
-            if not v.kinds_seen <= v.new_kinds:
-                return False
-        return True
-
-    # ---- fusion -------------------------------------------------------------------------
-    def _relayout(self, veh: tuple[int, ...], lms: tuple[int, ...]) -> None:
-        self._veh_col[:] = -1
-        self._lm_col[:] = -1
-        self._veh_col[list(veh)] = np.arange(len(veh))
-        if lms:
-            self._lm_col[list(lms)] = len(veh) + np.arange(len(lms))
-
-    def _fuse(self, now: float) -> list[CycleResult]:
-        self.cycle_open_t = None
+    def _report(self, v: VehicleState, kind: int, slot: _Pending, now: float) -> list[CycleResult] | None:
+        """A complete report of ``v``: place it in its tick and write its claims into the cycle's arrays."""
         c = self.counters
         cfg = self.cfg
-        reporters = tuple(sorted(s for s, v in self.vehicles.items() if v.reports))
+        tb = slot.tb
+        c["reports_complete"] += 1
+        age = cfg.max_report_age_s
+        dt = (tb - v.pos_boot_ms) * 1e-3
+        if v.pos_ned_m is None or now - v.pos_t > age or not -age <= dt <= age:
+            c["reports_no_own_position"] += 1
+            return None
+        if not self._clock(v, tb, now):
+            c["reports_bad_time"] += 1
+            return None
+        T = tb * 1e-3 + v.clock_off
+        v.last_done[kind] = tb
+        v.last_report_t = now
+        v.reports += 1
+        if kind == _VEH:
+            self._last_veh_report_t = now
+        if tb != v.last_report_tb:
+            dT = T - v.last_report_T
+            if 1e-3 < dT < 5.0:
+                v.report_period_s += 0.25 * (dT - v.report_period_s)
+            v.last_report_T, v.last_report_tb = T, tb
+        out, e = self._place(v, tb, T, now)
+        if e is None:
+            return out
+        self._write_claims(v, kind, slot, dt, now)
+        e.kinds |= 1 << kind
+        cyc = self._cyc
+        if not e.done and (e.kinds & v.kinds_expect) == v.kinds_expect:
+            e.done = True
+            e.t = now
+            if v.sysid in cyc.expected:
+                cyc.n_done += 1
+            if cyc.n_done >= len(cyc.expected) and (self._tick > 0 or self._all_roster_in(cyc)):
+                out.extend(self._fuse(now))
+        return out
+
+    def _write_claims(self, v: VehicleState, kind: int, slot: _Pending, dt: float, now: float) -> None:
+        c = self.counters
+        cfg = self.cfg
+        k = int(slot.count.sum())
+        if k == 0:
+            return
+        ids, rel = slot.ids[:k], slot.rel[:k]  # chunks are full except the last: entries are contiguous
+        c["claims"] += k
+        ok = np.isfinite(rel).all(1)
+        n_nan = k - int(ok.sum())
+        if n_nan:
+            c["claims_nan"] += n_nan
+        with np.errstate(invalid="ignore", over="ignore"):
+            far = ok & ((rel * rel).sum(1) > cfg.max_claim_distance_m ** 2)
+        n_far = int(far.sum())
+        if n_far:
+            c["claims_too_far"] += n_far
+        if kind == _VEH:
+            cols = np.where(ids < 256, self._veh_col[np.minimum(ids, 255)], -1)
+            unknown = ok & (cols < 0)
+            if unknown.any():
+                self._witness(v, ids[unknown], rel[unknown], dt)
+        else:
+            cols = self._lm_cols(ids, ok, now)
+            unknown = ok & (cols < 0)
+        n_unk = int(unknown.sum())
+        if n_unk:
+            c["claims_unknown_entity"] += n_unk
+            ok &= ~unknown
+        if not ok.any():
+            return
+        r = self._veh_col[v.sysid]
+        own = v.pos_ned_m + v.vel_ned_m_s * dt
+        cols_ok = cols[ok]
+        self._claims[r, cols_ok] = own + rel[ok]
+        # too-far claims never reach a fusion, but count as evidence against their reporter
+        self._valid[r, cols_ok] = ~far[ok]
+        self._far[r, cols_ok] = far[ok]
+
+    def _lm_cols(self, ids: np.ndarray, ok: np.ndarray, now: float) -> np.ndarray:
+        """Layout columns of landmark ids (-1 = not allowed); new allowed ids get a column."""
+        cfg = self.cfg
+        ids_c = np.minimum(ids, 65535)
+        cols = self._lm_col[ids_c]
+        new = ok & (cols < 0)
+        if new.any():
+            cand = np.unique(ids_c[new])
+            if self._lm_allowed is not None:
+                cand = [int(i) for i in cand if int(i) in self._lm_allowed]
+            else:
+                cand = [int(i) for i in cand if i < cfg.max_landmarks]
+            room = cfg.max_landmarks - len(self._lms) if self._lm_allowed is None else len(cand)
+            cand = cand[:max(0, room)]
+            if cand:
+                self.counters["landmarks_added"] += len(cand)
+                self._relayout(self._veh, sorted(self._lms + cand), new_lm_t=now)
+                cols = self._lm_col[ids_c]
+        return cols
+
+    def _witness(self, reporter: VehicleState, ids: np.ndarray, rel: np.ndarray, dt: float) -> None:
+        """Admission without a roster: an admitted reporter saw candidate ``ids`` at ``own + rel``."""
+        if self.allowed is not None or not self.cfg.admit_witnesses:
+            return
+        own = reporter.pos_ned_m + reporter.vel_ned_m_s * dt
+        tol = self.cfg.telemetry_tolerance_m
+        for i, r in zip(ids.tolist(), rel):
+            u = self._vs[i] if 0 <= i < 256 else None
+            if u is None or u.admitted or u.pos_ned_m is None:
+                continue
+            if float(np.linalg.norm(own + r - u.pos_ned_m)) <= tol + float(np.linalg.norm(u.vel_ned_m_s)) * self.cfg.max_report_age_s:
+                u.witnesses.add(reporter.sysid)
+
+    # ---- ticks ------------------------------------------------------------------------
+    def _tick_of(self, T: float) -> int:
+        """Index of the tick that gateway-clock time ``T`` falls in on the tick grid (period P, cut C)."""
+        return math.floor((T - self._grid_C) / self._grid_P)
+
+    def _relation(self, a: _Anchor, k0: int, v: VehicleState, tb: int, T: float) -> int:
+        """Where ``v``'s report (time_boot_ms ``tb``, gateway-clock time ``T``) is relative to tick ``k0`` anchored
+        by ``a``: 0 = the same tick, -1 = an earlier (already fused) one, +1 = a later one.
+
+        Same ``time_boot_ms`` as the anchor -> the same tick. A vehicle seen sharing the anchor's clock: ordered by
+        ``time_boot_ms``. Any other clock: the tick grid (ticks of one report period P on the gateway clock, cut in
+        the largest gap between the vehicles' report phases, see :meth:`_regrid`).
+        """
+        if tb == a.tb:
+            return 0
+        if v.clock_group is not None and v.clock_group == a.group:
+            return 1 if tb > a.tb else -1
+        k = self._tick_of(T)
+        return 0 if k == k0 else (1 if k > k0 else -1)
+
+    def _regrid(self, now: float) -> None:
+        """After a fusion: the grid's period = the reporters' median report period; its cut moves into the largest
+        gap between their report phases when one comes within P/8 of it (clocks drift; the first reports)."""
+        lim = now - self.cfg.active_age_s
+        act = [u for u in (self._vs[s] for s in self._veh) if u is not None and u.admitted and u.last_report_t >= lim
+               and math.isfinite(u.last_report_T)]
+        if not act:
+            return
+        P, C = self._grid_P, self._grid_C
+        C += math.floor((self._last_T - C) / P) * P  # keep the cut near the present (same boundaries)
+        periods = sorted(u.report_period_s for u in act)
+        newP = min(max(periods[len(periods) // 2], 1e-3), 5.0)
+        if abs(newP - P) > 0.02 * P:
+            P = newP
+        ph = sorted(((u.last_report_T - C) / P) % 1.0 for u in act)
+        if min(min(p, 1.0 - p) for p in ph) < 0.125:
+            gaps = [(ph[(i + 1) % len(ph)] - ph[i]) % 1.0 or 1.0 for i in range(len(ph))]
+            g = max(range(len(ph)), key=gaps.__getitem__)
+            C += ((ph[g] + gaps[g] / 2.0) % 1.0) * P
+        self._grid_P, self._grid_C = P, C
+
+    def _place(self, v: VehicleState, tb: int, T: float, now: float) -> tuple[list[CycleResult], _Contrib | None]:
+        """Put ``v``'s report of tick ``tb`` in the open cycle (fusing it first when the report is of a later tick)."""
+        out: list[CycleResult] = []
+        cyc = self._cyc
+        if self._grid_C is None:  # the first report: a grid of the assumed period, this report early in its tick
+            self._grid_P = min(max(v.report_period_s, 1e-3), 5.0)
+            self._grid_C = T - 0.25 * self._grid_P
+        if cyc is not None:
+            e = cyc.contrib.get(v.sysid)
+            if e is not None:
+                if e.tb == tb:
+                    return out, e
+                rel = 1 if tb > e.tb else -1  # its own clock orders its own reports
+            else:
+                rel = self._relation(cyc.anchor, cyc.k, v, tb, T)
+            if rel < 0:
+                self.counters["reports_late"] += 1
+                return out, None
+            if rel == 0:
+                self._join(cyc, v, tb)
+                return out, self._contrib(cyc, v, tb, now)
+            out = self._fuse(now)
+        # no open cycle: a report of the tick fused last is late
+        if 0 <= v.last_fused_tb and tb <= v.last_fused_tb:
+            self.counters["reports_late"] += 1
+            return out, None
+        la = self._last_anchor
+        k = self._tick_of(T)
+        if la is not None:
+            k_last = self._tick_of(self._last_T)
+            if v.sysid in self._last_contrib:
+                k = max(k, k_last + 1)  # a later report of its own: a later tick
+            elif self._relation(la, k_last, v, tb, T) <= 0:
+                self.counters["reports_late"] += 1
+                return out, None
+            k = max(k, k_last + 1)
+        a = _Anchor(v.sysid, tb, T, v.clock_group)
+        # expected: vehicles that reported lately, and newcomers admitted since the previous cycle opened (one chance:
+        # a vehicle that never reports holds back at most one cycle)
+        expected = {v.sysid}
+        lim = now - self.cfg.active_age_s
+        for s in self._veh:
+            u = self._vs[s]
+            if u is None or not u.admitted:
+                continue
+            if u.last_report_t >= lim or (u.last_report_t == -math.inf and u.admitted_t > self._prev_open_t):
+                expected.add(s)
+        self._prev_open_t = now
+        end = self._grid_C + (k + 1) * self._grid_P  # the tick's end on the gateway clock
+        cyc = self._cyc = _Cycle(a, k, expected, now, max(now, end) + self.cfg.cycle_timeout_s)
+        return out, self._contrib(cyc, v, tb, now)
+
+    def _all_roster_in(self, cyc: _Cycle) -> bool:
+        """The very first cycle waits for the whole roster (or its deadline): at start-up the vehicles are heard one
+        after the other and the first reporter must not make a cycle of its own."""
+        return self.allowed is not None and all(s in cyc.contrib and cyc.contrib[s].done for s in self.allowed)
+
+    def _join(self, cyc: _Cycle, v: VehicleState, tb: int) -> None:
+        a = cyc.anchor
+        if tb == a.tb and v.sysid != a.sysid:  # one clock stamps both: remember they share it
+            av = self._vs[a.sysid]
+            if av is not None and av.clock_group is None:
+                av.clock_group = a.sysid
+            a.group = av.clock_group if av is not None else a.sysid
+            v.clock_group = a.group
+
+    @staticmethod
+    def _contrib(cyc: _Cycle, v: VehicleState, tb: int, now: float) -> _Contrib:
+        e = cyc.contrib.get(v.sysid)
+        if e is None:
+            e = cyc.contrib[v.sysid] = _Contrib(tb, now)
+        return e
+
+    # ---- layout -------------------------------------------------------------------------
+    _now_hint = -math.inf
+
+    def _relayout(self, veh: list[int], lms: list[int], new_lm_t: float | None = None) -> None:
+        """Change the layout (vehicles = rows and first columns, then landmarks); per-column state is carried over."""
+        self.counters["relayouts"] += 1
+        old_cols = [self._veh_col[s] for s in veh] + [self._lm_col[i] for i in lms]
+        V, E = len(veh), len(veh) + len(lms)
+        src = np.asarray(old_cols, dtype=np.int64)
+        keep = src >= 0
+        rows_src = src[:V]
+        rkeep = rows_src >= 0
+        claims = np.zeros((V, E, 3))
+        valid = np.zeros((V, E), dtype=bool)
+        far = np.zeros((V, E), dtype=bool)
+        if rkeep.any() and keep.any():
+            rr = np.nonzero(rkeep)[0]
+            cc = np.nonzero(keep)[0]
+            ix = np.ix_(rows_src[rr], src[cc])
+            claims[np.ix_(rr, cc)] = self._claims[ix]
+            valid[np.ix_(rr, cc)] = self._valid[ix]
+            far[np.ix_(rr, cc)] = self._far[ix]
+        warm = np.full((E, 3), np.nan)
+        warm[keep] = self._warm[src[keep]]
+        llre = np.zeros((256, E), dtype=np.float32)
+        rsum = np.zeros((256, E, 3))
+        rcnt = np.zeros((256, E))
+        llre[:, keep] = self._s_llre[:, src[keep]]
+        rsum[:, keep] = self._s_rsum[:, src[keep]]
+        rcnt[:, keep] = self._s_rcnt[:, src[keep]]
+        nV_old = len(self._veh)
+        lsrc = src[V:] - nV_old  # old landmark index or < 0
+        lkeep = src[V:] >= 0
+        est = np.zeros(len(lms), dtype=bool)
+        seen = np.full(len(lms), self._now_hint if new_lm_t is None else new_lm_t)
+        est[lkeep] = self._lm_est[lsrc[lkeep]]
+        seen[lkeep] = self._lm_seen_t[lsrc[lkeep]]
+        if self._lm_allowed is not None:
+            est[:] = True
+        self._veh_col[:] = -1
+        self._lm_col[:] = -1
+        if veh:
+            self._veh_col[veh] = np.arange(V)
+        if lms:
+            self._lm_col[lms] = V + np.arange(len(lms))
+        self._veh, self._lms = list(veh), list(lms)
+        self._claims, self._valid, self._far, self._warm = claims, valid, far, warm
+        self._s_llre, self._s_rsum, self._s_rcnt = llre, rsum, rcnt
+        self._lm_est, self._lm_seen_t = est, seen
+
+    def _maintain(self, now: float) -> None:
+        """Timeouts (at most twice a second): silent vehicles and unclaimed landmarks leave, stale chunks expire."""
+        self._next_maint = now + 0.5
+        self._now_hint = now
+        cfg = self.cfg
+        veh = self._veh
+        gone = []
         for v in self.vehicles.values():
-            v.new_kinds.clear()
-        if not reporters:
+            if now - v.last_heard > cfg.member_timeout_s:
+                if v.admitted:
+                    gone.append(v.sysid)
+                    self._leave(v)
+                elif v.state in ("candidate", "refused"):
+                    v.state, v.first_hb_t, v.hb_count = "left", None, 0
+                    v.witnesses.clear()
+            for slots in v.pending.values():
+                if slots and now - slots[0].first_t > cfg.max_report_age_s:
+                    kept = [s for s in slots if now - s.first_t <= cfg.max_report_age_s]
+                    self.counters["reports_incomplete"] += len(slots) - len(kept)
+                    slots[:] = kept
+        lm_keep = [i for k, i in enumerate(self._lms) if now - self._lm_seen_t[k] <= cfg.entity_timeout_s]
+        if gone or len(lm_keep) != len(self._lms):
+            self.counters["landmarks_removed"] += len(self._lms) - len(lm_keep)
+            cyc = self._cyc
+            if cyc is not None:
+                for s in gone:
+                    cyc.expected.discard(s)
+                    if cyc.contrib.pop(s, None) is not None and s in cyc.expected:
+                        cyc.n_done -= 1
+            keep = [s for s in veh if s not in gone or (self.allowed is not None and s in self.allowed)]
+            self._relayout(keep, lm_keep)
+
+    # ---- fusion -------------------------------------------------------------------------
+    def _fuse(self, now: float) -> list[CycleResult]:
+        """Fuse the open cycle: its tick's claims, the expected reporters as receivers."""
+        cyc, self._cyc = self._cyc, None
+        if cyc is None:
             return []
-        # entity layout: known vehicles (with a position or reports) + landmarks ever reported
-        veh = tuple(sorted(s for s, v in self.vehicles.items() if v.pos_ned_m is not None or v.reports))
-        lm_ids: set[int] = set()
-        for s in reporters:
-            r = self.vehicles[s].reports.get(_LM)
-            if r is not None:
-                lm_ids.update(int(i) for i in r[2][r[2] < cfg.max_landmarks])
-        if self._layout is not None:
-            lm_ids.update(self._layout[1])
-        lms = tuple(sorted(lm_ids))
-        if self._layout is None or self._layout[0] != veh or self._layout[1] != lms:
-            self._relayout(veh, lms)
-            self._layout = (veh, lms, reporters)
-        R, E = len(reporters), len(veh) + len(lms)
-        reports = np.full((R, E, 3), np.nan)
-        tb_max = 0
-        for ri, s in enumerate(reporters):
-            for kind, (t_recv, tb, ids, absp) in self.vehicles[s].reports.items():
-                if now - t_recv > cfg.max_report_age_s:
-                    c["stale_reports_masked"] += 1
-                    continue
-                tb_max = max(tb_max, tb)
-                if kind == _VEH:
-                    cols = np.where(ids < 256, self._veh_col[np.clip(ids, 0, 255)], -1)
-                else:
-                    cols = np.where(ids < cfg.max_landmarks, self._lm_col[np.clip(ids, 0, 65535)], -1)
-                ok = cols >= 0
-                if not ok.all():
-                    c["report_entries_unknown_entity"] += int((~ok).sum())
-                reports[ri, cols[ok]] = absp[ok]
-        own_pos = np.stack([self.vehicles[s].pos_ned_m for s in reporters])
-        own_vel = np.stack([self.vehicles[s].vel_ned_m_s for s in reporters])
-        res = self._fuse_arrays(reports)
+        self._now_hint = now
+        cfg = self.cfg
+        c = self.counters
+        t0 = time.perf_counter()
+        contrib = {s: e for s, e in cyc.contrib.items() if self._veh_col[s] >= 0}
+        rows_sys = sorted(s for s in (cyc.expected | set(contrib)) if self._veh_col[s] >= 0 and self._vs[s].admitted)
+        self._last_anchor = cyc.anchor
+        self._last_contrib = set(contrib)
+        Ts = [self._vs[s].last_report_T for s in contrib if self._vs[s].last_report_tb == contrib[s].tb]
+        self._last_T = max(Ts) if Ts else cyc.anchor.T
+        self._regrid(now)
+        for s, e in contrib.items():
+            u = self._vs[s]
+            u.last_fused_tb = e.tb
+            if e.kinds:
+                u.kinds_expect = e.kinds
+        if not contrib or not rows_sys:
+            return []
+        rows = self._veh_col[rows_sys]
+        mask = np.array([s in contrib for s in rows_sys])
+        V = len(self._veh)
+        # landmarks: established ones, plus those more than the quorum of this tick's reporters claimed
+        n_rep = int(mask.sum())
+        if self._lms:
+            lm_valid = self._valid[rows[mask], V:]
+            claimed = lm_valid.sum(0)
+            if self._lm_allowed is None:  # a quorum of this tick's reporters establishes (and keeps) a landmark
+                quorum = claimed > cfg.landmark_quorum * n_rep
+                self._lm_est |= quorum
+                self._lm_seen_t[quorum] = now
+            else:
+                self._lm_seen_t[claimed > 0] = now
+            lm_cols = V + np.nonzero(self._lm_est)[0]
+        else:
+            lm_cols = np.zeros(0, dtype=np.int64)
+        cols = np.concatenate([np.arange(V), lm_cols])
+        ix = np.ix_(rows, cols)
+        valid = self._valid[ix] & mask[:, None]
+        far = self._far[ix] & mask[:, None]
+        raw = self._claims[ix]
+        claims = np.where(valid[..., None], raw, np.nan)
+        self._valid[rows[mask]] = False
+        self._far[rows[mask]] = False
+        own_pos = np.full((len(rows_sys), 3), np.nan)
+        own_vel = np.zeros((len(rows_sys), 3))
+        for k, s in enumerate(rows_sys):
+            u = self._vs[s]
+            if u.pos_ned_m is not None:
+                own_pos[k], own_vel[k] = u.pos_ned_m, u.vel_ned_m_s
+        ref, fused = self._fuse_claims(claims, valid, self._warm[cols])
+        fin = np.isfinite(ref).all(-1)
+        self._warm[cols[fin]] = ref[fin]
+        base = self._baseline(claims, valid, ref)
+        tick_T = cyc.anchor.T
+        scored = valid | far
+        sclaims = np.where(scored[..., None], raw, np.nan)
+        trusted, verdict, disputed, flags_n = self._verdict(rows_sys, mask, sclaims, scored, claims, valid, ref, tick_T, now)
+        suspects, scores, flags = self._score(rows_sys, mask, sclaims, scored, ref, cols, trusted, flags_n)
         c["cycles"] += 1
-        entities = tuple((_VEH, s) for s in veh) + tuple((_LM, i) for i in lms)
-        out = CycleResult(now, tb_max, reporters, entities, reports, *res, own_pos=own_pos, own_vel=own_vel)
+        if not trusted:
+            c["cycles_untrusted"] += 1
+            if self.untrusted_since is None:
+                self.untrusted_since = now
+        else:
+            self.last_trusted_t = now
+            self.untrusted_since = None
+            if verdict != "ok":
+                c["cycles_ambiguous"] += 1
+        report_t = np.array([contrib[s].t if s in contrib else np.nan for s in rows_sys])
+        entities = tuple((_VEH, s) for s in self._veh) + tuple((_LM, self._lms[k - V]) for k in lm_cols.tolist())
+        out = CycleResult(now, cyc.anchor.tb, tuple(rows_sys), entities, claims, fused, base, ref, suspects, scores, flags,
+                          mask, own_pos, own_vel, trusted=trusted, verdict=verdict, disputed=disputed, report_t=report_t,
+                          compute_s=time.perf_counter() - t0, tick=self._tick)
+        self._tick += 1
         self.last = out
+        if now >= self._next_maint:
+            self._maintain(now)
         return [out]
 
-    def _fuse_arrays(self, reports_np: np.ndarray) -> tuple:
-        """(R, E, 3) claims -> fused, baseline, reference, suspects, scores, flags, mask."""
+    def _fuse_claims(self, claims: np.ndarray, valid: np.ndarray, warm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fusion of one cycle -- **the one call to swap for compiled kernels**.
+
+        Args:
+            claims: ``(R, E, 3)`` float64 absolute claims, NaN where ``valid`` is False.
+            valid: ``(R, E)`` bool.
+            warm: ``(E, 3)`` the previous cycle's medians (warm start; NaN = none).
+        Returns:
+            ``reference (E, 3)``: the masked geometric median per entity (NaN where nobody claimed it);
+            ``fused (R, E, 3)``: each receiver's estimate with the defense (``geomed``: the median;
+            ``geomed_su``: the state update of the receiver's own claim and the median; others: the
+            ``make_defense`` object), entities nobody claimed NaN.
+        """
         from agents.consensus import geometric_median
 
         dev = self.device
-        rep = torch.as_tensor(reports_np, dtype=torch.float64, device=dev)  # (R, E, 3)
+        rep = torch.as_tensor(claims, dtype=torch.float64, device=dev)
+        v = torch.as_tensor(valid, device=dev)
         R, E, d = rep.shape
-        valid = torch.isfinite(rep).all(-1)  # (R, E)
-        mask = valid.any(-1)  # (R,)
-        clean = torch.where(valid[..., None], rep, torch.zeros((), dtype=rep.dtype, device=dev))
-        # residual reference: geometric median per entity with at least one claim
+        clean = torch.where(v[..., None], rep, torch.zeros((), dtype=rep.dtype, device=dev))
         ref = torch.full((E, d), math.nan, dtype=rep.dtype, device=dev)
-        has = valid.any(0)  # (E,)
+        has = v.any(0)
         if bool(has.any()):
             idx = torch.nonzero(has).squeeze(-1)
-            ref[idx] = geometric_median(clean.transpose(0, 1)[idx], mask=valid.transpose(0, 1)[idx])
-        # scores, per reporter slot; reset when the reporter set changes
-        sysids = self._layout[2] if self._layout else ()
-        if sysids != self._score_sysids:
-            self.scorer = type(self.scorer)(self.scorer.cfg)
-            self._score_sysids = sysids
-        ref_c = torch.where(has[:, None], ref, torch.zeros_like(ref))
-        flags = self.scorer.update(clean[None], ref_c[None], (valid & has[None])[None])[0]  # (R, E)
-        suspects = self.scorer.suspects()[0] & mask
-        scores = self.scorer.llr[0].to(torch.float64)
-        own = torch.where(valid[..., None], rep, ref[None].expand_as(rep))
-        own_b = own[None]
-        fused = self._shortcut(own, ref, valid, has)
+            w = warm[idx.cpu().numpy()]
+            init = torch.as_tensor(w, dtype=rep.dtype, device=dev) if np.isfinite(w).all() else None
+            ref[idx] = geometric_median(clean.transpose(0, 1)[idx], mask=v.transpose(0, 1)[idx], init=init)
+        own = torch.where(v[..., None], rep, ref[None].expand_as(rep))
+        fused = self._shortcut(own, ref, v, has)
         if fused is None:
-            before = self.defense.n_dropped
-            fused = self.defense(own_b, rep[None], mask[None])[0]
-            self.counters["defense_dropped"] += self.defense.n_dropped - before
-        base = self.baseline(own_b, rep[None], mask[None])[0].cpu().numpy() if self.baseline is not None else None
-        return (fused.cpu().numpy(), base, ref.cpu().numpy(), suspects.cpu().numpy(), scores.cpu().numpy(),
-                flags.sum(-1).cpu().numpy(), mask.cpu().numpy())
+            mask = v.any(-1)
+            before = getattr(self.defense, "n_dropped", 0)
+            fused = self.defense(own[None], rep[None], mask[None])[0]
+            self.counters["defense_dropped"] += getattr(self.defense, "n_dropped", 0) - before
+            fused = torch.where(has[None, :, None], fused, torch.full_like(fused, math.nan))
+        return ref.cpu().numpy(), fused.cpu().numpy()
 
     def _shortcut(self, own: torch.Tensor, ref: torch.Tensor, valid: torch.Tensor, has: torch.Tensor) -> torch.Tensor | None:
         """The geometric-median defenses reuse the reference median instead of solving it again.
@@ -499,13 +1324,258 @@ class Gateway:
             return torch.where(has[None, :, None], out, own)
         return None
 
+    def _baseline(self, claims: np.ndarray, valid: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
+        if self.baseline is None:
+            return None
+        rep = torch.as_tensor(claims, dtype=torch.float64, device=self.device)
+        v = torch.as_tensor(valid, device=self.device)
+        refm = torch.as_tensor(ref, dtype=torch.float64, device=self.device)
+        own = torch.where(v[..., None], rep, refm[None].expand_as(rep))
+        return self.baseline(own[None], rep[None], v.any(-1)[None])[0].cpu().numpy()
+
+    # ---- majority verdict and scores ----------------------------------------------------
+    def _telemetry(self, tick_T: float, now: float) -> np.ndarray:
+        """(V, 3) each admitted vehicle's own position at the tick (its telemetry, extrapolated; NaN = none fresh)."""
+        age = self.cfg.max_report_age_s
+        out = np.full((len(self._veh), 3), np.nan)
+        for j, s in enumerate(self._veh):
+            u = self._vs[s]
+            if u.pos_ned_m is None or now - u.pos_t > age or u.clock_off is None:
+                continue
+            dt = (tick_T - u.clock_off) - u.pos_boot_ms * 1e-3
+            if -age <= dt <= age:
+                out[j] = u.pos_ned_m + u.vel_ned_m_s * dt
+        return out
+
+    def _verdict(self, rows_sys: list[int], mask: np.ndarray, sclaims: np.ndarray, scored: np.ndarray, claims: np.ndarray,
+                 valid: np.ndarray, ref: np.ndarray, tick_T: float, now: float) -> tuple[bool, str, tuple[int, ...], np.ndarray]:
+        """Is there a trustworthy majority in this cycle? -> (trusted, reason, disputed sysids, flags (R, E)).
+
+        1. More than half of the reporters would be suspects (most of their claims flagged now, or their CUSUM
+           already above the alarm): no majority.
+        2. The consensus contradicts a vehicle's own telemetry (its GLOBAL_POSITION_INT about itself, farther
+           than ``telemetry_tolerance_m``) and another reporter's claim confirms that telemetry: the "majority"
+           is contradicted by independent evidence -- not trustworthy. (Contradicted telemetry nobody confirms:
+           that vehicle is ``disputed``; the verdict stands.)
+        3. Otherwise trusted; when the dissenters form a second self-consistent cluster whose claims no
+           telemetry contradicts, the verdict notes the ambiguity (the honest-majority assumption decides).
+        """
+        with np.errstate(invalid="ignore", over="ignore"):
+            res = np.linalg.norm(sclaims - ref[None], axis=-1)
+            flags = scored & ~(res <= self._thr)
+        if not self.cfg.majority_check:
+            return True, "ok", (), flags
+        n_rep = int(mask.sum())
+        nv = scored.sum(1)
+        nf = flags.sum(1)
+        outlier = mask & (nv > 0) & (2 * nf > nv)
+        idx = np.asarray(rows_sys)
+        alarm = mask & (np.maximum(self._s_llr[idx], self._s_llre[idx].max(axis=1, initial=0.0)) > self.cfg.residual_alarm)
+        would = outlier | alarm
+        if n_rep >= 2 and 2 * int(would.sum()) > n_rep:
+            sus = [s for s, w in zip(rows_sys, would) if w]
+            return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", (), flags
+        V = len(self._veh)
+        tel = self._telemetry(tick_T, now)  # (V, 3)
+        tol = self.cfg.telemetry_tolerance_m
+        with np.errstate(invalid="ignore"):
+            off_ref = np.linalg.norm(ref[:V] - tel, axis=-1)  # (V,)
+            contra = off_ref > tol  # NaN -> False
+            disputed = []
+            confirmers: set[int] = set()
+            subjects = []
+            if contra.any():
+                dist = np.linalg.norm(claims[:, :V] - tel[None], axis=-1)  # (R, V)
+                sup = valid[:, :V] & (dist <= tol)
+                for j in np.nonzero(contra)[0].tolist():
+                    sj = self._veh[j]
+                    who = [rows_sys[i] for i in np.nonzero(sup[:, j])[0].tolist() if rows_sys[i] != sj]
+                    if who:
+                        subjects.append(sj)
+                        confirmers.update(who)
+                    else:
+                        disputed.append(sj)
+        if subjects:
+            return (False, f"no trustworthy majority: the consensus contradicts the own telemetry of {subjects}, "
+                           f"confirmed by reporters {sorted(confirmers)}", tuple(disputed), flags)
+        if int(outlier.sum()) >= 2:
+            amb = self._second_cluster(rows_sys, outlier, claims, valid, tel, tol)
+            if amb:
+                return True, f"ambiguous: reporters {amb} agree among themselves against the majority; telemetry does not decide", \
+                    tuple(disputed), flags
+        return True, "ok", tuple(disputed), flags
+
+    def _second_cluster(self, rows_sys: list[int], outlier: np.ndarray, claims: np.ndarray, valid: np.ndarray, tel: np.ndarray,
+                        tol: float) -> list[int]:
+        """The largest group (>= 2) of dissenters that agree among themselves and whose claims about vehicles no
+        telemetry contradicts ([] = none)."""
+        oi = np.nonzero(outlier)[0]
+        X, M = claims[oi], valid[oi]  # (K, E, 3)
+        both = M[:, None] & M[None]
+        with np.errstate(invalid="ignore"):
+            close = both & (np.linalg.norm(X[:, None] - X[None], axis=-1) <= 2 * self._thr)
+        agree = 2 * close.sum(-1) > both.sum(-1)  # (K, K)
+        best: list[int] = []
+        seen: set[int] = set()
+        for k in range(len(oi)):  # connected components of the agreement graph
+            if k in seen:
+                continue
+            comp, stack = [], [k]
+            while stack:
+                a = stack.pop()
+                if a in seen:
+                    continue
+                seen.add(a)
+                comp.append(a)
+                stack.extend(int(b) for b in np.nonzero(agree[a])[0] if b not in seen)
+            if len(comp) > len(best):
+                best = comp
+        if len(best) < 2:
+            return []
+        V = len(self._veh)
+        members = {rows_sys[oi[k]] for k in best}
+        with np.errstate(invalid="ignore"):
+            d = np.linalg.norm(X[best][:, :V] - tel[None], axis=-1)
+        others = np.array([s not in members for s in self._veh], dtype=bool)
+        if (M[best][:, :V] & others[None] & (d > tol)).any():
+            return []  # their claims contradict other vehicles' own telemetry: the majority is confirmed
+        return sorted(members)
+
+    def _score(self, rows_sys: list[int], mask: np.ndarray, claims: np.ndarray, valid: np.ndarray, ref: np.ndarray,
+               cols: np.ndarray, trusted: bool, flags_np: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Residual CUSUM of every reporter (state per sysid) -> (suspects (R,), scores (R,), flags (R,)).
+
+        Without a trustworthy majority the scores do not move and nobody is named."""
+        idx = np.asarray(rows_sys)
+        if not trusted:
+            return np.zeros(len(rows_sys), dtype=bool), self._s_llr[idx].astype(np.float64), flags_np.sum(-1)
+        sc = self.scorer
+        ci = np.ix_(idx, cols)
+        sc.llr = torch.from_numpy(self._s_llr[idx][None].copy())
+        sc.llr_entity = torch.from_numpy(self._s_llre[ci][None].copy())
+        sc.flags = torch.from_numpy(self._s_flags[idx][None].copy())
+        sc.checks = torch.from_numpy(self._s_checks[idx][None].copy())
+        sc.rsum = torch.from_numpy(self._s_rsum[ci][None].copy())
+        sc.rcnt = torch.from_numpy(self._s_rcnt[ci][None].copy())
+        sc.steps = torch.from_numpy(self._s_steps[idx][None].copy())
+        has = np.isfinite(ref).all(-1)
+        rep = torch.from_numpy(np.where(valid[..., None], claims, 0.0))[None]
+        med = torch.from_numpy(np.where(has[:, None], ref, 0.0))[None]
+        v = torch.from_numpy(valid & has[None])[None]
+        flags = sc.update(rep, med, v)[0]
+        suspects = (sc.suspects()[0].numpy() & mask)
+        self._s_llr[idx] = sc.llr[0].numpy()
+        self._s_llre[ci] = sc.llr_entity[0].numpy()
+        self._s_flags[idx] = sc.flags[0].numpy()
+        self._s_checks[idx] = sc.checks[0].numpy()
+        self._s_rsum[ci] = sc.rsum[0].numpy()
+        self._s_rcnt[ci] = sc.rcnt[0].numpy()
+        self._s_steps[idx] = sc.steps[0].numpy()
+        return suspects, sc.llr[0].numpy().astype(np.float64), flags.sum(-1).numpy()
+
     # ---- views ----------------------------------------------------------------------------
     def suspects(self) -> dict[int, float]:
-        """sysid -> score of the reporters currently named suspects."""
+        """sysid -> score of the reporters currently named suspects (none without a trustworthy majority)."""
         r = self.last
         if r is None:
             return {}
         return {s: float(r.scores[i]) for i, s in enumerate(r.sysids) if r.suspects[i]}
+
+    def trusted(self) -> bool | None:
+        """The latest majority verdict (None before the first cycle)."""
+        return None if self.last is None else self.last.trusted
+
+    def summary(self, now: float | None = None, *, identity: Any = None, links: Mapping[str, int] | None = None,
+                extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Everything a script checking a run needs, as plain JSON values (schema ``swarmguard.summary/1``,
+        docs/bridge.md). ``now`` (gateway clock) for ages; ``identity``: the link-level identity registry
+        (``edge.identity``: ``counters`` and ``events``), if any; ``links``: the links' counters; ``extra``:
+        sections added by ``fly`` / ``demo``."""
+        if now is None:
+            now = max([v.last_heard for v in self.vehicles.values()] + [self.last.t if self.last else -math.inf, 0.0])
+        last = self.last
+        row = {s: i for i, s in enumerate(last.sysids)} if last is not None else {}
+        vehicles = []
+        for s in sorted(self.vehicles):
+            v = self.vehicles[s]
+            r = row.get(s)
+            vehicles.append({
+                "sysid": s, "state": v.state, "admitted": v.admitted, "mav_type": v.mav_type, "autopilot": v.autopilot,
+                "last_heard_s": _jf(v.last_heard), "age_s": _jf(now - v.last_heard), "rx_messages": v.rx,
+                "rate_hz": round(v.rate_hz, 3), "report_rate_hz": round(1.0 / v.report_period_s, 3) if v.reports else 0.0,
+                "reports": v.reports, "gps_fix_type": v.fix_type,
+                "position_ned_m": None if v.pos_ned_m is None else [round(float(x), 4) for x in v.pos_ned_m],
+                "velocity_ned_m_s": [round(float(x), 4) for x in v.vel_ned_m_s],
+                "position_age_s": _jf(now - v.pos_t),
+                "reporter": r is not None,
+                "suspect": bool(last.suspects[r]) if r is not None else False,
+                "score": round(float(last.scores[r]), 4) if r is not None else round(float(self._s_llr[s]), 4),
+            })
+        lms = []
+        if last is not None:
+            for k, (kind, ident) in enumerate(last.entities):
+                if kind == _LM:
+                    p = last.reference[k]
+                    lms.append({"id": ident, "reference_ned_m": None if not np.isfinite(p).all() else [round(float(x), 4) for x in p]})
+        ident: dict[str, Any] = {"available": identity is not None}
+        if identity is not None:
+            ev = getattr(identity, "events", ())
+            ident["counters"] = dict(getattr(identity, "counters", {}) or {})
+            ident["conflicts"] = [_plain(e) for e in list(ev)]
+        o = self.origin
+        out: dict[str, Any] = {
+            "schema": SUMMARY_SCHEMA,
+            "t_s": _jf(now),
+            "origin": None if o is None else {"lat_deg": o[0], "lon_deg": o[1], "alt_amsl_m": o[2], "source": self.origin_source},
+            "frame": "swarm frame: local NED metres from origin",
+            "cycles": self.counters["cycles"],
+            "verdict": {
+                "trustworthy_majority": None if last is None else bool(last.trusted),
+                "reason": "no cycle yet" if last is None else last.verdict,
+                "disputed": [] if last is None else list(last.disputed),
+                "cycles_untrusted": self.counters["cycles_untrusted"],
+                "untrusted_since_s": _jf(self.untrusted_since) if self.untrusted_since is not None else None,
+            },
+            "suspects": [{"sysid": s, "score": round(sc, 4)} for s, sc in sorted(self.suspects().items())],
+            "members": list(self.members()),
+            "landmarks": lms,
+            "vehicles": vehicles,
+            "identity": ident,
+            "counters": dict(self.counters),
+            "link_counters": dict(links or {}),
+            "config": _plain(dataclasses.asdict(self.cfg)),
+        }
+        if extra:
+            out.update({k: _plain(v) for k, v in extra.items()})
+        return out
+
+
+def _jf(x: float | None) -> float | None:
+    """A JSON-safe float (None for non-finite)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), 6)
+
+
+def _plain(x: Any) -> Any:
+    """Plain JSON values from dataclasses, tuples, numpy scalars/arrays, sets."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _plain(dataclasses.asdict(x))
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, set, frozenset)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.generic):
+        return _plain(x.item())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if x is None or isinstance(x, (int, str, bool)):
+        return x
+    if hasattr(x, "__dict__"):
+        return {k: _plain(v) for k, v in vars(x).items() if not k.startswith("_")}
+    return str(x)
 
 
 class StreamRequester:

@@ -219,9 +219,6 @@ class Decoder:
             if self.allowed is not None and sysid not in self.allowed:
                 c["drop_unknown_sysid"] += 1
                 continue
-            if not self._finite(msg):
-                c["drop_nan"] += 1
-                continue
             c["rx_ok"] += 1
             out.append(msg)
         return out

@@ -51,7 +51,7 @@ def test_many_vehicles_chunked_reports_fuse_to_truth():
     lms = tuple((float(3 * k), float(-2 * k), -2.0) for k in range(3))
     cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=lms, byzantine=(3, 7, 11), attack=AttackConfig(BiasAttack(5.0, 2.0), malicious=(2, 6, 10)))
     msgs, truth, _ = _wire(cfg, 8)
-    gw = Gateway(GatewayConfig(origin=_origin(cfg)))
+    gw = Gateway(GatewayConfig(origin=_origin(cfg), sysids=tuple(range(1, n + 1))))
     cycles = _run(gw, msgs)
     assert len(cycles) >= 6 and gw.counters["report_chunks"] > gw.counters["reports_complete"]
     last = cycles[-1]
@@ -73,9 +73,8 @@ def test_geomedian_shortcut_equals_the_defense_itself(name):
     rep[4, :3] = math.nan  # entities not reported by one reporter
     rep[:, 8] = math.nan  # an entity nobody reported
     gw = Gateway(GatewayConfig(defense=name, defense_params={"beta": 1.0} if name == "geomed_su" else {}, baseline=None))
-    gw._layout = ((), (), tuple(range(R)))
-    fused = gw._fuse_arrays(rep.numpy())[0]
     valid = torch.isfinite(rep).all(-1)
+    fused = gw._fuse_claims(rep.numpy(), valid.numpy(), np.full((E, 3), np.nan))[1]
     from agents.consensus import geometric_median
 
     ref = torch.full((E, 3), math.nan, dtype=torch.float64)
@@ -90,7 +89,7 @@ def test_geomedian_shortcut_equals_the_defense_itself(name):
 def test_any_defense_plugs_in(defense):
     cfg = SitlConfig(n_vehicles=5, landmarks_ned_m=((5.0, 5.0, -1.0),), byzantine=(1,), attack=AttackConfig(BiasAttack(50.0, 10.0), malicious=(0,)))
     msgs, truth, _ = _wire(cfg, 6)
-    gw = Gateway(GatewayConfig(defense=defense, origin=_origin(cfg)))
+    gw = Gateway(GatewayConfig(defense=defense, origin=_origin(cfg), sysids=tuple(range(1, 6))))
     last = _run(gw, msgs)[-1]
     err = np.linalg.norm(last.fused[1:] - truth[last.time_boot_ms][None], axis=-1).mean()
     if defense == "mean":
@@ -99,36 +98,43 @@ def test_any_defense_plugs_in(defense):
         assert err < 5.0, (defense, err)
 
 
-def test_stale_reporter_is_masked_and_missing_positions_counted():
+def test_silent_reporter_leaves_the_rows_and_missing_positions_are_counted():
     cfg = SitlConfig(n_vehicles=4, landmarks_ned_m=((5.0, 0.0, -1.0),))
     # vehicle 3 stops reporting at t = 1 s; vehicle 4 never sends its position
-    msgs, _, _ = _wire(cfg, 30, drop=lambda t, i, msg: (i == 2 and t > 1.0 and msg.get_msgId() == m.MAVLINK_MSG_ID_SWARM_PEER_REPORT)
+    msgs, _, _ = _wire(cfg, 40, drop=lambda t, i, msg: (i == 2 and t > 1.0 and msg.get_msgId() == m.MAVLINK_MSG_ID_SWARM_PEER_REPORT)
                        or (i == 3 and msg.get_msgId() in (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED)))
-    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_report_age_s=0.5))
-    cycles = _run(gw, msgs)
+    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_report_age_s=0.5, sysids=(1, 2, 3, 4)))
+    cycles = _run(gw, [(t, x) for t, x in msgs if t <= 3.1])
+    timeouts = gw.counters["cycles_by_timeout"]
+    assert timeouts > 0  # missing expected reporters: cycles fused at their deadline
+    cycles += _run(gw, [(t, x) for t, x in msgs if t > 3.1])
+    assert gw.counters["reports_no_own_position"] > 0
+    # while vehicle 3 is still expected (active_age_s after its last report) it is a receiver without a report
+    mid = [cy for cy in cycles if 1.1 < cy.t < 2.9]
+    assert mid and all(3 in cy.sysids and not cy.mask[cy.sysids.index(3)] for cy in mid)
+    assert all(np.isnan(cy.reports[cy.sysids.index(3)]).all() for cy in mid)
+    # then it no longer holds cycles back and leaves the rows; vehicle 4 (no position) never reported
     last = cycles[-1]
-    assert 4 not in last.sysids and gw.counters["reports_no_own_position"] > 0
-    r3 = last.sysids.index(3)
-    assert not last.mask[r3] and np.isnan(last.reports[r3]).all()
-    assert gw.counters["stale_reports_masked"] > 0
-    assert last.mask[[last.sysids.index(s) for s in (1, 2)]].all()
+    assert last.t > 3.1 and last.sysids == (1, 2) and last.mask.all()
+    assert all(4 not in cy.sysids or not cy.mask[cy.sysids.index(4)] for cy in cycles)
+    assert gw.counters["cycles_by_timeout"] == timeouts  # once not expected, nobody holds a cycle back
 
 
 def test_bad_reports_are_counted():
     cfg = SitlConfig(n_vehicles=2, landmarks_ned_m=((1.0, 0.0, 0.0),))
     msgs, _, _ = _wire(cfg, 3)
-    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_landmarks=8))
+    gw = Gateway(GatewayConfig(origin=_origin(cfg), max_landmarks=8, sysids=(1, 2)))
     _run(gw, msgs)
     z = [0.0] * 16
-    bad_chunk = m.MAVLink_swarm_peer_report_message(100, 1, 3, 2, 1, [0] * 16, z, z, z)
-    far_ids = m.MAVLink_swarm_peer_report_message(100, 1, 0, 1, 2, [9, 500] + [0] * 14, z, z, z)
+    bad_chunk = m.MAVLink_swarm_peer_report_message(300, 1, 3, 2, 1, [0] * 16, z, z, z)
+    far_ids = m.MAVLink_swarm_peer_report_message(300, 0, 0, 1, 2, [9, 500] + [0] * 14, z, z, z)
     for msg in (bad_chunk, far_ids):
         data = bytes(msg.pack(m.MAVLink(None, srcSystem=1, srcComponent=1)))
         for d in Decoder().feed(data, datagram=True):
             gw.handle(d, 0.31)
-    assert gw.poll(0.4)  # overdue: fused without another message
-    assert gw.counters["reports_bad_chunk"] == 1
-    assert gw.counters["report_entries_unknown_entity"] >= 2
+    assert not gw.poll(0.35) and gw.poll(0.45)  # overdue after its tick (vehicle 2 never reported it): fused without a message
+    assert gw.counters["chunks_bad"] == 1
+    assert gw.counters["claims_unknown_entity"] == 2
 
 
 def test_config_errors_name_the_field():

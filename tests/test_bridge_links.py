@@ -65,14 +65,17 @@ def test_decoder_counts_every_drop_reason():
     out += dec.feed(bytes(unknown_msg), datagram=True)
     out += dec.feed(_pkt(_hb(), 9), datagram=True)  # sysid not allowed
     out += dec.feed(_pkt(_hb(), 255), datagram=True)  # our own echo
+    # NaN/inf floats are "unknown" in real autopilot traffic: the message passes, the gateway masks the fields it uses
     out += dec.feed(_pkt(_lpn(math.nan), 2), datagram=True)
     out += dec.feed(_pkt(_peer(math.inf), 2), datagram=True)  # inf inside an array field
     out += dec.feed(_pkt(_lpn(1.0), 2) + _pkt(_peer(3.0), 1), datagram=True)  # two good ones in one datagram
     c = dec.counters
-    assert [msg.get_type() for msg in out] == ["HEARTBEAT", "LOCAL_POSITION_NED", "SWARM_PEER_REPORT"]
+    assert [msg.get_type() for msg in out] == ["HEARTBEAT", "LOCAL_POSITION_NED", "SWARM_PEER_REPORT", "LOCAL_POSITION_NED",
+                                               "SWARM_PEER_REPORT"]
+    assert math.isnan(out[1].x) and math.isinf(out[2].north_m[0])
     assert c["drop_bad_crc"] == 1 and c["drop_malformed"] >= 1 and c["drop_truncated"] == 1
-    assert c["drop_unknown_msg"] == 1 and c["drop_unknown_sysid"] == 1 and c["drop_own_echo"] == 1 and c["drop_nan"] == 2
-    assert c["rx_ok"] == 3
+    assert c["drop_unknown_msg"] == 1 and c["drop_unknown_sysid"] == 1 and c["drop_own_echo"] == 1 and c["drop_nan"] == 0
+    assert c["rx_ok"] == 5
 
 
 def test_decoder_stream_resyncs_after_garbage():

@@ -38,7 +38,9 @@ FLY_S = 7.0
 
 
 def _gw_cfg():
-    return GatewayConfig(defense="geomed_su", origin=ORIGIN, sysids=tuple(range(1, N + 1)))
+    # a claim bound above the paper's 5 km bias, so that the attack reaches both fusions (the bound itself, which
+    # drops most of these lies by default, is tested in test_bridge_reliability)
+    return GatewayConfig(defense="geomed_su", origin=ORIGIN, sysids=tuple(range(1, N + 1)), max_claim_distance_m=1e6)
 
 
 def _junk(port: int, stop_after: int = 40) -> dict:
@@ -120,7 +122,7 @@ def test_junk_packets_are_counted_not_crashing(flight):
     assert c["drop_bad_crc"] >= n
     assert c["drop_malformed"] >= n
     assert c["drop_unknown_sysid"] >= n
-    assert c["drop_nan"] >= 2 * n
+    assert c["gateway_fields_nan"] >= n  # NaN fields are masked by the gateway, not whole messages by the decoder
     assert c["drop_truncated"] >= n
     assert c["edge_errors"] == 0
     assert c["gateway_cycles"] > 20  # the gateway kept fusing through it
