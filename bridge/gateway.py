@@ -124,6 +124,7 @@ GATEWAY_COUNTERS = (
     "chunks_bad",
     "chunks_mismatch",
     "chunks_duplicate",
+    "chunks_bad_time",
     "chunks_no_slot",
     "reports_complete",
     "reports_incomplete",
@@ -316,7 +317,7 @@ class VehicleState:
                  "mav_type", "autopilot", "base_mode", "custom_mode", "hb_count", "first_hb_t",
                  "geo", "geo_t", "fix_type", "pos_ned_m", "vel_ned_m_s", "pos_boot_ms", "pos_t", "gpi_t", "positions",
                  "home_geo", "home_local", "home_t", "clock_off", "clock_t", "clock_votes", "clock_vote_s", "clock_group",
-                 "report_period_s", "last_report_T", "last_report_tb", "last_report_t", "reports", "kinds_expect",
+                 "report_period_s", "report_dtb_ms", "last_report_T", "last_report_tb", "last_report_t", "reports", "kinds_expect",
                  "last_done", "last_fused_tb", "pending", "witnesses")
 
     def __init__(self, sysid: int, now: float = -math.inf, period_s: float = 0.1) -> None:
@@ -367,6 +368,8 @@ class VehicleState:
         """Vehicles seen stamping reports with one clock share a group (the sysid that anchored it)."""
         self.report_period_s = period_s
         """Measured report period (gateway clock, EMA)."""
+        self.report_dtb_ms = period_s * 1e3
+        """Measured report period on its own clock (time_boot_ms steps, EMA)."""
         self.last_report_T = -math.inf
         self.last_report_tb = -1
         self.last_report_t = -math.inf
@@ -706,11 +709,8 @@ class Gateway:
         v.last_report_t, v.kinds_expect = -math.inf, 0b11
         self._n_admitted += 1
         self.counters["vehicles_admitted"] += 1
-        if self.origin is None:
-            if v.home_geo is not None:
-                self._set_origin(v.home_geo, f"HOME_POSITION of sysid {v.sysid}")
-            elif v.geo is not None and now - v.geo_t <= self.cfg.max_report_age_s and (v.fix_type is None or v.fix_type >= 3):
-                self._set_origin(v.geo, f"GLOBAL_POSITION_INT of sysid {v.sysid} after GPS fix")
+        # (the origin comes from what an admitted vehicle sends from now on: a home or position heard before it was
+        # admitted may be anybody's)
         if v.sysid not in self._veh:
             self._relayout(sorted(self._veh + [v.sysid]), self._lms)
         if self._cyc is not None:
@@ -841,14 +841,24 @@ class Gateway:
                 slot = s
                 break
         if slot is None:
+            if v.clock_off is not None and not -_CLOCK_JUMP_S <= now - (tb * 1e-3 + v.clock_off) <= _CLOCK_JUMP_S:
+                c["chunks_bad_time"] += 1  # a time_boot_ms far from this vehicle's clock: not one of its reports
+                return None
             age = self.cfg.max_report_age_s
             if slots and now - slots[0].first_t > age:
                 kept = [s for s in slots if now - s.first_t <= age]
                 c["reports_incomplete"] += len(slots) - len(kept)
                 slots[:] = kept
             if len(slots) >= self.cfg.max_pending_reports:
-                c["chunks_no_slot"] += 1
-                return None
+                # full: keep the reports nearest the tick this vehicle is due to report (its last + its period); a
+                # good report in progress is never displaced by a chunk of a less likely tick
+                due = v.last_report_tb + v.report_dtb_ms if v.last_report_tb >= 0 else v.pos_boot_ms
+                worst = max(slots, key=lambda x: abs(x.tb - due))
+                if abs(tb - due) >= abs(worst.tb - due):
+                    c["chunks_no_slot"] += 1
+                    return None
+                slots.remove(worst)
+                c["reports_incomplete"] += 1
             slot = _Pending(tb, n, now)
             slots.append(slot)
         elif slot.n != n:
@@ -896,6 +906,9 @@ class Gateway:
             dT = T - v.last_report_T
             if 1e-3 < dT < 5.0:
                 v.report_period_s += 0.25 * (dT - v.report_period_s)
+            dtb = tb - v.last_report_tb
+            if v.last_report_tb >= 0 and 0 < dtb < 5000:
+                v.report_dtb_ms += 0.25 * (dtb - v.report_dtb_ms)
             v.last_report_T, v.last_report_tb = T, tb
         out, e = self._place(v, tb, T, now)
         if e is None:
