@@ -14,7 +14,28 @@ runs it on live links). Per vehicle it
    type_mask 0x0DC7 = 3527) at ``setpoint_rate_hz`` with the policy's
    velocity, re-computed at ``policy_rate_hz`` (mpe2's step is 0.1 s);
 5. switches OFFBOARD / GUIDED back on when a heartbeat shows the vehicle left it
-   for ``mode_grace_s`` (e.g. PX4's offboard-loss failsafe).
+   for ``mode_grace_s`` (e.g. PX4's offboard-loss failsafe), unless its setpoint
+   stream was stopped on purpose (below).
+
+Fail-safes (docs/reliability.md), all timed on the ``now`` the controller is given
+(the Edge's clock live; simulated seconds in tests):
+
+- per vehicle: own telemetry older than ``telemetry_timeout_s``, or no fused cycle
+  holding it for ``fusion_timeout_s``, or a cycle without a trustworthy majority ->
+  that vehicle is commanded to **hold** (zero velocity); its data still stale after
+  ``stream_stop_s`` more -> the setpoint stream to it **stops**, so the autopilot's own
+  failsafe takes over (PX4: offboard loss after COM_OF_LOSS_T; ArduPilot GUIDED: the
+  velocity target times out after GUID_TIMEOUT); each step is an event (``events``,
+  logged as a warning); the others carry on. Fresh data for ``resume_s`` ends a hold;
+  a stopped stream stays stopped (the autopilot has the vehicle);
+- :meth:`FlightController.begin_exit` (Ctrl-C, SIGTERM, the end of ``--duration``):
+  every flying vehicle brakes (zero velocity for ``exit_brake_s``), then is switched to
+  a hold mode (PX4 AUTO_LOITER, ArduPilot BRAKE) or, with ``land_on_exit``, to LAND,
+  retried until acknowledged (at most ``exit_timeout_s``); vehicles still on the ground
+  (arming, or not yet 20 cm up) are disarmed; :meth:`exit_report` says what was done to each;
+- a checkpoint is flown only on a swarm that matches it (agent count, landmarks):
+  until then nobody is armed, and ``preflight_error`` is set after
+  ``preflight_timeout_s`` (the ``fly`` command then exits with status 2).
 
 Policies map the latest :class:`bridge.gateway.CycleResult` + telemetry to a
 horizontal velocity per vehicle (north, east m/s):
@@ -32,7 +53,10 @@ horizontal velocity per vehicle (north, east m/s):
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -46,10 +70,13 @@ from sim.checks import check_number
 __all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "greedy_assignment", "mpe2_velocity"]
 
 _m = dialect()
+log = logging.getLogger("swarmguard.fly")
 VELOCITY_TYPE_MASK = 0x0DC7
 """SET_POSITION_TARGET_*: ignore position, acceleration, yaw and yaw rate (3527)."""
 PX4_OFFBOARD = 6
+PX4_AUTO, PX4_AUTO_LOITER, PX4_AUTO_LAND = 4, 3, 6
 AP_GUIDED = 4
+AP_LAND, AP_BRAKE = 9, 17
 
 # vehicle phases
 WAIT, SET_GUIDED, ARM, TAKEOFF, CLIMB, PRESTREAM, OFFBOARD, FLY, FAILED = range(9)
@@ -90,13 +117,34 @@ class FlyConfig:
     """Rate of the bridge's own HEARTBEAT."""
     mode_grace_s: float = 1.5
     """Flying, a heartbeat outside OFFBOARD/GUIDED for this long (wall s) makes the loop switch it back."""
+    telemetry_timeout_s: float = 0.5
+    """Fail-safe: a flying vehicle whose own position is older than this (controller clock, s) is held."""
+    fusion_timeout_s: float = 0.5
+    """Fail-safe: a flying vehicle in no fused cycle for this long (s) is held."""
+    stream_stop_s: float = 2.0
+    """Fail-safe: held this long (s) with the data still stale -> its setpoint stream stops (the autopilot's own
+    offboard/GUIDED failsafe takes over: PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT)."""
+    resume_s: float = 1.0
+    """A hold ends after the vehicle's data has been fresh (and the majority trustworthy) this long (s)."""
+    exit_brake_s: float = 1.0
+    """On exit: stream zero velocity this long (s) before switching to the hold (or land) mode."""
+    exit_timeout_s: float = 5.0
+    """On exit: give up waiting for the mode commands' acknowledgements after this long (s)."""
+    land_on_exit: bool = False
+    """On exit: LAND instead of a hold mode (PX4 AUTO_LOITER / ArduPilot BRAKE)."""
+    preflight_timeout_s: float = 30.0
+    """A checkpoint policy: arm nobody until the swarm matches it; after this long without a match it is an error."""
 
     def __post_init__(self) -> None:
         for name in ("world_scale_m", "takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
-                     "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz", "mode_grace_s"):
+                     "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz", "mode_grace_s",
+                     "telemetry_timeout_s", "fusion_timeout_s", "stream_stop_s", "resume_s", "exit_timeout_s", "preflight_timeout_s"):
             check_number(f"FlyConfig.{name}", getattr(self, name), 0.0, low_open=True)
         check_number("FlyConfig.retry_delay_s", self.retry_delay_s, 0.0)
         check_number("FlyConfig.prestream_s", self.prestream_s, 0.0)
+        check_number("FlyConfig.exit_brake_s", self.exit_brake_s, 0.0)
+        if not isinstance(self.land_on_exit, bool):
+            raise ValueError(f"FlyConfig.land_on_exit must be a bool, got {self.land_on_exit!r}")
         if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or self.command_retries < 1:
             raise ValueError(f"FlyConfig.command_retries must be an int >= 1, got {self.command_retries!r}")
 
@@ -182,8 +230,10 @@ class CheckpointPolicy:
     """A trained checkpoint (``agents.checkpoint``) flying cooperative navigation.
 
     Agent i is the i-th vehicle by sysid; the checkpoint's ``n_agents`` must equal
-    the number of vehicles and of landmarks in the cycle (else the vehicles hover
-    and ``mismatches`` counts it).
+    the number of vehicles and of landmarks in the cycle: :class:`FlightController` arms
+    nobody until :meth:`check_swarm` agrees; a cycle that does not match later (a vehicle
+    lost) gives NaN velocities (hold) and ``mismatches`` counts it. The scenario must be
+    cooperative navigation and the observation size ``6 N`` (else ``ValueError``).
     """
 
     def __init__(self, path: str, cfg: FlyConfig | None = None, device: str = "cpu") -> None:
@@ -202,6 +252,10 @@ class CheckpointPolicy:
             raise ValueError(f"{path}: checkpoint has {n} agents; cooperative navigation needs >= 2")
         self.n_agents = n
         self.scenario = CooperativeNavigation(CooperativeNavigationConfig(n_agents=n))
+        want = self.scenario.obs_dims[0]
+        if self.policy.obs_dim != want:
+            raise ValueError(f"{path}: checkpoint observations have {self.policy.obs_dim} values; cooperative navigation with "
+                             f"{n} agents has {want} (observation size mismatch)")
         self._dirs = torch.tensor(DISCRETE_DIRECTIONS, dtype=torch.float64)  # (5, 2) x=east, y=north
         accel = float(self.scenario.agent_accel[0])
         self._dv = accel * physics.DT / physics.MASS  # units/s per step
@@ -212,6 +266,17 @@ class CheckpointPolicy:
         """Evaluations that produced actions."""
         self.last_obs: torch.Tensor | None = None
         self.last_actions: torch.Tensor | None = None
+
+    def check_swarm(self, cycle: CycleResult | None) -> str | None:
+        """None when ``cycle``'s swarm matches the checkpoint (agents = vehicles = landmarks), else why not."""
+        if cycle is None:
+            return "no fused cycle yet"
+        n_veh = sum(1 for e in cycle.entities if e[0] == 0)
+        n_lm = sum(1 for e in cycle.entities if e[0] == 1)
+        if len(cycle.sysids) != self.n_agents or n_veh != self.n_agents or n_lm != self.n_agents:
+            return (f"the checkpoint was trained for {self.n_agents} agents and {self.n_agents} landmarks; the swarm has "
+                    f"{len(cycle.sysids)} reporting vehicles, {n_veh} vehicles and {n_lm} landmarks")
+        return None
 
     def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
         """``(1, N, obs_dim)`` float32 observations in scenario units, or None if the swarm does not match."""
@@ -276,32 +341,75 @@ class _Veh:
     setpoints: int = 0
     failure: str = ""
     mode_lost_t: float | None = None
+    hold: str | None = None
+    """Why it is held (zero velocity), or None."""
+    hold_t: float = 0.0
+    stale_t: float | None = None
+    """Since when its data is stale (the stream stops ``stream_stop_s`` later)."""
+    fresh_t: float | None = None
+    stopped: bool = False
+    """Its setpoint stream was stopped (fail-safe): the autopilot's own failsafe has it."""
+    exit_step: str | None = None
+    """On exit: brake | mode | disarm | done."""
+    exit_did: str = ""
+    armed_seen: bool = False
 
 
 class FlightController:
-    """Arms, takes off and flies every vehicle the gateway knows with ``policy`` (see module docstring).
+    """Arms, takes off and flies every admitted vehicle the gateway knows with ``policy`` (see module docstring).
 
-    ``sysids``: the vehicles to fly (None = every vehicle that sends a HEARTBEAT).
-    Counters in ``counters``; per-vehicle phase in ``phase(sysid)``.
+    ``sysids``: the vehicles to fly (None = every vehicle the gateway admitted that sends a HEARTBEAT).
+    Counters in ``counters``; per-vehicle phase in ``phase(sysid)``; fail-safe and exit events in
+    ``events`` (dicts ``t_s, sysid, event, detail``; also logged as warnings on ``swarmguard.fly`` and
+    passed to ``on_event``).
     """
 
     def __init__(self, gateway: Gateway, policy: FlyPolicy | None = None, cfg: FlyConfig | None = None,
-                 sysids: tuple[int, ...] | None = None) -> None:
+                 sysids: tuple[int, ...] | None = None, on_event: Callable[[dict], None] | None = None) -> None:
         self.gateway = gateway
         self.cfg = cfg or FlyConfig()
         self.policy = policy if policy is not None else ScriptedPolicy(self.cfg)
         self.sysids = None if sysids is None else frozenset(sysids)
         self.vehicles: dict[int, _Veh] = {}
         self.counters = {"commands_sent": 0, "commands_acked": 0, "commands_rejected": 0, "setpoints_sent": 0,
-                         "policy_steps": 0, "vehicles_failed": 0, "reengaged": 0}
+                         "policy_steps": 0, "vehicles_failed": 0, "reengaged": 0, "holds": 0, "streams_stopped": 0,
+                         "resumed": 0, "untrusted_steps": 0}
+        self.events: deque[dict] = deque(maxlen=1000)
+        self.on_event = on_event
         self._next_policy = 0.0
         self._next_setpoint = 0.0
         self._next_hb = 0.0
         self.t0: float | None = None
+        self._seen_cycle: Any = None
+        self._cycle_t: dict[int, float] = {}
+        self._trusted_t: float | None = None
+        self.ready = not hasattr(self.policy, "check_swarm")
+        """Vehicles are started (armed) only once the swarm matches the policy (checkpoints)."""
+        self.preflight_error: str | None = None
+        """Set when the swarm has not matched the checkpoint within ``preflight_timeout_s``: an input error."""
+        self.exiting = False
+        self.exit_t: float | None = None
+        self.exit_reason = ""
 
     def phase(self, sysid: int) -> str:
         v = self.vehicles.get(sysid)
-        return PHASE_NAMES[v.phase] if v else "unknown"
+        if v is None:
+            return "unknown"
+        if v.stopped:
+            return "stream_stopped"
+        if v.hold is not None and v.phase == FLY:
+            return "hold"
+        return PHASE_NAMES[v.phase]
+
+    def _event(self, now: float, sysid: int | None, event: str, detail: str = "") -> None:
+        rec = {"t_s": round(now, 6), "sysid": sysid, "event": event, "detail": detail}
+        self.events.append(rec)
+        log.warning("sysid %s: %s%s", sysid if sysid is not None else "-", event, f" ({detail})" if detail else "")
+        if self.on_event is not None:
+            try:
+                self.on_event(rec)
+            except Exception:  # a display error never stops the loop
+                pass
 
     # ---- inbound ---------------------------------------------------------------------------
     def handle(self, msg: Any, now: float) -> list[tuple[int, Any]]:
@@ -314,25 +422,36 @@ class FlightController:
                 return []
             v = self.vehicles.get(sysid)
             if v is None:
+                gv = self.gateway.vehicles.get(sysid)
+                if gv is None or not gv.admitted:
+                    return []  # only vehicles the gateway admitted are flown
                 v = self.vehicles[sysid] = _Veh(sysid, phase_t=now)
             v.autopilot, v.custom_mode, v.base_mode = msg.autopilot, msg.custom_mode, msg.base_mode
-            if v.phase == WAIT:
+            if msg.base_mode & _m.MAV_MODE_FLAG_SAFETY_ARMED:
+                v.armed_seen = True
+            if v.phase == WAIT and self.ready and not self.exiting:
                 self._start(v, now)
-            elif v.phase == FLY:
+            elif v.phase == FLY and not v.stopped and not self.exiting:
                 self._check_mode(v, now)
             return []
         v = self.vehicles.get(sysid)
         if v is None:
             return []
         if mid == _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            v.rel_alt_m = msg.relative_alt * 1e-3
+            if msg.get_srcComponent() == 1 and not (msg.lat == 0 and msg.lon == 0):
+                v.rel_alt_m = msg.relative_alt * 1e-3
         elif mid == _m.MAVLINK_MSG_ID_HOME_POSITION:
-            v.home_alt_amsl_m = msg.altitude * 1e-3
+            if msg.get_srcComponent() == 1 and not (msg.latitude == 0 and msg.longitude == 0):
+                v.home_alt_amsl_m = msg.altitude * 1e-3
         elif mid == _m.MAVLINK_MSG_ID_COMMAND_ACK and v.cmd is not None and msg.command == v.cmd[0]:
             if msg.result == _m.MAV_RESULT_ACCEPTED:
                 self.counters["commands_acked"] += 1
                 v.cmd = None
-                self._advance(v, now)
+                if v.exit_step in ("mode", "disarm"):
+                    v.exit_did += ", acknowledged"
+                    v.exit_step = "done"
+                else:
+                    self._advance(v, now)
             elif msg.result != _m.MAV_RESULT_IN_PROGRESS:
                 self.counters["commands_rejected"] += 1
                 cmd, params, _, sends = v.cmd
@@ -392,6 +511,137 @@ class FlightController:
         if nxt is not None:
             self._set_phase(v, nxt, now)
 
+    # ---- fail-safes ---------------------------------------------------------------------------
+    def _note_cycle(self, now: float) -> None:
+        cyc = self.gateway.last
+        if cyc is None or cyc is self._seen_cycle:
+            return
+        self._seen_cycle = cyc
+        for s in cyc.sysids:
+            self._cycle_t[s] = cyc.t
+        if cyc.trusted:
+            if self._trusted_t is None:
+                self._trusted_t = now
+        else:
+            self._trusted_t = None
+
+    def _stale(self, v: _Veh, now: float) -> tuple[str | None, bool]:
+        """Why ``v`` must hold now (None: its data is fresh and the majority trustworthy), and whether its data is
+        stale (then the stream stops after ``stream_stop_s``; an untrustworthy majority only holds)."""
+        c = self.cfg
+        gv = self.gateway.vehicles.get(v.sysid)
+        if gv is None or gv.pos_ned_m is None or now - gv.pos_t > c.telemetry_timeout_s:
+            age = math.inf if gv is None else now - gv.pos_t
+            return f"telemetry {age:.1f} s old (limit {c.telemetry_timeout_s:g} s)", True
+        t = self._cycle_t.get(v.sysid, -math.inf)
+        if now - t > c.fusion_timeout_s:
+            return f"no fused cycle for {now - t:.1f} s (limit {c.fusion_timeout_s:g} s)", True
+        last = self.gateway.last
+        if last is not None and not last.trusted:
+            return last.verdict, False
+        return None, False
+
+    def _failsafe(self, v: _Veh, now: float) -> None:
+        c = self.cfg
+        why, stale = self._stale(v, now)
+        if why is not None:
+            v.fresh_t = None
+            if v.hold is None or (stale and v.stale_t is None):
+                if v.hold is None:
+                    self.counters["holds"] += 1
+                    self._event(now, v.sysid, "hold", why)
+                v.hold, v.hold_t = why, now
+            if not stale:
+                v.stale_t = None
+            elif v.stale_t is None:
+                v.stale_t = now
+            elif now - v.stale_t >= c.stream_stop_s:
+                v.stopped = True
+                self.counters["streams_stopped"] += 1
+                self._event(now, v.sysid, "stream_stopped",
+                            f"held {now - v.stale_t:.1f} s, still {why}; the autopilot's own failsafe takes over")
+            return
+        v.stale_t = None
+        if v.hold is not None:
+            if v.fresh_t is None:
+                v.fresh_t = now
+            elif now - v.fresh_t >= c.resume_s:
+                self.counters["resumed"] += 1
+                self._event(now, v.sysid, "resumed", f"data fresh for {now - v.fresh_t:.1f} s after: {v.hold}")
+                v.hold, v.fresh_t = None, None
+
+    def _preflight(self, now: float) -> None:
+        """A checkpoint is armed only on a swarm that matches it."""
+        if self.ready or self.preflight_error is not None:
+            return
+        why = self.policy.check_swarm(self.gateway.last)  # type: ignore[attr-defined]
+        if why is None:
+            self.ready = True
+            for v in self.vehicles.values():
+                if v.phase == WAIT:
+                    self._start(v, now)
+        elif now - (self.t0 if self.t0 is not None else now) >= self.cfg.preflight_timeout_s:
+            self.preflight_error = why
+            self._event(now, None, "preflight_failed", why)
+
+    # ---- exit -----------------------------------------------------------------------------
+    def begin_exit(self, now: float, reason: str = "exit", land: bool | None = None) -> None:
+        """Bring every vehicle to a safe state: flying ones brake then hold (or land); arming ones disarm."""
+        if self.exiting:
+            return
+        self.exiting, self.exit_t, self.exit_reason = True, now, reason
+        land = self.cfg.land_on_exit if land is None else land
+        self._exit_land = land
+        for v in self.vehicles.values():
+            if v.phase in (PRESTREAM, OFFBOARD, FLY) and not v.stopped:
+                v.exit_step, v.exit_did = "brake", "braked"
+                v.cmd = None
+                v.vel_cmd = (0.0, 0.0, 0.0)
+            elif (v.phase in (TAKEOFF, CLIMB) or v.stopped or (v.phase == FAILED and v.armed_seen)) and not self._on_ground(v):
+                self._exit_mode(v, now)
+            elif v.phase in (SET_GUIDED, ARM, TAKEOFF, CLIMB) or v.armed_seen:
+                v.exit_step, v.exit_did = "disarm", "disarm commanded (was arming)"
+                v.cmd = (_m.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), now, 0)
+            else:
+                v.exit_step, v.exit_did = "done", "not armed: nothing to do"
+        self._event(now, None, "exit", f"{reason}: {'land' if land else 'brake and hold'} on exit")
+
+    @staticmethod
+    def _on_ground(v: _Veh) -> bool:
+        """Not yet 20 cm above home (or no altitude heard): a vehicle still arming or starting its takeoff."""
+        return not (math.isfinite(v.rel_alt_m) and v.rel_alt_m > 0.2)
+
+    def _exit_mode(self, v: _Veh, now: float) -> None:
+        mf = float(_m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        px4 = self._px4(v)
+        if self._exit_land:
+            params = (mf, float(PX4_AUTO), float(PX4_AUTO_LAND), 0, 0, 0, 0) if px4 else (mf, float(AP_LAND), 0, 0, 0, 0, 0)
+            what = "LAND (AUTO_LAND)" if px4 else "LAND"
+        else:
+            params = (mf, float(PX4_AUTO), float(PX4_AUTO_LOITER), 0, 0, 0, 0) if px4 else (mf, float(AP_BRAKE), 0, 0, 0, 0, 0)
+            what = "hold (AUTO_LOITER)" if px4 else "hold (BRAKE)"
+        v.exit_step = "mode"
+        v.exit_did = (v.exit_did + ", " if v.exit_did else "") + f"{what} commanded"
+        v.cmd = (_m.MAV_CMD_DO_SET_MODE, params, now, 0)
+
+    def exit_done(self, now: float) -> bool:
+        """True once every vehicle is safe (acknowledged) or ``exit_timeout_s`` passed since :meth:`begin_exit`."""
+        if not self.exiting:
+            return False
+        if all(v.exit_step == "done" for v in self.vehicles.values()):
+            return True
+        return now - self.exit_t >= self.cfg.exit_timeout_s
+
+    def exit_report(self) -> dict[int, str]:
+        """sysid -> what the exit did to it."""
+        out = {}
+        for s, v in sorted(self.vehicles.items()):
+            did = v.exit_did or "nothing"
+            if v.exit_step not in (None, "done"):
+                did += ", NOT acknowledged"
+            out[s] = did
+        return out
+
     # ---- outbound ----------------------------------------------------------------------------
     def _command(self, v: _Veh, now: float) -> list[tuple[int, Any]]:
         cmd, params, due, sends = v.cmd
@@ -399,6 +649,9 @@ class FlightController:
             return []
         if sends >= self.cfg.command_retries:
             v.failure = f"command {cmd} not accepted after {sends} tries"
+            if v.exit_step is not None:
+                v.cmd = None
+                return []
             self._set_phase(v, FAILED, now)
             return []
         v.cmd = (cmd, params, now + self.cfg.command_timeout_s, sends + 1)
@@ -407,7 +660,7 @@ class FlightController:
         return [(v.sysid, msg)]
 
     def _setpoint(self, v: _Veh, now: float) -> tuple[int, Any]:
-        vn, ve, vd = v.vel_cmd
+        vn, ve, vd = (0.0, 0.0, 0.0) if (v.hold is not None or v.exit_step is not None) else v.vel_cmd
         self.counters["setpoints_sent"] += 1
         v.setpoints += 1
         tb = int((now - (self.t0 or now)) * 1000) & 0xFFFFFFFF
@@ -418,6 +671,9 @@ class FlightController:
         cyc = self.gateway.last
         if cyc is None:
             return
+        if not cyc.trusted:
+            self.counters["untrusted_steps"] += 1
+            return  # every vehicle holds (see _stale)
         gvs = self.gateway.vehicles
         if any(gvs.get(s) is None or gvs[s].pos_ned_m is None for s in cyc.sysids):
             return
@@ -437,7 +693,7 @@ class FlightController:
             v.vel_cmd = (float(n_), float(e_), vd)
 
     def tick(self, now: float) -> list[tuple[int, Any]]:
-        """Commands, setpoints and the GCS heartbeat due at wall time ``now``."""
+        """Commands, setpoints and the GCS heartbeat due at time ``now``."""
         c = self.cfg
         if self.t0 is None:
             self.t0 = now
@@ -445,6 +701,10 @@ class FlightController:
         if now >= self._next_hb:
             self._next_hb = now + 1.0 / c.gcs_heartbeat_hz
             out.append((0, _m.MAVLink_heartbeat_message(_m.MAV_TYPE_GCS, _m.MAV_AUTOPILOT_INVALID, 0, 0, _m.MAV_STATE_ACTIVE, 3)))
+        self._note_cycle(now)
+        if self.exiting:
+            return out + self._exit_tick(now)
+        self._preflight(now)
         if now >= self._next_policy:
             self._next_policy = now + 1.0 / (c.policy_rate_hz * c.time_scale)
             self._policy_step(now)
@@ -466,12 +726,41 @@ class FlightController:
                     self._set_phase(v, FAILED, now)
             if v.phase == PRESTREAM and (now - v.phase_t) * c.time_scale >= c.prestream_s:
                 self._set_phase(v, OFFBOARD, now)
-            if send_sp and v.phase in (PRESTREAM, OFFBOARD, FLY):
+            if v.phase == FLY and not v.stopped:
+                self._failsafe(v, now)
+            if send_sp and v.phase in (PRESTREAM, OFFBOARD, FLY) and not v.stopped:
                 if v.phase != FLY:
                     v.vel_cmd = (0.0, 0.0, 0.0) if v.phase == PRESTREAM else v.vel_cmd
                 out.append(self._setpoint(v, now))
         return out
 
+    def _exit_tick(self, now: float) -> list[tuple[int, Any]]:
+        c = self.cfg
+        out: list[tuple[int, Any]] = []
+        send_sp = now >= self._next_setpoint
+        if send_sp:
+            self._next_setpoint = now + 1.0 / (c.setpoint_rate_hz * c.time_scale)
+        for v in self.vehicles.values():
+            if v.exit_step == "brake":
+                if now - self.exit_t >= c.exit_brake_s:
+                    v.exit_did += f" {now - self.exit_t:.1f} s"
+                    self._exit_mode(v, now)
+                elif send_sp:
+                    out.append(self._setpoint(v, now))
+            if v.exit_step in ("mode", "disarm") and v.cmd is not None:
+                out.extend(self._command(v, now))
+        return out
+
     def flying(self) -> list[int]:
         """Sysids in the FLY phase."""
         return sorted(s for s, v in self.vehicles.items() if v.phase == FLY)
+
+    def report(self) -> dict[str, Any]:
+        """The ``fly`` section of ``--summary-json``: phases, counters, fail-safe events, exit outcome."""
+        return {
+            "phases": {s: self.phase(s) for s in sorted(self.vehicles)},
+            "counters": dict(self.counters),
+            "events": list(self.events),
+            "preflight_error": self.preflight_error,
+            "exit": {"reason": self.exit_reason, "vehicles": self.exit_report()} if self.exiting else None,
+        }

@@ -98,9 +98,23 @@ def _from(msg, sysid):
     return Decoder().feed(data, datagram=True)[0]
 
 
+def _deliver(ctl, msg, t):
+    """As the Edge does: the gateway first (it admits roster vehicles on their HEARTBEAT), then the controller."""
+    ctl.gateway.handle(msg, t)
+    return ctl.handle(msg, t)
+
+
+def test_only_vehicles_the_gateway_admitted_are_flown():
+    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,))))
+    _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 7), 0.0)  # not in the roster: never armed
+    assert not ctl.vehicles and not [x for _, x in ctl.tick(0.0) if x.get_type() == "COMMAND_LONG"]
+    _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.1)
+    assert list(ctl.vehicles) == [1]
+
+
 def test_commands_are_retried_until_acked_then_given_up():
-    ctl = FlightController(Gateway(GatewayConfig()), cfg=FlyConfig(command_retries=3, command_timeout_s=0.5, retry_delay_s=0.2))
-    ctl.handle(_from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
+    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,))), cfg=FlyConfig(command_retries=3, command_timeout_s=0.5, retry_delay_s=0.2))
+    _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
     sent = [msg for _, msg in ctl.tick(0.0) if msg.get_type() == "COMMAND_LONG"]
     assert [(x.command, x.param1, x.confirmation) for x in sent] == [(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0)]
     assert not [x for _, x in ctl.tick(0.3) if x.get_type() == "COMMAND_LONG"]  # within the timeout
@@ -114,8 +128,8 @@ def test_commands_are_retried_until_acked_then_given_up():
     ctl.tick(2.1)
     assert ctl.phase(1) == "failed" and ctl.counters["vehicles_failed"] == 1 and ctl.counters["commands_rejected"] == 1
     # ArduPilot: GUIDED first, then arm, then takeoff with param7 = altitude above home
-    ap = FlightController(Gateway(GatewayConfig()))
-    ap.handle(_from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 2), 0.0)
+    ap = FlightController(Gateway(GatewayConfig(sysids=(2,))))
+    _deliver(ap, _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 2), 0.0)
     first = [x for _, x in ap.tick(0.0) if x.get_type() == "COMMAND_LONG"][0]
     assert (first.command, first.param2) == (m.MAV_CMD_DO_SET_MODE, 4.0)
     for cmd in (m.MAV_CMD_DO_SET_MODE, m.MAV_CMD_COMPONENT_ARM_DISARM):
@@ -125,9 +139,9 @@ def test_commands_are_retried_until_acked_then_given_up():
 
 
 def test_lost_offboard_mode_is_reengaged():
-    ctl = FlightController(Gateway(GatewayConfig()), cfg=FlyConfig(mode_grace_s=1.0))
+    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,))), cfg=FlyConfig(mode_grace_s=1.0))
     px4_off = (6 << 16)
-    ctl.handle(_from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
+    _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
     ctl.vehicles[1].phase, ctl.vehicles[1].cmd = 7, None  # flying
     hb = lambda mode: m.MAVLink_heartbeat_message(2, m.MAV_AUTOPILOT_PX4, 1, mode, 4, 3)  # noqa: E731
     ctl.handle(_from(hb(px4_off), 1), 1.0)
