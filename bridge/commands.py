@@ -1,7 +1,11 @@
 """``swarmguard gateway | fly | replay | demo``: thin typer commands over :mod:`bridge`.
 
 Flags are validated before anything starts; errors print one line naming the
-flag and exit with status 2. Heavy imports happen inside the commands.
+flag. Heavy imports happen inside the commands. Exit status (docs/bridge.md):
+0 ok, 1 runtime failure (e.g. a vehicle failed to arm or take off), 2 usage or
+input error (bad flag, bad file, a checkpoint that does not match the swarm),
+130 interrupted (Ctrl-C / SIGTERM) -- the outputs (tlog, CSV, ``--summary-json``)
+are written on every path.
 """
 
 from __future__ import annotations
@@ -58,25 +62,59 @@ def parse_params(text: str, flag: str) -> dict[str, Any]:
     return out
 
 
-def _gateway_cfg(defense: str, defense_params: str, max_age: float, sysids: str, origin: str | None, baseline: str):
+def mission_fields(path: str | None) -> dict[str, Any]:
+    """What a mission file tells the gateway: the roster (``sysids`` 1..n of its vehicle count), the landmark ids
+    (0..L-1) and the origin (its home), each only when the file has it. Raises ``ValueError`` naming ``--mission``."""
+    if not path:
+        return {}
+    from sim.sitl.missions import MissionError, load_mission
+
+    try:
+        mis = load_mission(path)
+    except MissionError as exc:
+        raise ValueError(f"--mission: {exc}") from None
+    out: dict[str, Any] = {}
+    if mis.n_agents:
+        out["sysids"] = tuple(range(1, mis.n_agents + 1))
+    if mis.landmarks_ned_m:
+        out["landmark_ids"] = tuple(range(len(mis.landmarks_ned_m)))
+    if mis.home is not None:
+        out["origin"] = tuple(mis.home)
+    return out
+
+
+def _gateway_cfg(defense: str, defense_params: str, max_age: float, sysids: str, origin: str | None, baseline: str,
+                 mission: str | None = None, max_claim_m: float | None = None):
     from bridge.gateway import GatewayConfig
     from sim.sitl.cli import parse_ids
 
-    ids = parse_ids(sysids) if sysids else None
+    fields = mission_fields(mission)
+    try:
+        ids = parse_ids(sysids) if sysids else None
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("--byzantine", "--sysids")) from None
+    if ids:
+        fields["sysids"] = ids
+    o = parse_origin(origin)
+    if o is not None:
+        fields["origin"] = o
+    if max_claim_m is not None:
+        fields["max_claim_distance_m"] = max_claim_m
     try:
         return GatewayConfig(defense=defense, defense_params=parse_params(defense_params, "--defense-params"), max_report_age_s=max_age,
-                             sysids=ids or None, origin=parse_origin(origin), baseline=None if baseline in ("", "none") else baseline)
+                             baseline=None if baseline in ("", "none") else baseline, **fields)
     except ValueError as exc:
-        raise ValueError(str(exc).replace("GatewayConfig.", "--").replace("_", "-")) from None
+        msg = str(exc).replace("GatewayConfig.max_claim_distance_m", "--max-claim-distance")
+        raise ValueError(msg.replace("GatewayConfig.", "--").replace("_", "-")) from None
 
 
-def _suspect_table(gw: Any, counters: dict[str, int], title: str):
+def _suspect_table(gw: Any, counters: dict[str, int], title: str, conflicts: int = 0):
     from rich.table import Table
 
     from bridge.gateway import entity_name
 
     tab = Table(title=title)
-    for col in ("sysid", "position N,E,D (m)", "suspect", "score"):
+    for col in ("sysid", "state", "position N,E,D (m)", "suspect", "score"):
         tab.add_column(col, justify="right")
     last = gw.last
     for s, v in sorted(gw.vehicles.items()):
@@ -86,54 +124,109 @@ def _suspect_table(gw: Any, counters: dict[str, int], title: str):
             r = last.sysids.index(s)
             sus = "[red]yes[/red]" if last.suspects[r] else "no"
             sc = f"{last.scores[r]:.1f}"
-        tab.add_row(str(s), pos, sus, sc)
+        tab.add_row(str(s), v.state, pos, sus, sc)
     if last is not None:
         lms = [entity_name(e) for e in last.entities if e[0] == 1]
-        tab.caption = f"cycles {counters.get('gateway_cycles', 0)}, landmarks {len(lms)}, rx {counters.get('rx_ok', 0)}, " + \
-            ", ".join(f"{k}={v}" for k, v in counters.items() if k.startswith("drop_") and v)
+        verdict = "majority ok" if last.trusted and last.verdict == "ok" else f"[red]{last.verdict}[/red]" if not last.trusted \
+            else f"[yellow]{last.verdict}[/yellow]"
+        ident = f", identity conflicts {conflicts}" if conflicts else ""
+        tab.caption = f"{verdict}\ncycles {counters.get('gateway_cycles', 0)}, landmarks {len(lms)}, rx {counters.get('rx_ok', 0)}{ident}, " + \
+            ", ".join(f"{k}={v}" for k, v in counters.items() if (k.startswith("drop_") or k.startswith("gateway_claims_")) and v)
     return tab
 
 
+def _identity_conflicts(edge: Any) -> int:
+    """Identity conflicts counted by the links' identity registry (``edge.identity``), 0 if there is none."""
+    ident = getattr(edge, "identity", None)
+    if ident is None:
+        return 0
+    cnt = getattr(ident, "counters", None) or {}
+    n = sum(int(v) for k, v in cnt.items() if "conflict" in str(k))
+    return n or len(getattr(ident, "events", ()) or ())
+
+
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
-              on_cycle: Any = None, tlog_speed: float = 1.0) -> dict:
+              on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True) -> tuple[Any, dict[str, Any]]:
+    """Run the Edge until Ctrl-C / SIGTERM, ``duration`` or the end of every .tlog link.
+
+    With ``fly`` (a FlightController) every stop goes through its exit sequence first (brake, hold or land,
+    until acknowledged or its exit timeout; a second Ctrl-C stops at once). Returns ``(edge, state)``:
+    ``state["signal"]`` = the signal name if interrupted, ``state["reason"]`` = why it stopped."""
     import asyncio
+    import signal
 
     from rich.live import Live
 
     from bridge.gateway import Edge
+    from bridge.links import now_us
     from bridge.replay import TlogWriter
 
     rec = TlogWriter(tlog) if tlog else None
     edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle, tlog_speed=tlog_speed)
+    state: dict[str, Any] = {"signal": None, "reason": "input finished"}
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
-        stop = asyncio.Event()
-        import signal
+        requested = asyncio.Event()  # begin the exit
+        halt = asyncio.Event()  # stop the edge now
 
+        def on_signal(name: str) -> None:
+            if requested.is_set():
+                halt.set()  # a second signal: stop at once
+            if state["signal"] is None:
+                state["signal"], state["reason"] = name, f"interrupted ({name})"
+            requested.set()
+
+        installed = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
-                loop.add_signal_handler(sig, stop.set)
+                loop.add_signal_handler(sig, on_signal, sig.name)
+                installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
         await edge.start()
         console.print(f"listening on {', '.join(f'{link.endpoint.url} (port {link.local_port})' for link in edge.links)}; Ctrl-C to stop")
 
         async def view() -> None:
-            with Live(console=console, refresh_per_second=2) as live:
+            with Live(console=console, refresh_per_second=2) as lv:
                 while True:
-                    live.update(_suspect_table(gw, edge.counters(), title))
+                    lv.update(_suspect_table(gw, edge.counters(), title, _identity_conflicts(edge)))
                     await asyncio.sleep(0.5)
 
-        task = asyncio.ensure_future(view())
+        run = asyncio.ensure_future(edge.run(halt))
+        task = asyncio.ensure_future(view()) if live else None
+        t_end = None if duration is None else loop.time() + duration
         try:
-            await edge.run(stop, duration_s=duration)
+            while not run.done():
+                try:
+                    await asyncio.wait_for(requested.wait(), 0.1)
+                except asyncio.TimeoutError:
+                    pass
+                if requested.is_set():
+                    break
+                if t_end is not None and loop.time() >= t_end:
+                    state["reason"] = f"--duration {duration:g} s"
+                    break
+                if fly is not None and fly.preflight_error is not None:
+                    state["reason"] = "preflight failed"
+                    break
+            if fly is not None and not run.done():
+                fly.begin_exit(now_us() / 1e6, reason=state["reason"])
+                deadline = loop.time() + fly.cfg.exit_brake_s + fly.cfg.exit_timeout_s + 1.0
+                while not run.done() and not halt.is_set() and not fly.exit_done(now_us() / 1e6) and loop.time() < deadline:
+                    await asyncio.sleep(0.05)
+            halt.set()
+            await run
         finally:
-            task.cancel()
-            try:
-                await task
-            except (asyncio.CancelledError, Exception):
-                pass
+            halt.set()
+            if task is not None:
+                task.cancel()
+                try:
+                    await task
+                except (asyncio.CancelledError, Exception):
+                    pass
+            for sig in installed:
+                loop.remove_signal_handler(sig)
 
     try:
         asyncio.run(main())
@@ -141,7 +234,39 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
         edge.close()
         if rec is not None:
             rec.close()
-    return edge.counters()
+    return edge, state
+
+
+def _summary_now(urls: list[str]) -> float | None:
+    """The clock for the summary's ages: wall time for live links, the log's own (None) when every link is a .tlog."""
+    from bridge.links import now_us, parse_url
+
+    return None if all(parse_url(u).kind == "tlog" for u in urls) else now_us() / 1e6
+
+
+def write_summary(path: str | None, gw: Any, edge: Any, now: float | None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``--summary-json``: the gateway's summary (+ ``extra`` sections) as JSON; returns it."""
+    import json
+    from pathlib import Path
+
+    summ = gw.summary(now, identity=getattr(edge, "identity", None), links=edge.counters() if edge is not None else None, extra=extra)
+    if path:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(summ, indent=2))
+    return summ
+
+
+def _print_verdict(console: Any, gw: Any) -> None:
+    last = gw.last
+    if last is None:
+        console.print("no fused cycle")
+        return
+    if not last.trusted:
+        console.print(f"[red]{last.verdict}[/red] (last cycle); nobody named")
+    else:
+        named = sorted(gw.suspects())
+        console.print(f"suspects {named}" + ("" if last.verdict == "ok" else f" [yellow]({last.verdict})[/yellow]"))
 
 
 def register(app: typer.Typer) -> None:
@@ -153,16 +278,20 @@ def register(app: typer.Typer) -> None:
         defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense (e.g. beta=1)."),
         baseline: str = typer.Option("mean", "--baseline", help="Comparison fusion of the same reports ('none' = off)."),
-        max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
-        sysids: str = typer.Option("", "--sysids", help="Accept only these vehicle sysids, e.g. 1-5 (default: any)."),
-        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (default: first home heard)."),
+        max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are not used."),
+        sysids: str = typer.Option("", "--sysids", help="The roster: fuse only these vehicle sysids, e.g. 1-5 (default: the mission file's, else admission by behaviour)."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Mission file (.plan/.waypoints/.toml): roster, landmark ids and origin."),
+        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (default: the mission's home, else the first valid home heard)."),
+        max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="Claims farther than this (m) from their reporter are dropped and counted."),
         tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
         csv_out: Optional[str] = typer.Option(None, "--csv", help="Write every fused cycle to this CSV at the end."),
-        duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+        summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Write the run's summary (counters, suspects, verdict, vehicles, identity) to this JSON file."),
+        duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C, or the end of the .tlog inputs)."),
         request_streams: bool = typer.Option(True, "--request-streams/--no-request-streams", help="Ask each vehicle for GLOBAL_POSITION_INT / HOME_POSITION (ArduPilot needs it)."),
         tlog_speed: float = typer.Option(1.0, "--tlog-speed", help=".tlog links: 1 = as recorded, 0 = as fast as possible."),
+        live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
-        """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects live."""
+        """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects and the majority verdict live."""
         _one_thread()
         from rich.console import Console
 
@@ -177,7 +306,7 @@ def register(app: typer.Typer) -> None:
                 raise ValueError(f"--tlog-speed must be a finite number >= 0, got {tlog_speed}")
             if duration is not None and not (math.isfinite(duration) and duration > 0):
                 raise ValueError(f"--duration must be > 0, got {duration}")
-            gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline))
+            gw = Gateway(_gateway_cfg(defense, defense_params, max_age, sysids, origin, baseline, mission, max_claim))
         except (ValueError, LinkError) as exc:
             _fail(console, str(exc))
         cycles: list = []
@@ -186,8 +315,8 @@ def register(app: typer.Typer) -> None:
             from bridge.gateway import StreamRequester
 
             ctls = [StreamRequester(sysids=gw.cfg.sysids)] if request_streams else []
-            counters = _run_edge(urls, gw, ctls, tlog, duration, f"swarmguard gateway ({defense})", console,
-                                 on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed)
+            edge, state = _run_edge(urls, gw, ctls, tlog, duration, f"swarmguard gateway ({defense})", console,
+                                    on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed, live=live)
         except LinkError as exc:
             _fail(console, str(exc))
             return
@@ -196,7 +325,14 @@ def register(app: typer.Typer) -> None:
 
             write_cycles_csv(cycles, csv_out)
             console.print(f"wrote {len(cycles)} cycles to {csv_out}")
-        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in counters.items() if v))
+        write_summary(summary_json, gw, edge, _summary_now(urls))
+        if summary_json:
+            console.print(f"wrote the summary to {summary_json}")
+        _print_verdict(console, gw)
+        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
+        if state["signal"] is not None:
+            console.print(f"stopped: {state['reason']}")
+            raise typer.Exit(130)
 
     @app.command("fly")
     def fly(
@@ -208,12 +344,20 @@ def register(app: typer.Typer) -> None:
         max_speed: float = typer.Option(5.0, "--max-speed", help="Horizontal speed limit (m/s)."),
         rate: float = typer.Option(10.0, "--rate", help="Policy steps per second (vehicle time)."),
         time_scale: float = typer.Option(1.0, "--time-scale", help="Vehicle seconds per wall second (SITL speedup)."),
-        sysids: str = typer.Option("", "--sysids", help="Fly only these sysids (default: every vehicle heard)."),
+        sysids: str = typer.Option("", "--sysids", help="The roster: fly and fuse only these sysids (default: the mission file's, else every vehicle admitted)."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Mission file (.plan/.waypoints/.toml): roster, landmark ids and origin."),
         origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt (scenario (0,0))."),
+        max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="Claims farther than this (m) from their reporter are dropped and counted."),
+        telemetry_timeout: float = typer.Option(0.5, "--telemetry-timeout", help="Fail-safe: hold a vehicle whose own telemetry is older than this (s)."),
+        fusion_timeout: float = typer.Option(0.5, "--fusion-timeout", help="Fail-safe: hold a vehicle in no fused cycle for this long (s)."),
+        stream_stop: float = typer.Option(2.0, "--stream-stop", help="Fail-safe: still stale this long after the hold (s) -> stop its setpoints (the autopilot's failsafe takes over)."),
+        land_on_exit: bool = typer.Option(False, "--land-on-exit", help="On Ctrl-C / SIGTERM / the end: land instead of brake-and-hold."),
         tlog: Optional[str] = typer.Option(None, "--tlog", help="Record all traffic to this .tlog."),
+        summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Write the run's summary (gateway + fly section) to this JSON file."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many seconds (default: Ctrl-C)."),
+        live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
-        """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED)."""
+        """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED), with fail-safes."""
         _one_thread()
         from rich.console import Console
 
@@ -221,31 +365,54 @@ def register(app: typer.Typer) -> None:
         from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
-        from sim.sitl.cli import parse_ids
 
         console = Console(stderr=True)
         try:
             for u in urls:
                 if parse_url(u).kind == "tlog":
                     raise ValueError(f"{u}: fly needs live links (a .tlog is read-only; see 'swarmguard gateway' / 'replay')")
-            fcfg = FlyConfig(world_scale_m=world_scale, takeoff_alt_m=alt, max_speed_m_s=max_speed, policy_rate_hz=rate, time_scale=time_scale)
-            gw = Gateway(_gateway_cfg(defense, "", 0.5, sysids, origin, "none"))
+            if duration is not None and not (math.isfinite(duration) and duration > 0):
+                raise ValueError(f"--duration must be > 0, got {duration}")
+            fcfg = FlyConfig(world_scale_m=world_scale, takeoff_alt_m=alt, max_speed_m_s=max_speed, policy_rate_hz=rate, time_scale=time_scale,
+                             telemetry_timeout_s=telemetry_timeout, fusion_timeout_s=fusion_timeout, stream_stop_s=stream_stop,
+                             land_on_exit=land_on_exit)
+            gw = Gateway(_gateway_cfg(defense, "", 0.5, sysids, origin, "none", mission, max_claim))
             pol = CheckpointPolicy(checkpoint, fcfg) if checkpoint else ScriptedPolicy(fcfg)
-            ids = parse_ids(sysids) if sysids else None
-            ctl = FlightController(gw, pol, fcfg, sysids=ids or None)
+            roster = gw.cfg.sysids
+            if checkpoint and roster is not None and len(roster) != pol.n_agents:
+                raise ValueError(f"--checkpoint {checkpoint}: trained for {pol.n_agents} agents, the roster has {len(roster)} vehicles {list(roster)}")
+            if checkpoint and gw.cfg.landmark_ids is not None and len(gw.cfg.landmark_ids) != pol.n_agents:
+                raise ValueError(f"--checkpoint {checkpoint}: trained for {pol.n_agents} landmarks, the mission has {len(gw.cfg.landmark_ids)}")
+            ctl = FlightController(gw, pol, fcfg, sysids=roster,
+                                   on_event=lambda e: console.print(f"[yellow]warning[/yellow] t={e['t_s']:.2f} sysid {e['sysid']}: {e['event']} {e['detail']}"))
         except (ValueError, LinkError, CheckpointError) as exc:
-            _fail(console, str(exc).replace("FlyConfig.", "--"))
+            msg = str(exc).replace("FlyConfig.telemetry_timeout_s", "--telemetry-timeout").replace("FlyConfig.fusion_timeout_s", "--fusion-timeout")
+            _fail(console, msg.replace("FlyConfig.stream_stop_s", "--stream-stop").replace("FlyConfig.", "--"))
             return
         try:
             from bridge.gateway import StreamRequester
 
-            counters = _run_edge(urls, gw, [StreamRequester(sysids=ids or None), ctl], tlog, duration, "swarmguard fly", console)
+            edge, state = _run_edge(urls, gw, [StreamRequester(sysids=roster), ctl], tlog, duration, "swarmguard fly", console, fly=ctl, live=live)
         except LinkError as exc:
             _fail(console, str(exc))
             return
+        write_summary(summary_json, gw, edge, _summary_now(urls), extra={"fly": ctl.report()})
+        if summary_json:
+            console.print(f"wrote the summary to {summary_json}")
         console.print("phases: " + ", ".join(f"{s}={ctl.phase(s)}" for s in sorted(ctl.vehicles)))
+        for s, did in ctl.exit_report().items():
+            console.print(f"exit, sysid {s}: {did}")
         console.print("controller: " + ", ".join(f"{k}={v}" for k, v in ctl.counters.items()))
-        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in counters.items() if v))
+        _print_verdict(console, gw)
+        console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
+        console.print(f"stopped: {state['reason']}")
+        if ctl.preflight_error is not None:
+            _fail(console, f"--checkpoint {checkpoint}: {ctl.preflight_error} (nobody was armed)")
+        if state["signal"] is not None:
+            raise typer.Exit(130)
+        if ctl.counters["vehicles_failed"]:
+            console.print("[red]error:[/red] " + "; ".join(f"sysid {s}: {v.failure}" for s, v in sorted(ctl.vehicles.items()) if v.failure))
+            raise typer.Exit(1)
 
     @app.command("replay")
     def replay_cmd(
@@ -307,6 +474,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Landmarks, liar draw and attack noise."),
         world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (about 2 lets a checkpoint see mpe2's dynamics)."),
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
+        max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="The gateway's claim bound (m); the paper's 5 km bias mostly exceeds the default."),
+        summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Also write the gateway summary here (always in the run folder as gateway_summary.json)."),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
         _one_thread()
@@ -325,12 +494,13 @@ def register(app: typer.Typer) -> None:
                 d = {"mu": 500.0, "sigma": 1000.0, **d}
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
                              defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live,
-                             world_scale_m=world_scale)
+                             world_scale_m=world_scale, max_claim_distance_m=max_claim, summary_json=summary_json)
             from sim.attacks import attack_from_dict
 
             attack_from_dict({"model": model, **d, "malicious": (0,)}, where="--attack")
         except ValueError as exc:
-            _fail(console, str(exc).replace("DemoConfig.", "--").replace("duration_s", "duration").replace("world_scale_m", "world-scale"))
+            _fail(console, str(exc).replace("DemoConfig.max_claim_distance_m", "--max-claim-distance").replace("DemoConfig.", "--")
+                  .replace("duration_s", "duration").replace("world_scale_m", "world-scale"))
             return
         try:
             run_demo(cfg, console)

@@ -15,6 +15,8 @@ fallback) for a bounded duration with a rich live view, and writes a run folder:
                     the defense and with plain averaging of the same reports
 ``demo.png``        true trajectories + consensus error over time (both fusions)
 ``summary.json``    the figures of the summary table
+``gateway_summary.json``  the gateway's summary (schema ``swarmguard.summary/1``, as
+                    ``gateway --summary-json``), with ``fly`` and ``demo`` sections
 ==================  ==============================================================
 
 Error figures use the SITL's truth log only: the consensus error of a
@@ -73,6 +75,11 @@ class DemoConfig:
     """Seeds the landmark layout, the liar draw and the SITL's attack noise."""
     live: bool = True
     """Show the rich live view."""
+    max_claim_distance_m: float = 3000.0
+    """The gateway's claim bound: offsets farther than this from the reporter are dropped and counted (the paper's
+    bias N(500, 1000) x 10 m mostly exceeds it; raise it to let the attack reach the fusions)."""
+    summary_json: str | None = None
+    """Also write the gateway summary to this path (it is always in the run folder as ``gateway_summary.json``)."""
 
     def __post_init__(self) -> None:
         from sim.attacks import ATTACK_MODELS
@@ -92,7 +99,7 @@ class DemoConfig:
             raise ValueError(f"DemoConfig.attack must be one of {sorted(ATTACK_MODELS)}, got {self.attack!r}")
         if not isinstance(self.attack_params, dict):
             raise ValueError("DemoConfig.attack_params must be a dict")
-        for name in ("duration_s", "speedup", "world_scale_m"):
+        for name in ("duration_s", "speedup", "world_scale_m", "max_claim_distance_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"DemoConfig.{name} must be a finite number > 0, got {v!r}")
@@ -206,12 +213,18 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
                                                  "policy": "checkpoint" if cfg.checkpoint else "scripted"}, indent=2))
     cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console))
-    cycles, ctl, counters = cycles
+    cycles, ctl, counters, gw_summary = cycles
     header, t_s, pos = read_truth(out / "truth.jsonl")
     rows = consensus_errors(cycles, header, t_s, pos)
     _write_csv(rows, out / "consensus.csv")
     summary = _summary(cfg, rows, cycles, liars, lms, pos, counters, ctl)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    gw_summary["demo"] = summary
+    text = json.dumps(gw_summary, indent=2)
+    (out / "gateway_summary.json").write_text(text)
+    if cfg.summary_json:
+        Path(cfg.summary_json).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.summary_json).write_text(text)
     _plot(out / "demo.png", rows, pos, lms, liars, cfg)
     _print_summary(console, summary, out)
     return DemoResult(out, summary, cycles)
@@ -223,7 +236,8 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
 
     base = SitlConfig()
     origin = (base.home_lat_deg, base.home_lon_deg, base.home_alt_m)
-    gw = Gateway(GatewayConfig(defense=cfg.defense, origin=origin, sysids=tuple(range(1, cfg.vehicles + 1))))
+    gw = Gateway(GatewayConfig(defense=cfg.defense, origin=origin, sysids=tuple(range(1, cfg.vehicles + 1)),
+                               landmark_ids=tuple(range(len(lms))), max_claim_distance_m=cfg.max_claim_distance_m))
     ctl = FlightController(gw, policy, fly_cfg)
     recorder = TlogWriter(out / "traffic.tlog")
     edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[StreamRequester(), ctl], recorder=recorder)
@@ -252,7 +266,10 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
         recorder.close()
     counters = edge.counters()
     counters["tlog_records"] = recorder.records
-    return edge.cycles, ctl, counters
+    from bridge.links import now_us
+
+    gw_summary = gw.summary(now_us() / 1e6, identity=getattr(edge, "identity", None), links=counters, extra={"fly": ctl.report()})
+    return edge.cycles, ctl, counters, gw_summary
 
 
 def _live_table(cfg: DemoConfig, edge: Edge, ctl: FlightController, truth: np.ndarray | None, liars: tuple[int, ...], lms: tuple, t: float):
@@ -341,6 +358,8 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
         "phases": {s: ctl.phase(s) for s in range(1, cfg.vehicles + 1)},
         "packets_rx": counters.get("rx_ok", 0), "packets_tx": counters.get("tx_packets", 0),
         "dropped": {k: v for k, v in counters.items() if k.startswith("drop_") and v},
+        "claims_too_far": counters.get("gateway_claims_too_far", 0),
+        "trustworthy_majority": None if not cycles else bool(cycles[-1].trusted),
         "tlog_records": counters.get("tlog_records", 0),
     }
 

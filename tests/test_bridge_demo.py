@@ -16,13 +16,20 @@ runner = CliRunner()
 def test_demo_short_run_writes_its_files(tmp_path):
     out = tmp_path / "run"
     res = runner.invoke(app, ["demo", "--vehicles", "4", "--byzantine", "3", "--duration", "6", "--speedup", "2",
-                              "--no-live", "--out", str(out), "--seed", "1"])
+                              "--no-live", "--out", str(out), "--seed", "1", "--max-claim-distance", "1e6",
+                              "--summary-json", str(tmp_path / "s.json")])
     assert res.exit_code == 0, res.output
-    for name in ("config.json", "traffic.tlog", "truth.jsonl", "consensus.csv", "demo.png", "summary.json"):
+    for name in ("config.json", "traffic.tlog", "truth.jsonl", "consensus.csv", "demo.png", "summary.json", "gateway_summary.json"):
         assert (out / name).stat().st_size > 0, name
     s = json.loads((out / "summary.json").read_text())
     assert s["byzantine_sysids"] == [3] and s["suspects_named"] == [3]
     assert s["consensus_err_defense_median_m"] < 0.1 < 1000 < s["consensus_err_mean_median_m"]
+    g = json.loads((tmp_path / "s.json").read_text())
+    assert g == json.loads((out / "gateway_summary.json").read_text())
+    assert g["schema"] == "swarmguard.summary/1" and g["verdict"]["trustworthy_majority"] is True
+    assert [x["sysid"] for x in g["suspects"]] == [3] and g["demo"]["suspects_named"] == [3]
+    assert {v["sysid"] for v in g["vehicles"] if v["admitted"]} == {1, 2, 3, 4} and g["origin"]["source"] == "config"
+    assert set(g["fly"]["phases"].values()) == {"fly"}
     assert "swarmguard demo summary" in res.output
     rows = list(csv.DictReader(open(out / "consensus.csv")))
     assert {"t_s", "sysid", "byzantine", "err_defense_m", "err_mean_m"} <= set(rows[0])
