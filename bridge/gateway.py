@@ -477,10 +477,12 @@ def report_latencies(cycle: CycleResult) -> np.ndarray:
 # ==== the gateway =========================================================================
 
 
-_CLOCK_JUMP_S = 1.0
-"""A time_boot_ms more than this off its vehicle's clock is believed only when 3 messages in a row agree (a reboot)."""
-_CLOCK_CREEP = 0.2
-"""How fast (s per s) a vehicle's clock offset may grow (delay changes, a slower clock); it drops at once."""
+_CLOCK_JUMP_S = 3.0
+"""A time_boot_ms more than this off its vehicle's clock is believed only when 3 messages in a row agree (a reboot);
+a few seconds, so that a SITL at a speedup, whose clock leaps ahead after the machine stalls, stays believed."""
+_CLOCK_CREEP = 0.5
+"""How fast (s per s) a vehicle's clock offset may grow (delay changes, a clock slower than the gateway's); it drops
+at once (the offset is a minimum: the least-delayed message)."""
 
 
 class Gateway:
