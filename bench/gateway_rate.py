@@ -64,12 +64,12 @@ def time_parse(pkts: list[tuple[float, bytes]]) -> float:
     return time.perf_counter() - t0
 
 
-def time_gateway(pkts: list[tuple[float, bytes]], origin) -> tuple[float, int, float]:
+def time_gateway(pkts: list[tuple[float, bytes]], origin, n: int) -> tuple[float, int, float]:
     from bridge.gateway import Gateway, GatewayConfig
     from bridge.links import Decoder
 
     dec = Decoder()
-    gw = Gateway(GatewayConfig(origin=origin))
+    gw = Gateway(GatewayConfig(origin=origin, sysids=tuple(range(1, n + 1))))  # the roster (no admission delay)
     fuse_s = 0.0
     cycles = 0
     orig = gw._fuse
@@ -107,7 +107,7 @@ def main() -> None:
         for n in sizes:
             pkts, reports, origin = make_bytes(n, cycles)
             parse_s = min(time_parse(pkts) for _ in range(args.repeats))
-            runs = [time_gateway(pkts, origin) for _ in range(args.repeats)]
+            runs = [time_gateway(pkts, origin, n) for _ in range(args.repeats)]
             gw_s, n_cycles, fuse_s = min(runs, key=lambda r: r[0])
             results[f"N{n}"] = {
                 "packets": len(pkts),
