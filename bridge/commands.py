@@ -423,6 +423,8 @@ def register(app: typer.Typer) -> None:
         max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
         origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt."),
         speed: float = typer.Option(0.0, "--speed", help="1 = real time, 2 = twice as fast, 0 = as fast as possible."),
+        sysids: str = typer.Option("", "--sysids", help="The roster, e.g. 1-5 (default: the mission file's, else admission by behaviour)."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Mission file: roster, landmark ids and origin."),
     ) -> None:
         """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
         _one_thread()
@@ -437,7 +439,7 @@ def register(app: typer.Typer) -> None:
         try:
             if not Path(log).is_file():
                 raise ValueError(f"{log}: no such file")
-            cfg = _gateway_cfg(defense, defense_params, max_age, "", origin, "mean")
+            cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission)
             n = sum(1 for _ in iter_tlog(log, strict=False))
             with Progress(console=console, transient=True) as prog:
                 task = prog.add_task("replay", total=max(1, n))

@@ -299,15 +299,14 @@ def entity_name(key: tuple[int, int]) -> str:
 
 
 class _Pending:
-    """One report in reassembly: (kind, time_boot_ms), its chunk mask and entries."""
+    """One report in reassembly: (kind, time_boot_ms), its chunk mask and each chunk's entries as sent (converted to
+    arrays once per cycle, with every other report of the tick: :meth:`Gateway._flush_claims`)."""
 
-    __slots__ = ("tb", "n", "got", "first_t", "ids", "rel", "count")
+    __slots__ = ("tb", "n", "got", "first_t", "chunks")
 
     def __init__(self, tb: int, n: int, now: float) -> None:
         self.tb, self.n, self.got, self.first_t = tb, n, 0, now
-        self.ids = np.zeros(n * _PER_CHUNK, dtype=np.int64)
-        self.rel = np.zeros((n * _PER_CHUNK, 3), dtype=np.float64)
-        self.count = np.zeros(n, dtype=np.int64)
+        self.chunks: list[Any] = [None] * n
 
 
 class VehicleState:
@@ -406,11 +405,13 @@ class _Anchor:
 class _Cycle:
     """The open cycle: its anchor (first report), contributors, expected reporters, deadline."""
 
-    __slots__ = ("anchor", "k", "contrib", "expected", "n_done", "deadline", "opened_t")
+    __slots__ = ("anchor", "k", "contrib", "expected", "n_done", "deadline", "opened_t", "reports")
 
     def __init__(self, anchor: _Anchor, k: int, expected: set[int], opened_t: float, deadline: float) -> None:
         self.anchor = anchor
         self.k = k
+        self.reports: list[tuple[int, int, tuple[float, float, float], list]] = []
+        """(sysid, kind, own position at the report's time, chunks) of every report placed in this tick."""
         self.contrib: dict[int, _Contrib] = {}
         self.expected = expected
         self.n_done = 0
@@ -505,6 +506,7 @@ class Gateway:
         self.baseline = make_defense(c.baseline) if c.baseline not in (None, "none") else None
         self.scorer = ResidualScorer(ResidualConfig(sensor_noise=c.residual_noise_m, r_min=c.residual_r_min_m, alarm=c.residual_alarm))
         self._thr = float(self.scorer.cfg.threshold(3))
+        self._max_claim2 = c.max_claim_distance_m ** 2
         self.allowed = None if c.sysids is None else frozenset(c.sysids)
         self._lm_allowed = None if c.landmark_ids is None else frozenset(c.landmark_ids)
         self.origin: tuple[float, float, float] | None = c.origin
@@ -870,14 +872,7 @@ class Gateway:
         if slot.got & bit:
             c["chunks_duplicate"] += 1
             return None
-        k0 = chunk * _PER_CHUNK
-        if count:
-            slot.ids[k0:k0 + count] = msg.ids[:count]
-            rel = slot.rel
-            rel[k0:k0 + count, 0] = msg.north_m[:count]
-            rel[k0:k0 + count, 1] = msg.east_m[:count]
-            rel[k0:k0 + count, 2] = msg.down_m[:count]
-        slot.count[chunk] = count
+        slot.chunks[chunk] = (msg.ids[:count], msg.north_m[:count], msg.east_m[:count], msg.down_m[:count])
         slot.got |= bit
         if slot.got != (1 << n) - 1:
             return None
@@ -915,9 +910,10 @@ class Gateway:
         out, e = self._place(v, tb, T, now)
         if e is None:
             return out
-        self._write_claims(v, kind, slot, dt, now)
-        e.kinds |= 1 << kind
         cyc = self._cyc
+        p, w = v.pos_ned_m, v.vel_ned_m_s
+        cyc.reports.append((v.sysid, kind, (p[0] + w[0] * dt, p[1] + w[1] * dt, p[2] + w[2] * dt), slot.chunks))
+        e.kinds |= 1 << kind
         if not e.done and (e.kinds & v.kinds_expect) == v.kinds_expect:
             e.done = True
             e.t = now
@@ -927,44 +923,70 @@ class Gateway:
                 out.extend(self._fuse(now))
         return out
 
-    def _write_claims(self, v: VehicleState, kind: int, slot: _Pending, dt: float, now: float) -> None:
+    def _flush_claims(self, cyc: _Cycle, now: float) -> None:
+        """Write the cycle's reports into the preallocated claim arrays: one vectorised pass over every entry
+        (per message the gateway only keeps the chunks; per cycle O(entries) numpy work in a few calls)."""
+        if not cyc.reports:
+            return
         c = self.counters
-        cfg = self.cfg
-        k = int(slot.count.sum())
+        ids_l: list = []
+        n_l: list = []
+        e_l: list = []
+        d_l: list = []
+        rep_l: list = []
+        for j, (_, _, _, chunks) in enumerate(cyc.reports):
+            for ch in chunks:
+                k = len(ch[0])
+                if k:
+                    ids_l.extend(ch[0])
+                    n_l.extend(ch[1])
+                    e_l.extend(ch[2])
+                    d_l.extend(ch[3])
+                    rep_l.extend([j] * k)
+        cyc.reports, reports = [], cyc.reports
+        k = len(ids_l)
         if k == 0:
             return
-        ids, rel = slot.ids[:k], slot.rel[:k]  # chunks are full except the last: entries are contiguous
         c["claims"] += k
-        ok = np.isfinite(rel).all(1)
-        n_nan = k - int(ok.sum())
-        if n_nan:
-            c["claims_nan"] += n_nan
-        with np.errstate(invalid="ignore", over="ignore"):
-            far = ok & ((rel * rel).sum(1) > cfg.max_claim_distance_m ** 2)
+        ids = np.array(ids_l, dtype=np.int64)
+        rel = np.array((n_l, e_l, d_l), dtype=np.float64).T  # (k, 3)
+        rep = np.array(rep_l, dtype=np.int64)
+        meta = np.array([(s, kind, *own) for s, kind, own, _ in reports], dtype=np.float64)  # (n_reports, 5)
+        sys_ = meta[rep, 0].astype(np.int64)
+        is_veh = meta[rep, 1] == _VEH
+        own = meta[rep, 2:]
+        d2 = (rel * rel).sum(1)  # NaN / inf for entries that are not numbers (float32 values cannot overflow it)
+        ok = np.isfinite(d2)
+        n_ok = int(ok.sum())
+        if n_ok < k:
+            c["claims_nan"] += k - n_ok
+        far = ok & (d2 > self._max_claim2)
         n_far = int(far.sum())
         if n_far:
             c["claims_too_far"] += n_far
-        if kind == _VEH:
-            cols = np.where(ids < 256, self._veh_col[np.minimum(ids, 255)], -1)
-            unknown = ok & (cols < 0)
-            if unknown.any():
-                self._witness(v, ids[unknown], rel[unknown], dt)
-        else:
-            cols = self._lm_cols(ids, ok, now)
-            unknown = ok & (cols < 0)
+        cols = np.full(k, -1, dtype=np.int64)
+        vi = np.minimum(ids, 255)
+        cols[is_veh] = np.where(ids[is_veh] < 256, self._veh_col[vi[is_veh]], -1)
+        lm = ~is_veh
+        if lm.any():
+            cols[lm] = self._lm_cols(ids[lm], ok[lm], now)
+        unknown = ok & (cols < 0)
         n_unk = int(unknown.sum())
         if n_unk:
             c["claims_unknown_entity"] += n_unk
+            w = unknown & is_veh
+            if w.any():
+                self._witness(sys_[w], ids[w], own[w] + rel[w])
             ok &= ~unknown
+        rows = self._veh_col[sys_]
+        ok &= rows >= 0  # (a reporter that left the layout meanwhile)
         if not ok.any():
             return
-        r = self._veh_col[v.sysid]
-        own = v.pos_ned_m + v.vel_ned_m_s * dt
-        cols_ok = cols[ok]
-        self._claims[r, cols_ok] = own + rel[ok]
+        r, cc = rows[ok], cols[ok]
+        self._claims[r, cc] = own[ok] + rel[ok]
         # too-far claims never reach a fusion, but count as evidence against their reporter
-        self._valid[r, cols_ok] = ~far[ok]
-        self._far[r, cols_ok] = far[ok]
+        self._valid[r, cc] = ~far[ok]
+        self._far[r, cc] = far[ok]
 
     def _lm_cols(self, ids: np.ndarray, ok: np.ndarray, now: float) -> np.ndarray:
         """Layout columns of landmark ids (-1 = not allowed); new allowed ids get a column."""
@@ -986,18 +1008,17 @@ class Gateway:
                 cols = self._lm_col[ids_c]
         return cols
 
-    def _witness(self, reporter: VehicleState, ids: np.ndarray, rel: np.ndarray, dt: float) -> None:
-        """Admission without a roster: an admitted reporter saw candidate ``ids`` at ``own + rel``."""
+    def _witness(self, reporters: np.ndarray, ids: np.ndarray, claims: np.ndarray) -> None:
+        """Admission without a roster: admitted ``reporters`` saw candidate vehicles ``ids`` at ``claims`` (NED m)."""
         if self.allowed is not None or not self.cfg.admit_witnesses:
             return
-        own = reporter.pos_ned_m + reporter.vel_ned_m_s * dt
         tol = self.cfg.telemetry_tolerance_m
-        for i, r in zip(ids.tolist(), rel):
+        for s, i, p in zip(reporters.tolist(), ids.tolist(), claims):
             u = self._vs[i] if 0 <= i < 256 else None
             if u is None or u.admitted or u.pos_ned_m is None:
                 continue
-            if float(np.linalg.norm(own + r - u.pos_ned_m)) <= tol + float(np.linalg.norm(u.vel_ned_m_s)) * self.cfg.max_report_age_s:
-                u.witnesses.add(reporter.sysid)
+            if float(np.linalg.norm(p - u.pos_ned_m)) <= tol + float(np.linalg.norm(u.vel_ned_m_s)) * self.cfg.max_report_age_s:
+                u.witnesses.add(s)
 
     # ---- ticks ------------------------------------------------------------------------
     def _tick_of(self, T: float) -> int:
@@ -1198,9 +1219,11 @@ class Gateway:
     # ---- fusion -------------------------------------------------------------------------
     def _fuse(self, now: float) -> list[CycleResult]:
         """Fuse the open cycle: its tick's claims, the expected reporters as receivers."""
-        cyc, self._cyc = self._cyc, None
+        cyc = self._cyc
         if cyc is None:
             return []
+        self._flush_claims(cyc, now)
+        self._cyc = None
         self._now_hint = now
         cfg = self.cfg
         c = self.counters
