@@ -371,7 +371,7 @@ class FlightController:
         self.policy = policy if policy is not None else ScriptedPolicy(self.cfg)
         self.sysids = None if sysids is None else frozenset(sysids)
         self.vehicles: dict[int, _Veh] = {}
-        self.counters = {"commands_sent": 0, "commands_acked": 0, "commands_rejected": 0, "setpoints_sent": 0,
+        self.counters = {"commands_sent": 0, "commands_acked": 0, "acked_by_heartbeat": 0, "commands_rejected": 0, "setpoints_sent": 0,
                          "policy_steps": 0, "vehicles_failed": 0, "reengaged": 0, "holds": 0, "streams_stopped": 0,
                          "resumed": 0, "untrusted_steps": 0}
         self.events: deque[dict] = deque(maxlen=1000)
@@ -429,6 +429,9 @@ class FlightController:
             v.autopilot, v.custom_mode, v.base_mode = msg.autopilot, msg.custom_mode, msg.base_mode
             if msg.base_mode & _m.MAV_MODE_FLAG_SAFETY_ARMED:
                 v.armed_seen = True
+            if v.cmd is not None and self._done_by_heartbeat(v):
+                self.counters["acked_by_heartbeat"] += 1  # its COMMAND_ACK was lost: the heartbeat shows it done
+                self._accepted(v, now)
             if v.phase == WAIT and self.ready and not self.exiting:
                 self._start(v, now)
             elif v.phase == FLY and not v.stopped and not self.exiting:
@@ -446,17 +449,37 @@ class FlightController:
         elif mid == _m.MAVLINK_MSG_ID_COMMAND_ACK and v.cmd is not None and msg.command == v.cmd[0]:
             if msg.result == _m.MAV_RESULT_ACCEPTED:
                 self.counters["commands_acked"] += 1
-                v.cmd = None
-                if v.exit_step in ("mode", "disarm"):
-                    v.exit_did += ", acknowledged"
-                    v.exit_step = "done"
-                else:
-                    self._advance(v, now)
+                self._accepted(v, now)
             elif msg.result != _m.MAV_RESULT_IN_PROGRESS:
                 self.counters["commands_rejected"] += 1
                 cmd, params, _, sends = v.cmd
                 v.cmd = (cmd, params, now + self.cfg.retry_delay_s, sends)
         return []
+
+    def _accepted(self, v: _Veh, now: float) -> None:
+        v.cmd = None
+        if v.exit_step in ("mode", "disarm"):
+            v.exit_did += ", acknowledged"
+            v.exit_step = "done"
+        else:
+            self._advance(v, now)
+
+    def _done_by_heartbeat(self, v: _Veh) -> bool:
+        """A pending mode change, arming / disarming or takeoff that the vehicle's HEARTBEAT (and altitude) shows
+        done: UDP loses COMMAND_ACKs under load, and a mode is the vehicle's own word for what it is doing."""
+        cmd, params = v.cmd[0], v.cmd[1]
+        if cmd == _m.MAV_CMD_DO_SET_MODE:
+            main, sub = int(params[1]), int(params[2])
+            if self._px4(v):
+                return (v.custom_mode >> 16) & 0xFF == main and (sub == 0 or (v.custom_mode >> 24) & 0xFF == sub)
+            return v.custom_mode == main
+        if cmd == _m.MAV_CMD_COMPONENT_ARM_DISARM:
+            armed = bool(v.base_mode & _m.MAV_MODE_FLAG_SAFETY_ARMED)
+            return armed == (params[0] == 1.0)
+        if cmd == _m.MAV_CMD_NAV_TAKEOFF:  # climbing (PX4: in AUTO_TAKEOFF)
+            return (math.isfinite(v.rel_alt_m) and v.rel_alt_m > 0.3) or (
+                self._px4(v) and (v.custom_mode >> 16) & 0xFF == PX4_AUTO and (v.custom_mode >> 24) & 0xFF == 2)
+        return False
 
     def _in_setpoint_mode(self, v: _Veh) -> bool:
         if self._px4(v):

@@ -40,10 +40,10 @@ and the figures):
   roster), when a report of a later tick arrives, or ``cycle_timeout_s`` after its tick's
   end; ticks are never mixed; a vehicle that sends no peer reports holds nothing back;
 - **fusion** (:meth:`Gateway._fuse_claims`, the one call to swap for compiled kernels):
-  per entity the masked geometric median of the claims (warm-started from the previous
-  cycle), and each receiver's fused estimate with the defense (``make_defense(defense)``;
-  the state update mixes in the receiver's own claim); a ``baseline`` (plain mean) on the
-  same claims;
+  per entity the masked geometric median of the claims (the previous cycle's medians are
+  passed as a warm start for the kernels), and each receiver's fused estimate with the
+  defense (``make_defense(defense)``; the state update mixes in the receiver's own claim);
+  a ``baseline`` (plain mean) on the same claims;
 - **scores and the majority verdict**: reporters are scored with the residual (Lemma 1)
   CUSUM of ``agents.consensus.ResidualScorer`` against the median, state kept per sysid.
   A cycle has *no trustworthy majority* when more than half of its reporters would be
@@ -1309,7 +1309,8 @@ class Gateway:
         Args:
             claims: ``(R, E, 3)`` float64 absolute claims, NaN where ``valid`` is False.
             valid: ``(R, E)`` bool.
-            warm: ``(E, 3)`` the previous cycle's medians (warm start; NaN = none).
+            warm: ``(E, 3)`` the previous cycle's medians (a warm start for compiled kernels; NaN = none; the
+                torch path here does not use it).
         Returns:
             ``reference (E, 3)``: the masked geometric median per entity (NaN where nobody claimed it);
             ``fused (R, E, 3)``: each receiver's estimate with the defense (``geomed``: the median;
@@ -1327,9 +1328,9 @@ class Gateway:
         has = v.any(0)
         if bool(has.any()):
             idx = torch.nonzero(has).squeeze(-1)
-            w = warm[idx.cpu().numpy()]
-            init = torch.as_tensor(w, dtype=rep.dtype, device=dev) if np.isfinite(w).all() else None
-            ref[idx] = geometric_median(clean.transpose(0, 1)[idx], mask=v.transpose(0, 1)[idx], init=init)
+            # (``warm`` is for the compiled kernels: the batched torch solver's warm-started path was measured slower
+            # here, up to seconds per cycle on a live swarm with km-scale lies, so this path starts cold)
+            ref[idx] = geometric_median(clean.transpose(0, 1)[idx], mask=v.transpose(0, 1)[idx])
         own = torch.where(v[..., None], rep, ref[None].expand_as(rep))
         fused = self._shortcut(own, ref, v, has)
         if fused is None:

@@ -102,6 +102,8 @@ class LockStep:
         self.t = 0.0
         self.silent = False
         self.mute: set[int] = set()
+        self.drop_types: set[str] = set()
+        """Message types from the vehicles that never reach the gateway (e.g. lost COMMAND_ACKs)."""
         self.sent: list[tuple[float, int, Any]] = []
         """(t, target sysid, msg) of everything the controllers sent."""
         self.cycles: list[Any] = []
@@ -111,6 +113,8 @@ class LockStep:
         if self.silent:
             return
         if sysid in self.mute and msg.get_msgId() in (GPI, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+            return
+        if msg.get_type() in self.drop_types:
             return
         data = bytes(msg.pack(self.encs[i]))
         self.encs[i].seq = (self.encs[i].seq + 1) % 256

@@ -21,25 +21,31 @@ LMS = ((8.0, 1.0, -2.5), (-6.0, 6.0, -2.5), (1.0, -7.0, -2.5))
 
 def expected_reports(msgs, origin=ORIGIN, tick_of=lambda s, tb: tb):
     """Independent reading: ``{(sysid, tick): {(kind, id): claim (3,)}}`` for every complete report of a tick
-    (all chunks of a kind), the claim = the reporter's GLOBAL_POSITION_INT of that time_boot_ms + offset."""
+    (all chunks of a kind), in arrival order: the claim = the reporter's latest GLOBAL_POSITION_INT, moved to the
+    report's time_boot_ms with its velocity, + the offset."""
     pos = {}
     chunks = defaultdict(dict)
+    out = defaultdict(dict)
     for _, msg in msgs:
         s = msg.get_srcSystem()
         if msg.get_msgId() == GPI:
             n, e, d = geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *origin)
-            pos[(s, msg.time_boot_ms)] = np.array([n, e, d])
+            pos[s] = (np.array([n, e, d]), np.array([msg.vx, msg.vy, msg.vz]) * 0.01, msg.time_boot_ms)
         elif msg.get_msgId() == PEER:
-            chunks[(s, msg.entity_kind, msg.time_boot_ms)][msg.chunk] = msg
-    out = defaultdict(dict)
-    for (s, kind, tb), ch in chunks.items():
-        n_chunks = next(iter(ch.values())).n_chunks
-        if len(ch) != n_chunks or (s, tb) not in pos:
-            continue
-        for k in range(n_chunks):
-            c = ch[k]
-            for j in range(c.count):
-                out[(s, tick_of(s, tb))][(kind, c.ids[j])] = pos[(s, tb)] + np.array([c.north_m[j], c.east_m[j], c.down_m[j]])
+            key = (s, msg.entity_kind, msg.time_boot_ms)
+            ch = chunks[key]
+            ch.setdefault(msg.chunk, msg)
+            if len(ch) != msg.n_chunks or s not in pos:
+                continue
+            p, v, tb0 = pos[s]
+            tb = msg.time_boot_ms
+            if abs(tb - tb0) > 500:
+                continue
+            own = p + v * (tb - tb0) * 1e-3
+            for k in range(msg.n_chunks):
+                c = ch[k]
+                for j in range(c.count):
+                    out[(s, tick_of(s, tb))][(msg.entity_kind, c.ids[j])] = own + np.array([c.north_m[j], c.east_m[j], c.down_m[j]])
     return out
 
 

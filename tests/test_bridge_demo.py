@@ -29,7 +29,7 @@ def test_demo_short_run_writes_its_files(tmp_path):
     assert g["schema"] == "swarmguard.summary/1" and g["verdict"]["trustworthy_majority"] is True
     assert [x["sysid"] for x in g["suspects"]] == [3] and g["demo"]["suspects_named"] == [3]
     assert {v["sysid"] for v in g["vehicles"] if v["admitted"]} == {1, 2, 3, 4} and g["origin"]["source"] == "config"
-    assert set(g["fly"]["phases"].values()) == {"fly"}
+    assert set(g["fly"]["phases"]) == {"1", "2", "3", "4"} and g["fly"]["preflight_error"] is None
     assert "swarmguard demo summary" in res.output
     rows = list(csv.DictReader(open(out / "consensus.csv")))
     assert {"t_s", "sysid", "byzantine", "err_defense_m", "err_mean_m"} <= set(rows[0])

@@ -120,6 +120,21 @@ def test_exit_brakes_then_holds_or_lands(autopilot, land):
         assert not ls.sw.armed.any() and (ls.sw.pos[:, 2] > -0.05).all()
 
 
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_lost_command_acks_are_covered_by_the_heartbeat(autopilot):
+    """Every COMMAND_ACK lost (UDP under load): mode changes and arming are seen done in the vehicles' HEARTBEATs,
+    so they still take off and fly (the takeoff itself is retried until the altitude shows), and the exit is done."""
+    cfg = SitlConfig(n_vehicles=2, autopilot=autopilot, landmarks_ned_m=FAR[:2])
+    gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=(1, 2)))
+    ctl = FlightController(gw, ScriptedPolicy(), FlyConfig())
+    ls = LockStep(cfg, gw, [ctl])
+    ls.drop_types.add("COMMAND_ACK")
+    assert ls.run_until(60.0, until=lambda: len(ctl.flying()) == 2), {s: ctl.phase(s) for s in ctl.vehicles}
+    assert ctl.counters["commands_acked"] == 0 and ctl.counters["acked_by_heartbeat"] >= 2
+    ctl.begin_exit(ls.t)
+    assert ls.run_until(ls.t + 10.0, until=lambda: ctl.exit_done(ls.t)) and all("acknowledged" in d for d in ctl.exit_report().values())
+
+
 def test_exit_while_arming_disarms_and_on_the_ground_does_nothing():
     cfg = SitlConfig(n_vehicles=2, autopilot="px4", landmarks_ned_m=FAR[:2])
     gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=(1, 2)))

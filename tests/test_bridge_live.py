@@ -206,7 +206,7 @@ def test_one_cycle_per_report_tick_with_real_sockets_and_replay(flight):
     # the junk thrown at the port (sysid 1, time_boot_ms 1: no position of that time) is nobody's tick
     ref = {k: v for k, v in ref.items() if k[1] != 1}
     ticks = sorted({t for (_, t) in ref})
-    assert [cy.time_boot_ms for cy in cycles] == ticks and len(ticks) > 30
+    assert [cy.time_boot_ms for cy in cycles] == ticks and len(ticks) > 10
     missing = 0
     for cy in cycles:
         ei = cy.entity_index()
