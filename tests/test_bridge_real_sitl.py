@@ -14,6 +14,7 @@ import asyncio
 import math
 import os
 import signal
+import socket
 import subprocess
 from pathlib import Path
 
@@ -29,6 +30,26 @@ AP_DEF = os.environ.get("SWARMGUARD_ARDUPILOT_DEFAULTS", "")
 PX4_DIR = os.environ.get("SWARMGUARD_PX4_SITL", "")
 AP_HOME = (-35.363261, 149.165230, 584.0)
 PX4_HOME = (47.397742, 8.545594, 489.4)
+
+
+def _free(port: int, kind=socket.SOCK_STREAM) -> bool:
+    with socket.socket(socket.AF_INET, kind) as so:
+        try:
+            so.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def _instances(ports_of, n: int, kinds) -> list[int]:
+    """``n`` instance numbers whose fixed ports are all free now (another run may hold instance 0)."""
+    out = []
+    for i in range(5, 60):
+        if all(_free(p, k) for p, k in zip(ports_of(i), kinds)):
+            out.append(i)
+            if len(out) == n:
+                return out
+    pytest.skip("no free instance ports for the real SITL")
 
 
 def _start(args, cwd, env=None):
@@ -75,16 +96,18 @@ async def _watch(urls, gw, seconds, until=None, controllers=()):
                     reason="no real ArduCopter SITL (set SWARMGUARD_ARDUPILOT_SITL and SWARMGUARD_ARDUPILOT_DEFAULTS)")
 def test_real_ardupilot_traffic_pre_fix_zeros_nan_q_and_the_origin(tmp_path):
     procs = []
+    tcp = socket.SOCK_STREAM
+    inst = _instances(lambda i: (5760 + 10 * i, 5762 + 10 * i, 5763 + 10 * i, 5501 + 10 * i), 2, (tcp, tcp, tcp, socket.SOCK_DGRAM))
     try:
-        for i in (0, 1):
+        for k, i in enumerate(inst):
             run = tmp_path / f"ap{i}"
             run.mkdir()
-            lat = AP_HOME[0] + i * 10 / 111319.5
+            lat = AP_HOME[0] + k * 10 / 111319.5
             procs.append(_start([AP_BIN, "--model", "+", "--speedup", "1", "--slave", "0", "--defaults", AP_DEF, "--sim-address=127.0.0.1",
-                                 f"-I{i}", "--home", f"{lat:.7f},{AP_HOME[1]},{AP_HOME[2]},353", "--serial0", "tcp:0", "--sysid", str(i + 1), "-w"],
+                                 f"-I{i}", "--home", f"{lat:.7f},{AP_HOME[1]},{AP_HOME[2]},353", "--serial0", "tcp:0", "--sysid", str(k + 1), "-w"],
                                 run))
         gw = Gateway(GatewayConfig(sysids=(1, 2)))
-        edge = asyncio.run(_watch([f"tcp://127.0.0.1:{5760 + 10 * i}" for i in (0, 1)], gw, 90.0,
+        edge = asyncio.run(_watch([f"tcp://127.0.0.1:{5760 + 10 * i}" for i in inst], gw, 90.0,
                                   until=lambda: gw.origin is not None and gw.counters["homes"] >= 2 and all(
                                       v.pos_ned_m is not None for v in gw.vehicles.values())))
     finally:
@@ -105,7 +128,9 @@ def test_real_px4_traffic_nan_fields_home_moves_and_the_origin_stays(tmp_path):
     run.mkdir()
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_HOME_LAT=str(PX4_HOME[0]),
                PX4_HOME_LON=str(PX4_HOME[1]), PX4_HOME_ALT=str(PX4_HOME[2]))
-    proc = _start([os.path.join(PX4_DIR, "bin", "px4"), "-i", "0", "-d", "-w", str(run), os.path.join(PX4_DIR, "etc")], run, env)
+    udp = socket.SOCK_DGRAM
+    (i,) = _instances(lambda i: (14540 + i, 14580 + i, 18570 + i, 14280 + i, 13030 + i, 19450 + i), 1, (udp,) * 6)
+    proc = _start([os.path.join(PX4_DIR, "bin", "px4"), "-i", str(i), "-d", "-w", str(run), os.path.join(PX4_DIR, "etc")], run, env)
 
     class Arm:
         """Arms once the vehicle is heard (PX4 moves its home at arming), disarms 3 s later."""
@@ -119,7 +144,7 @@ def test_real_px4_traffic_nan_fields_home_moves_and_the_origin_stays(tmp_path):
             return []
 
         def tick(self, now):
-            v = gw.vehicles.get(1)
+            v = gw.vehicles.get(i + 1)
             if v is None or v.pos_ned_m is None or gw.origin is None:
                 return []
             if self.t_arm is None:
@@ -127,20 +152,20 @@ def test_real_px4_traffic_nan_fields_home_moves_and_the_origin_stays(tmp_path):
             arm = now - self.t_arm < 3.0
             if self.sent < 40 and int(now * 2) != int((now - 0.05) * 2):
                 self.sent += 1
-                return [(1, m.MAVLink_command_long_message(1, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0))]
+                return [(i + 1, m.MAVLink_command_long_message(i + 1, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0))]
             return []
 
     try:
-        gw = Gateway(GatewayConfig(sysids=(1,)))
+        gw = Gateway(GatewayConfig(sysids=(i + 1,)))
         arm = Arm()
-        edge = asyncio.run(_watch(["udpin://127.0.0.1:14540"], gw, 60.0, controllers=[arm],
+        edge = asyncio.run(_watch([f"udpin://127.0.0.1:{14540 + i}"], gw, 60.0, controllers=[arm],
                                   until=lambda: arm.t_arm is not None and arm.sent >= 12))
     finally:
         _stop([proc])
     c = gw.counters
-    assert c["messages_bad"] == 0 and edge.errors == 0 and gw.members() == (1,)
-    assert gw.origin_source in ("HOME_POSITION of sysid 1", "GLOBAL_POSITION_INT of sysid 1 after GPS fix")
+    assert c["messages_bad"] == 0 and edge.errors == 0 and gw.members() == (i + 1,)
+    assert gw.origin_source in (f"HOME_POSITION of sysid {i + 1}", f"GLOBAL_POSITION_INT of sysid {i + 1} after GPS fix")
     assert math.hypot(*geodetic_to_ned(*gw.origin, *PX4_HOME)[:2]) < 20.0
     assert arm.origin_at_arm is not None and gw.origin == arm.origin_at_arm  # set once, whatever its home did since
-    print("PX4 home before arming", arm.home_at_arm, "after", gw.vehicles[1].home_geo)
-    assert math.hypot(*gw.vehicles[1].pos_ned_m[:2]) < 20.0
+    print("PX4 home before arming", arm.home_at_arm, "after", gw.vehicles[i + 1].home_geo)
+    assert math.hypot(*gw.vehicles[i + 1].pos_ned_m[:2]) < 20.0
