@@ -119,6 +119,8 @@ def test_real_ardupilot_traffic_pre_fix_zeros_nan_q_and_the_origin(tmp_path):
     assert math.hypot(*geodetic_to_ned(*gw.origin, *AP_HOME)[:2]) < 20.0
     for s, v in gw.vehicles.items():
         assert v.pos_ned_m is not None and math.hypot(*v.pos_ned_m[:2]) < 50.0, (s, v.pos_ned_m)
+    print(f"ArduCopter x2: {c['messages']} messages, positions_no_fix {c['positions_no_fix']}, homes {c['homes']}, fields_nan "
+          f"{c['fields_nan']}, origin {gw.origin_source} ({math.hypot(*geodetic_to_ned(*gw.origin, *AP_HOME)[:2]):.2f} m from the SITL home)")
 
 
 @pytest.mark.skipif(not (PX4_DIR and os.access(os.path.join(PX4_DIR, "bin", "px4"), os.X_OK)),
@@ -167,5 +169,7 @@ def test_real_px4_traffic_nan_fields_home_moves_and_the_origin_stays(tmp_path):
     assert gw.origin_source in (f"HOME_POSITION of sysid {i + 1}", f"GLOBAL_POSITION_INT of sysid {i + 1} after GPS fix")
     assert math.hypot(*geodetic_to_ned(*gw.origin, *PX4_HOME)[:2]) < 20.0
     assert arm.origin_at_arm is not None and gw.origin == arm.origin_at_arm  # set once, whatever its home did since
-    print("PX4 home before arming", arm.home_at_arm, "after", gw.vehicles[i + 1].home_geo)
+    moved = geodetic_to_ned(*gw.vehicles[i + 1].home_geo, *arm.home_at_arm)
+    print(f"PX4: {c['messages']} messages, homes {c['homes']}, fields_nan {c['fields_nan']}, origin {gw.origin_source}, home moved "
+          f"{math.hypot(*moved):.2f} m after arming, origin unchanged")
     assert math.hypot(*gw.vehicles[i + 1].pos_ned_m[:2]) < 20.0
