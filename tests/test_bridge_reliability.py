@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from bridge.gateway import GATEWAY_COUNTERS, Gateway, GatewayConfig
+from bridge.gateway import Gateway, GatewayConfig
 from bridge_harness import GPI, ORIGIN, PEER, encoder, honest_rows, m, run, sitl_traffic, truth_at, wire
 from sim.attacks import AttackConfig, BiasAttack, CollusionAttack, ReplacementAttack
 from sim.sitl import SitlConfig
