@@ -57,6 +57,7 @@ COUNTER_NAMES = (
     "drop_replayed",
     "drop_stale_stream",
     "drop_unknown_sysid",
+    "drop_unbound",
     "drop_identity_conflict",
     "tx_packets",
     "tx_bytes",
@@ -70,8 +71,8 @@ accepted unsigned under ``accept_unsigned``). ``drop_*`` name why a frame was dr
 order checked: malformed (bad prefix / incompat flags / undecodable), bad CRC, truncated (a
 partial frame at a datagram's end), unknown message id, own echo (our sysid), unsigned, bad
 signature, replayed (timestamp not newer than its stream's), stale stream (a new stream more
-than a minute old), unknown sysid (not on the roster), identity conflict (a bound sysid from
-another source)."""
+than a minute old), unknown sysid (not on the roster), unbound (a sysid no HEARTBEAT has bound to a source yet),
+identity conflict (a bound sysid from another source)."""
 
 FAST_MESSAGES = ("SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT", "HOME_POSITION",
                  "GPS_RAW_INT", "COMMAND_ACK", "STATUSTEXT", "ATTITUDE", "SYS_STATUS")
@@ -84,7 +85,7 @@ except ImportError:  # pragma: no cover - pymavlink's own fallback then is pure 
 
 _SIG_REASON = {"unsigned": "drop_unsigned", "bad_signature": "drop_bad_signature", "replayed": "drop_replayed",
                "stale_stream": "drop_stale_stream"}
-_ID_REASON = {"not_in_roster": "drop_unknown_sysid", "identity_conflict": "drop_identity_conflict"}
+_ID_REASON = {"not_in_roster": "drop_unknown_sysid", "unbound": "drop_unbound", "identity_conflict": "drop_identity_conflict"}
 
 
 def dialect() -> Any:
@@ -373,7 +374,8 @@ class Decoder:
                     c["drop_unknown_sysid"] += 1
                     continue
                 if admit is not None:
-                    why = admit(sysid, mbuf[6] if magic == 0xFD else mbuf[4], source, clock() if now_s is None else now_s)
+                    why = admit(sysid, mbuf[6] if magic == 0xFD else mbuf[4], source, clock() if now_s is None else now_s,
+                                plan.msgid if plan is not None else msg._header.msgId)
                     if why is not None:
                         c[id_reason[why]] += 1
                         continue

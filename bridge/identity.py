@@ -7,6 +7,10 @@ compid)`` pair that arrives from that source (a vehicle's autopilot, companion,
 camera... all come through its own link). One registry is shared by every link
 of an edge.
 
+- A sysid is **bound only by a HEARTBEAT**: any other packet from a sysid nobody is
+  bound to yet is refused (``unbound``), so a single forged position or report sent
+  before a vehicle is first heard cannot take its identity (a vehicle's autopilot
+  sends a HEARTBEAT first and every second). Rebinding needs a HEARTBEAT too.
 - The same sysid from a **second source** is an identity conflict: the packet is
   refused (the caller drops it, never fuses it), the conflict is counted and kept
   as an :class:`IdentityEvent` (both sources, first/last time, packets) in a
@@ -32,10 +36,14 @@ from typing import Any
 
 __all__ = ["IDENTITY_COUNTERS", "Binding", "IdentityEvent", "IdentityRegistry", "describe_source"]
 
-IDENTITY_COUNTERS = ("admitted", "bound", "conflict_packets", "conflicts", "not_in_roster", "rebinds", "conflicts_forgotten")
-"""``admitted`` packets; ``bound`` sysids bound (first heard); ``conflict_packets`` refused for a conflict;
+IDENTITY_COUNTERS = ("admitted", "bound", "unbound", "conflict_packets", "conflicts", "not_in_roster", "rebinds", "conflicts_forgotten")
+"""``admitted`` packets; ``bound`` sysids bound (first HEARTBEAT heard); ``unbound`` packets refused because no
+HEARTBEAT has bound their sysid yet; ``conflict_packets`` refused for a conflict;
 ``conflicts`` distinct (sysid, second source) pairs seen; ``not_in_roster`` packets refused by the
 roster; ``rebinds`` sysids moved to a new source; ``conflicts_forgotten`` conflict records evicted."""
+
+HEARTBEAT_ID = 0
+"""MAVLink HEARTBEAT's message id: the only message that binds a sysid to a source."""
 
 Source = Hashable
 """``(link_name, address)``: e.g. ``("udpin://0.0.0.0:14540", ("127.0.0.1", 14580))``, ``(path, 0)``."""
@@ -89,8 +97,8 @@ class Binding:
 class IdentityRegistry:
     """Sysid -> source bindings shared by an edge's links (see module docstring).
 
-    ``admit(sysid, compid, source, now_s) -> None`` (admitted) or the refusal reason
-    (``"not_in_roster"``, ``"identity_conflict"``).
+    ``admit(sysid, compid, source, now_s, msgid) -> None`` (admitted) or the refusal reason
+    (``"not_in_roster"``, ``"unbound"``, ``"identity_conflict"``).
     """
 
     def __init__(self, roster: Iterable[int] | None = None, *, rebind_after_s: float = 10.0, max_events: int = 256,
@@ -109,8 +117,8 @@ class IdentityRegistry:
         self._conflicts: dict[tuple[int, Any], IdentityEvent] = {}
         self.counters = dict.fromkeys(IDENTITY_COUNTERS, 0)
 
-    def admit(self, sysid: int, compid: int, source: Any, now_s: float) -> str | None:
-        """Check one packet's sender; None = admitted (and learned), else why it is refused."""
+    def admit(self, sysid: int, compid: int, source: Any, now_s: float, msgid: int = HEARTBEAT_ID) -> str | None:
+        """Check one packet's sender (``msgid``: its message id); None = admitted (and learned), else why it is refused."""
         b = self.bindings.get(sysid)
         if b is not None and b.source == source:  # the hot path: a bound vehicle's own link
             b.last_s = now_s
@@ -122,6 +130,9 @@ class IdentityRegistry:
             self.counters["not_in_roster"] += 1
             return "not_in_roster"
         c = self.counters
+        if msgid != HEARTBEAT_ID and (b is None or b.released or now_s - b.last_s > self.rebind_after_s):
+            c["unbound"] += 1
+            return "unbound"
         if b is None:
             self.bindings[sysid] = Binding(source, now_s, now_s, {compid})
             c["bound"] += 1

@@ -46,6 +46,21 @@ def test_registry_binds_learns_components_and_flags_conflicts():
     assert r.summary()["events"][0]["claimant"] == ev.claimant
 
 
+def test_only_a_heartbeat_binds_a_sysid():
+    """A forged position sent before a vehicle is first heard must not take its identity: non-HEARTBEAT packets
+    of an unbound sysid are refused (``unbound``); the real vehicle's HEARTBEAT binds it; rebinding a silent
+    vehicle's sysid needs a HEARTBEAT from the new source too."""
+    gpi, hb = _gpi(0).get_msgId(), _hb().get_msgId()
+    r = IdentityRegistry(rebind_after_s=5.0)
+    assert r.admit(1, 1, B, 0.0, gpi) == "unbound" and r.counters["unbound"] == 1 and 1 not in r.bindings
+    assert r.admit(1, 1, A, 0.5, hb) is None and r.identities()[1][0] == A
+    assert r.admit(1, 1, A, 0.6, gpi) is None  # bound: any message from its own source
+    assert r.admit(1, 1, B, 1.0, hb) == "identity_conflict"  # a forged HEARTBEAT while the vehicle talks
+    assert r.admit(1, 1, B, 9.0, gpi) == "unbound"  # silent past rebind_after_s: a position alone does not rebind
+    assert r.identities()[1][0] == A
+    assert r.admit(1, 1, B, 9.1, hb) is None and r.identities()[1][0] == B and r.counters["rebinds"] == 1
+
+
 def test_roster_and_rebinding_after_silence_and_release():
     r = IdentityRegistry(roster=(1, 2), rebind_after_s=10.0)
     assert r.admit(9, 1, A, 0.0) == "not_in_roster" and r.counters["not_in_roster"] == 1
