@@ -38,7 +38,9 @@ FLY_S = 7.0
 
 
 def _gw_cfg():
-    return GatewayConfig(defense="geomed_su", origin=ORIGIN, sysids=tuple(range(1, N + 1)))
+    # a claim bound above the paper's 5 km bias, so that the attack reaches both fusions (the bound itself, which
+    # drops most of these lies by default, is tested in test_bridge_reliability)
+    return GatewayConfig(defense="geomed_su", origin=ORIGIN, sysids=tuple(range(1, N + 1)), max_claim_distance_m=1e6)
 
 
 def _junk(port: int, stop_after: int = 40) -> dict:
@@ -188,3 +190,34 @@ def test_replay_pacing_follows_the_log_clock(flight):
     assert res.wall_s == pytest.approx(span_s / 2.0, rel=1e-6)
     with pytest.raises(ValueError, match="speed"):
         replay(flight["out"] / "live.tlog", _gw_cfg(), speed=-1.0)
+
+
+def test_one_cycle_per_report_tick_with_real_sockets_and_replay(flight):
+    """K report ticks in -> K fused cycles out over real sockets (and so in the replay, which reproduces them): read
+    independently from the tlog (pymavlink), every tick with a report has exactly one cycle, in order; every report
+    of a cycle is that tick's; a report missing from its tick's cycle is one the gateway counted as late."""
+    from bridge.replay import read_tlog
+    from bridge_harness import raw_decode
+    from test_bridge_cycles import expected_reports
+
+    recs = read_tlog(flight["out"] / "live.tlog")
+    msgs = [(t / 1e6, x) for t, pkt in recs for x in raw_decode(pkt) if x.get_srcSystem() != 255 and x.get_srcComponent() == 1]
+    ref = expected_reports(msgs, ORIGIN)
+    cycles = flight["edge"].cycles
+    # the junk thrown at the port (sysid 1, time_boot_ms 1: no position of that time) is nobody's tick
+    ref = {k: v for k, v in ref.items() if k[1] != 1}
+    ticks = sorted({t for (_, t) in ref})
+    assert [cy.time_boot_ms for cy in cycles] == ticks and len(ticks) > 10
+    missing = 0
+    for cy in cycles:
+        ei = cy.entity_index()
+        for r, s in enumerate(cy.sysids):
+            want = ref.get((s, cy.time_boot_ms))
+            if not cy.mask[r]:
+                missing += want is not None
+                continue
+            assert want is not None
+            for e, p in want.items():
+                if e in ei:
+                    np.testing.assert_allclose(cy.reports[r, ei[e]], p, atol=1e-6, rtol=0)
+    assert missing == flight["edge"].gateway.counters["reports_late"]
