@@ -109,13 +109,15 @@ def test_px4_udp_with_mavutil_peer():
             hb = _recv(conn, "HEARTBEAT", src=2)
             assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
             types = set()
-            end = time.monotonic() + 2.5
-            while time.monotonic() < end and len(types) < 8:
+            want = {"HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "SWARM_PEER_REPORT",
+                    "HOME_POSITION", "VFR_HUD", "GPS_RAW_INT", "BATTERY_STATUS", "SYSTEM_TIME", "MISSION_CURRENT"}
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and not want <= types:
                 msg = conn.recv_match(blocking=True, timeout=0.5)
                 if msg is not None:
                     assert msg.get_srcSystem() == 2  # only vehicle 2 talks on this port
                     types.add(msg.get_type())
-            assert {"HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "SWARM_PEER_REPORT", "HOME_POSITION"} <= types
+            assert want <= types
             assert _command(conn, 2, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
             _recv(conn, "HEARTBEAT", src=2, cond=lambda h: h.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             assert _command(conn, 2, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 7).result == 0

@@ -141,15 +141,25 @@ def test_land_disarms_and_disarm_in_air_denied():
     t = _fly_px4(sw)
     assert _ack(_cmd(sw, 0, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, now=t)) == m.MAV_RESULT_DENIED
     assert _ack(_cmd(sw, 0, m.MAV_CMD_NAV_LAND, now=t)) == m.MAV_RESULT_ACCEPTED
-    states = []
-    for _ in range(300):
+    states, texts, touchdown, disarmed = [], [], None, None
+    for _ in range(500):
         t += 0.02
         for _, msg in sw.tick(t):
             if msg.get_type() == "EXTENDED_SYS_STATE":
                 states.append(msg.landed_state)
+            elif msg.get_type() == "STATUSTEXT":
+                texts.append(msg.text)
+        if touchdown is None and float(sw.pos[0, 2]) == 0.0:
+            touchdown = t
+        if disarmed is None and not sw.vehicles[0].armed:
+            disarmed = t
     assert m.MAV_LANDED_STATE_LANDING in states
     assert float(sw.pos[0, 2]) == 0.0 and not sw.vehicles[0].armed and sw.phase[0] == IDLE
     assert states[-1] == m.MAV_LANDED_STATE_ON_GROUND
+    # PX4: land detected ~1 s after touchdown, disarmed COM_DISARM_LAND (2 s) later; the mode stays AUTO.LAND
+    assert 2.9 <= disarmed - touchdown <= 3.1
+    assert sw.vehicles[0].custom_mode == px4_custom_mode(4, 6)
+    assert "Landing detected" in texts and "Disarmed by landing" in texts
 
 
 def test_bad_input_is_dropped_and_counted():
@@ -349,7 +359,7 @@ def test_random_commands_and_setpoints_never_crash_or_corrupt_state(ops, autopil
         if op[0] == "cmd":
             _, command, params, target = op
             replies = _cmd(sw, 0, command, *params, now=t, target=target)
-            assert len(replies) <= 2
+            assert len([r for r in replies if r.get_type() != "STATUSTEXT"]) <= 2  # ACK (+ a requested message); denials add a STATUSTEXT
             if target in (0, 1):
                 assert [r.get_type() for r in replies][0] == "COMMAND_ACK"
         else:

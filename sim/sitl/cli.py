@@ -92,8 +92,33 @@ def mission_liars(attack_cfg: Any, n_vehicles: int, seed: int) -> tuple[int, ...
     return tuple(sorted(int(i) + 1 for i in torch.randperm(n_vehicles, generator=g)[:k]))
 
 
+def _fidelity_options(autopilot: str, realism: str, link_fault: list[str], param: list[str]) -> dict[str, Any]:
+    """SitlConfig fields from --realism, --link-fault and --param (ValueError naming the option on bad input)."""
+    from sim.sitl.linkfault import parse_link_fault
+    from sim.sitl.realism import parse_realism
+
+    kw: dict[str, Any] = {}
+    if realism:
+        kw["realism"] = parse_realism(realism, autopilot)
+    if link_fault:
+        kw["link_faults"] = tuple(parse_link_fault(t) for t in link_fault)
+    if param:
+        params: dict[str, float] = {}
+        for item in param:
+            name, sep, val = item.partition("=")
+            try:
+                if not sep:
+                    raise ValueError
+                params[name.strip()] = float(val)
+            except ValueError:
+                raise ValueError(f"--param: {item!r} is not NAME=NUMBER") from None
+        kw["params"] = params
+    return kw
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``swarmguard sitl`` to the CLI."""
+    """Add ``swarmguard sitl`` and ``swarmguard dialect`` to the CLI."""
+    register_dialect(app)
 
     @app.command("sitl")
     def sitl(
@@ -118,6 +143,10 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks) and of a .toml scenario's drawn landmarks."),
         max_distance: float = typer.Option(5000.0, "--max-distance", help="Metres from home: farther mission landmarks are an error, farther setpoint targets are dropped."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many wall seconds (default: until Ctrl-C)."),
+        realism: str = typer.Option("", "--realism", help="Real-autopilot quirks: real (the flavour's), px4, ardupilot, and/or key=value (gps_fix_delay_s=9.5, zero_position_before_fix=true, arming_delay_s, home_q_nan, home_at_arming, streams_on_request)."),
+        link_fault: list[str] = typer.Option([], "--link-fault", help="Link faults, repeatable: loss=PCT,latency=MS,jitter=MS,dup=PCT,reorder=PCT,outage=START+DUR,dir=tx|rx|both,vehicles=2;4-5,seed=N (simulated time)."),
+        param: list[str] = typer.Option([], "--param", help="Initial autopilot parameter NAME=VALUE, repeatable (e.g. RTL_RETURN_ALT=15)."),
+        autopilot_rates: bool = typer.Option(False, "--autopilot-rates", help="Position streams at the flavour's own default rates instead of --telemetry-rate."),
     ) -> None:
         """Start N simulated multirotors speaking MAVLink 2 on loopback (PX4 or ArduPilot flavour)."""
         from rich.console import Console
@@ -150,10 +179,11 @@ def register(app: typer.Typer) -> None:
                     attack_cfg = ms.attack
                     byz = mission_liars(ms.attack, n_vehicles, seed)
                     attack = f"{type(ms.attack.model).__name__} from {mission}"
+                kw.update(_fidelity_options(autopilot, realism, link_fault, param))
                 cfg = SitlConfig(
                     n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
                     udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
-                    tcp_base=tcp_base, telemetry_rate_hz=telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
+                    tcp_base=tcp_base, telemetry_rate_hz=None if autopilot_rates else telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
                     peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
                     attack=attack_cfg, truth_log=truth_log, seed=seed, max_distance_m=max_distance, **kw,
                 )
@@ -180,3 +210,39 @@ def register(app: typer.Typer) -> None:
             # Ctrl-C before serve() installed its handlers (config, mission, imports, binding): no traceback
             console.print("interrupted during startup; stopped")
             raise typer.Exit(130) from None
+
+
+def register_dialect(app: typer.Typer) -> None:
+    """Add ``swarmguard dialect`` (the SWARM_PEER_REPORT dialect for standard MAVLink tools)."""
+
+    @app.command("dialect", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def dialect_cmd(
+        ctx: typer.Context,
+        action: str = typer.Argument(..., help="path | export DIR | run TOOL [ARGS...]"),
+    ) -> None:
+        """The swarmguard MAVLink dialect for pymavlink tools: `path` prints the generated module, `export DIR`
+        writes swarmguard.py and the XML definitions into DIR (for MAVLINK_DIALECT / MDEF), `run TOOL ARGS`
+        runs a pymavlink tool (mavlogdump.py, mavproxy.py ...) with the dialect registered in-process."""
+        from rich.console import Console
+
+        from sim.sitl import dialect
+
+        console = Console(stderr=True, soft_wrap=True, highlight=False)
+        args = list(ctx.args)
+        try:
+            if action == "path":
+                print(dialect.module_path())
+            elif action == "export":
+                if len(args) != 1:
+                    raise ValueError("usage: swarmguard dialect export DIR")
+                for line in dialect.export(args[0]):
+                    print(line)
+            elif action == "run":
+                if not args:
+                    raise ValueError("usage: swarmguard dialect run TOOL [ARGS...]  (e.g. mavlogdump.py --dialect swarmguard x.tlog)")
+                raise typer.Exit(dialect.run_tool(args))
+            else:
+                raise ValueError(f"unknown action {action!r} (path, export DIR, run TOOL ...)")
+        except (ValueError, OSError) as exc:
+            console.print(f"[red]error:[/red] {exc}")
+            raise typer.Exit(2) from None

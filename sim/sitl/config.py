@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from sim.checks import check_number
+from sim.sitl.linkfault import LinkFault, check_faults, link_fault_from_dict
+from sim.sitl.realism import Realism, realism_from_dict
 
 __all__ = ["AUTOPILOTS", "SitlConfig", "config_from_dict"]
 
@@ -61,10 +63,11 @@ class SitlConfig:
     """Wall-clock rate of the simulator's loop (physics, telemetry scheduling)."""
     physics_dt_s: float = 0.02
     """Physics step in simulated seconds; each tick runs as many steps as simulated time advanced."""
-    telemetry_rate_hz: float = 20.0
-    """Default rate of GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE (SET_MESSAGE_INTERVAL overrides per vehicle)."""
-    status_rate_hz: float = 2.0
-    """Default rate of SYS_STATUS and EXTENDED_SYS_STATE."""
+    telemetry_rate_hz: float | None = 20.0
+    """Default rate of GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE; None = the flavour's own
+    (PX4 50 / 30 / 100 Hz, at most one per tick). SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM override per vehicle."""
+    status_rate_hz: float | None = None
+    """Default rate of SYS_STATUS and EXTENDED_SYS_STATE; None = the flavour's (PX4 5 Hz, ArduPilot 4 Hz)."""
     heartbeat_rate_hz: float = 1.0
     """HEARTBEAT rate."""
     home_rate_hz: float = 0.5
@@ -93,8 +96,8 @@ class SitlConfig:
     """Limit of the velocity controller's acceleration."""
     position_gain_1_s: float = 1.0
     """Position controller gain: commanded velocity = gain * position error (+ feed-forward)."""
-    land_speed_m_s: float = 0.7
-    """Descent speed in LAND/RTL (PX4 MPC_LAND_SPEED)."""
+    land_speed_m_s: float | None = None
+    """Final descent speed of a landing (PX4 MPC_LAND_SPEED 0.7, ArduCopter LAND_SPEED 0.5 m/s); None = the flavour's."""
     vehicle_radius_m: float = 0.3
     """Collision radius of each vehicle (contact_forces' size)."""
     damping: float = 0.25
@@ -124,6 +127,12 @@ class SitlConfig:
     udp_relearn_remote: bool = False
     """PX4: False = latch onto the first peer that sends a valid packet (as PX4's mavlink module does);
     True = re-target to every new valid sender."""
+    params: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    """Initial values of autopilot parameters (``sim.sitl.params``: e.g. ``{"RTL_RETURN_ALT": 15}``); every vehicle."""
+    realism: Realism = Realism()
+    """Real-autopilot quirks to reproduce (``sim.sitl.realism``; all off by default)."""
+    link_faults: tuple[LinkFault, ...] = ()
+    """Link faults (``sim.sitl.linkfault``): loss, latency, jitter, duplication, reordering, outages, per vehicle."""
 
     def __post_init__(self) -> None:
         _int("n_vehicles", self.n_vehicles, low=1, high=250)
@@ -147,7 +156,8 @@ class SitlConfig:
         _finite("tick_rate_hz", self.tick_rate_hz, low=1.0, high=1000.0)
         _finite("physics_dt_s", self.physics_dt_s, low=1e-4, high=0.1)
         for name in ("telemetry_rate_hz", "status_rate_hz", "heartbeat_rate_hz", "home_rate_hz", "peer_report_rate_hz"):
-            _finite(name, getattr(self, name), low=0.0, high=1000.0)
+            if getattr(self, name) is not None or name not in ("telemetry_rate_hz", "status_rate_hz"):
+                _finite(name, getattr(self, name), low=0.0, high=1000.0)
         _finite("peer_noise_std_m", self.peer_noise_std_m, low=0.0)
         if not isinstance(self.sensing_range_m, (int, float)) or isinstance(self.sensing_range_m, bool) or not self.sensing_range_m > 0:
             raise ValueError(f"SitlConfig.sensing_range_m must be > 0 (inf allowed), got {self.sensing_range_m!r}")
@@ -157,8 +167,10 @@ class SitlConfig:
         _finite("spawn_spacing_m", self.spawn_spacing_m, low=0.0)
         _finite("world_scale_m", self.world_scale_m, low=0.0, low_open=True)
         _finite("takeoff_alt_m", self.takeoff_alt_m, low=0.1, high=1000.0)
-        for name in ("max_speed_m_s", "max_accel_m_s2", "position_gain_1_s", "land_speed_m_s", "vehicle_radius_m", "mass_kg", "contact_margin_m"):
+        for name in ("max_speed_m_s", "max_accel_m_s2", "position_gain_1_s", "vehicle_radius_m", "mass_kg", "contact_margin_m"):
             _finite(name, getattr(self, name), low=0.0, low_open=True)
+        if self.land_speed_m_s is not None:
+            _finite("land_speed_m_s", self.land_speed_m_s, low=0.05, high=20.0)
         _finite("damping", self.damping, low=0.0, high=0.999)
         _finite("contact_force", self.contact_force, low=0.0)
         if self.offboard_timeout_s is not None:
@@ -188,6 +200,32 @@ class SitlConfig:
             raise ValueError(f"SitlConfig.udp_relearn_remote must be a bool, got {self.udp_relearn_remote!r}")
         if self.truth_log is not None and not isinstance(self.truth_log, str):
             object.__setattr__(self, "truth_log", str(self.truth_log))
+        if not isinstance(self.realism, Realism):
+            raise ValueError(f"SitlConfig.realism must be a sim.sitl.realism.Realism, got {type(self.realism).__name__}")
+        faults = tuple(self.link_faults)
+        if not all(isinstance(f, LinkFault) for f in faults):
+            raise ValueError("SitlConfig.link_faults must hold sim.sitl.linkfault.LinkFault specs")
+        check_faults(faults, n)
+        object.__setattr__(self, "link_faults", faults)
+        self._check_params()
+
+    def _check_params(self) -> None:
+        from sim.sitl.params import ParamTable
+
+        if not isinstance(self.params, Mapping):
+            raise ValueError(f"SitlConfig.params must be a mapping of parameter name -> value, got {self.params!r}")
+        table = ParamTable(self.autopilot == "px4")
+        for k, v in self.params.items():
+            if k not in table:
+                raise ValueError(f"SitlConfig.params: {k!r} is not a {self.autopilot} parameter of the SITL (known: {', '.join(table.names)})")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"SitlConfig.params[{k!r}] must be a finite number, got {v!r}")
+            if table.specs[k].read_only:
+                raise ValueError(f"SitlConfig.params[{k!r}]: read-only (set by the SITL)")
+            why = table.set(k, float(v))
+            if why is not None:
+                raise ValueError(f"SitlConfig.params[{k!r}]: {why}")
+        object.__setattr__(self, "params", dict(self.params))
 
     @property
     def offboard_timeout(self) -> float:
@@ -240,5 +278,10 @@ def config_from_dict(data: Mapping[str, Any], where: str = "sitl") -> SitlConfig
     for key in ("byzantine",):
         if key in d and isinstance(d[key], list):
             d[key] = tuple(d[key])
+    if "realism" in d and isinstance(d["realism"], Mapping):
+        d["realism"] = realism_from_dict(d["realism"], where=f"{where}.realism")
+    if "link_faults" in d and isinstance(d["link_faults"], (list, tuple)):
+        d["link_faults"] = tuple(link_fault_from_dict(f, where=f"{where}.link_faults[{k}]") if isinstance(f, Mapping) else f
+                                 for k, f in enumerate(d["link_faults"]))
     return SitlConfig(**d)
 

@@ -18,6 +18,18 @@ turned into a pymavlink Python module with pymavlink's own generator
 unless ``MAVLINK20`` is set, as ``pymavlink.dialects.v10.swarmguard``; so
 ``mavutil.mavlink_connection(url, dialect="swarmguard")`` works, speaking
 MAVLink 2, once ``load()`` has been called in the process).
+
+Standard tools (``swarmguard dialect``, nothing is written into site-packages):
+
+- :func:`run_tool` (``swarmguard dialect run mavlogdump.py --dialect swarmguard x.tlog``,
+  ``... run mavproxy.py --dialect swarmguard --master ...``) runs a pymavlink-based script
+  in this process with the dialect registered, so its ``--dialect swarmguard`` finds it;
+- :func:`export` (``swarmguard dialect export DIR``) writes ``DIR/swarmguard.py`` (a
+  standalone module: ``PYTHONPATH=DIR``, ``import swarmguard``) and
+  ``DIR/v1.0/{swarmguard,common,standard,minimal}.xml``, the layout pymavlink's ``MDEF``
+  expects: with ``MDEF=DIR MAVLINK20=1``, pymavlink itself generates the module the first time
+  a tool asks for ``--dialect swarmguard`` -- into its own ``dialects/v20`` folder, so that
+  route writes into the pymavlink installation (pymavlink's behaviour, the user's choice).
 """
 
 from __future__ import annotations
@@ -34,7 +46,7 @@ from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["DIALECT_NAME", "XML_PATH", "SWARM_PEER_REPORT_ID", "PEER_REPORT_MAX", "cache_dir", "load"]
+__all__ = ["DIALECT_NAME", "XML_PATH", "SWARM_PEER_REPORT_ID", "PEER_REPORT_MAX", "cache_dir", "load", "module_path", "export", "run_tool"]
 
 DIALECT_NAME = "swarmguard"
 """Module name of the generated dialect."""
@@ -152,3 +164,55 @@ def load() -> ModuleType:
         setattr(v10, DIALECT_NAME, mod)
         _module = mod
         return mod
+
+
+def module_path() -> Path:
+    """Path of the generated module (generated now if needed)."""
+    with _lock:
+        return _module_path()
+
+
+def export(folder: str | os.PathLike) -> list[str]:
+    """Write ``swarmguard.py`` and the MDEF layout ``v1.0/*.xml`` into ``folder`` (created if needed);
+    returns lines that say what was written and how to use it."""
+    out = Path(folder)
+    (out / "v1.0").mkdir(parents=True, exist_ok=True)
+    src = module_path()
+    shutil.copy(src, out / f"{DIALECT_NAME}.py")
+    shutil.copy(XML_PATH, out / "v1.0" / XML_PATH.name)
+    for name in ("common.xml", "standard.xml", "minimal.xml"):
+        p = _pymavlink_defs() / name
+        if p.exists():
+            shutil.copy(p, out / "v1.0" / name)
+    return [
+        f"wrote {out / (DIALECT_NAME + '.py')} and {out / 'v1.0'}/{{{XML_PATH.name},common.xml,standard.xml,minimal.xml}}",
+        f"python: PYTHONPATH={out} python -c 'import {DIALECT_NAME} as sg; mav = sg.MAVLink(None)'",
+        f"pymavlink tools without swarmguard: MDEF={out} MAVLINK20=1 mavlogdump.py --dialect {DIALECT_NAME} FILE.tlog"
+        "  (pymavlink then writes the generated module into its own dialects folder once)",
+        f"or, writing nothing anywhere: swarmguard dialect run mavlogdump.py --dialect {DIALECT_NAME} FILE.tlog",
+    ]
+
+
+def run_tool(argv: list[str]) -> int:
+    """Run the pymavlink-based Python script ``argv[0]`` (a path, or a name on PATH such as ``mavlogdump.py``)
+    with ``argv[1:]`` in this process, after registering the dialect; returns its exit status."""
+    import runpy
+
+    if not argv:
+        raise ValueError("no tool given")
+    tool = argv[0]
+    path = tool if os.path.sep in tool and Path(tool).exists() else shutil.which(tool)
+    if path is None or not Path(path).exists():
+        raise ValueError(f"{tool}: not found (a pymavlink tool such as mavlogdump.py or mavproxy.py, on PATH or as a path)")
+    os.environ.setdefault("MAVLINK20", "1")
+    load()
+    old_argv = sys.argv
+    sys.argv = [str(path), *argv[1:]]
+    try:
+        runpy.run_path(str(path), run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    finally:
+        sys.argv = old_argv
+    return 0

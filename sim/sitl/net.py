@@ -25,6 +25,7 @@ import time
 from typing import Any, TextIO
 
 from sim.sitl.config import SitlConfig
+from sim.sitl.linkfault import FAULT_COUNTER_NAMES, FaultChannel, fault_for
 from sim.sitl.vehicle import Swarm, m
 
 __all__ = ["EDGE_COUNTER_NAMES", "SitlServer", "SitlThread"]
@@ -76,6 +77,8 @@ class _Link:
         self.out: list[bytes] = []
         self.clients: set[asyncio.StreamWriter] = set()
         self.endpoint = ""
+        self.faults = _LinkFaults(self)
+        """Link faults of this vehicle (no-op unless ``SitlConfig.link_faults`` names it)."""
 
     def queue(self, msg: Any) -> None:
         """Encode ``msg`` into the outgoing buffer (sent by :meth:`flush`)."""
@@ -91,8 +94,14 @@ class _Link:
         (as PX4's mavlink module does), TCP as one write."""
         if not self.out:
             return
-        c = self.server.counters
         pkts, self.out = self.out, []
+        if self.faults.tx is not None:
+            self.faults.transmit_later(pkts)
+            return
+        self._transmit(pkts)
+
+    def _transmit(self, pkts: list[bytes]) -> None:
+        c = self.server.counters
         c["tx_packets"] += len(pkts)
         if self.udp is not None and self.remote is not None:
             batch: list[bytes] = []
@@ -153,6 +162,14 @@ class _Link:
             parser.buf, parser.buf_index = bytearray(), 0
             parser.expected_length = m.HEADER_LEN_V1 + 2
         now = srv.sim_now()
+        if self.faults.rx is not None:
+            msgs = self.faults.receive_later(msgs, parser, datagram, addr)
+        self._deliver(msgs, now, addr)
+
+    def _deliver(self, msgs: list[Any], now: float, addr: tuple[str, int] | None) -> None:
+        """Handle parsed messages (partner latch, counters, the vehicle's replies)."""
+        srv = self.server
+        c = srv.counters
         if addr is not None and (not self.latched or (addr != self.remote and srv.cfg.udp_relearn_remote)) and any(
             x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN") for x in msgs
         ):
@@ -353,8 +370,9 @@ class SitlServer:
             self._truth_file = None
 
     def all_counters(self) -> dict[str, int]:
-        """Edge counters plus the vehicles' state-machine counters."""
+        """Edge counters plus the link-fault and the vehicles' state-machine counters."""
         d = dict(self.counters)
+        d.update(_LinkFaults.totals(self.links))
         for k, v in self.swarm.counters().items():
             d[f"vehicle_{k}"] = v
         return d
@@ -436,6 +454,62 @@ class SitlThread:
 
 async def _acall(fn: Any, server: SitlServer) -> Any:
     return fn(server)
+
+
+class _LinkFaults:
+    """One vehicle's link faults (:mod:`sim.sitl.linkfault`): outbound packets and inbound messages go
+    through a seeded :class:`FaultChannel` per direction and are sent / handled when it says
+    (``loop.call_later``, simulated delays / speedup)."""
+
+    def __init__(self, link: _Link) -> None:
+        self.link = link
+        faults = link.server.cfg.link_faults
+        ft, fr = fault_for(faults, link.sysid, "tx"), fault_for(faults, link.sysid, "rx")
+        self.tx = FaultChannel(ft, link.sysid, "tx") if ft is not None else None
+        self.rx = FaultChannel(fr, link.sysid, "rx") if fr is not None else None
+
+    def _later(self, delay_sim_s: float, fn: Any, *args: Any) -> None:
+        if delay_sim_s <= 0:
+            fn(*args)
+            return
+        asyncio.get_running_loop().call_later(delay_sim_s / self.link.server.cfg.speedup, fn, *args)
+
+    def transmit_later(self, pkts: list[bytes]) -> None:
+        for delay, group in self.tx.plan(pkts, self.link.server.sim_now()):  # type: ignore[union-attr]
+            self._later(delay, self._send, group)
+
+    def _send(self, group: list[bytes]) -> None:
+        if self.link.server._started:
+            self.link._transmit(group)
+
+    def receive_later(self, msgs: list[Any], parser: Any, datagram: bool, addr: tuple[str, int] | None) -> list[Any]:
+        """Messages to handle now; the delayed ones are handled later, the lost ones never (bad bytes pass through
+        at once so that they are counted as always)."""
+        now_msgs = [x for x in msgs if x.get_type() == "BAD_DATA" or x.get_type().startswith("UNKNOWN")]
+        good = [x for x in msgs if x.get_type() != "BAD_DATA" and not x.get_type().startswith("UNKNOWN")]
+        srv = self.link.server
+        for delay, group in self.rx.plan(good, srv.sim_now()):  # type: ignore[union-attr]
+            if delay <= 0:
+                now_msgs.extend(group)
+            else:
+                self._later(delay, self._handle, group, addr)
+        return now_msgs
+
+    def _handle(self, group: list[Any], addr: tuple[str, int] | None) -> None:
+        link = self.link
+        if not link.server._started:
+            return
+        link._deliver(group, link.server.sim_now(), addr)
+
+    @staticmethod
+    def totals(links: list[_Link]) -> dict[str, int]:
+        tot = dict.fromkeys(FAULT_COUNTER_NAMES, 0)
+        for lk in links:
+            for ch in (lk.faults.tx, lk.faults.rx):
+                if ch is not None:
+                    for k, v in ch.counters.items():
+                        tot[k] += v
+        return tot
 
 
 
