@@ -87,6 +87,7 @@ class _Link:
         except Exception:  # a value out of its field's range: drop, count, go on
             self.server.counters["tx_errors"] += 1
             return
+        self.encoder.seq = (self.encoder.seq + 1) % 256  # pack() does not advance it (MAVLink.send() would)
         self.out.append(data)
 
     def flush(self) -> None:
