@@ -290,7 +290,7 @@ def test_ardupilot_auto_needs_takeoff_first_waits_for_throttle_then_flies_and_la
     assert float(sw.pos[0, 2]) == 0.0 and g.v.armed  # throttle low (no RC): the takeoff waits, as ArduCopter
     assert ack(g.cmd(m.MAV_CMD_MISSION_START)) == m.MAV_RESULT_ACCEPTED  # sets auto_armed
     g.run(150.0, until=lambda: not g.v.armed)
-    assert _reached(g) == [1, 2, 3, 4]
+    assert _reached(g) == [1, 2, 3, 4, 5]  # the LAND item completes with the landing
     assert g.v.custom_mode == 3 and not g.v.armed  # AUTO, disarmed by the LAND item's landing
     assert torch.linalg.vector_norm(sw.pos[0, :2] - torch.tensor([0.0, 20.0], dtype=torch.float64)).item() < 2.1  # lands "here": within WPNAV_RADIUS of the last WP
     said = g.texts()
@@ -305,17 +305,19 @@ def test_mission_hold_time_change_speed_and_loiter_unlimited():
     assert g.upload(its) == m.MAV_MISSION_ACCEPTED
     g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 4)
     g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    speeds = []
-    g.run(60.0)
+    speeds, track = [], []
+    for _ in range(600):
+        g.run(0.1)
+        track.append((g.t, (sw.pos[0] - sw.home[0]).tolist()))
     for t, x in g.log:
         if x.get_type() == "VFR_HUD" and 8.0 < t < 15.0:
             speeds.append(x.groundspeed)
     assert max(speeds) == pytest.approx(2.0, abs=0.05)  # DO_CHANGE_SPEED 2 m/s
     reached = [(t, x.seq) for t, x in g.log if x.get_type() == "MISSION_ITEM_REACHED"]
-    assert [s for _, s in reached] == [0, 2, 3]
-    t2 = dict((s, t) for t, s in reached)
-    # after item 2, 3 s hold, then 10 m at 2 m/s: item 3 reached >= 3 + 4 s later
-    assert t2[3] - t2[2] > 3.0 + 4.0
+    assert [s_ for _, s_ in reached] == [0, 1, 2]  # item 3 (loiter unlimited) never completes
+    t_arrive = next(t for t, p in track if math.dist(p[:2], [30.0, 0.0]) < 1.0)
+    assert dict((s_, t) for t, s_ in reached)[2] - t_arrive >= 2.9  # reported after its 3 s hold
+    assert track[-1][1] == pytest.approx([30.0, 10.0, -5.0], abs=0.3)
     assert g.v.in_auto and g.v.armed and g.v.mission.current == 3  # loiter unlimited: stays
 
 
@@ -601,12 +603,12 @@ def test_request_data_stream_ardupilot_groups_px4_ignores_it_set_message_interva
 
 
 def test_sys_status_health_bits_and_the_geofence_bit():
-    """MAVProxy warns "fence breach" when the geofence bit is present & enabled & not healthy; never here."""
+    """MAVProxy warns "fence breach" when the geofence health bit is clear (present or not); never here."""
     for ap, params in (("px4", {}), ("ardupilot", {}), ("ardupilot", {"FENCE_ENABLE": 1})):
         sw = Swarm(SitlConfig(n_vehicles=1, autopilot=ap, params=params))
         st = [x for i, x in sw.tick(0.0) if x.get_type() == "SYS_STATUS"][0]
         fence = m.MAV_SYS_STATUS_GEOFENCE
-        assert not (st.onboard_control_sensors_present & st.onboard_control_sensors_enabled & fence & ~st.onboard_control_sensors_health)
+        assert st.onboard_control_sensors_health & fence  # MAVProxy: "fence breach" when this bit is clear
         assert bool(st.onboard_control_sensors_enabled & fence) == bool(params)
         gps = m.MAV_SYS_STATUS_SENSOR_GPS
         assert st.onboard_control_sensors_health & gps and st.onboard_control_sensors_present & gps

@@ -92,6 +92,7 @@ AP_PARAMS = (
     _p("CIRCLE_RATE", REAL32, 20.0, -90.0, 90.0),
     _p("AUTO_OPTIONS", INT32, 0, 0, 2**31 - 1),
     _p("FENCE_ENABLE", INT8, 0, 0, 1),
+    _p("ARMING_CHECK", INT32, 1, 0, 2**31 - 1),
 )
 """ArduCopter parameters the SITL has (ArduCopter 4.7 names, types, defaults; lengths in cm, times in ms as there)."""
 

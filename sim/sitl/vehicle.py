@@ -807,8 +807,9 @@ class Vehicle:
             return [ack(m.MAV_MISSION_INVALID_PARAM5_X), *self.statustext(4, "Guided: location out of range")]
         if not self.armed:
             return [ack(m.MAV_MISSION_ERROR), *self.statustext(4, "Guided: vehicle not armed")]
-        # a guided position target: as SET_POSITION_TARGET position-only (no GUID_TIMEOUT), at WPNAV speeds
-        self.nav = ("reposition",)
+        # a guided position target: as SET_POSITION_TARGET position-only (no GUID_TIMEOUT), at WPNAV speeds;
+        # ArduCopter reports its arrival with MISSION_ITEM_REACHED 0
+        self.nav = ("guided_item",)
         self._goto(tgt, accept_h=0.3, accept_v=0.3)
         return [ack(m.MAV_MISSION_ACCEPTED)]
 
@@ -851,6 +852,7 @@ class Vehicle:
                     self.swarm.cruise_override[self.index] = min(it.param2, self.cfg.max_speed_m_s)
                 elif it.param2 == -2:
                     self.swarm.cruise_override[self.index] = math.inf
+                self._item_done(seq)  # DO items complete at once (both autopilots report it)
                 ms.current += 1
                 self.outbox.append(ms.mission_current())
                 continue
@@ -901,8 +903,9 @@ class Vehicle:
         self._goto(tgt, accept_h=radius, accept_v=alt_rad, speeds=self._cruise())
 
     def _mission_reached(self, seq: int, now: float) -> None:
+        """Item ``seq``'s position is reached: ArduCopter says so now; MISSION_ITEM_REACHED goes out when the item
+        completes (after its hold time), as both autopilots report it."""
         ms = self.mission
-        self.outbox.append(m.MAVLink_mission_item_reached_message(seq))
         if not self.px4:
             self._say(6, f"Reached command #{seq}")
         it = ms.items[seq] if seq < len(ms.items) else None
@@ -920,6 +923,9 @@ class Vehicle:
             return
         self._mission_next(now)
 
+    def _item_done(self, seq: int) -> None:
+        self.outbox.append(m.MAVLink_mission_item_reached_message(seq))
+
     def _hold_target(self) -> None:
         """Keep holding the current target (phase HOLD) without re-planning."""
         self._set_phase(HOLD if self.swarm.airborne(self.index) else IDLE)
@@ -927,6 +933,7 @@ class Vehicle:
     def _mission_next(self, now: float) -> None:
         if not self.in_auto:
             return
+        self._item_done(self.mission.current)
         self.mission.current += 1
         self.outbox.append(self.mission.mission_current())
         self._mission_run(now)
@@ -1175,6 +1182,8 @@ class Vehicle:
                 self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_LOITER
             self._set_phase(HOLD)  # keep holding the takeoff target
             return
+        if nav == ("guided_item",):
+            self._item_done(0)
         self._hold_target()  # reposition / guided target reached: hold there
 
     def on_land_detected(self, now: float) -> None:
@@ -1182,6 +1191,8 @@ class Vehicle:
         s, i = self.swarm, self.index
         s.landed[i] = True
         nav = self.nav
+        if nav is not None and nav[0] == "mission_land":
+            self._item_done(nav[1])
         landing = self.phase == LAND or (nav is not None and nav[0] in ("descend",))
         if self.px4:
             self._say(6, "Landing detected")
@@ -1671,11 +1682,11 @@ class Swarm:
                 | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | m.MAV_SYS_STATUS_SENSOR_GPS | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
                 | m.MAV_SYS_STATUS_AHRS | m.MAV_SYS_STATUS_SENSOR_BATTERY | m.MAV_SYS_STATUS_PREARM_CHECK
             )
-            # the geofence bit: present and enabled only with FENCE_ENABLE, always healthy (no breach), so MAVProxy
-            # does not warn "fence breach" (it checks the bit in present & enabled & ~health)
+            # the geofence bit: present and enabled only with FENCE_ENABLE (ArduPilot), always healthy (no breach), as
+            # ArduPilot reports it; MAVProxy says "fence breach" whenever the health bit is clear, present or not
             fence = m.MAV_SYS_STATUS_GEOFENCE if (not self.px4 and v.params["FENCE_ENABLE"]) else 0
             enabled = present | fence
-            health = present | fence
+            health = present | m.MAV_SYS_STATUS_GEOFENCE
             if not v.gps_fix:
                 health &= ~(m.MAV_SYS_STATUS_SENSOR_GPS | m.MAV_SYS_STATUS_PREARM_CHECK)
             if not v.armed:
