@@ -69,11 +69,11 @@ def test_parse_and_validate():
     SitlConfig(n_vehicles=2, link_faults=(LinkFault(loss_pct=1.0, direction="tx"), LinkFault(latency_ms=5.0, direction="rx")))
 
 
-def test_cli_rejects_a_bad_link_fault():
-    r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", "--link-fault", "loss=lots"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--link-fault" in (r.stdout + r.stderr)
-    r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", "--param", "RTL_ALT"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--param" in (r.stdout + r.stderr)
+def test_cli_rejects_bad_link_fault_realism_and_param_options():
+    for args, want in ((["--link-fault", "loss=lots"], "--link-fault"), (["--param", "RTL_ALT"], "--param"),
+                       (["--param", "RTL_ALT=10"], "not a px4 parameter"), (["--realism", "wat"], "unknown preset")):
+        r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and want in (r.stdout + r.stderr), (args, r.stdout + r.stderr)
 
 
 # ---- on the wire ------------------------------------------------------------------------------------

@@ -11,7 +11,12 @@ stepped together with the batched physics of :mod:`sim.physics`. See
 - :class:`SitlServer` (asyncio), :class:`SitlThread` (background thread),
   :func:`serve` (blocking, Ctrl-C/SIGTERM) — the network edge;
 - :func:`load_mission` — landmarks from ``.plan`` / ``.waypoints`` / ``.toml``;
-- :func:`dialect.load` — the pymavlink module with ``SWARM_PEER_REPORT``.
+- :func:`dialect.load` — the pymavlink module with ``SWARM_PEER_REPORT`` (``export``, ``run_tool``
+  for standard tools);
+- :class:`Realism` — real-autopilot quirks (``--realism``); :class:`LinkFault` — per-vehicle link
+  faults (``--link-fault``);
+- modules: ``vehicle`` (state machines), ``dynamics`` (the physics step), ``mission_protocol``,
+  ``params``, ``streams``, ``flavours`` (modes, denial wording), ``linkfault``, ``realism``, ``net``.
 """
 
 from __future__ import annotations
@@ -22,7 +27,11 @@ from typing import Any
 # Lazy: ``import sim.sitl.cli`` (done by ``swarmguard --help``) must not load the
 # 3 MB generated dialect module or torch-heavy code.
 _EXPORTS = {
+    "LinkFault": "sim.sitl.linkfault",
     "MissionError": "sim.sitl.missions",
+    "Realism": "sim.sitl.realism",
+    "parse_link_fault": "sim.sitl.linkfault",
+    "parse_realism": "sim.sitl.realism",
     "SitlConfig": "sim.sitl.config",
     "SitlMission": "sim.sitl.missions",
     "SitlServer": "sim.sitl.net",
@@ -42,6 +51,7 @@ def __getattr__(name: str) -> Any:
         value = getattr(importlib.import_module(_EXPORTS[name]), name)
         globals()[name] = value
         return value
-    if name in ("dialect", "config", "missions", "net", "vehicle", "geo", "cli"):
+    if name in ("dialect", "config", "missions", "net", "vehicle", "geo", "cli", "dynamics", "flavours", "linkfault", "mission_protocol",
+                "params", "realism", "streams"):
         return importlib.import_module(f"sim.sitl.{name}")
     raise AttributeError(f"module 'sim.sitl' has no attribute {name!r}")

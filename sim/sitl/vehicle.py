@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import fields, is_dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -1193,6 +1194,8 @@ class Vehicle:
         nav = self.nav
         if nav is not None and nav[0] == "mission_land":
             self._item_done(nav[1])
+        if nav is not None and nav[0] == "rtl" and len(nav) > 2 and nav[2] is not None:
+            self._item_done(nav[2])  # ArduCopter: the RTL item completes with the landing
         landing = self.phase == LAND or (nav is not None and nav[0] in ("descend",))
         if self.px4:
             self._say(6, "Landing detected")
@@ -1760,24 +1763,41 @@ class Swarm:
                 "lies": [{"sysid": j + 1, "true_rel_ned_m": true_rel[j].tolist(), "sent_rel_ned_m": sent[j].tolist()} for j in liars],
             })
         tb = self.boot_ms()
-        sent_l = sent.tolist()
-        vis_l = visible.tolist()
+        sent_np = sent.detach().cpu().numpy()
+        vis_np = visible.detach().cpu().numpy()
         out: list[tuple[int, Any]] = []
-        kinds = ((m.SWARM_ENTITY_VEHICLE, 0, n, 1), (m.SWARM_ENTITY_LANDMARK, n, n + mlm, -n))
-        for i in range(n):
-            row, vis = sent_l[i], vis_l[i]
-            for kind, lo, hi, id_off in kinds:
-                ents_i = [e for e in range(lo, hi) if vis[e]]
-                if not ents_i:
-                    continue
-                chunks = [ents_i[k:k + dialect.PEER_REPORT_MAX] for k in range(0, len(ents_i), dialect.PEER_REPORT_MAX)]
-                for ci, ch in enumerate(chunks):
-                    pad = dialect.PEER_REPORT_MAX - len(ch)
-                    ids = [e + id_off for e in ch] + [0] * pad
-                    north = [row[e][0] for e in ch] + [0.0] * pad
-                    east = [row[e][1] for e in ch] + [0.0] * pad
-                    down = [row[e][2] for e in ch] + [0.0] * pad
-                    out.append((i, m.MAVLink_swarm_peer_report_message(tb, kind, ci, len(chunks), len(ch), ids, north, east, down)))
+        for kind, lo, hi, id_off in ((m.SWARM_ENTITY_VEHICLE, 0, n, 1), (m.SWARM_ENTITY_LANDMARK, n, n + mlm, -n)):
+            if hi <= lo:
+                continue
+            if bool(vis_np[:, lo:hi].all()):  # everyone sees everything (no sensing range): one batch for all reporters
+                out.extend(self._report_chunks(kind, id_off, tb, sent_np[:, lo:hi], np.arange(lo, hi), range(n)))
+                continue
+            for i in range(n):
+                idx = np.nonzero(vis_np[i, lo:hi])[0] + lo
+                if idx.size:
+                    out.extend(self._report_chunks(kind, id_off, tb, sent_np[i:i + 1, idx], idx, (i,)))
+        return out
+
+    @staticmethod
+    def _report_chunks(kind: int, id_off: int, tb: int, rel: np.ndarray, ents: np.ndarray, reporters) -> list[tuple[int, Any]]:
+        """SWARM_PEER_REPORTs of ``reporters`` (R of them) about entities ``ents`` (K), ``rel`` (R, K, 3) NED offsets:
+        chunks of PEER_REPORT_MAX, the last one zero-padded."""
+        cap = dialect.PEER_REPORT_MAX
+        r, k = rel.shape[0], rel.shape[1]
+        nch = -(-k // cap)
+        pad = np.zeros((r, nch * cap, 3))
+        pad[:, :k] = rel
+        grid = pad.reshape(r, nch, cap, 3).transpose(3, 0, 1, 2).tolist()  # [axis][reporter][chunk][slot]
+        ids = np.zeros(nch * cap, dtype=np.int64)
+        ids[:k] = ents + id_off
+        ids_l = ids.reshape(nch, cap).tolist()
+        counts = [cap] * (nch - 1) + [k - cap * (nch - 1)]
+        make = m.MAVLink_swarm_peer_report_message
+        out = []
+        for j, i in enumerate(reporters):
+            north, east, down = grid[0][j], grid[1][j], grid[2][j]
+            for c in range(nch):
+                out.append((i, make(tb, kind, c, nch, counts[c], ids_l[c], north[c], east[c], down[c])))
         return out
 
     def tick(self, now: float) -> list[tuple[int, Any]]:
