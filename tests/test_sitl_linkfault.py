@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import os
 import socket
-import subprocess
-import sys
 import time
 
 import pytest
@@ -70,10 +68,14 @@ def test_parse_and_validate():
 
 
 def test_cli_rejects_bad_link_fault_realism_and_param_options():
+    from typer.testing import CliRunner
+
+    from bridge.cli import app
+
     for args, want in ((["--link-fault", "loss=lots"], "--link-fault"), (["--param", "RTL_ALT"], "--param"),
                        (["--param", "RTL_ALT=10"], "not a px4 parameter"), (["--realism", "wat"], "unknown preset")):
-        r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2 and want in (r.stdout + r.stderr), (args, r.stdout + r.stderr)
+        r = CliRunner().invoke(app, ["sitl", *args])
+        assert r.exit_code == 2 and want in r.output, (args, r.output)
 
 
 # ---- on the wire ------------------------------------------------------------------------------------
