@@ -696,3 +696,22 @@ def test_resting_swarm_skips_physics_exactly():
         b._resting = False
         b.step_physics()
     assert a._resting and torch.equal(a.pos, b.pos) and torch.equal(a.vel, b.vel) and a.steps == b.steps
+
+
+def test_contact_forces_are_skipped_only_out_of_contact_range():
+    """The physics step skips contact_forces when no two vehicles are within range; the result equals the full step."""
+    from sim import physics
+    from sim.sitl.dynamics import multirotor_step
+
+    kw = dict(dt=0.02, damping=0.06, max_speed=12.0, max_accel=8.0, mass=1.0, radius=0.3, contact_force=100.0, contact_margin=1e-3)
+    pos = torch.tensor([[0.0, 0.0, -5.0], [0.0, 0.75, -5.0], [3.0, 0.0, -5.0]], dtype=torch.float64)  # 0.75 m: beyond 0.6 + 0.04
+    vel = torch.tensor([[0.5, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, 0.1]], dtype=torch.float64)
+    armed = torch.ones(3, dtype=torch.bool)
+    p1, v1, _ = multirotor_step(pos, vel, vel, armed, **kw)
+    f = vel * (kw["damping"] / kw["dt"]) + physics.contact_forces(pos, 0.3, True)
+    p2, v2 = physics.integrate(pos, vel, f, damping=kw["damping"], dt=kw["dt"], max_speed=12.0)
+    assert torch.allclose(p1, p2, atol=1e-15, rtol=0) and torch.allclose(v1, v2, atol=1e-15, rtol=0)
+    close = pos.clone()
+    close[1, 1] = 0.5  # in contact: pushed apart
+    p3, v3, _ = multirotor_step(close, vel, vel, armed, **kw)
+    assert v3[1, 1] > v1[1, 1] + 0.1 and v3[0, 1] < -0.1

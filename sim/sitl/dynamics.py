@@ -11,7 +11,8 @@ Velocity loop: the commanded velocity is limited per vehicle (horizontal, climb,
 ``max_speed``; the velocity change per step is limited to ``max_accel``, and the compensation of
 the integrator's damping drag (``vel * damping / dt``) is added on top, unlimited, so any
 commanded speed up to ``max_speed`` is flown. Disarmed vehicles in the air fall (gravity), on
-the ground nothing moves; the ground (down = 0) stops everything.
+the ground nothing moves; the ground (down = 0) stops everything. Soft contact forces are
+computed only when two vehicles are within contact range (beyond it they are below 1e-16 N).
 """
 
 from __future__ import annotations
@@ -35,6 +36,18 @@ def limit_velocity(v_cmd: Tensor, limits: Tensor, max_speed: float) -> Tensor:
     return v * torch.clamp(max_speed / torch.clamp(speed, min=1e-9), max=1.0)
 
 
+_CONTACT_RANGE_K = 40.0
+"""Pairs farther apart than ``2 radius + 40 k`` (k = the softplus width) exert a contact force below
+``contact_force * k * exp(-40)`` (~4e-17 N with mpe2's values): the step skips contact_forces then."""
+
+
+def _any_in_contact(pos: Tensor, radius: float, margin: float) -> bool:
+    """Whether any two vehicles are within contact range (``_CONTACT_RANGE_K`` softplus widths of touching)."""
+    d = torch.cdist(pos, pos)
+    d.fill_diagonal_(float("inf"))
+    return bool((d < 2.0 * radius + _CONTACT_RANGE_K * margin).any())
+
+
 def multirotor_step(pos: Tensor, vel: Tensor, v_cmd: Tensor, armed: Tensor, *, dt: float, damping: float, max_speed: float,
                     max_accel: float, mass: float, radius: float, contact_force: float, contact_margin: float) -> tuple[Tensor, Tensor, Tensor]:
     """One physics step. ``pos``/``vel``/``v_cmd`` (N, 3) NED m, m/s (``v_cmd`` already limited);
@@ -46,7 +59,9 @@ def multirotor_step(pos: Tensor, vel: Tensor, v_cmd: Tensor, armed: Tensor, *, d
     gravity = torch.tensor([0.0, 0.0, GRAVITY_M_S2], dtype=pos.dtype, device=pos.device)
     # disarmed: motors off -> fall (the ground stops it); grounded & disarmed: nothing
     acc = torch.where(armed[:, None], acc, torch.where(grounded[:, None], torch.zeros_like(acc), gravity.expand_as(acc)))
-    force = acc * mass + physics.contact_forces(pos, radius, True, contact_force=contact_force, contact_margin=contact_margin)
+    force = acc * mass
+    if pos.shape[0] > 1 and _any_in_contact(pos, radius, contact_margin):
+        force = force + physics.contact_forces(pos, radius, True, contact_force=contact_force, contact_margin=contact_margin)
     new_pos, new_vel = physics.integrate(pos, vel, force, mass=mass, damping=damping, dt=dt, max_speed=max_speed)
     below = new_pos[:, 2] > 0.0
     new_pos[:, 2] = torch.clamp(new_pos[:, 2], max=0.0)
