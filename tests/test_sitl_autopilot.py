@@ -578,7 +578,7 @@ def test_standard_telemetry_set_at_the_flavours_default_rates():
         assert px4[k] == pytest.approx(r, rel=0.1, abs=0.15), k
     ap = _rates(Swarm(SitlConfig(n_vehicles=1, autopilot="ardupilot", peer_report_rate_hz=0)))
     assert ap["GLOBAL_POSITION_INT"] == pytest.approx(20, rel=0.05) and ap["VFR_HUD"] == pytest.approx(4, rel=0.1)
-    assert set(ap) == set(want)
+    assert set(ap) == set(want) - {"EXTENDED_SYS_STATE"}  # ArduCopter sends it only when asked
 
 
 def test_request_data_stream_ardupilot_groups_px4_ignores_it_set_message_interval_both():

@@ -28,7 +28,7 @@ __all__ = ["STREAM_NAMES", "POSITION_STREAMS", "STATUS_STREAMS", "default_rates"
 _RATES: dict[str, tuple[float, float]] = {
     "HEARTBEAT": (1.0, 1.0),
     "SYS_STATUS": (5.0, 4.0),
-    "EXTENDED_SYS_STATE": (5.0, 4.0),
+    "EXTENDED_SYS_STATE": (5.0, 0.0),  # ArduCopter sends it only when asked (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE)
     "GLOBAL_POSITION_INT": (50.0, 4.0),
     "LOCAL_POSITION_NED": (30.0, 4.0),
     "ATTITUDE": (100.0, 4.0),
@@ -52,11 +52,11 @@ AP_DATA_STREAMS: dict[int, tuple[str, ...]] = {
     6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
     10: ("ATTITUDE",),  # EXTRA1
     11: ("VFR_HUD",),  # EXTRA2
-    12: ("SYSTEM_TIME", "BATTERY_STATUS", "EXTENDED_SYS_STATE"),  # EXTRA3
+    12: ("SYSTEM_TIME", "BATTERY_STATUS"),  # EXTRA3
 }
 """ArduCopter's REQUEST_DATA_STREAM groups (``GCS_MAVLink_Parameters.cpp``), restricted to the messages
-the SITL sends; MAV_DATA_STREAM_ALL (0) is every group. EXTENDED_SYS_STATE rides with EXTRA3 here
-(ArduCopter sends it with its extended status)."""
+the SITL sends; MAV_DATA_STREAM_ALL (0) is every group. EXTENDED_SYS_STATE is in none (ArduCopter sends
+it only when asked for it by SET_MESSAGE_INTERVAL / REQUEST_MESSAGE)."""
 
 
 def default_rates(px4: bool, telemetry_rate_hz: float | None, status_rate_hz: float | None, heartbeat_rate_hz: float,
@@ -70,7 +70,7 @@ def default_rates(px4: bool, telemetry_rate_hz: float | None, status_rate_hz: fl
         if telemetry_rate_hz is not None:
             out.update(dict.fromkeys(POSITION_STREAMS, telemetry_rate_hz))
         if status_rate_hz is not None:
-            out.update(dict.fromkeys(STATUS_STREAMS, status_rate_hz))
+            out.update({k: status_rate_hz for k in STATUS_STREAMS if out[k] > 0})
         if home_rate_hz is not None:
             out["HOME_POSITION"] = home_rate_hz
     out["HEARTBEAT"] = heartbeat_rate_hz
