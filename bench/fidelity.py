@@ -175,6 +175,15 @@ def _mode_name(px4: bool, custom_mode: int) -> str:
     return mode_name(px4, (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF) if px4 else mode_name(False, custom_mode)
 
 
+def _mode_change(p: Probe, px4: bool, name: str) -> dict:
+    """A mode change's ACK and texts, and the mode the HEARTBEAT shows 1.5 s later."""
+    r = _set_mode(p, px4, name)
+    p.pump(1.5)
+    md = p.mode()
+    r["heartbeat_mode"] = _mode_name(px4, md[0]) if md else None
+    return r
+
+
 def _set_mode(p: Probe, px4: bool, name: str) -> dict:
     from sim.sitl.flavours import AP_MODES, PX4_AUTO_SUB, PX4_MAIN
 
@@ -231,7 +240,7 @@ def _download(p: Probe) -> dict:
     return {"count": cnt.count, "items": items}
 
 
-def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0) -> dict:
+def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0, unrequested_s: float = 3.0) -> dict:
     px4 = flavour == "px4"
     p = Probe(url)
     hb = p.first_hb
@@ -239,7 +248,7 @@ def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0) -> dict:
     rec["heartbeat"] = {"autopilot": hb.autopilot, "type": hb.type, "base_mode": hb.base_mode, "custom_mode": hb.custom_mode,
                         "mode": _mode_name(px4, hb.custom_mode), "system_status": hb.system_status, "mavlink_version": hb.mavlink_version}
     # ---- boot: what comes without asking; GPS fix and home
-    boot = p.rates(listen_s)
+    boot = p.rates(unrequested_s)  # short, so that ArduPilot's pre-fix traffic comes after the request below
     rec["telemetry_unrequested_hz"] = boot
     # ---- what MAVProxy asks for at connect (ArduPilot streams nothing until asked)
     p.conn.mav.request_data_stream_send(p.sysid, 1, mav.MAV_DATA_STREAM_ALL, 4, 1)
@@ -300,19 +309,22 @@ def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0) -> dict:
     rec["commands"] = cmds
     modes = (["AUTO.LOITER", "AUTO.MISSION", "OFFBOARD", "POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "AUTO.RTL", "AUTO.LAND", "AUTO.TAKEOFF", "AUTO.LOITER"] if px4
              else ["GUIDED", "AUTO", "LOITER", "ALT_HOLD", "POSHOLD", "BRAKE", "CIRCLE", "LAND", "RTL", "ACRO", "SMART_RTL", "STABILIZE", "GUIDED"])
-    rec["mode_changes_disarmed"] = {name: _set_mode(p, px4, name) for name in modes}
+    rec["mode_changes_disarmed"] = {name: _mode_change(p, px4, name) for name in modes}
     # ---- mission handshake
     lat0, lon0 = hb_lat(p), hb_lon(p)
     dlat = 20.0 / M_PER_DEG
     dlon = 20.0 / (M_PER_DEG * math.cos(math.radians(lat0)))
     mis: dict[str, Any] = {"fresh": _download(p)}
-    items = [_item(0, 22, alt=5.0), _item(1, 16, lat0 + dlat, lon0, 5.0), _item(2, 16, lat0 + dlat, lon0 + dlon, 5.0), _item(3, 20)]
+    # the items as QGC writes them (RTL in the MISSION frame: PX4 takes it in no other)
+    items = [_item(0, 22, alt=5.0), _item(1, 16, lat0 + dlat, lon0, 5.0), _item(2, 16, lat0 + dlat, lon0 + dlon, 5.0), _item(3, 20, frame=2)]
     if not px4:
-        items = [_item(0, 16, lat0, lon0, 0.0, frame=0)] + [_item(k + 1, it.command, it.x * 1e-7, it.y * 1e-7, it.z) for k, it in enumerate(items)]
+        items = [_item(0, 16, lat0, lon0, 0.0, frame=0)] + [_item(k + 1, it.command, it.x * 1e-7, it.y * 1e-7, it.z, it.frame) for k, it in enumerate(items)]
     mis["upload"] = _upload(p, items)
     mis["download"] = _download(p)
     bad = list(items[:-1]) + [_item(len(items) - 1, 31000, frame=2)]
     mis["upload_unsupported_command"] = _upload(p, bad)
+    rtl3 = list(items[:-1]) + [_item(len(items) - 1, 20, frame=3)]
+    mis["upload_rtl_in_global_frame"] = _upload(p, rtl3)
     # an upload nobody answers: how often the vehicle asks again, and what ends it
     p.conn.mav.mission_count_send(p.sysid, 1, 3, 0)
     t_start = p.now()
@@ -368,8 +380,25 @@ def _climb(p: Probe, alt: float, timeout_s: float = 40.0) -> bool:
     return p.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.relative_alt > (alt - 0.4) * 1000, timeout_s) is not None
 
 
+def _timeline(p: Probe, px4: bool, since: float) -> list[str]:
+    """Mode / armed changes (from HEARTBEATs) since ``since``, with the altitude then."""
+    out, last, alt = [], None, 0.0
+    for t, m in p.log:
+        if t < since:
+            continue
+        if m.get_type() == "GLOBAL_POSITION_INT":
+            alt = m.relative_alt * 1e-3
+        elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+            cur = (_mode_name(px4, m.custom_mode), bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED))
+            if cur != last:
+                out.append(f"{t - since:.1f}s {cur[0]} {'armed' if cur[1] else 'disarmed'} {alt:.1f}m")
+                last = cur
+    return out
+
+
 def _fly(p: Probe, px4: bool, items: list[Any]) -> dict:
     fl: dict[str, Any] = {}
+    t_fly = p.now()
     if px4:  # PX4's default RTL climbs to 60 m: shorter for the run (same on both sides)
         p.conn.mav.param_set_send(p.sysid, 1, b"RTL_RETURN_ALT", 15.0, mav.MAV_PARAM_TYPE_REAL32)
         p.pump(1.0)
@@ -442,6 +471,7 @@ def _fly(p: Probe, px4: bool, items: list[Any]) -> dict:
     # a mission in AUTO / AUTO.MISSION
     up = _upload(p, items)
     fl["mission_upload"] = up["ack"]
+    t_start_mission = p.now()
     if px4:
         _set_mode(p, px4, "AUTO.LOITER")
         a2 = _arm(p, px4)
@@ -452,17 +482,15 @@ def _fly(p: Probe, px4: bool, items: list[Any]) -> dict:
         _climb(p, 5.0)
         fl["mission_start"] = _set_mode(p, px4, "AUTO")
     t0 = p.now()
-    reached: list[int] = []
     end = time.monotonic() + 200.0
     disarmed = False
     while time.monotonic() < end and not disarmed:
         for m in p.pump(0.5):
-            if m.get_type() == "MISSION_ITEM_REACHED":
-                reached.append(m.seq)
             if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and p.now() - t0 > 5:
                 disarmed = True
-    fl["mission_items_reached"] = reached
+    fl["mission_items_reached"] = [m.seq for t, m in p.log if t >= t_start_mission and m.get_type() == "MISSION_ITEM_REACHED"]
     fl["mission_mode_at_end"] = _mode_name(px4, p.mode()[0]) if p.mode() else None
+    fl["timeline"] = _timeline(p, px4, t_fly)
     return fl
 
 

@@ -64,7 +64,7 @@ class Gcs:
             ack = [x for x in out if x.get_type() == "MISSION_ACK"]
             if ack:
                 return ack[0].type
-            req = [x for x in out if x.get_type() == "MISSION_REQUEST_INT"]
+            req = [x for x in out if x.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")]  # ArduPilot asks with MISSION_REQUEST
             assert req, out
             out = self.send(items[req[0].seq].to_msg((self.i + 1, 1), True, 0))
         raise AssertionError("upload did not end")
@@ -101,7 +101,7 @@ def texts(replies) -> list[str]:
         else:
             out.append(r.text)
         last_id = r.id
-    return out
+    return [t.rstrip("\t") for t in out]  # PX4's texts end in a tab (checked in test_px4_texts_end_in_a_tab)
 
 
 def latlon(cfg: SitlConfig, n: float, e: float) -> tuple[int, int]:
@@ -109,7 +109,10 @@ def latlon(cfg: SitlConfig, n: float, e: float) -> tuple[int, int]:
     return int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7))
 
 
-def item(seq: int, command: int, x: int = 0, y: int = 0, z: float = 0.0, frame: int = 3, p1: float = 0.0, p2: float = 0.0) -> MissionItem:
+def item(seq: int, command: int, x: int = 0, y: int = 0, z: float = 0.0, frame: int | None = None, p1: float = 0.0, p2: float = 0.0) -> MissionItem:
+    """A mission item as QGC writes it: position items in GLOBAL_RELATIVE_ALT (3), RTL and DO items in MISSION (2)."""
+    if frame is None:
+        frame = 3 if command in (16, 17, 19, 21, 22) else 2
     return MissionItem(seq, frame, command, 0, 1, p1, p2, 0.0, 0.0, x, y, z)
 
 
@@ -148,14 +151,22 @@ def test_upload_download_round_trip_and_clear(ap):
     got = g.download()
     assert [x.command for x in got] == [it.command for it in its]
     for x, it in zip(got[1:] if ap == "ardupilot" else got, its[1:] if ap == "ardupilot" else its):
-        assert (x.x, x.y, x.z, x.frame) == (it.x, it.y, it.z, it.frame)
+        if ap == "ardupilot" and it.command == 20:  # ArduPilot keeps no location for RTL: frame 0 (measured)
+            assert (x.x, x.y, x.z, x.frame) == (0, 0, 0.0, 0)
+            continue
+        frame = {0: 5, 3: 6}.get(it.frame, it.frame) if ap == "px4" else it.frame  # PX4 answers REQUEST_INT with _INT frames (measured)
+        assert (x.x, x.y, x.z, x.frame) == (it.x, it.y, it.z, frame)
     # legacy float MISSION_REQUEST -> MISSION_ITEM with degrees
     legacy = [x for x in g.send(m.MAVLink_mission_request_message(1, 1, 2, 0)) if x.get_type() == "MISSION_ITEM"][0]
     assert legacy.x == pytest.approx(its[2].x * 1e-7, abs=1e-6)
-    # clear: PX4 empty, ArduPilot back to home only
+    # clear: empty on both (ArduCopter too reports 0 items until home is written again, at the next arming)
     out = g.send(m.MAVLink_mission_clear_all_message(1, 1, 0))
     assert [x.type for x in out if x.get_type() == "MISSION_ACK"] == [m.MAV_MISSION_ACCEPTED]
-    assert len(g.download()) == (0 if ap == "px4" else 1)
+    assert len(g.download()) == 0
+    if ap == "ardupilot":
+        g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
+        g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert [(x.seq, x.command) for x in g.download()] == [(0, 16)]
 
 
 @pytest.mark.parametrize("ap", ["px4", "ardupilot"])
@@ -184,7 +195,8 @@ def test_upload_errors_are_refused_with_a_result_and_a_reason(ap):
         n_before = len(g.texts())
         assert bad(it) == result, (it, why)
         said = g.texts()[n_before:]
-        assert said and why in said[-1] and said[-1].startswith("Mission upload rejected"), said
+        prefix = "IGN MISSION_ITEM: Invalid item" if ap == "px4" else "Mission upload rejected"  # PX4's wording, with the reason
+        assert said and why in said[-1] and said[-1].startswith(prefix), said
     assert len(g.download()) == (0 if ap == "px4" else 1)  # nothing was stored
     # too many items
     out = g.send(m.MAVLink_mission_count_message(1, 1, 10_000, 0))
@@ -200,25 +212,30 @@ def test_upload_sequence_partner_and_timeouts():
         g = Gcs(swarm(ap))
         other = Gcs(g.sw, src=(254, 1))
         its = square(g.sw.cfg, home_item=ap == "ardupilot")
+        # ArduCopter 4.7 asks with the legacy MISSION_REQUEST; PX4 too at boot, and with MISSION_REQUEST_INT once the GCS
+        # has sent MISSION_ITEM_INT (its _int_mode follows the GCS)
+        req_types = ("MISSION_REQUEST", "MISSION_REQUEST_INT")
         out = g.send(m.MAVLink_mission_count_message(1, 1, len(its), 0))
-        assert [x.seq for x in out if x.get_type() == "MISSION_REQUEST_INT"] == [0]
+        assert [x.get_type() for x in out if x.get_type() in req_types] == ["MISSION_REQUEST"] and [x.seq for x in out if x.get_type() in req_types] == [0]
         # a second GCS cannot upload meanwhile
         out2 = other.send(m.MAVLink_mission_count_message(1, 1, 2, 0))
         assert [x.type for x in out2 if x.get_type() == "MISSION_ACK"] == [m.MAV_MISSION_DENIED]
-        g.send(its[0].to_msg((1, 1), True, 0))
+        out = g.send(its[0].to_msg((1, 1), True, 0))
+        assert [x.get_type() for x in out if x.get_type() in req_types] == (["MISSION_REQUEST_INT"] if ap == "px4" else ["MISSION_REQUEST"])
+        req_type = "MISSION_REQUEST_INT" if ap == "px4" else "MISSION_REQUEST"
         # an item out of order: PX4 asks again for the one it wants, ArduPilot says INVALID_SEQUENCE
         out = g.send(its[3].to_msg((1, 1), True, 0))
         if ap == "px4":
-            assert [x.seq for x in out if x.get_type() == "MISSION_REQUEST_INT"] == [1]
+            assert [x.seq for x in out if x.get_type() == req_type] == [1]
         else:
             assert [x.type for x in out if x.get_type() == "MISSION_ACK"] == [m.MAV_MISSION_INVALID_SEQUENCE]
         # silence: the vehicle asks again after the retry time, gives up after the protocol timeout
         retry, timeout = (0.25, 5.0) if ap == "px4" else (1.0, 8.0)
-        reqs = [(round(g.t, 2), x.seq) for x in g.run(timeout + 1.0) if x.get_type() == "MISSION_REQUEST_INT"]
+        reqs = [(round(g.t, 2), x.seq) for x in g.run(timeout + 1.0) if x.get_type() == req_type]
         assert reqs and all(s == 1 for _, s in reqs)
         assert len(reqs) == pytest.approx(timeout / retry, abs=2)
         assert g.v.mission.upload is None and g.v.mission.counters["timeouts"] == 1
-        assert ("Operation timeout" if ap == "px4" else "Mission upload timed out") in g.texts()
+        assert ("Operation timeout" if ap == "px4" else "Mission upload timeout") in g.texts()
         if ap == "ardupilot":
             assert any(x.get_type() == "MISSION_ACK" and x.type == m.MAV_MISSION_OPERATION_CANCELLED for _, x in g.log)
         # a retried request answered twice does not break the upload
@@ -240,14 +257,29 @@ def test_set_current_valid_and_invalid(ap):
 # ---- AUTO flies the mission ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("ap", ["px4", "ardupilot"])
-def test_auto_is_refused_without_a_mission(ap):
-    g = Gcs(swarm(ap))
-    out = g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 4) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3)
-    assert ack(out) == (m.MAV_RESULT_TEMPORARILY_REJECTED if ap == "px4" else m.MAV_RESULT_FAILED)
-    assert texts(out) == (["Mission start denied! No valid mission"] if ap == "px4" else ["Mode change to AUTO failed: no mission"])
-    assert ack(g.cmd(m.MAV_CMD_MISSION_START)) != m.MAV_RESULT_ACCEPTED
-    assert not g.v.in_auto
+def test_auto_is_refused_without_a_mission():
+    """Measured on both: disarmed, either takes AUTO / AUTO.MISSION without a mission (they check when arming);
+    armed, PX4 refuses it ("Switching to Mission is currently not available", MISSION_START "Mission start denied!
+    No valid mission") and ArduCopter too ("Mode change to AUTO failed: init failed")."""
+    g = Gcs(swarm("px4"))
+    assert ack(g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 4)) == m.MAV_RESULT_ACCEPTED and g.v.in_auto
+    out = g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack(out) == m.MAV_RESULT_TEMPORARILY_REJECTED and texts(out) == ["Arming denied: Resolve system health failures first"]
+    out = g.cmd(m.MAV_CMD_MISSION_START)
+    assert ack(out) == m.MAV_RESULT_DENIED and texts(out) == ["Mission start denied! No valid mission"]
+    g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 3)
+    g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    out = g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 4)
+    assert ack(out) == m.MAV_RESULT_TEMPORARILY_REJECTED and texts(out) == ["Switching to Mission is currently not available"]
+    assert g.v.custom_mode == px4_custom_mode(4, 3)
+    a = Gcs(swarm("ardupilot"))
+    assert ack(a.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3)) == m.MAV_RESULT_ACCEPTED and a.v.in_auto
+    assert ack(a.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_FAILED  # AUTO is not armable
+    a.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
+    assert ack(a.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_ACCEPTED
+    for out in (a.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3), a.cmd(m.MAV_CMD_MISSION_START)):
+        assert ack(out) == m.MAV_RESULT_FAILED and texts(out) == ["Mode change to AUTO failed: init failed"]
+    assert a.v.custom_mode == 4
 
 
 def _reached(g: Gcs) -> list[int]:
@@ -346,7 +378,8 @@ def test_do_reposition_flies_there_and_holds(ap):
         g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 5)  # LOITER: without the CHANGE_MODE flag it is refused
         out = g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 0, 0, 8.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
         assert ack(out) == m.MAV_RESULT_FAILED and texts(out)
-    out = g.cmd(m.MAV_CMD_DO_REPOSITION, -1, m.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, 0, 0, 8.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
+    z = 8.0 if ap == "ardupilot" else cfg.home_alt_m + 8.0  # PX4 reads the altitude as AMSL whatever the frame (measured)
+    out = g.cmd(m.MAV_CMD_DO_REPOSITION, -1, m.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, 0, 0, z, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
     assert ack(out) == m.MAV_RESULT_ACCEPTED
     assert g.v.custom_mode == (px4_custom_mode(4, 3) if ap == "px4" else 4)  # Hold / GUIDED
     g.run(25.0)
@@ -354,10 +387,17 @@ def test_do_reposition_flies_there_and_holds(ap):
     # absurd targets are refused with a reason
     out = g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, 8.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat + 900_000_000, y=lon)
     assert ack(out) != m.MAV_RESULT_ACCEPTED and texts(out)
-    # disarmed: refused
+    if ap == "px4":  # "8 m" in GLOBAL_RELATIVE_ALT_INT is 8 m AMSL to PX4: below the ground, so it lands there and disarms
+        out = g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, 8.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
+        assert ack(out) == m.MAV_RESULT_ACCEPTED
+        g.run(30.0, until=lambda: not g.v.armed)
+        assert not g.v.armed and abs(float(g.sw.pos[0, 2])) < 0.05 and "Disarmed by landing" in g.texts()
+    # disarmed: both accept it (measured), switching to Hold / GUIDED, and nothing flies
     g2 = Gcs(swarm(ap))
-    out = g2.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, 8.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
-    assert ack(out) != m.MAV_RESULT_ACCEPTED and texts(out)
+    out = g2.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, z, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
+    assert ack(out) == m.MAV_RESULT_ACCEPTED and g2.v.custom_mode == (px4_custom_mode(4, 3) if ap == "px4" else 4)
+    g2.run(1.0)
+    assert float(g2.sw.pos[0, 2]) == 0.0
 
 
 def test_ardupilot_guided_mission_item_current_2_and_3():
@@ -418,15 +458,15 @@ def test_ardupilot_rtl_climbs_to_rtl_alt_loiters_lands_stays_in_rtl_and_disarms(
 def test_px4_rtl_climbs_to_the_return_altitude_stays_in_return_disarms_after_com_disarm_land():
     g = _airborne("px4", alt=4.0, params={"RTL_RETURN_ALT": 20.0, "MPC_Z_VEL_MAX_UP": 5.0})
     lat, lon = latlon(g.sw.cfg, 30.0, 10.0)
-    g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, 4.0, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
+    g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, g.sw.cfg.home_alt_m + 4.0, frame=m.MAV_FRAME_GLOBAL_INT, x=lat, y=lon)
     g.run(15.0)
     assert ack(g.cmd(m.MAV_CMD_NAV_RETURN_TO_LAUNCH)) == m.MAV_RESULT_ACCEPTED
     top, changes = _rtl_profile(g, 150.0)
     assert top == pytest.approx(20.0, abs=0.35)  # RTL_RETURN_ALT (farther than RTL_MIN_DIST: no cone)
     assert [c[1] for c in changes] == [px4_custom_mode(4, 5)] * len(changes)  # AUTO.RTL all the way, not AUTO.LAND
     log = g.log
-    t_land = next(t for t, x in log if x.get_type() == "STATUSTEXT" and x.text == "Landing detected")
-    t_disarm = next(t for t, x in log if x.get_type() == "STATUSTEXT" and x.text == "Disarmed by landing")
+    t_land = next(t for t, x in log if x.get_type() == "STATUSTEXT" and x.text == "Landing detected\t")
+    t_disarm = next(t for t, x in log if x.get_type() == "STATUSTEXT" and x.text == "Disarmed by landing\t")
     assert t_disarm - t_land == pytest.approx(2.0, abs=0.05)  # COM_DISARM_LAND
 
 
@@ -468,20 +508,20 @@ def test_ardupilot_loiter_without_rc_descends_and_circle_flies_the_circle():
 def test_every_refused_command_says_why(ap):
     g = Gcs(swarm(ap))
     refused = [
-        g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5),  # disarmed
         g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 3),  # bad param
         g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 99, 0),  # unknown mode
         g.cmd(m.MAV_CMD_DO_SET_MODE, 0, 4, 0),  # no custom mode flag
-        g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 1),  # offboard without setpoints / ACRO
-        g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3, 0) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 21),  # POSCTL without RC / SMART_RTL
         g.cmd(m.MAV_CMD_DO_CHANGE_SPEED, 7, 2),
         g.cmd(m.MAV_CMD_DO_CHANGE_SPEED, 1, NAN),
         g.cmd(m.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000),
         g.cmd(m.MAV_CMD_REQUEST_MESSAGE, NAN),
         g.cmd(m.MAV_CMD_DO_FLIGHTTERMINATION, 1),
         g.cmd(m.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 95.0, 0, 0),
-        g.cmd(m.MAV_CMD_MISSION_START, 0, 0),
+        g.cmd(m.MAV_CMD_MISSION_START, 0, 0) if ap == "px4" else g.cmd(m.MAV_CMD_MISSION_START, 1, 0),  # ArduCopter: first item not supported
     ]
+    if ap == "ardupilot":
+        refused += [g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5),  # disarmed (PX4 takes it disarmed: Takeoff mode)
+                    g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 1), g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 21)]  # ACRO, SMART_RTL: not flown by the SITL
     g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 3) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
     g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5 if ap == "ardupilot" else g.sw.cfg.home_alt_m + 5)
@@ -489,17 +529,20 @@ def test_every_refused_command_says_why(ap):
     refused.append(g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 0))  # disarm in the air
     if ap == "ardupilot":
         refused.append(g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5))  # already flying
+    else:  # armed, PX4 checks modes: offboard without setpoints, POSCTL without RC
+        refused += [g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 6, 0), g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3, 0)]
     for out in refused:
         assert ack(out) != m.MAV_RESULT_ACCEPTED, out
         said = texts(out)
         assert said and all(said), out
     assert g.v.counters["commands_denied"] == len(refused)
     if ap == "px4":
-        assert texts(refused[4]) == ["Switching to Offboard is currently not available"]
-        assert texts(refused[5]) == ["Switching to Position is currently not available"]
-        assert texts(refused[-1]) == ["Disarming denied: not landed"]
+        assert texts(refused[-2]) == ["Switching to Offboard is currently not available"]
+        assert texts(refused[-1]) == ["Switching to Position is currently not available"]
+        assert texts(refused[-3]) == ["Disarming denied: not landed"]
+        assert texts(refused[0]) == ["Unsupported ARM_DISARM param: 3.000"]
     else:
-        assert texts(refused[4]) == ["Mode change to ACRO failed: not supported by this SITL"]
+        assert texts(refused[-4]) == ["Mode change to ACRO failed: not supported by this SITL"]
 
 
 # ---- parameters ------------------------------------------------------------------------------------------
@@ -572,7 +615,7 @@ def _rates(sw: Swarm, seconds: float = 10.0) -> dict[str, float]:
 def test_standard_telemetry_set_at_the_flavours_default_rates():
     px4 = _rates(Swarm(SitlConfig(n_vehicles=1, telemetry_rate_hz=None, peer_report_rate_hz=0)))
     want = {"HEARTBEAT": 1, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50, "LOCAL_POSITION_NED": 30, "ATTITUDE": 50,
-            "HOME_POSITION": 0.5, "VFR_HUD": 10, "GPS_RAW_INT": 10, "BATTERY_STATUS": 0.5, "SYSTEM_TIME": 1, "MISSION_CURRENT": 1}
+            "HOME_POSITION": 0.5, "VFR_HUD": 10, "GPS_RAW_INT": 8, "BATTERY_STATUS": 0.5, "SYSTEM_TIME": 1, "MISSION_CURRENT": 1}
     assert set(px4) == set(want)
     for k, r in want.items():  # ATTITUDE 100 Hz is capped at one per 50 Hz tick
         assert px4[k] == pytest.approx(r, rel=0.1, abs=0.15), k
@@ -618,7 +661,8 @@ def test_sys_status_health_bits_and_the_geofence_bit():
 
 
 def test_ardupilot_realism_zero_positions_before_fix_nan_q_home_at_fix_arming_refused():
-    cfg = SitlConfig(n_vehicles=1, autopilot="ardupilot", realism=Realism(gps_fix_delay_s=3.0, zero_position_before_fix=True, arming_delay_s=2.0, home_q_nan=True))
+    cfg = SitlConfig(n_vehicles=1, autopilot="ardupilot", realism=Realism(gps_fix_delay_s=3.0, zero_position_before_fix=True, home_delay_s=0.5,
+                                                                            arming_delay_s=2.0, home_q_nan=True))
     sw = Swarm(cfg)
     g = Gcs(sw)
     early = g.run(2.9)
@@ -628,23 +672,29 @@ def test_ardupilot_realism_zero_positions_before_fix_nan_q_home_at_fix_arming_re
     assert all(x.fix_type == 1 for x in early if x.get_type() == "GPS_RAW_INT")
     g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 0)
     out = g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    assert ack(out) == m.MAV_RESULT_FAILED and texts(out) == ["Arm: Need Position Estimate"]
-    later = g.run(1.0)
-    home = [x for x in later if x.get_type() == "HOME_POSITION"]
-    assert home and all(math.isnan(q) for q in home[0].q) and home[0].latitude == round(cfg.home_lat_deg * 1e7)
+    assert ack(out) == m.MAV_RESULT_FAILED and texts(out) == ["Arm: AHRS: waiting for home"]
+    later = g.run(1.0)  # fix at 3.0 s, home (the EKF origin) at 3.5 s
+    home = [(t, x) for t, x in g.log if x.get_type() == "HOME_POSITION"]
+    assert home and home[0][0] >= 3.5 and all(math.isnan(q) for q in home[0][1].q) and home[0][1].latitude == round(cfg.home_lat_deg * 1e7)
     assert [x for x in later if x.get_type() == "GLOBAL_POSITION_INT"][-1].lat == round(cfg.home_lat_deg * 1e7)
-    assert ack(g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_FAILED  # EKF still settling (arming_delay_s)
-    g.run(2.1)
+    assert not [x for x in later if x.get_type() == "LOCAL_POSITION_NED"]  # not before the EKF uses the GPS
+    out = g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack(out) == m.MAV_RESULT_FAILED and texts(out) == ["Arm: Need Position Estimate"]  # EKF still settling (arming_delay_s)
+    g.run(1.3)
     assert ack(g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == m.MAV_RESULT_ACCEPTED
+    assert [x for x in g.run(0.5) if x.get_type() == "LOCAL_POSITION_NED"]
 
 
-def test_px4_realism_no_position_before_fix_and_home_moves_at_arming():
-    sw = Swarm(SitlConfig(n_vehicles=1, realism=Realism(gps_fix_delay_s=1.0, home_at_arming=True)))
+@pytest.mark.parametrize("ap", ["px4", "ardupilot"])
+def test_no_position_before_fix_and_home_moves_to_where_it_arms(ap):
+    sw = Swarm(SitlConfig(n_vehicles=1, autopilot=ap, realism=Realism(gps_fix_delay_s=1.0)))
     g = Gcs(sw)
-    assert not [x for x in g.run(0.9) if x.get_type() == "GLOBAL_POSITION_INT"]  # PX4: none before a fix
+    assert not [x for x in g.run(0.9) if x.get_type() == "GLOBAL_POSITION_INT"]  # none before a fix (without zero_position_before_fix)
     g.run(0.5)
+    if ap == "ardupilot":
+        g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
     g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    g.cmd(m.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)
+    g.cmd(m.MAV_CMD_NAV_TAKEOFF, *([NAN] * 7 if ap == "px4" else [0, 0, 0, 0, 0, 0, 2.5]))
     g.run(4.0)
     lat, lon = latlon(sw.cfg, 12.0, 5.0)
     g.cmd(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, 0, 0, 2.5, frame=m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=lat, y=lon)
@@ -652,18 +702,20 @@ def test_px4_realism_no_position_before_fix_and_home_moves_at_arming():
     g.cmd(m.MAV_CMD_NAV_LAND)
     g.run(15.0, until=lambda: not g.v.armed)
     assert not g.v.armed
-    out = g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # PX4 does not arm in Land mode
-    assert ack(out) == m.MAV_RESULT_DENIED and texts(out) == ["Arming denied: not armable in Land mode"]
-    g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 3)
+    out = g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # neither arms in its Land mode
+    assert ack(out) != m.MAV_RESULT_ACCEPTED and texts(out) == (["Arming denied: not armable in Land mode"] if ap == "px4" else ["Arm: LAND mode not armable"])
+    g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 3) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
     q = [x for x in g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1) if x.get_type() == "HOME_POSITION"][0]
     assert list(q.q) == [1.0, 0.0, 0.0, 0.0]
-    assert (q.latitude, q.longitude) == pytest.approx((lat, lon), abs=60)  # home moved to where it armed again
+    assert (q.latitude, q.longitude) == pytest.approx((lat, lon), abs=60)  # home moved to where it armed again (both autopilots)
+    if ap == "ardupilot":  # and ArduPilot's mission item 0 is that home
+        assert (g.download()[0].x, g.download()[0].y) == (q.latitude, q.longitude)
 
 
 def test_realism_presets_and_parsing():
-    assert parse_realism("real", "ardupilot").zero_position_before_fix and parse_realism("real", "px4").home_at_arming
+    assert parse_realism("real", "ardupilot").zero_position_before_fix and parse_realism("real", "px4").arming_delay_s == 1.5
     r = parse_realism("px4,gps_fix_delay_s=4,home_q_nan=true", "px4")
-    assert (r.home_at_arming, r.gps_fix_delay_s, r.home_q_nan) == (True, 4.0, True)
+    assert (r.arming_delay_s, r.gps_fix_delay_s, r.home_q_nan) == (1.5, 4.0, True)
     for bad, why in (("nope", "unknown preset"), ("gps_fix_delay_s=x", "number"), ("wat=1", "unknown field"), ("gps_fix_delay_s=-1", "seconds")):
         with pytest.raises(ValueError, match=why):
             parse_realism(bad, "px4")
@@ -715,3 +767,11 @@ def test_contact_forces_are_skipped_only_out_of_contact_range():
     close[1, 1] = 0.5  # in contact: pushed apart
     p3, v3, _ = multirotor_step(close, vel, vel, armed, **kw)
     assert v3[1, 1] > v1[1, 1] + 0.1 and v3[0, 1] < -0.1
+
+
+def test_px4_texts_end_in_a_tab_ardupilot_texts_do_not():
+    """PX4 sends its mavlink_log texts with the events interface's trailing tab (REAL_SITL.md), chunked past 50."""
+    px, ap = Gcs(swarm("px4")), Gcs(swarm("ardupilot"))
+    raw_px = [x.text for x in px.cmd(m.MAV_CMD_MISSION_START) if x.get_type() == "STATUSTEXT"]
+    raw_ap = [x.text for x in ap.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) if x.get_type() == "STATUSTEXT"]
+    assert raw_px == ["Mission start denied! No valid mission\t"] and raw_ap == ["Takeoff: Vehicle not armed"]

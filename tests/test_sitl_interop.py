@@ -163,11 +163,12 @@ def test_mavproxy_ardupilot_params_guided_takeoff_rtl(tmp_path):
     assert "AP: Arming motors" in out and "AP: Disarming motors" in out
 
 
-def _square_waypoints(path, home_line: bool = True) -> None:
+def _square_waypoints(path, rtl_frame: int = 3) -> None:
+    """A .waypoints square; MAVProxy-style files carry RTL in frame 3, which PX4 refuses (it takes RTL only in frame 2)."""
     (n1, e1), (n2, e2) = _latlon(20, 0), _latlon(20, 20)
     rows = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{LAT0:.7f}\t{LON0:.7f}\t{HOME.home_alt_m:.1f}\t1",
             "1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t5\t1", f"2\t0\t3\t16\t0\t0\t0\t0\t{n1:.7f}\t{e1:.7f}\t5\t1",
-            f"3\t0\t3\t16\t0\t0\t0\t0\t{n2:.7f}\t{e2:.7f}\t5\t1", "4\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1"]
+            f"3\t0\t3\t16\t0\t0\t0\t0\t{n2:.7f}\t{e2:.7f}\t5\t1", f"4\t0\t{rtl_frame}\t20\t0\t0\t0\t0\t0\t0\t0\t1"]
     path.write_text("\n".join(rows) + "\n")
 
 
@@ -182,7 +183,7 @@ def test_mavproxy_ardupilot_wp_load_and_auto_flies_the_mission(tmp_path):
         try:
             mp.expect(r"Received \d+ parameters", 60, since_mark=False)
             mp.cmd(f"wp load {wp}", r"MISSION_ACK: TYPE_MISSION: ACCEPTED")
-            mp.cmd("wp list", r"20 3 0\.0+ 0\.0+")
+            mp.cmd("wp list", r"20 0 0\.0+ 0\.0+")  # ArduPilot keeps no location for RTL: frame 0 (measured)
             mp.cmd("mode guided", r"Mode GUIDED")
             mp.cmd("arm throttle", r"ARMED")
             mp.cmd("takeoff 5", r"NAV_TAKEOFF: ACCEPTED")
@@ -201,21 +202,24 @@ def test_mavproxy_ardupilot_wp_load_and_auto_flies_the_mission(tmp_path):
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed")
 def test_mavproxy_px4_wp_load_mission_reposition_rtl(tmp_path):
     """MAVProxy 1.8.75's ``mode NAME`` fails on PX4 (pymavlink's px4_map values are tuples), so the mode goes
-    as ``long DO_SET_MODE``, as a user has to with a real PX4."""
-    wp = tmp_path / "square.waypoints"
-    _square_waypoints(wp)
+    as ``long DO_SET_MODE``, as a user has to with a real PX4; PX4 refuses the RTL item in frame 3 (measured),
+    so the file has it in frame 2; and PX4 reads ``guided``'s altitude as AMSL (measured)."""
+    bad, wp = tmp_path / "rtl3.waypoints", tmp_path / "square.waypoints"
+    _square_waypoints(bad)
+    _square_waypoints(wp, rtl_frame=2)
     cfg, master = _px4_sitl(speedup=3.0, params={"RTL_RETURN_ALT": 10.0})
     with SitlThread(cfg) as sitl:
         mp = MavProxy(master, cwd=str(tmp_path))
         try:
             mp.expect(r"Received \d+ parameters", 60, since_mark=False)
             mp.cmd("param show MAV_SYS_ID", r"MAV_SYS_ID\s+1\b")  # INT32, bytewise: MAVProxy decodes it
+            mp.cmd(f"wp load {bad}", r"MISSION_ACK: TYPE_MISSION: UNSUPPORTED")
             mp.cmd(f"wp load {wp}", r"MISSION_ACK: TYPE_MISSION: ACCEPTED")
             mp.cmd("arm throttle", r"ARMED")
             mp.cmd("long DO_SET_MODE 1 4 4", r"Mode MISSION")
             _poll(lambda: _state(sitl), lambda st: st[0] == "AUTO.RTL", 90, "the mission's RTL item")
             lat, lon = _latlon(-10, 8)
-            mp.cmd(f"guided {lat:.7f} {lon:.7f} 6", r"DO_REPOSITION: ACCEPTED")
+            mp.cmd(f"guided {lat:.7f} {lon:.7f} {HOME.home_alt_m + 6:.1f}", r"DO_REPOSITION: ACCEPTED")
             _poll(lambda: _state(sitl)[2], lambda p: math.hypot(p[0] + 10, p[1] - 8) < 0.5 and abs(p[2] + 6) < 0.5, 60, "the reposition target")
             mp.cmd("long NAV_RETURN_TO_LAUNCH", r"NAV_RETURN_TO_LAUNCH: ACCEPTED")
             _poll(lambda: _state(sitl), lambda st: not st[1], 120, "RTL landing and disarming")

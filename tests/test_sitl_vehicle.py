@@ -148,7 +148,7 @@ def test_land_disarms_and_disarm_in_air_denied():
             if msg.get_type() == "EXTENDED_SYS_STATE":
                 states.append(msg.landed_state)
             elif msg.get_type() == "STATUSTEXT":
-                texts.append(msg.text)
+                texts.append(msg.text.rstrip("\t"))
         if touchdown is None and float(sw.pos[0, 2]) == 0.0:
             touchdown = t
         if disarmed is None and not sw.vehicles[0].armed:

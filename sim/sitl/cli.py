@@ -143,7 +143,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Seed of the simulator's generator (noise, attacks) and of a .toml scenario's drawn landmarks."),
         max_distance: float = typer.Option(5000.0, "--max-distance", help="Metres from home: farther mission landmarks are an error, farther setpoint targets are dropped."),
         duration: Optional[float] = typer.Option(None, "--duration", help="Stop after this many wall seconds (default: until Ctrl-C)."),
-        realism: str = typer.Option("", "--realism", help="Real-autopilot quirks: real (the flavour's), px4, ardupilot, and/or key=value (gps_fix_delay_s=9.5, zero_position_before_fix=true, arming_delay_s, home_q_nan, home_at_arming, streams_on_request)."),
+        realism: str = typer.Option("", "--realism", help="Real-autopilot quirks: real (the flavour's), px4, ardupilot, and/or key=value (gps_fix_delay_s=10.4, zero_position_before_fix=true, home_delay_s, arming_delay_s, home_q_nan, streams_on_request)."),
         link_fault: list[str] = typer.Option([], "--link-fault", help="Link faults, repeatable: loss=PCT,latency=MS,jitter=MS,dup=PCT,reorder=PCT,outage=START+DUR,dir=tx|rx|both,vehicles=2;4-5,seed=N (simulated time)."),
         param: list[str] = typer.Option([], "--param", help="Initial autopilot parameter NAME=VALUE, repeatable (e.g. RTL_RETURN_ALT=15)."),
         autopilot_rates: bool = typer.Option(False, "--autopilot-rates", help="Position streams at the flavour's own default rates instead of --telemetry-rate."),

@@ -90,8 +90,9 @@ _CRIT, _WARN, _INFO = 2, 4, 6
 _DENIALS: dict[str, tuple[tuple[int, str, int], tuple[int, str, int]]] = {
     "arm_flying": ((_DENIED, "Arming denied: already flying", _CRIT), (_FAILED, "Arm: Vehicle is flying", _CRIT)),
     "arm_mode": ((_DENIED, "Arming denied: not armable in {mode} mode", _CRIT), (_FAILED, "Arm: {mode} mode not armable", _CRIT)),
-    "arm_no_fix": ((_DENIED, "Arming denied: Resolve system health failures first", _CRIT), (_FAILED, "Arm: Need Position Estimate", _CRIT)),
-    "arm_param": ((_DENIED, "Unsupported ARM_DISARM param: {value}", _CRIT), (_UNSUP, "Arm: unsupported ARM_DISARM param {value}", _CRIT)),
+    "arm_no_fix": ((_TEMP, "Arming denied: Resolve system health failures first", _CRIT), (_FAILED, "Arm: Need Position Estimate", _CRIT)),
+    "arm_no_home": ((_TEMP, "Arming denied: Resolve system health failures first", _CRIT), (_FAILED, "Arm: AHRS: waiting for home", _CRIT)),
+    "arm_param": ((_DENIED, "Unsupported ARM_DISARM param: {value:.3f}", _CRIT), (_UNSUP, "Arm: unsupported ARM_DISARM param {value:g}", _CRIT)),
     "disarm_flying": ((_DENIED, "Disarming denied: not landed", _CRIT), (_FAILED, "Disarm: Vehicle is flying", _CRIT)),
     "takeoff_disarmed": ((_DENIED, "Takeoff denied: disarmed", _CRIT), (_FAILED, "Takeoff: Vehicle not armed", _WARN)),
     "takeoff_mode": ((_DENIED, "Takeoff denied: mode {mode}", _CRIT), (_FAILED, "Takeoff: not supported in {mode}", _WARN)),
@@ -99,7 +100,8 @@ _DENIALS: dict[str, tuple[tuple[int, str, int], tuple[int, str, int]]] = {
     "takeoff_alt": ((_DENIED, "Takeoff denied: altitude {alt} m out of range", _CRIT), (_FAILED, "Takeoff: altitude {alt} m out of range", _WARN)),
     "mode_unavailable": ((_TEMP, "Switching to {mode} is currently not available", _CRIT), (_FAILED, "Mode change to {mode} failed: {why}", _WARN)),
     "mode_unknown": ((_UNSUP, "Unknown mode {mode}", _CRIT), (_UNSUP, "No such mode {mode}", _WARN)),
-    "mode_no_mission": ((_TEMP, "Mission start denied! No valid mission", _CRIT), (_FAILED, "Mode change to AUTO failed: no mission", _WARN)),
+    "mode_no_mission": ((_TEMP, "Switching to Mission is currently not available", _CRIT), (_FAILED, "Mode change to AUTO failed: init failed", _WARN)),
+    "start_no_mission": ((_DENIED, "Mission start denied! No valid mission", _CRIT), (_FAILED, "Mode change to AUTO failed: init failed", _WARN)),
     "mode_no_takeoff": ((_TEMP, "Mission start denied! First item is not a takeoff", _CRIT), (_FAILED, "Auto: Missing Takeoff Cmd", _CRIT)),
     "no_offboard": ((_TEMP, "Switching to Offboard is currently not available", _CRIT), (_FAILED, "Mode change to GUIDED failed: no target", _WARN)),
     "reposition_disarmed": ((_DENIED, "Reposition denied: disarmed", _CRIT), (_FAILED, "Reposition: Vehicle not armed", _WARN)),
@@ -108,7 +110,7 @@ _DENIALS: dict[str, tuple[tuple[int, str, int], tuple[int, str, int]]] = {
     "bad_param": ((_DENIED, "Command {cmd} denied: invalid parameter", _CRIT), (_DENIED, "Command {cmd}: invalid parameter", _WARN)),
     "unsupported": ((_UNSUP, "Command {cmd} not supported by this SITL", _INFO), (_UNSUP, "Command {cmd} not supported by this SITL", _INFO)),
     "speed": ((_DENIED, "Change speed denied: invalid speed or type", _CRIT), (_FAILED, "Change speed: invalid speed or type", _WARN)),
-    "interval": ((_DENIED, "Message {mid} has no stream here", _INFO), (_DENIED, "Message {mid} has no stream here", _INFO)),
+    "interval": ((_FAILED, "Message {mid} has no stream here", _INFO), (_DENIED, "No ap_message for mavlink id ({mid})", _INFO)),
 }
 
 

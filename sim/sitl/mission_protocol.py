@@ -1,14 +1,20 @@
 """The MAVLink mission protocol of one SITL vehicle (https://mavlink.io/en/services/mission.html).
 
-Upload: GCS ``MISSION_COUNT`` -> vehicle ``MISSION_REQUEST_INT`` (seq 0) -> GCS
-``MISSION_ITEM_INT`` (or the legacy float ``MISSION_ITEM``) -> ... -> vehicle ``MISSION_ACK``.
+Upload: GCS ``MISSION_COUNT`` -> vehicle ``MISSION_REQUEST_INT`` (seq 0; ArduCopter 4.7 asks with the
+legacy ``MISSION_REQUEST``, as measured) -> GCS ``MISSION_ITEM_INT`` (or the legacy float
+``MISSION_ITEM``; ArduPilot then warns once "got MISSION_ITEM; GCS should send MISSION_ITEM_INT")
+-> ... -> vehicle ``MISSION_ACK`` (ArduPilot: "Flight plan received"). PX4 asks in the message kind the GCS
+last used (``_int_mode``, float at boot: ``MISSION_REQUEST``; ``MISSION_ITEM_INT`` / ``MISSION_REQUEST_INT``
+from the GCS switch it to ``MISSION_REQUEST_INT``), and a GCS ``MISSION_ACK`` UNSUPPORTED in the middle of
+an upload makes it switch kinds and ask again (what MAVSDK does with a float request).
 Each item is checked as it arrives; a bad one ends the transfer with a ``MISSION_ACK`` error
 (``MAV_MISSION_UNSUPPORTED`` for a command the SITL does not fly, ``UNSUPPORTED_FRAME``,
 ``INVALID_PARAM1`` ... ``INVALID_PARAM7``, ``NO_SPACE``, ``DENIED`` for a second uploader,
 ``INVALID_SEQUENCE`` for an item out of order on ArduPilot) and a STATUSTEXT saying why; the
 stored mission is unchanged. A missing item is requested again after ``retry_s`` (PX4 0.25 s,
 ArduPilot 1 s); after ``timeout_s`` of silence (PX4 5 s, ArduPilot 8 s) the transfer is
-abandoned (ArduPilot: ``MISSION_ACK`` OPERATION_CANCELLED; PX4: "Operation timeout").
+abandoned (ArduPilot: ``MISSION_ACK`` OPERATION_CANCELLED and "Mission upload timeout"; PX4:
+"Operation timeout").
 
 Download: ``MISSION_REQUEST_LIST`` -> ``MISSION_COUNT`` -> ``MISSION_REQUEST_INT`` /
 ``MISSION_REQUEST`` (seq) -> ``MISSION_ITEM_INT`` / ``MISSION_ITEM`` -> GCS ``MISSION_ACK``.
@@ -16,7 +22,9 @@ Download: ``MISSION_REQUEST_LIST`` -> ``MISSION_COUNT`` -> ``MISSION_REQUEST_INT
 next item (the vehicle answers ``MISSION_CURRENT``).
 
 ArduPilot flavour: item 0 is home. A fresh vehicle has a mission of 1 (home); a download's
-item 0 is the current home; an upload's item 0 is accepted and ignored (home stays where it is).
+item 0 is the current home; an upload's item 0 is accepted and ignored (home stays where it is);
+after ``MISSION_CLEAR_ALL`` the count is 0 until home is written again (at the next arming), as
+ArduCopter; a downloaded RTL item has frame 0 (ArduPilot stores no location for it).
 Fence and rally lists (mission_type 1, 2) are always empty: clearing them (count 0) is
 accepted, uploading points is refused with ``MAV_MISSION_UNSUPPORTED``.
 """
@@ -100,17 +108,31 @@ class MissionItem:
                                               self.param1, self.param2, self.param3, self.param4, self.x * 1e-7, self.y * 1e-7, self.z, self.mission_type)
 
 
-def check_item(item: MissionItem, home: tuple[float, float, float], max_distance_m: float) -> tuple[int, str] | None:
-    """(MAV_MISSION_RESULT, reason) when ``item`` cannot be flown, else None. ``home`` = (lat, lon, alt AMSL)."""
+_PX4_POSITION_FRAMES = frozenset({0, 3, 5, 6})
+"""PX4 takes position items in GLOBAL / GLOBAL_RELATIVE_ALT (+ _INT); other items only in MAV_FRAME_MISSION (2)."""
+_POSITION_COMMANDS = frozenset({16, 17, 19, 21, 22})
+_PX4_INT_FRAME = {0: 5, 3: 6}
+"""GLOBAL -> GLOBAL_INT, GLOBAL_RELATIVE_ALT -> GLOBAL_RELATIVE_ALT_INT."""
+
+
+def check_item(item: MissionItem, home: tuple[float, float, float], max_distance_m: float, px4: bool = False) -> tuple[int, str] | None:
+    """(MAV_MISSION_RESULT, reason) when ``item`` cannot be flown, else None. ``home`` = (lat, lon, alt AMSL).
+    PX4 (``parse_mavlink_mission_item``): position items in frames 0/3/5/6 only, RTL and DO items in frame 2
+    (MISSION) only -- QGC writes them so, a MAVProxy .waypoints RTL in frame 3 is refused; ArduPilot takes any."""
     cmd, seq = item.command, item.seq
     if cmd not in NAV_COMMANDS and cmd not in DO_COMMANDS:
         return m.MAV_MISSION_UNSUPPORTED, f"item {seq}: command {cmd} ({_cmd_name(cmd)}) not supported by this SITL"
+    if px4:
+        if cmd in _POSITION_COMMANDS and item.frame not in _PX4_POSITION_FRAMES and item.frame != 2:
+            return m.MAV_MISSION_UNSUPPORTED_FRAME, f"item {seq}: frame {item.frame}"
+        if cmd not in _POSITION_COMMANDS and item.frame != 2:
+            return m.MAV_MISSION_UNSUPPORTED, f"item {seq}: {_cmd_name(cmd)} in frame {item.frame} (PX4: frame 2, MISSION)"
     p = (item.param1, item.param2, item.param3, item.param4)
     if cmd == 178:  # DO_CHANGE_SPEED: param2 speed > 0, or -1 (no change) / -2 (default)
         if not (math.isfinite(p[1]) and (p[1] > 0 or p[1] in (-1.0, -2.0))):
             return m.MAV_MISSION_INVALID_PARAM2, f"item {seq}: speed {p[1]!r} invalid"
         return None
-    if item.frame not in GLOBAL_FRAMES:
+    if item.frame not in GLOBAL_FRAMES and cmd != 20:  # RTL has no position: any frame (PX4: frame 2, checked above)
         return m.MAV_MISSION_UNSUPPORTED_FRAME, f"item {seq}: frame {item.frame} not supported (global frames only)"
     if cmd in (16, 19) and math.isfinite(p[0]) and p[0] < 0:
         return m.MAV_MISSION_INVALID_PARAM1, f"item {seq}: hold time {p[0]:g} s < 0"
@@ -165,6 +187,9 @@ class MissionProtocol:
         """The stored mission; on ArduPilot ``items[0]`` is a placeholder for home."""
         self.current = 0 if px4 else 1
         self.upload: _Upload | None = None
+        self._item_warning_sent = False
+        self.int_mode = False
+        """PX4: request items with MISSION_REQUEST_INT (True) or MISSION_REQUEST (False, at boot)."""
         self.counters = {"uploads": 0, "upload_errors": 0, "downloads": 0, "requests_resent": 0, "timeouts": 0}
 
     # ---- helpers --------------------------------------------------------------------------
@@ -197,7 +222,15 @@ class MissionProtocol:
         return m.MAVLink_mission_ack_message(target[0], target[1], result, mission_type)
 
     def _request(self, up: _Upload) -> Any:
+        if not self.px4 or not self.int_mode:  # ArduCopter 4.7 always, PX4 in float mode, ask with MISSION_REQUEST
+            return m.MAVLink_mission_request_message(up.partner[0], up.partner[1], up.next_seq, up.mission_type)
         return m.MAVLink_mission_request_int_message(up.partner[0], up.partner[1], up.next_seq, up.mission_type)
+
+    def home_written(self) -> None:
+        """ArduPilot: home was (re)written (arming, DO_SET_HOME): an empty mission gets its item 0 back."""
+        if not self.px4 and not self.items:
+            self.items = [self._home_item()]
+            self.current = 1
 
     # ---- inbound --------------------------------------------------------------------------------
     def handle(self, msg: Any, now: float) -> list[Any]:
@@ -205,6 +238,10 @@ class MissionProtocol:
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         mtype = int(getattr(msg, "mission_type", 0) or 0)
+        if self.px4 and mid in (m.MAVLINK_MSG_ID_MISSION_ITEM_INT, m.MAVLINK_MSG_ID_MISSION_REQUEST_INT):
+            self.int_mode = True  # PX4 follows the GCS's message kind
+        elif self.px4 and mid in (m.MAVLINK_MSG_ID_MISSION_ITEM, m.MAVLINK_MSG_ID_MISSION_REQUEST):
+            self.int_mode = False
         if mid == m.MAVLINK_MSG_ID_MISSION_COUNT:
             return self._count(src, int(msg.count), mtype, now)
         if mid in (m.MAVLINK_MSG_ID_MISSION_ITEM_INT, m.MAVLINK_MSG_ID_MISSION_ITEM):
@@ -221,14 +258,19 @@ class MissionProtocol:
                 return [self._ack(src, m.MAV_MISSION_DENIED, mtype)]
             self.upload = None
             if mtype in (MISSION, 255):
-                self._replace([] if self.px4 else [self._home_item()])
+                self._replace([])  # ArduPilot too: 0 items until home is written again
                 self.on_change("cleared", self.current)
             return [self._ack(src, m.MAV_MISSION_ACCEPTED, mtype)]
         if mid == m.MAVLINK_MSG_ID_MISSION_SET_CURRENT:
             return self.set_current(int(msg.seq))
         if mid == m.MAVLINK_MSG_ID_MISSION_ACK:
-            if self.upload is not None and self.upload.partner == src and msg.type == m.MAV_MISSION_OPERATION_CANCELLED:
+            up = self.upload
+            if up is not None and up.partner == src and msg.type == m.MAV_MISSION_OPERATION_CANCELLED:
                 self.upload = None  # the GCS gave up its upload
+            elif up is not None and up.partner == src and msg.type == m.MAV_MISSION_UNSUPPORTED and self.px4:
+                self.int_mode = not self.int_mode  # "INT or float mode is not supported": PX4 switches and asks again
+                up.last_rx = up.last_tx = now
+                return [self._request(up)]
             return []
         return []
 
@@ -291,17 +333,22 @@ class MissionProtocol:
                 return [self._request(up)]  # PX4 asks again for the one it wants
             return [self._ack(src, m.MAV_MISSION_INVALID_SEQUENCE, mtype)]
         item = MissionItem.from_msg(msg)
+        extra: list[Any] = []
+        if not self.px4 and msg.get_msgId() == m.MAVLINK_MSG_ID_MISSION_ITEM and not self._item_warning_sent:
+            self._item_warning_sent = True
+            extra = self.text_fn(4, "got MISSION_ITEM; GCS should send MISSION_ITEM_INT")
         if not (seq == 0 and not self.px4):  # ArduPilot's item 0 is home: accepted, not used
-            bad = check_item(item, self.home_fn(), self.max_distance_m)
+            bad = check_item(item, self.home_fn(), self.max_distance_m, self.px4)
             if bad is not None:
                 self.upload = None
                 self.counters["upload_errors"] += 1
-                return [self._ack(src, bad[0], mtype), *self.text_fn(2 if self.px4 else 4, f"Mission upload rejected: {bad[1]}")]
+                text = f"IGN MISSION_ITEM: Invalid item ({bad[1]})" if self.px4 else f"Mission upload rejected: {bad[1]}"
+                return [self._ack(src, bad[0], mtype), *self.text_fn(2 if self.px4 else 4, text)]
         up.items.append(item)
         up.next_seq += 1
         if up.next_seq < up.count:
             up.last_tx = now
-            return [self._request(up)]
+            return [*extra, self._request(up)]
         self.upload = None
         items = list(up.items)
         if not self.px4:
@@ -309,7 +356,8 @@ class MissionProtocol:
         self._replace(items)
         self.counters["uploads"] += 1
         self.on_change("replaced", self.current)
-        return [self._ack(src, m.MAV_MISSION_ACCEPTED, mtype)]
+        done = [] if self.px4 else self.text_fn(6, "Flight plan received")
+        return [*extra, self._ack(src, m.MAV_MISSION_ACCEPTED, mtype), *done]
 
     def _request_in(self, src: tuple[int, int], seq: int, mtype: int, as_int: bool) -> list[Any]:
         if self.upload is not None:
@@ -319,7 +367,16 @@ class MissionProtocol:
                 return [self._ack(src, m.MAV_MISSION_ERROR, mtype), *self.text_fn(2, "ERROR: wp index out of bounds")]
             return [m.MAVLink_mission_count_message(src[0], src[1], self.count if mtype == MISSION else 0, mtype),
                     self._ack(src, m.MAV_MISSION_INVALID_SEQUENCE, mtype)]
-        return [self._item(seq).to_msg(src, as_int, 1 if seq == self.current else 0)]
+        it = self._item(seq)
+        if self.px4 and it.frame in _PX4_INT_FRAME:  # PX4 returns global frames in the kind of the request (measured)
+            f = _PX4_INT_FRAME[it.frame] if as_int else {v: k for k, v in _PX4_INT_FRAME.items()}.get(it.frame, it.frame)
+            it = MissionItem(it.seq, f, it.command, it.current, it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z)
+        elif self.px4 and it.frame in _PX4_INT_FRAME.values() and not as_int:
+            f = {v: k for k, v in _PX4_INT_FRAME.items()}[it.frame]
+            it = MissionItem(it.seq, f, it.command, it.current, it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z)
+        if not self.px4 and it.command == 20:  # ArduPilot stores no location for RTL: it comes back in frame 0
+            it = MissionItem(it.seq, 0, 20, it.current, it.autocontinue, it.param1, it.param2, it.param3, it.param4, 0, 0, 0.0)
+        return [it.to_msg(src, as_int, 1 if seq == self.current else 0)]
 
     # ---- time ----------------------------------------------------------------------------------------
     def poll(self, now: float) -> list[Any]:
@@ -332,7 +389,7 @@ class MissionProtocol:
             self.counters["timeouts"] += 1
             if self.px4:
                 return self.text_fn(2, "Operation timeout")
-            return [self._ack(up.partner, m.MAV_MISSION_OPERATION_CANCELLED, up.mission_type), *self.text_fn(4, "Mission upload timed out")]
+            return [self._ack(up.partner, m.MAV_MISSION_OPERATION_CANCELLED, up.mission_type), *self.text_fn(4, "Mission upload timeout")]
         if now - up.last_tx >= self.retry_s:
             up.last_tx = now
             self.counters["requests_resent"] += 1

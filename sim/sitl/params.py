@@ -70,7 +70,7 @@ AP_PARAMS = (
     _p("MAV_SYSID", INT16, 1, 1, 255, ro=True),
     _p("MAV_GCS_SYSID", INT16, 255, 1, 255),
     _p("FRAME_CLASS", INT8, 1, ro=True),
-    _p("FRAME_TYPE", INT8, 1, ro=True),
+    _p("FRAME_TYPE", INT8, 0, ro=True),  # ArduPilot SITL's copter.parm: PLUS
     _p("GUID_TIMEOUT", REAL32, 3.0, 0.1, 5.0),
     _p("WPNAV_SPEED", REAL32, 1000.0, 10.0, 5000.0),
     _p("WPNAV_SPEED_UP", REAL32, 250.0, 10.0, 1000.0),

@@ -34,7 +34,7 @@ _RATES: dict[str, tuple[float, float]] = {
     "ATTITUDE": (100.0, 4.0),
     "HOME_POSITION": (0.5, 0.5),
     "VFR_HUD": (10.0, 4.0),
-    "GPS_RAW_INT": (10.0, 4.0),
+    "GPS_RAW_INT": (8.0, 4.0),  # PX4 SIH's GPS: ~8 Hz (measured)
     "BATTERY_STATUS": (0.5, 4.0),
     "SYSTEM_TIME": (1.0, 4.0),
     "MISSION_CURRENT": (1.0, 4.0),

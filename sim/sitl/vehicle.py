@@ -94,9 +94,10 @@ _STREAM_IDS = tuple(getattr(m, f"MAVLINK_MSG_ID_{name}") for name in streams.STR
 _STREAM_COL = {mid: k for k, mid in enumerate(_STREAM_IDS)}
 _STREAM_BY_NAME = dict(zip(streams.STREAM_NAMES, _STREAM_IDS))
 
-_LAND_DETECT_S = 1.0
-"""Time on the ground before a landing is detected (ArduCopter LAND_DETECTOR_TRIGGER_SEC; PX4's land detector
-takes about as long)."""
+_LAND_DETECT_S = {"px4": 1.0, "ardupilot": 2.4}
+"""Time on the ground before a landing is detected, per flavour (ArduCopter: LAND_DETECTOR_TRIGGER_SEC 1 s after its
+motors reach their lower limit: measured 2.7 s from 0.15 m above the ground to the disarm on the real SITL, so 2.4 s on
+the ground; PX4: see docs/sitl.md's fidelity table)."""
 _FLOWN_ALT_M = 0.3
 """Above this the vehicle counts as having taken off since arming."""
 _BIG = 1e9
@@ -131,7 +132,8 @@ class Vehicle:
         self.nav: tuple | None = None
         """What the vehicle is flying beyond a plain phase: ("mission", seq, stage), ("rtl", stage), ("reposition",), ("land",)."""
         self.gps_fix = c.realism.gps_fix_delay_s <= 0.0
-        self.home_set = self.gps_fix
+        self.home_set = self.gps_fix and c.realism.home_delay_s <= 0.0
+        self.home_t = c.realism.gps_fix_delay_s + c.realism.home_delay_s
         self.arm_ready_t = c.realism.gps_fix_delay_s + c.realism.arming_delay_s
         self.auto_armed = False
         """ArduCopter's ``auto_armed``: set by a GUIDED takeoff, MISSION_START, raised throttle (RC override) or flight;
@@ -261,8 +263,11 @@ class Vehicle:
 
     # ---- STATUSTEXT / denials -----------------------------------------------------------------
     def statustext(self, severity: int, text: str) -> list[Any]:
-        """STATUSTEXT message(s) for ``text`` (MAVLink 2 chunks of 50 characters with a shared id)."""
+        """STATUSTEXT message(s) for ``text`` (MAVLink 2 chunks of 50 characters with a shared id). PX4's texts
+        end in a tab (its events-interface marker, sent as is)."""
         self.counters["statustexts"] += 1
+        if self.px4:
+            text += "\t"
         raw = text.encode("utf-8", "replace")
         if len(raw) <= 50:
             return [m.MAVLink_statustext_message(severity, raw, 0, 0)]
@@ -288,6 +293,13 @@ class Vehicle:
         if main == PX4_MAIN_AUTO and sub == 0:
             sub = PX4_AUTO_LOITER
         label = self._px4_label(main, sub)
+        known = (main, sub if main == PX4_MAIN_AUTO else 0) in PX4_NAV_NAMES
+        if not self.armed and known and not s.airborne(i):
+            # disarmed, PX4 takes any mode (measured: MANUAL, POSCTL, OFFBOARD without setpoints, AUTO.MISSION without
+            # a mission are all ACCEPTED and shown); what it needs is checked when arming
+            self.main_mode, self.sub_mode = main, (sub if main == PX4_MAIN_AUTO else 0)
+            self._hold_here()
+            return None
         if main == PX4_MAIN_OFFBOARD:
             if now - self.last_setpoint_t > float(s.offboard_timeout[i]) or self.pending is None:
                 return denial("no_offboard", True)  # PX4: offboard needs a live setpoint stream
@@ -314,11 +326,15 @@ class Vehicle:
                 self._enter_takeoff(self.takeoff_alt_m)
             elif sub == PX4_AUTO_LAND:
                 self.main_mode, self.sub_mode = main, sub
+                if self.armed:
+                    self._say(6, "Landing at current position")
                 self._enter_land()
             elif sub == PX4_AUTO_RTL:
                 if not self.home_set:
                     return denial("mode_unavailable", True, mode=label)
                 self.main_mode, self.sub_mode = main, sub
+                if self.armed:
+                    self._say(6, "Returning to launch")
                 self._rtl_start(now)
             else:
                 return denial("mode_unavailable", True, mode=label)
@@ -336,7 +352,11 @@ class Vehicle:
         s, i = self.swarm, self.index
         if num == AP_AUTO:
             if not self.mission.has_mission():
-                return denial("mode_no_mission", False)
+                if self.armed:  # ModeAuto::init fails without a mission; disarmed, ArduCopter ignores the checks
+                    return denial("mode_no_mission", False)
+                self.main_mode = num
+                self._hold_here()
+                return None
             landed = not s.airborne(i)
             if self.armed and landed and not self.mission.first_nav_is_takeoff():
                 return denial("mode_no_takeoff", False)
@@ -544,11 +564,19 @@ class Vehicle:
         s, i = self.swarm, self.index
         if s.airborne(i):
             return denial("arm_flying", self.px4)
+        if not self.px4 and not self.home_set:
+            return denial("arm_no_home", False)
         if not self.gps_fix or now < self.arm_ready_t:
             return denial("arm_no_fix", self.px4)
         if self.px4:
             if (self.main_mode, self.sub_mode) in ((PX4_MAIN_AUTO, PX4_AUTO_RTL), (PX4_MAIN_AUTO, PX4_AUTO_LAND)):
                 return denial("arm_mode", True, mode=self._px4_label(self.main_mode, self.sub_mode))
+            if self.main_mode in (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED, PX4_MAIN_ACRO):
+                return denial("arm_no_fix", True)  # no manual control input: a health failure to PX4
+            if self.main_mode == PX4_MAIN_OFFBOARD and (now - self.last_setpoint_t > float(s.offboard_timeout[i]) or self.pending is None):
+                return denial("arm_no_fix", True)
+            if self.in_auto and not self.mission.has_mission():
+                return denial("arm_no_fix", True)
         elif self.main_mode not in AP_ARMABLE and not (self.main_mode == AP_AUTO and int(self.params["AUTO_OPTIONS"]) & 1):
             return denial("arm_mode", False, mode=AP_MODES.get(self.main_mode, str(self.main_mode)))
         return None
@@ -560,13 +588,17 @@ class Vehicle:
         s.armed[i] = True
         s.flown[i] = False
         s.ground_since[i] = math.inf
-        if self.cfg.realism.home_at_arming:
+        if self.gps_fix:  # both autopilots set home where they arm (PX4 COM_HOME_EN, ArduPilot: "home is where it arms")
             s.home[i] = s.pos[i]
+            self.home_set = True
+            self.mission.home_written()
         self._say(6, "Armed by external command" if self.px4 else "Arming motors")
         if self.offboard and self.pending is not None:
             self._apply_setpoint(*self.pending)  # armed in OFFBOARD/GUIDED: follow the live setpoint
         elif self.in_auto and self.px4:
             self._mission_start(now)  # PX4: arming in Mission mode starts the mission
+        elif self.px4 and (self.main_mode, self.sub_mode) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF):
+            self._enter_takeoff(self.takeoff_alt_m)  # armed in Takeoff mode: it takes off
         else:
             self._hold_here()
 
@@ -588,10 +620,15 @@ class Vehicle:
     def _c_takeoff(self, cmd: int, p: tuple, now: float, msg: Any, frame: int | None) -> list[Any]:
         s, i = self.swarm, self.index
         if not self.armed:
-            return self._deny(msg, cmd, denial("takeoff_disarmed", self.px4))
+            if self.px4:  # PX4 accepts it disarmed (measured): the mode becomes Takeoff, which takes off when armed
+                self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF
+                return [self._ack(msg, cmd, _ACK)]
+            return self._deny(msg, cmd, denial("takeoff_disarmed", False))
         alt = p[6]
         if not _is_finite(alt):
             alt_m = self.takeoff_alt_m
+            if self.px4:
+                self._say(6, f"Using default takeoff altitude: {alt_m:.1f} m")
         elif self.px4:
             # PX4: param7 is AMSL; below home it falls back to MIS_TAKEOFF_ALT (as PX4's commander does)
             home_amsl = self.home_amsl()
@@ -602,6 +639,11 @@ class Vehicle:
             return self._deny(msg, cmd, denial("takeoff_alt", self.px4, alt=f"{alt_m:g}"))
         if self.px4:
             self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF
+            out = list(self.outbox)
+            self.outbox.clear()
+            self.auto_armed = True
+            self._enter_takeoff(alt_m)
+            return [self._ack(msg, cmd, _ACK), *out]
         else:
             if self.main_mode != AP_GUIDED:
                 return self._deny(msg, cmd, denial("takeoff_mode", False, mode=AP_MODES.get(self.main_mode, self.main_mode)))
@@ -639,6 +681,8 @@ class Vehicle:
                 self._mission_start(now)
                 return [self._ack(msg, cmd, _ACK)]
         else:
+            if not self.mission.has_mission():
+                return self._deny(msg, cmd, denial("start_no_mission", True))
             first = int(p[0]) if _is_finite(p[0]) and p[0] > 0 else None
             if first is not None and first < self.mission.count:
                 self.mission.current = first
@@ -731,6 +775,7 @@ class Vehicle:
                 return self._deny(msg, cmd, denial("bad_location", self.px4))
             s.home[i] = torch.tensor(ned, dtype=s.dtype, device=s.device)
         self.home_set = True
+        self.mission.home_written()
         return [self._ack(msg, cmd, _ACK), self.home_position(now)]
 
     def _c_reposition(self, cmd: int, p: tuple, now: float, msg: Any, frame: int | None) -> list[Any]:
@@ -742,14 +787,20 @@ class Vehicle:
             self.counters["commands_unsupported"] += 1
             return self._deny(msg, cmd, denial("unsupported", False, cmd=cmd))
         flags = int(p[1]) if _is_finite(p[1]) else 0
-        if not self.armed:
-            return self._deny(msg, cmd, denial("reposition_disarmed", self.px4))
         if not self.px4 and not self.offboard and not flags & 1:
             return self._deny(msg, cmd, denial("reposition_mode", False))
         cur = s.pos[i].tolist()
         tgt = self._command_location(p, frame, cur)
         if tgt is None:
             return self._deny(msg, cmd, denial("bad_location", self.px4))
+        if not self.armed:  # both accept it disarmed (measured): PX4 switches to Hold, ArduCopter to GUIDED; nothing flies
+            if self.px4:
+                self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_LOITER
+                self._hold_here()
+            elif not self.offboard:
+                self.main_mode = AP_GUIDED
+                self._hold_here()
+            return [self._ack(msg, cmd, _ACK)]
         if self.px4:
             self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_AUTO_LOITER
         elif not self.offboard:
@@ -764,15 +815,23 @@ class Vehicle:
         return [self._ack(msg, cmd, _ACK)]
 
     def _command_location(self, p: tuple, frame: int | None, cur: list[float]) -> tuple[float, float, float] | None:
-        """The (lat, lon, alt) of a command as a swarm-frame point; NaN / INT32_MAX / 0,0 lat-lon = keep current,
-        NaN alt = keep current. None when out of range or farther than max_distance_m from home."""
+        """The (lat, lon, alt) of a command as a swarm-frame point; NaN / INT32_MAX lat-lon (ArduPilot also 0,0) =
+        keep current, NaN alt = keep current. None when out of range or farther than max_distance_m from home.
+
+        PX4 takes the altitude as AMSL whatever the COMMAND_INT frame says (``MavlinkReceiver::handle_message_command_int``
+        copies z into param7, the navigator reads it as AMSL; measured: a DO_REPOSITION to "6 m" in
+        GLOBAL_RELATIVE_ALT_INT descends to the ground and lands), so a target below the ground is the ground there."""
         c = self.cfg
         if frame is not None:
-            keep_ll = p[4] in (0.0, float(2**31 - 1)) and p[5] in (0.0, float(2**31 - 1)) or not _is_finite(p[4], p[5])
+            if self.px4:
+                keep_ll = (p[4] == float(2**31 - 1) and p[5] == float(2**31 - 1)) or not _is_finite(p[4], p[5])
+            else:
+                keep_ll = p[4] in (0.0, float(2**31 - 1)) and p[5] in (0.0, float(2**31 - 1)) or not _is_finite(p[4], p[5])
             lat, lon = p[4] * 1e-7, p[5] * 1e-7
             rel = frame in (m.MAV_FRAME_GLOBAL_RELATIVE_ALT, m.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT, m.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
             if frame not in (m.MAV_FRAME_GLOBAL, m.MAV_FRAME_GLOBAL_INT) and not rel:
                 return None
+            rel = rel and not self.px4
         else:
             keep_ll = not _is_finite(p[4], p[5]) or (p[4] == 0.0 and p[5] == 0.0)
             lat, lon, rel = p[4], p[5], False  # PX4 COMMAND_LONG: degrees, altitude AMSL
@@ -787,6 +846,8 @@ class Vehicle:
             d = c.home_alt_m - alt_amsl
         else:
             d = cur[2]
+        if self.px4 and d > 0 and math.isfinite(d):
+            d = 0.0  # PX4 flies down to it: the ground
         if d > 0 or not math.hypot(n, e, d) <= c.max_distance_m:
             return None
         return (n, e, d)
@@ -1244,9 +1305,12 @@ class Vehicle:
         self._hold_here()  # velocity-only: stops
 
     def on_gps_fix(self, now: float) -> None:
-        """Realism: the GPS got its 3-D fix; home is set here (as ArduPilot / PX4 do at the first fix)."""
-        s, i = self.swarm, self.index
+        """Realism: the GPS got its 3-D fix."""
         self.gps_fix = True
+
+    def on_home(self, now: float) -> None:
+        """Realism: home is set here (PX4 at the first fix, ArduPilot when its EKF origin is set)."""
+        s, i = self.swarm, self.index
         if not self.home_set:
             s.home[i] = s.pos[i]
             self.home_set = True
@@ -1318,7 +1382,8 @@ class Vehicle:
                 | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | (m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.px4 else m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+                | m.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | (m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.px4 else 0)  # ArduCopter 4.7 sets neither encode bit
             )
             ver = (1 << 24) | (16 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (7 << 16) | (0 << 8) | 0
             return m.MAVLink_autopilot_version_message(caps, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5347000000000000 + self.sysid)
@@ -1473,7 +1538,9 @@ class Swarm:
         """Vehicle index -> (due time, callback(now)): holds, loiters, disarm delays."""
         self.uploading: set[int] = set()
         """Vehicles with a mission upload in progress (polled for re-requests and time-outs)."""
+        self.land_detect_s = _LAND_DETECT_S[cfg.autopilot]
         self.gps_fix_pending = cfg.realism.gps_fix_delay_s > 0
+        self.home_pending = cfg.realism.gps_fix_delay_s + cfg.realism.home_delay_s > 0
         self._rates = streams.default_rates(self.px4, cfg.telemetry_rate_hz, cfg.status_rate_hz, cfg.heartbeat_rate_hz, cfg.home_rate_hz,
                                             cfg.realism.streams_on_request)
         # stream schedule (N, S): interval (s, inf = off) and next due time of every vehicle's streams
@@ -1569,6 +1636,10 @@ class Swarm:
             self.gps_fix_pending = False
             for v in self.vehicles:
                 v.on_gps_fix(now)
+        if self.home_pending and now >= self.vehicles[0].home_t:
+            self.home_pending = False
+            for v in self.vehicles:
+                v.on_home(now)
         if not bool(self.armed.any()):
             self.ground_since.fill_(math.inf)
             return  # nothing armed: no takeoff, landing, failsafe or target to watch
@@ -1582,14 +1653,17 @@ class Swarm:
         self.flown |= self.armed & air
         if bool(newly.any()):
             for i in newly.nonzero().flatten().tolist():
-                self.vehicles[i].auto_armed = True
+                v = self.vehicles[i]
+                v.auto_armed = True
+                if v.px4:
+                    v._say(6, "Takeoff detected")
         on_ground = self.pos[:, 2] >= -0.05
         armed_g = self.armed & on_ground & (ph != TAKEOFF)
         self.ground_since = torch.where(armed_g, torch.where(torch.isinf(self.ground_since), torch.full_like(self.ground_since, now), self.ground_since),
                                         torch.full_like(self.ground_since, math.inf))
         dur = now - self.ground_since
         self.landed &= ~air
-        land_evt = armed_g & ~self.landed & (self.flown | (ph == LAND)) & (dur >= _LAND_DETECT_S)
+        land_evt = armed_g & ~self.landed & (self.flown | (ph == LAND)) & (dur >= self.land_detect_s)
         prflt = armed_g & ~self.flown & (ph != LAND) & (dur >= self.prflt_s)
         lost = (ph == SETPOINT) & self.sp_timeout & (now - self.last_setpoint_t > self.offboard_timeout)
         any_evt = reached | land_evt | prflt | lost
@@ -1673,8 +1747,8 @@ class Swarm:
                 return m.MAVLink_global_position_int_message(tb, 0, 0, 0, 0, 0, 0, 0, hdg)
             return m.MAVLink_global_position_int_message(tb, snap["lat_e7"][i], snap["lon_e7"][i], snap["alt_mm"][i], snap["rel_alt_mm"][i], vc[0], vc[1], vc[2], hdg)
         if mid == m.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            if not v.gps_fix and not self.px4:
-                return None  # ArduPilot: no local position before the EKF origin is set
+            if not self.px4 and (not v.gps_fix or self.sim_time < v.arm_ready_t):
+                return None  # ArduPilot: no local position before its EKF uses the GPS
             p, vv = snap["local"][i], snap["vel"][i]
             return m.MAVLink_local_position_ned_message(tb, p[0], p[1], p[2], vv[0], vv[1], vv[2])
         if mid == m.MAVLINK_MSG_ID_ATTITUDE:
@@ -1712,8 +1786,8 @@ class Swarm:
             hdg = int(round(math.degrees(snap["yaw"][i]))) % 360
             return m.MAVLink_vfr_hud_message(snap["gspeed"][i], snap["gspeed"][i], hdg, 50 if v.armed else 0, snap["alt"][i], snap["climb"][i])
         if mid == m.MAVLINK_MSG_ID_GPS_RAW_INT:
-            if v.gps_fix:
-                return m.MAVLink_gps_raw_int_message(int(round(self.sim_time * 1e6)), 3, snap["lat_e7"][i], snap["lon_e7"][i], snap["alt_mm"][i],
+            if v.gps_fix:  # ArduPilot SITL's simulated GPS reports RTK fixed (6), PX4 SIH a 3-D fix
+                return m.MAVLink_gps_raw_int_message(int(round(self.sim_time * 1e6)), 3 if self.px4 else 6, snap["lat_e7"][i], snap["lon_e7"][i], snap["alt_mm"][i],
                                                      70, 110, int(round(snap["gspeed"][i] * 100)), int(round(math.degrees(snap["yaw"][i]) * 100)) % 36000, 12)
             return m.MAVLink_gps_raw_int_message(int(round(self.sim_time * 1e6)), 1, 0, 0, 0, 65535, 65535, 0, 65535, 0)
         if mid == m.MAVLINK_MSG_ID_BATTERY_STATUS:
