@@ -262,7 +262,7 @@ def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0, unrequested
     p.pump(1.0)
     rec["telemetry_after_request_data_stream_4hz"] = p.rates(listen_s)
     rec["set_message_interval_vfr_hud_2hz"] = p.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_VFR_HUD, 500_000)
-    rec["vfr_hud_hz_after_interval"] = p.rates(5.0).get("VFR_HUD", 0.0)
+    rec["vfr_hud_after_interval_hz"] = p.rates(5.0).get("VFR_HUD", 0.0)
     # ---- home
     streamed = p.last("HOME_POSITION")
     rec["get_home_position"] = p.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION)
@@ -316,7 +316,7 @@ def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0, unrequested
     dlon = 20.0 / (M_PER_DEG * math.cos(math.radians(lat0)))
     mis: dict[str, Any] = {"fresh": _download(p)}
     # the items as QGC writes them (RTL in the MISSION frame: PX4 takes it in no other)
-    items = [_item(0, 22, alt=5.0), _item(1, 16, lat0 + dlat, lon0, 5.0), _item(2, 16, lat0 + dlat, lon0 + dlon, 5.0), _item(3, 20, frame=2)]
+    items = [_item(0, 22, lat0, lon0, 5.0), _item(1, 16, lat0 + dlat, lon0, 5.0), _item(2, 16, lat0 + dlat, lon0 + dlon, 5.0), _item(3, 20, frame=2)]
     if not px4:
         items = [_item(0, 16, lat0, lon0, 0.0, frame=0)] + [_item(k + 1, it.command, it.x * 1e-7, it.y * 1e-7, it.z, it.frame) for k, it in enumerate(items)]
     mis["upload"] = _upload(p, items)

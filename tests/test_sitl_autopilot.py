@@ -118,7 +118,8 @@ def item(seq: int, command: int, x: int = 0, y: int = 0, z: float = 0.0, frame: 
 
 def square(cfg: SitlConfig, side: float = 20.0, alt: float = 5.0, home_item: bool = False, end: int = 20) -> list[MissionItem]:
     """Takeoff, three corners of a square, RTL (or LAND: end=21); ArduPilot: item 0 = home placeholder."""
-    its = [(22, 0, 0, alt), (16, *latlon(cfg, side, 0), alt), (16, *latlon(cfg, side, side), alt), (16, *latlon(cfg, 0, side), alt), (end, 0, 0, 0)]
+    # takeoff at home's lat/lon, as QGC writes it (PX4 takes 0, 0 literally; ArduPilot reads it as "here")
+    its = [(22, *latlon(cfg, 0, 0), alt), (16, *latlon(cfg, side, 0), alt), (16, *latlon(cfg, side, side), alt), (16, *latlon(cfg, 0, side), alt), (end, 0, 0, 0)]
     if home_item:
         its = [(16, 0, 0, 0)] + its
     return [item(k, *it) for k, it in enumerate(its)]
@@ -191,6 +192,9 @@ def test_upload_errors_are_refused_with_a_result_and_a_reason(ap):
         (item(0, 19, lat, lon, 5, p1=NAN), m.MAV_MISSION_INVALID_PARAM1, "loiter time"),
         (item(0, 178, frame=2, p2=-7.0), m.MAV_MISSION_INVALID_PARAM2, "speed"),
     ]
+    if ap == "px4":  # PX4 takes a takeoff at lat = lon = 0 literally (it heads for 0 N 0 E, measured): refused here
+        cases += [(item(0, 22, 0, 0, 5.0), m.MAV_MISSION_INVALID_PARAM5_X, "km from home"),
+                  (item(0, 20, frame=3), m.MAV_MISSION_UNSUPPORTED, "frame 3")]
     for it, result, why in cases:
         n_before = len(g.texts())
         assert bad(it) == result, (it, why)
@@ -333,7 +337,7 @@ def test_mission_hold_time_change_speed_and_loiter_unlimited():
     sw = swarm("px4", params={"NAV_ACC_RAD": 1.0})
     g = Gcs(sw)
     cfg = sw.cfg
-    its = [item(0, 22, z=5.0), item(1, 178, frame=2, p1=1, p2=2.0), item(2, 16, *latlon(cfg, 30, 0), 5.0, p1=3.0, p2=1.0), item(3, 17, *latlon(cfg, 30, 10), 5.0)]
+    its = [item(0, 22, *latlon(cfg, 0, 0), 5.0), item(1, 178, frame=2, p1=1, p2=2.0), item(2, 16, *latlon(cfg, 30, 0), 5.0, p1=3.0, p2=1.0), item(3, 17, *latlon(cfg, 30, 10), 5.0)]
     assert g.upload(its) == m.MAV_MISSION_ACCEPTED
     g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 4)
     g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -520,8 +524,9 @@ def test_every_refused_command_says_why(ap):
         g.cmd(m.MAV_CMD_MISSION_START, 0, 0) if ap == "px4" else g.cmd(m.MAV_CMD_MISSION_START, 1, 0),  # ArduCopter: first item not supported
     ]
     if ap == "ardupilot":
-        refused += [g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5),  # disarmed (PX4 takes it disarmed: Takeoff mode)
-                    g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 1), g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 21)]  # ACRO, SMART_RTL: not flown by the SITL
+        refused.append(g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5))  # disarmed (PX4 takes it disarmed: Takeoff mode)
+        assert ack(g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 1)) == m.MAV_RESULT_ACCEPTED  # ACRO disarmed: taken, as ArduCopter
+        refused.append(g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1))  # ... but the SITL does not fly it
     g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4, 3) if ap == "px4" else g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 4)
     g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5 if ap == "ardupilot" else g.sw.cfg.home_alt_m + 5)
@@ -529,6 +534,7 @@ def test_every_refused_command_says_why(ap):
     refused.append(g.cmd(m.MAV_CMD_COMPONENT_ARM_DISARM, 0))  # disarm in the air
     if ap == "ardupilot":
         refused.append(g.cmd(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5))  # already flying
+        refused += [g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 1), g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 21)]  # armed: ACRO, SMART_RTL refused
     else:  # armed, PX4 checks modes: offboard without setpoints, POSCTL without RC
         refused += [g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 6, 0), g.cmd(m.MAV_CMD_DO_SET_MODE, 1, 3, 0)]
     for out in refused:
@@ -542,7 +548,8 @@ def test_every_refused_command_says_why(ap):
         assert texts(refused[-3]) == ["Disarming denied: not landed"]
         assert texts(refused[0]) == ["Unsupported ARM_DISARM param: 3.000"]
     else:
-        assert texts(refused[-4]) == ["Mode change to ACRO failed: not supported by this SITL"]
+        assert texts(refused[-2]) == ["Mode change to ACRO failed: not supported by this SITL"]
+        assert texts(refused[-5]) == ["Arm: ACRO mode not flown by this SITL"]
 
 
 # ---- parameters ------------------------------------------------------------------------------------------

@@ -90,6 +90,7 @@ _CRIT, _WARN, _INFO = 2, 4, 6
 _DENIALS: dict[str, tuple[tuple[int, str, int], tuple[int, str, int]]] = {
     "arm_flying": ((_DENIED, "Arming denied: already flying", _CRIT), (_FAILED, "Arm: Vehicle is flying", _CRIT)),
     "arm_mode": ((_DENIED, "Arming denied: not armable in {mode} mode", _CRIT), (_FAILED, "Arm: {mode} mode not armable", _CRIT)),
+    "arm_unsupported_mode": ((_DENIED, "Arming denied: {mode} not flown by this SITL", _CRIT), (_FAILED, "Arm: {mode} mode not flown by this SITL", _CRIT)),
     "arm_no_fix": ((_TEMP, "Arming denied: Resolve system health failures first", _CRIT), (_FAILED, "Arm: Need Position Estimate", _CRIT)),
     "arm_no_home": ((_TEMP, "Arming denied: Resolve system health failures first", _CRIT), (_FAILED, "Arm: AHRS: waiting for home", _CRIT)),
     "arm_param": ((_DENIED, "Unsupported ARM_DISARM param: {value:.3f}", _CRIT), (_UNSUP, "Arm: unsupported ARM_DISARM param {value:g}", _CRIT)),

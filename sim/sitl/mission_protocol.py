@@ -140,7 +140,7 @@ def check_item(item: MissionItem, home: tuple[float, float, float], max_distance
         return m.MAV_MISSION_INVALID_PARAM1, f"item {seq}: loiter time must be a number"
     if not math.isfinite(item.z) or abs(item.z) > 10000.0:
         return m.MAV_MISSION_INVALID_PARAM7, f"item {seq}: altitude {item.z!r} out of range"
-    if cmd == 20 or item.here:
+    if cmd == 20 or (item.here and not px4):  # PX4 takes lat = lon = 0 literally (measured: it heads for 0 N 0 E)
         return None
     if abs(item.x) > 900_000_000:
         return m.MAV_MISSION_INVALID_PARAM5_X, f"item {seq}: latitude {item.lat_deg:.7f} out of range"
@@ -158,13 +158,14 @@ def _cmd_name(cmd: int) -> str:
 
 
 class _Upload:
-    __slots__ = ("partner", "mission_type", "count", "next_seq", "items", "last_rx", "last_tx", "requests")
+    __slots__ = ("partner", "mission_type", "count", "next_seq", "items", "last_rx", "last_tx", "requests", "warned")
 
     def __init__(self, partner: tuple[int, int], mission_type: int, count: int, now: float) -> None:
         self.partner, self.mission_type, self.count = partner, mission_type, count
         self.next_seq, self.items = 0, []
         self.last_rx = self.last_tx = now
         self.requests = 0
+        self.warned = False
 
 
 class MissionProtocol:
@@ -187,7 +188,6 @@ class MissionProtocol:
         """The stored mission; on ArduPilot ``items[0]`` is a placeholder for home."""
         self.current = 0 if px4 else 1
         self.upload: _Upload | None = None
-        self._item_warning_sent = False
         self.int_mode = False
         """PX4: request items with MISSION_REQUEST_INT (True) or MISSION_REQUEST (False, at boot)."""
         self.counters = {"uploads": 0, "upload_errors": 0, "downloads": 0, "requests_resent": 0, "timeouts": 0}
@@ -334,8 +334,8 @@ class MissionProtocol:
             return [self._ack(src, m.MAV_MISSION_INVALID_SEQUENCE, mtype)]
         item = MissionItem.from_msg(msg)
         extra: list[Any] = []
-        if not self.px4 and msg.get_msgId() == m.MAVLINK_MSG_ID_MISSION_ITEM and not self._item_warning_sent:
-            self._item_warning_sent = True
+        if not self.px4 and msg.get_msgId() == m.MAVLINK_MSG_ID_MISSION_ITEM and not up.warned:
+            up.warned = True  # once per upload, as measured
             extra = self.text_fn(4, "got MISSION_ITEM; GCS should send MISSION_ITEM_INT")
         if not (seq == 0 and not self.px4):  # ArduPilot's item 0 is home: accepted, not used
             bad = check_item(item, self.home_fn(), self.max_distance_m, self.px4)

@@ -53,10 +53,10 @@ PX4_PARAMS = (
     _p("MPC_LAND_SPEED", REAL32, 0.7, 0.1, 10.0),
     _p("MPC_LAND_ALT1", REAL32, 10.0, 0.0, 1000.0),
     _p("MPC_LAND_ALT2", REAL32, 5.0, 0.0, 1000.0),
-    _p("NAV_ACC_RAD", REAL32, 10.0, 0.05, 200.0),
+    _p("NAV_ACC_RAD", REAL32, 2.0, 0.05, 200.0),  # PX4 SITL (multicopter defaults); the parameter's own default is 10
     _p("NAV_MC_ALT_RAD", REAL32, 0.8, 0.05, 200.0),
-    _p("RTL_RETURN_ALT", REAL32, 60.0, 0.0, 1000.0),
-    _p("RTL_DESCEND_ALT", REAL32, 30.0, 0.0, 1000.0),
+    _p("RTL_RETURN_ALT", REAL32, 30.0, 0.0, 1000.0),  # PX4 SITL sihsim_quadx (measured); the parameter's own default is 60
+    _p("RTL_DESCEND_ALT", REAL32, 10.0, 0.0, 1000.0),  # ditto, 30
     _p("RTL_LAND_DELAY", REAL32, 0.0, -1.0, 300.0),
     _p("RTL_MIN_DIST", REAL32, 10.0, 0.5, 100.0),
     _p("RTL_CONE_ANG", INT32, 45, 0, 90),
@@ -64,7 +64,7 @@ PX4_PARAMS = (
     _p("COM_DISARM_LAND", REAL32, 2.0, -1.0, 20.0),
     _p("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 20.0),
 )
-"""PX4 parameters the SITL has (PX4 1.16 names, types, defaults)."""
+"""PX4 parameters the SITL has (PX4 1.16 names, types, and the defaults PX4 SITL sihsim_quadx reports)."""
 
 AP_PARAMS = (
     _p("MAV_SYSID", INT16, 1, 1, 255, ro=True),

@@ -38,6 +38,15 @@ _RATES: dict[str, tuple[float, float]] = {
     "BATTERY_STATUS": (0.5, 4.0),
     "SYSTEM_TIME": (1.0, 4.0),
     "MISSION_CURRENT": (1.0, 4.0),
+    # sent only when asked (SET_MESSAGE_INTERVAL, ArduPilot's REQUEST_DATA_STREAM groups): PX4 streams the last
+    # four by default too (SERVO_OUTPUT_RAW 10, SCALED_PRESSURE 1, VIBRATION 0.5 Hz), the SITL does not (traffic)
+    "NAV_CONTROLLER_OUTPUT": (0.0, 0.0),
+    "POWER_STATUS": (0.0, 0.0),
+    "RC_CHANNELS": (0.0, 0.0),
+    "RAW_IMU": (0.0, 0.0),
+    "SERVO_OUTPUT_RAW": (0.0, 0.0),
+    "SCALED_PRESSURE": (0.0, 0.0),
+    "VIBRATION": (0.0, 0.0),
 }
 
 STREAM_NAMES = tuple(_RATES)
@@ -48,11 +57,13 @@ STATUS_STREAMS = ("SYS_STATUS", "EXTENDED_SYS_STATE")
 """Streams whose rate ``status_rate_hz`` sets."""
 
 AP_DATA_STREAMS: dict[int, tuple[str, ...]] = {
-    2: ("SYS_STATUS", "GPS_RAW_INT", "MISSION_CURRENT"),  # MAV_DATA_STREAM_EXTENDED_STATUS
+    1: ("RAW_IMU", "SCALED_PRESSURE"),  # MAV_DATA_STREAM_RAW_SENSORS
+    2: ("SYS_STATUS", "POWER_STATUS", "MISSION_CURRENT", "GPS_RAW_INT", "NAV_CONTROLLER_OUTPUT"),  # EXTENDED_STATUS
+    3: ("SERVO_OUTPUT_RAW", "RC_CHANNELS"),  # RC_CHANNELS
     6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
     10: ("ATTITUDE",),  # EXTRA1
     11: ("VFR_HUD",),  # EXTRA2
-    12: ("SYSTEM_TIME", "BATTERY_STATUS"),  # EXTRA3
+    12: ("SYSTEM_TIME", "BATTERY_STATUS", "VIBRATION"),  # EXTRA3
 }
 """ArduCopter's REQUEST_DATA_STREAM groups (``GCS_MAVLink_Parameters.cpp``), restricted to the messages
 the SITL sends; MAV_DATA_STREAM_ALL (0) is every group. EXTENDED_SYS_STATE is in none (ArduCopter sends

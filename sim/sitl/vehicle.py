@@ -348,6 +348,10 @@ class Vehicle:
         if name is None:
             return denial("mode_unknown", False, mode=num)
         if num not in AP_SUPPORTED:
+            if not self.armed and not self.swarm.airborne(self.index):
+                self.main_mode = num  # disarmed, ArduCopter takes any mode (measured); arming in it is refused below
+                self._hold_here()
+                return None
             return denial("mode_unavailable", False, mode=name, why="not supported by this SITL")
         s, i = self.swarm, self.index
         if num == AP_AUTO:
@@ -577,6 +581,8 @@ class Vehicle:
                 return denial("arm_no_fix", True)
             if self.in_auto and not self.mission.has_mission():
                 return denial("arm_no_fix", True)
+        elif self.main_mode not in AP_SUPPORTED:
+            return denial("arm_unsupported_mode", False, mode=AP_MODES.get(self.main_mode, str(self.main_mode)))
         elif self.main_mode not in AP_ARMABLE and not (self.main_mode == AP_AUTO and int(self.params["AUTO_OPTIONS"]) & 1):
             return denial("arm_mode", False, mode=AP_MODES.get(self.main_mode, str(self.main_mode)))
         return None
@@ -889,6 +895,8 @@ class Vehicle:
         """Start (or resume) the mission at the current item. PX4 on the ground without a takeoff item inserts one
         (to MIS_TAKEOFF_ALT), as PX4's navigator."""
         s, i = self.swarm, self.index
+        if self.px4:
+            self._say(6, "Executing Mission")
         if self.px4 and not s.airborne(i):
             items = self.mission.nav_items()
             cur = self.mission.current
@@ -935,13 +943,15 @@ class Vehicle:
         seq = it.seq
         if it.command == 22:  # takeoff: climb where it is
             alt = float(s.home[i, 2]) - self._item_target(it)[2]  # metres above this vehicle's home
-            if float(s.home[i, 2]) - float(s.pos[i, 2]) >= alt - 0.1 and s.airborne(i):
+            if float(s.home[i, 2]) - float(s.pos[i, 2]) >= alt - 0.5 and s.airborne(i):  # already there (ArduCopter: done at once)
                 self._mission_reached(seq, now)
                 return
             if not self.px4 and not self.auto_armed:
                 self.nav = ("mission_wait_throttle", seq)  # ArduCopter: on the ground, throttle low: waits
                 self._set_phase(IDLE)
                 return
+            if self.px4:
+                self._say(6, f"Climb to {alt:.1f} meters above home")
             self._enter_takeoff(max(alt, 0.5), nav=("mission", seq))
             return
         if it.command == 20:  # RTL: ArduCopter flies it in AUTO; PX4 switches to Return
@@ -1797,6 +1807,33 @@ class Swarm:
             return m.MAVLink_system_time_message(0, tb)  # no wall clock in simulated time (as a SITL without a GPS time)
         if mid == m.MAVLINK_MSG_ID_MISSION_CURRENT:
             return v.mission.mission_current()
+        return self._telemetry_extra(i, v, mid, tb, snap)
+
+    def _telemetry_extra(self, i: int, v: "Vehicle", mid: int, tb: int, snap: dict[str, list]) -> Any:
+        """The messages sent only when asked for (SET_MESSAGE_INTERVAL / ArduPilot's stream groups)."""
+        us = int(round(self.sim_time * 1e6))
+        if mid == m.MAVLINK_MSG_ID_RC_CHANNELS:  # no RC: sticks centred, throttle low (as ArduPilot SITL's defaults)
+            ch = [1500, 1500, 1000, 1500] + [1500] * 12 + [0, 0]
+            return m.MAVLink_rc_channels_message(tb, 16, *ch, 255)
+        if mid == m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            pwm = 1500 if v.armed else 1000
+            return m.MAVLink_servo_output_raw_message(us & 0xFFFFFFFF, 0, pwm, pwm, pwm, pwm, 0, 0, 0, 0)
+        if mid == m.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT:
+            d = (self.target[i] - self.pos[i]).tolist()
+            bearing = int(round(math.degrees(math.atan2(d[1], d[0])))) % 360
+            return m.MAVLink_nav_controller_output_message(math.degrees(snap["roll"][i]), math.degrees(snap["pitch"][i]), bearing, bearing,
+                                                           min(int(round(math.hypot(d[0], d[1]))), 65535), -d[2], 0.0, 0.0)
+        if mid == m.MAVLINK_MSG_ID_POWER_STATUS:
+            return m.MAVLink_power_status_message(5000, 0, 0)
+        if mid == m.MAVLINK_MSG_ID_RAW_IMU:
+            a = self.accel[i].tolist()
+            mg = [int(round(x / 9.81 * 1000)) for x in (a[0], a[1], a[2] - 9.81)]
+            return m.MAVLink_raw_imu_message(us, *mg, 0, 0, 0, 200, 0, 400)
+        if mid == m.MAVLINK_MSG_ID_SCALED_PRESSURE:  # ISA pressure at the vehicle's altitude
+            hpa = 1013.25 * (1.0 - 2.25577e-5 * snap["alt"][i]) ** 5.25588
+            return m.MAVLink_scaled_pressure_message(tb, hpa, 0.0, 2500)
+        if mid == m.MAVLINK_MSG_ID_VIBRATION:
+            return m.MAVLink_vibration_message(us, 0.01, 0.01, 0.01, 0, 0, 0)
         return None
 
     def peer_reports(self, now: float) -> list[tuple[int, Any]]:
