@@ -283,6 +283,15 @@ def record(url: str, flavour: str, fly: bool, listen_s: float = 8.0, unrequested
         if not pv and count is not None:
             break
     rec["params"] = {"count": count, "received": len(params)}
+    # a lossy list download (PX4 streams it over UDP): ask for the missing ones by name, as GCSs do
+    for name in SITL_PARAMS[flavour]:
+        for _ in range(3):
+            if name in params:
+                break
+            p.conn.mav.param_request_read_send(p.sysid, 1, name.encode(), -1)
+            m = p.wait(lambda m, n=name: m.get_type() == "PARAM_VALUE" and m.param_id == n, 2.0)
+            if m is not None:
+                params[name] = m
     for name in SITL_PARAMS[flavour]:
         m = params.get(name)
         if m is None:
