@@ -124,6 +124,38 @@ def _signing(key_file: str | None, allow_unsigned: bool, urls: list[str] | None 
 
 _KEY_HELP = "MAVLink 2 signing key file (a passphrase line as MAVProxy's 'signing setup', 64 hex digits, or 32 raw bytes; docs/bridge.md): sign what is sent, drop unsigned/forged/replayed input."
 _UNSIGNED_HELP = "With --signing-key-file: accept unsigned packets too (counted as rx_unsigned); wrongly signed ones are still dropped."
+_WEB_HELP = "Serve a live map of the swarm (read-only page + /state.json) from this process; docs/bridge.md."
+_WEB_ADDR_HELP = "Where the live map listens, HOST:PORT (port 0 = any free port); loopback only unless --web-allow-remote."
+_WEB_REMOTE_HELP = "Let --web-addr be a non-loopback address (anyone who reaches it can read the map); prints a warning."
+
+
+def _open_web(on: bool, addr: str, allow_remote: bool, console: Any, *, mode: str = "live", waypoints: Any = None, title: str = "swarmguard") -> Any:
+    """``--web`` / ``--web-addr`` / ``--web-allow-remote`` -> a started :class:`bridge.web.MapServer` (None without ``--web``);
+    prints its URL (and the warning for a non-loopback address); a bad address is a usage error (exit 2)."""
+    if not on:
+        return None
+    from bridge.web import WebError, open_map
+
+    try:
+        srv = open_map(addr, allow_remote=allow_remote, mode=mode, waypoints=waypoints, title=title)
+    except WebError as exc:
+        _fail(console, str(exc))
+    if srv.warning:
+        console.print(f"[yellow]warning[/yellow] {srv.warning}")
+    console.print(f"live map: {srv.url}")
+    return srv
+
+
+def _mission_waypoints(path: str | None) -> list:
+    """A mission file's landmarks (NED m) for the map ([] without one; the flags were checked already)."""
+    if not path:
+        return []
+    from sim.sitl.missions import load_mission
+
+    try:
+        return [list(p) for p in load_mission(path).landmarks_ned_m]
+    except Exception:
+        return []
 
 
 def _suspect_table(gw: Any, counters: dict[str, int], title: str, conflicts: int = 0):
@@ -164,7 +196,8 @@ def _identity_conflicts(edge: Any) -> int:
 
 
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
-              on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True, signing: Any = None) -> tuple[Any, dict[str, Any]]:
+              on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True, signing: Any = None,
+              web: Any = None) -> tuple[Any, dict[str, Any]]:
     """Run the Edge until Ctrl-C / SIGTERM, ``duration`` or the end of every .tlog link.
 
     With ``fly`` (a FlightController) every stop goes through its exit sequence first (brake, hold or land,
@@ -181,6 +214,8 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
 
     rec = TlogWriter(tlog) if tlog else None
     edge = Edge(urls, gw, controllers=controllers, recorder=rec, on_cycle=on_cycle, tlog_speed=tlog_speed, signing=signing)
+    if web is not None:  # the live map (bridge.web): frames from this edge's gateway, links and identity registry
+        web.feed(gw).attach(edge)
     state: dict[str, Any] = {"signal": None, "reason": "input finished"}
 
     async def main() -> None:
@@ -310,6 +345,9 @@ def register(app: typer.Typer) -> None:
         signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help=_KEY_HELP),
         allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
+        web: bool = typer.Option(False, "--web", help=_WEB_HELP),
+        web_addr: str = typer.Option("127.0.0.1:8765", "--web-addr", help=_WEB_ADDR_HELP),
+        web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects and the majority verdict live."""
         _one_thread()
@@ -332,15 +370,19 @@ def register(app: typer.Typer) -> None:
             _fail(console, str(exc))
         cycles: list = []
         keep = csv_out is not None
+        srv = _open_web(web, web_addr, web_allow_remote, console, waypoints=_mission_waypoints(mission), title=f"swarmguard gateway ({defense})")
         try:
             from bridge.gateway import StreamRequester
 
             ctls = [StreamRequester(sysids=gw.cfg.sysids)] if request_streams else []
             edge, state = _run_edge(urls, gw, ctls, tlog, duration, f"swarmguard gateway ({defense})", console,
-                                    on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed, live=live, signing=signing)
+                                    on_cycle=cycles.append if keep else None, tlog_speed=tlog_speed, live=live, signing=signing, web=srv)
         except LinkError as exc:
             _fail(console, str(exc))
             return
+        finally:
+            if srv is not None:
+                srv.close()
         if keep:
             from bridge.replay import write_cycles_csv
 
@@ -379,6 +421,9 @@ def register(app: typer.Typer) -> None:
         signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help=_KEY_HELP),
         allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
+        web: bool = typer.Option(False, "--web", help=_WEB_HELP),
+        web_addr: str = typer.Option("127.0.0.1:8765", "--web-addr", help=_WEB_ADDR_HELP),
+        web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED), with fail-safes."""
         _one_thread()
@@ -413,13 +458,18 @@ def register(app: typer.Typer) -> None:
             msg = str(exc).replace("FlyConfig.telemetry_timeout_s", "--telemetry-timeout").replace("FlyConfig.fusion_timeout_s", "--fusion-timeout")
             _fail(console, msg.replace("FlyConfig.stream_stop_s", "--stream-stop").replace("FlyConfig.", "--"))
             return
+        srv = _open_web(web, web_addr, web_allow_remote, console, waypoints=_mission_waypoints(mission), title="swarmguard fly")
         try:
             from bridge.gateway import StreamRequester
 
-            edge, state = _run_edge(urls, gw, [StreamRequester(sysids=roster), ctl], tlog, duration, "swarmguard fly", console, fly=ctl, live=live, signing=signing)
+            edge, state = _run_edge(urls, gw, [StreamRequester(sysids=roster), ctl], tlog, duration, "swarmguard fly", console, fly=ctl, live=live,
+                                    signing=signing, web=srv)
         except LinkError as exc:
             _fail(console, str(exc))
             return
+        finally:
+            if srv is not None:
+                srv.close()
         write_summary(summary_json, gw, edge, _summary_now(urls), extra={"fly": ctl.report()})
         if summary_json:
             console.print(f"wrote the summary to {summary_json}")
@@ -449,6 +499,9 @@ def register(app: typer.Typer) -> None:
         speed: float = typer.Option(0.0, "--speed", help="1 = real time, 2 = twice as fast, 0 = as fast as possible."),
         sysids: str = typer.Option("", "--sysids", help="The roster, e.g. 1-5 (default: the mission file's, else admission by behaviour)."),
         mission: Optional[str] = typer.Option(None, "--mission", help="Mission file: roster, landmark ids and origin."),
+        web: bool = typer.Option(False, "--web", help="Also play the replay on the live map (play / pause / seek) until Ctrl-C; docs/bridge.md."),
+        web_addr: str = typer.Option("127.0.0.1:8765", "--web-addr", help=_WEB_ADDR_HELP),
+        web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
         _one_thread()
@@ -460,22 +513,29 @@ def register(app: typer.Typer) -> None:
         from bridge.replay import TlogError, iter_tlog, plot_cycles, replay, write_cycles_csv
 
         console = Console(stderr=True)
+        srv = None
         try:
             if not Path(log).is_file():
                 raise ValueError(f"{log}: no such file")
             cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission)
             n = sum(1 for _ in iter_tlog(log, strict=False))
+            srv = _open_web(web, web_addr, web_allow_remote, console, mode="replay", waypoints=_mission_waypoints(mission), title=f"replay of {Path(log).name}")
+            feed = srv.feed() if srv is not None else None
             with Progress(console=console, transient=True) as prog:
                 task = prog.add_task("replay", total=max(1, n))
                 count = [0]
 
                 def tick(_c: Any) -> None:
+                    if feed is not None:
+                        feed.on_cycle(_c)
                     count[0] += 1
                     if count[0] % 10 == 0:
                         prog.update(task, advance=10)
 
                 res = replay(log, cfg, speed=speed, on_cycle=tick, strict=False)
         except (ValueError, TlogError) as exc:
+            if srv is not None:
+                srv.close()
             _fail(console, str(exc))
             return
         o = Path(out)
@@ -485,6 +545,12 @@ def register(app: typer.Typer) -> None:
         sus = sorted(s for s, f in zip(last.sysids, last.suspects) if f) if last else []
         console.print(f"{res.counters['records']} records, {len(res.cycles)} cycles in {res.wall_s:.2f} s; suspects {sus}")
         console.print(f"wrote {o / 'replay.csv'} and {o / 'replay.png'}")
+        if srv is not None:
+            from bridge.web import identity_view, origin_view, serve_until_interrupted
+
+            srv.set_meta(done=True, origin=origin_view(res.gateway), identity=identity_view(res.identity))
+            console.print(f"the replay is on the map at {srv.url} (play / pause / seek); Ctrl-C to stop")
+            serve_until_interrupted(srv)
 
     @app.command("demo")
     def demo(
@@ -504,6 +570,9 @@ def register(app: typer.Typer) -> None:
         allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
         max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="The gateway's claim bound (m); the paper's 5 km bias mostly exceeds the default."),
         summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Also write the gateway summary here (always in the run folder as gateway_summary.json)."),
+        web: bool = typer.Option(False, "--web", help=_WEB_HELP),
+        web_addr: str = typer.Option("127.0.0.1:8765", "--web-addr", help=_WEB_ADDR_HELP),
+        web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
         _one_thread()
@@ -532,7 +601,11 @@ def register(app: typer.Typer) -> None:
             _fail(console, str(exc).replace("DemoConfig.max_claim_distance_m", "--max-claim-distance").replace("DemoConfig.", "--")
                   .replace("duration_s", "duration").replace("world_scale_m", "world-scale"))
             return
+        srv = _open_web(web, web_addr, web_allow_remote, console, title=f"swarmguard demo ({defense})")
         try:
-            run_demo(cfg, console)
+            run_demo(cfg, console, web=srv)
         except (ValueError, CheckpointError) as exc:
             _fail(console, str(exc))
+        finally:
+            if srv is not None:
+                srv.close()

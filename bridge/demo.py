@@ -201,8 +201,9 @@ def _landmarks(cfg: DemoConfig, alt_m: float) -> tuple[tuple[float, float, float
 # ---- the run -----------------------------------------------------------------------------------
 
 
-def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
-    """Run the demo (blocking; see the module docstring). Returns the run folder and the summary."""
+def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResult:
+    """Run the demo (blocking; see the module docstring). Returns the run folder and the summary.
+    ``web``: a started :class:`bridge.web.MapServer` (``--web``) fed from the demo's edge."""
     from rich.console import Console
 
     console = console or Console()
@@ -216,7 +217,7 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
                                                  "policy": "checkpoint" if cfg.checkpoint else "scripted"}, indent=2))
-    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console))
+    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, web))
     cycles, ctl, counters, gw_summary = cycles
     header, t_s, pos = read_truth(out / "truth.jsonl")
     rows = consensus_errors(cycles, header, t_s, pos)
@@ -234,7 +235,7 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
     return DemoResult(out, summary, cycles)
 
 
-async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any):
+async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any, web: Any = None):
     from sim.attacks import attack_from_dict
     from sim.sitl import SitlConfig, SitlThread
 
@@ -252,6 +253,9 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
     edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[StreamRequester(), ctl], recorder=recorder,
                 signing=SigningPolicy(key, allow_unsigned=cfg.allow_unsigned))
     edge.keep_cycles = True
+    if web is not None:  # the live map: frames from this edge, the demo's landmarks as waypoints
+        web.feed(gw).attach(edge)
+        web.set_meta(waypoints=[list(p) for p in lms])
     try:
         await edge.start()
         port = edge.links[0].local_port
