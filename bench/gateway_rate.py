@@ -14,6 +14,7 @@ A "report" is one vehicle's complete report cycle (all its chunks of both kinds)
 Figures: reports/s for both, their ratio, and the gateway's mean fusion time per cycle.
 
     python bench/gateway_rate.py --quick      # ~20-40 s on a loaded 2-core machine
+    python bench/gateway_rate.py --web --quick  # the live map's cost: cycles/s with and without a connected page
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import torch
 
@@ -90,13 +92,105 @@ def time_gateway(pkts: list[tuple[float, bytes]], origin, n: int) -> tuple[float
     return time.perf_counter() - t0, cycles, fuse_s
 
 
+# ---- --web: the live map's cost (bridge/web.py) -------------------------------------------------------------------
+
+_SSE_CLIENT = r"""
+import json, signal, socket, sys
+s = socket.create_connection(("127.0.0.1", int(sys.argv[1])))
+s.sendall(b"GET /events HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")  # HTTP/1.0: the stream as sent, no chunking
+n, buf = 0, b""
+signal.signal(signal.SIGTERM, lambda *a: (print(n, flush=True), sys.exit(0)))
+while True:
+    d = s.recv(1 << 16)
+    if not d:
+        break
+    buf += d
+    while b"\n\n" in buf:
+        ev, buf = buf.split(b"\n\n", 1)
+        if ev.startswith(b"event: frame"):
+            json.loads(ev.split(b"data: ", 1)[1])  # what a page does with each frame
+            n += 1
+print(n, flush=True)
+"""
+
+
+def _web_round(pkts: list[tuple[float, bytes]], origin, n: int, server: Any = None) -> tuple[float, int, int]:
+    """Feed the packets through Decoder + Gateway as the Edge does (and, with ``server``, the live map's feed as an
+    Edge controller: ``handle`` per message, ``tick`` between datagrams); returns (wall s, cycles, frames made)."""
+    from bridge.gateway import Gateway, GatewayConfig
+    from bridge.links import Decoder
+
+    dec = Decoder()
+    gw = Gateway(GatewayConfig(origin=origin, sysids=tuple(range(1, n + 1))))
+    feed = server.feed(gw) if server is not None else None
+    f0 = feed.frames if feed is not None else 0
+    cycles = 0
+    t0 = time.perf_counter()
+    for k, (t, data) in enumerate(pkts):
+        for msg in dec.feed(data, datagram=True):
+            cycles += len(gw.handle(msg, t))
+            if feed is not None:
+                feed.handle(msg, t)
+        if feed is not None and k % 8 == 0:
+            feed.tick(t)
+    return time.perf_counter() - t0, cycles, (feed.frames - f0) if feed is not None else 0
+
+
+def web_section(quick: bool, n: int = 5) -> dict:
+    """``--web``: fused cycles/s of the gateway alone vs with the live map serving one connected page (a client in
+    another process that reads the event stream and parses every frame, as a page does), interleaved rounds over the
+    same bytes; median and range; ratio = with page / alone."""
+    import statistics
+    import subprocess
+    import sys
+
+    from bridge.web import MapServer, WebConfig
+
+    pkts, _, origin = make_bytes(n, 60 if quick else 300)
+    srv = MapServer(WebConfig(port=0, snapshot_hz=10.0))
+    srv.start()
+    client = subprocess.Popen([sys.executable, "-c", _SSE_CLIENT, str(srv.port)], stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while srv.counters["events_clients"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if srv.counters["events_clients"] < 1:
+            raise RuntimeError("the page (event-stream client) did not connect")
+        _web_round(pkts[: len(pkts) // 4], origin, n)  # warm-up (the compiled kernels)
+        alone, page, frames = [], [], 0
+        for r in range(3 if quick else 5):
+            for mode in (("alone", "page") if r % 2 == 0 else ("page", "alone")):
+                wall, cyc, fr = _web_round(pkts, origin, n, srv if mode == "page" else None)
+                (page if mode == "page" else alone).append(cyc / wall)
+                frames += fr
+        feed = srv.feed()
+    finally:
+        client.terminate()
+        out, _ = client.communicate(timeout=30)
+        srv.close()
+    got = int(out.split()[-1]) if out.split() else 0
+
+    def stat(v: list[float]) -> dict:
+        return {"median": round(statistics.median(v), 1), "min": round(min(v), 1), "max": round(max(v), 1)}
+
+    return {"vehicles": n, "landmarks": n, "unit": "fused cycles/s", "baseline": "the same gateway loop without the live map",
+            "alone": stat(alone), "with_page": stat(page), "ratio_with_page_to_alone": round(statistics.median(page) / statistics.median(alone), 4),
+            "frames_made": frames, "frames_received_by_page": got, "frame_build_ms_mean": round(1e3 * feed.frame_s / max(feed.frames, 1), 4),
+            "snapshot_hz": 10.0}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer cycles (fast)")
+    ap.add_argument("--web", action="store_true", help="only the live map's section: cycles/s with and without a connected page")
     ap.add_argument("--sizes", default="4,9,16,32", help="comma-separated N")
     ap.add_argument("--repeats", type=int, default=3, help="best of this many timings")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.web:
+        print(json.dumps({"bench": "gateway_rate.web", "quick": args.quick, "torch_threads": torch.get_num_threads(),
+                          "results": web_section(args.quick)}))
+        return
     from rich.progress import Progress
 
     sizes = [int(s) for s in args.sizes.split(",")]
