@@ -203,6 +203,7 @@ def _landmarks(cfg: DemoConfig, alt_m: float) -> tuple[tuple[float, float, float
 
 def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResult:
     """Run the demo (blocking; see the module docstring). Returns the run folder and the summary.
+    Ctrl-C / SIGTERM (main thread) end the flight early; the run folder is still written (``interrupted`` in the summary).
     ``web``: a started :class:`bridge.web.MapServer` (``--web``) fed from the demo's edge."""
     from rich.console import Console
 
@@ -217,12 +218,14 @@ def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResul
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
                                                  "policy": "checkpoint" if cfg.checkpoint else "scripted"}, indent=2))
-    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, web))
+    interrupted: list[str] = []
+    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, web, interrupted))
     cycles, ctl, counters, gw_summary = cycles
     header, t_s, pos = read_truth(out / "truth.jsonl")
     rows = consensus_errors(cycles, header, t_s, pos)
     _write_csv(rows, out / "consensus.csv")
     summary = _summary(cfg, rows, cycles, liars, lms, pos, counters, ctl)
+    summary["interrupted"] = interrupted[0] if interrupted else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     gw_summary["demo"] = summary
     text = json.dumps(gw_summary, indent=2)
@@ -235,7 +238,32 @@ def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResul
     return DemoResult(out, summary, cycles)
 
 
-async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any, web: Any = None):
+def _stop_on_signals(interrupted: list[str]) -> tuple[asyncio.Event, list]:
+    """Ctrl-C / SIGTERM end the flight early and keep what was done (the run folder is written as after
+    ``duration_s``); the signal's name is appended to ``interrupted``. Off the main thread: no handlers."""
+    import signal
+
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+
+    def on_signal(name: str) -> None:
+        if not interrupted:
+            interrupted.append(name)
+        stop.set()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, on_signal, sig.name)
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):
+            pass
+    return stop, installed
+
+
+async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any, web: Any = None,
+               interrupted: list[str] | None = None):
+    interrupted = [] if interrupted is None else interrupted
     from sim.attacks import attack_from_dict
     from sim.sitl import SitlConfig, SitlThread
 
@@ -267,9 +295,12 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
                           landmarks_ned_m=lms, takeoff_alt_m=fly_cfg.takeoff_alt_m, truth_log=str(out / "truth.jsonl"))
         with SitlThread(scfg, signing=SigningPolicy(key)) as sitl:  # its own policy: the SITL verifies on its own
             view = asyncio.ensure_future(_live(cfg, edge, ctl, sitl, liars, lms, console))
+            stop, installed = _stop_on_signals(interrupted)
             try:
-                await edge.run(duration_s=cfg.duration_s)
+                await edge.run(stop, duration_s=cfg.duration_s)
             finally:
+                for sig in installed:
+                    asyncio.get_running_loop().remove_signal_handler(sig)
                 view.cancel()
                 try:
                     await view

@@ -276,3 +276,88 @@ def test_port_in_use_is_a_clear_error():
         b = MapServer(WebConfig(port=a.port))
         with pytest.raises(WebError, match="--web-addr"):
             b.start()
+
+
+def test_web_flags_refuse_a_remote_or_bad_address_before_anything_starts(tmp_path):
+    """The CLI's --web-addr: a non-loopback address without --web-allow-remote, or not HOST:PORT, is a usage error
+    (exit 2, the flag named); nothing binds."""
+    from typer.testing import CliRunner
+
+    from bridge.cli import app
+
+    log = tmp_path / "s.tlog"
+    with TlogWriter(log) as w:
+        for t, pkt in _swarm_bytes(ticks=5):
+            w.write(1_700_000_000_000_000 + int(t * 1e6), pkt)
+    runner = CliRunner()
+    for cmd in (["gateway", str(log), "--no-live"], ["replay", str(log), "--out", str(tmp_path / "r")]):
+        r = runner.invoke(app, [*cmd, "--web", "--web-addr", "0.0.0.0:0"])
+        assert r.exit_code == 2 and "--web-allow-remote" in r.output, r.output
+        r = runner.invoke(app, [*cmd, "--web", "--web-addr", "nowhere"])
+        assert r.exit_code == 2 and "--web-addr" in r.output, r.output
+
+
+def _cli_process(args, tmp_path, name):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+               PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    logf = open(tmp_path / f"{name}.log", "w+b")
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], cwd=tmp_path, env=env, stdout=logf, stderr=subprocess.STDOUT)
+    return proc, logf
+
+
+def test_gateway_web_serves_the_live_state_of_its_links(tmp_path):
+    """``swarmguard gateway LOG --web``: the gateway's own process serves /state.json with its links' vehicles, the named
+    liar and link health, while the .tlog link plays (slowed 20 x, so the run outlasts the checks; stopped by Ctrl-C)."""
+    import re
+    import signal
+
+    log = tmp_path / "s.tlog"
+    with TlogWriter(log) as w:
+        for t, pkt in _swarm_bytes():
+            w.write(1_700_000_000_000_000 + int(t * 1e6), pkt)
+    proc, logf = _cli_process(["gateway", str(log), "--tlog-speed", "0.05", "--no-live", "--sysids", "1-4",
+                               "--origin", "47.397742,8.545594,488", "--web", "--web-addr", "127.0.0.1:0"], tmp_path, "gateway")
+    try:
+        url = None
+
+        def started():
+            nonlocal url
+            logf.seek(0)
+            m = re.search(rb"live map: (http://127\.0\.0\.1:\d+/)", logf.read())
+            url = m.group(1).decode() if m else None
+            return url is not None or proc.poll() is not None
+
+        _wait(started, 120, "the live map's URL")
+        assert url, "no live map URL"
+        got = {}
+
+        def named():
+            st, _, body = _get(url + "state.json")
+            fr = json.loads(body)["frame"] if st == 200 else None
+            if fr and fr["cycle"] and [v["sysid"] for v in fr["vehicles"] if v["suspect"]] == [3]:
+                got.update(fr)
+                return True
+            return proc.poll() is not None
+
+        _wait(named, 120, "a frame naming sysid 3")
+        assert got, "the gateway ended before a frame named the liar"
+        assert {v["sysid"] for v in got["vehicles"]} == {1, 2, 3, 4} and got["mode"] == "live"
+        assert got["origin"]["source"] == "config" and len(got["links"]) == 1 and got["links"][0]["rx_ok"] > 0
+        assert got["identity"]["available"] is True
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            rc = proc.wait(60)
+        except Exception:
+            proc.kill()
+            rc = proc.wait(10)
+        logf.seek(0)
+        out = logf.read().decode(errors="replace")
+    assert rc == 130 and "interrupted (SIGINT)" in out, out  # the gateway's exit status after Ctrl-C

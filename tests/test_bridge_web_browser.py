@@ -18,8 +18,19 @@ from pathlib import Path
 
 import pytest
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-DRIVER = shutil.which("chromedriver")
+
+
+def _find(names, debian_paths):
+    """On PATH, else where Debian's packages put it (chromium: /usr/bin/chromium; chromium-driver:
+    /usr/bin/chromedriver -> /usr/lib/chromium/chromedriver)."""
+    for n in names:
+        if shutil.which(n):
+            return shutil.which(n)
+    return next((p for p in debian_paths if os.access(p, os.X_OK)), None)
+
+
+CHROMIUM = _find(("chromium", "chromium-browser"), ("/usr/bin/chromium", "/usr/lib/chromium/chromium"))
+DRIVER = _find(("chromedriver",), ("/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"))
 try:
     import selenium  # noqa: F401
 
@@ -27,8 +38,12 @@ try:
 except ImportError:
     HAVE_SELENIUM = False
 
-pytestmark = pytest.mark.skipif(not (CHROMIUM and DRIVER and HAVE_SELENIUM),
-                                reason="needs Debian's chromium + chromium-driver (apt-get install chromium chromium-driver) and selenium")
+_MISSING = [what for what, ok in (("chromium (apt-get install chromium)", CHROMIUM), ("chromedriver (apt-get install chromium-driver)", DRIVER),
+                                  ("selenium (pip install -e '.[test]')", HAVE_SELENIUM)) if not ok]
+_WHY = "the live map's browser test needs Debian's headless Chromium: missing " + ", ".join(_MISSING)
+# CI (.ci/run) installs them and sets SWARMGUARD_REQUIRE_BROWSER=1: there a missing part fails the test instead of skipping it
+REQUIRED = os.environ.get("SWARMGUARD_REQUIRE_BROWSER", "") not in ("", "0")
+pytestmark = pytest.mark.skipif(bool(_MISSING) and not REQUIRED, reason=_WHY)
 ROOT = Path(__file__).resolve().parents[1]
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--window-size=1500,900")
@@ -71,6 +86,8 @@ def _stop(proc, log, sig=None, timeout_s=120):
 
 @pytest.fixture
 def browser(tmp_path):
+    if _MISSING:
+        pytest.fail(_WHY + " (SWARMGUARD_REQUIRE_BROWSER is set)")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -105,7 +122,8 @@ SUSPECTS = "Array.from(document.querySelectorAll('#suspects li[data-sysid]')).ma
 
 
 def test_demo_map_in_headless_chromium(tmp_path, browser):
-    proc, log, url = _start(["demo", "--vehicles", "4", "--byzantine", "3", "--duration", "30", "--no-live", "--seed", "1",
+    # a long --duration, ended by Ctrl-C once the checks are done: nothing here races the demo's wall clock
+    proc, log, url = _start(["demo", "--vehicles", "4", "--byzantine", "3", "--duration", "900", "--no-live", "--seed", "1",
                              "--max-claim-distance", "1e6", "--out", str(tmp_path / "run"), "--web", "--web-addr", "127.0.0.1:0"],
                             tmp_path, "demo")
     try:
@@ -147,9 +165,10 @@ def test_demo_map_in_headless_chromium(tmp_path, browser):
         seq0 = browser.execute_script("return S.frame.seq")
         _until(browser, f"S.frame.seq > {seq0}", what="the first page to keep updating")
     finally:
-        rc, out = _stop(proc, log)
+        rc, out = _stop(proc, log, signal.SIGINT)
     assert rc == 0, out
-    assert (tmp_path / "run" / "summary.json").exists()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["interrupted"] == "SIGINT" and summary["cycles"] > 0  # Ctrl-C kept what was done
 
 
 def _record(path, n=4, liars=(3,), ticks=120):
@@ -183,11 +202,16 @@ def test_replay_map_plays_pauses_and_seeks(tmp_path, browser):
         assert browser.find_element("id", "mode").text == "replay"
         _until(browser, VEHICLES + ".length === 4", what="the vehicles")
         assert _until(browser, SUSPECTS + ".join() === '3'", what="the liar named")
-        # it plays by itself; pause holds the frame, play goes on
-        browser.execute_script("if (!S.playing) document.getElementById('play').click()")
-        i0 = browser.execute_script("return S.index")
-        _until(browser, f"S.index > {i0}", what="playback to advance")
+        # it started playing by itself (it may have reached the end already: the log plays in ~12 s)
+        assert browser.execute_script("return S.playing || S.index > 0") is True
+        # paused and seeked to the start, play goes on; pause holds the frame
+        browser.execute_script("if (S.playing) document.getElementById('play').click()")
+        assert browser.execute_script("return S.playing") is False
+        browser.execute_script("const s = document.getElementById('slider'); s.value = 0; s.dispatchEvent(new Event('input'));")
+        _until(browser, "S.index === 0 && S.frame && S.frame.seq === S.seqs[0]", what="the seek to the start")
         browser.find_element("id", "play").click()
+        _until(browser, "S.index > 0", what="playback to advance")
+        browser.execute_script("if (S.playing) document.getElementById('play').click()")
         assert browser.execute_script("return S.playing") is False
         held = browser.execute_script("return S.index")
         time.sleep(1.0)
