@@ -245,6 +245,8 @@ def _pts(a: np.ndarray | None, nd: int = 2) -> list | None:
     if a is None:
         return None
     ok = np.isfinite(a).all(-1)
+    if ok.all():  # the usual case: no per-point walk
+        return np.round(a, nd).tolist()
     vals = np.round(np.where(ok[..., None], a, 0.0), nd).tolist()
     oks = ok.tolist()
 
