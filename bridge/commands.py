@@ -287,6 +287,44 @@ def _print_verdict(console: Any, gw: Any) -> None:
         console.print(f"suspects {named}" + ("" if last.verdict == "ok" else f" [yellow]({last.verdict})[/yellow]"))
 
 
+def _mission_landmarks(path: str | None) -> list | None:
+    """A mission file's landmarks (NED m from its home) for the report's map, or None."""
+    if not path:
+        return None
+    from sim.sitl.missions import MissionError, load_mission
+
+    try:
+        return [list(x) for x in load_mission(path).landmarks_ned_m] or None
+    except MissionError as exc:
+        raise ValueError(f"--mission: {exc}") from None
+
+
+def _truth_rows(path: str) -> Any:
+    """``--truth``: a function cycles -> per (cycle, receiver) errors vs the SITL truth log (the demo's own function)."""
+    from pathlib import Path
+
+    from bridge.demo import consensus_errors, read_truth
+
+    if not Path(path).is_file():
+        raise ValueError(f"--truth {path}: no such file")
+    header, t_s, pos = read_truth(path)
+    if not len(t_s):
+        raise ValueError(f"--truth {path}: no state records (not a SITL truth log)")
+    return lambda cycles: consensus_errors(cycles, header, t_s, pos)
+
+
+def _synth_cfg(byzantine: str, attack: str, noise: float, rate: float, rng: float, seed: int, scale: float) -> Any:
+    from bridge.replay import SynthConfig
+    from sim.sitl.cli import parse_attack
+
+    d = parse_attack(attack)
+    model = d.pop("model", "bias")
+    if model == "bias":
+        d = {"mu": 500.0, "sigma": 1000.0, **d}
+    return SynthConfig.from_flags(byzantine=byzantine, attack={"model": model, **d}, peer_noise_std_m=noise, report_rate_hz=rate,
+                                  sensing_range_m=rng, seed=seed, world_scale_m=scale)
+
+
 def register(app: typer.Typer) -> None:
     """Add ``gateway``, ``fly``, ``replay`` and ``demo`` to the CLI."""
 
@@ -440,51 +478,107 @@ def register(app: typer.Typer) -> None:
 
     @app.command("replay")
     def replay_cmd(
-        log: str = typer.Argument(..., help="A .tlog (e.g. a demo's traffic.tlog)."),
-        out: str = typer.Option("replay_out", "--out", help="Folder for replay.csv and replay.png."),
+        logs: list[str] = typer.Argument(..., help="Flight logs: .tlog of any writer (several are merged on their clock), ArduPilot DataFlash .bin, PX4 .ulg."),
+        report: Optional[str] = typer.Option(None, "--report", "--out", help="Folder for the report (default runs/replay__<log>__<time>/)."),
+        truth: Optional[str] = typer.Option(None, "--truth", help="The SITL's truth log (truth.jsonl of a demo run): consensus errors vs the truth."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense."),
         max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
-        origin: Optional[str] = typer.Option(None, "--origin", help="Swarm-frame origin lat,lon,alt."),
-        speed: float = typer.Option(0.0, "--speed", help="1 = real time, 2 = twice as fast, 0 = as fast as possible."),
+        origin: Optional[str] = typer.Option(None, "--origin", help="Frame origin lat,lon,alt (default: the mission's home, else the first valid home in the log)."),
         sysids: str = typer.Option("", "--sysids", help="The roster, e.g. 1-5 (default: the mission file's, else admission by behaviour)."),
-        mission: Optional[str] = typer.Option(None, "--mission", help="Mission file: roster, landmark ids and origin."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Mission file: roster, landmark ids, landmarks and origin."),
+        max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="Claims farther than this (m) from their reporter are dropped and counted."),
+        link_bits: str = typer.Option("auto", "--link-bits", help="Identity: read the timestamps' low 2 bits as link numbers: auto (per file, docs/bridge.md), on, off."),
+        gap: float = typer.Option(2.0, "--gap", help="A sender silent for longer than this (s) is a link gap."),
+        signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help="Verify a signed log with this key (unsigned frames are still read and counted)."),
+        to: Optional[str] = typer.Option(None, "--to", help="Re-broadcast the recorded packets to a live link: udpout://HOST:PORT, tcp://HOST:PORT, HOST:PORT or a port (127.0.0.1)."),
+        speed: Optional[float] = typer.Option(None, "--speed", help="Pacing: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible (default 1 with --to, else 0)."),
+        include_gcs: bool = typer.Option(False, "--include-gcs", help="With --to: also send the ground stations' packets (commands!), which are left out by default."),
+        synthesize: bool = typer.Option(False, "--synthesize-reports", help="Build the peer reports each vehicle would have sent from the recorded positions, with liars, and score the defense on them."),
+        byzantine: str = typer.Option("", "--byzantine", help="With --synthesize-reports: liar sysids (e.g. 2,4) or a count (e.g. 2 = the last two vehicles)."),
+        attack: str = typer.Option("bias", "--attack", help="With --synthesize-reports: model[,key=value...] of sim.attacks (scenario units; default bias N(500, 1000))."),
+        peer_noise: float = typer.Option(0.0, "--peer-noise", help="With --synthesize-reports: sensing noise std (m) per axis."),
+        report_rate: float = typer.Option(10.0, "--report-rate", help="With --synthesize-reports: report ticks per second."),
+        sensing_range: float = typer.Option(1e9, "--sensing-range", help="With --synthesize-reports: entities farther than this (m) are not reported."),
+        seed: int = typer.Option(0, "--seed", help="With --synthesize-reports: the noise and attack RNG seed."),
+        world_scale: float = typer.Option(10.0, "--world-scale", help="With --synthesize-reports: metres per scenario unit of the attack's parameters."),
     ) -> None:
-        """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
+        """Forensic report of any flight log (vehicles, modes, armed, GPS, home, tracks, link gaps, consensus); --to re-broadcasts it."""
         _one_thread()
         from pathlib import Path
 
         from rich.console import Console
         from rich.progress import Progress
 
-        from bridge.replay import TlogError, iter_tlog, plot_cycles, replay, write_cycles_csv
+        from bridge.logs import LogError
+        from bridge.replay import TlogError, forensic_report, parse_target, rebroadcast
 
         console = Console(stderr=True)
         try:
-            if not Path(log).is_file():
-                raise ValueError(f"{log}: no such file")
-            cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission)
-            n = sum(1 for _ in iter_tlog(log, strict=False))
-            with Progress(console=console, transient=True) as prog:
-                task = prog.add_task("replay", total=max(1, n))
-                count = [0]
-
-                def tick(_c: Any) -> None:
-                    count[0] += 1
-                    if count[0] % 10 == 0:
-                        prog.update(task, advance=10)
-
-                res = replay(log, cfg, speed=speed, on_cycle=tick, strict=False)
-        except (ValueError, TlogError) as exc:
+            for log in logs:
+                if not Path(log).is_file():
+                    raise ValueError(f"{log}: no such file")
+            if link_bits not in ("auto", "on", "off"):
+                raise ValueError(f"--link-bits must be auto, on or off, got {link_bits!r}")
+            bits = None if link_bits == "auto" else link_bits == "on"
+            if not (math.isfinite(gap) and gap > 0):
+                raise ValueError(f"--gap must be a number > 0 (s), got {gap}")
+            if speed is not None and not (math.isfinite(speed) and speed >= 0):
+                raise ValueError(f"--speed must be a finite number >= 0, got {speed}")
+            cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission, max_claim)
+            signing = _signing(signing_key_file, True, ["x.tlog"]) if signing_key_file else None
+            target = parse_target(to) if to is not None else None
+            synth_cfg = _synth_cfg(byzantine, attack, peer_noise, report_rate, sensing_range, seed, world_scale) if synthesize else None
+            landmarks = _mission_landmarks(mission)
+            truth_rows = _truth_rows(truth) if truth else None
+        except (ValueError, LogError) as exc:
             _fail(console, str(exc))
             return
-        o = Path(out)
-        write_cycles_csv(res.cycles, o / "replay.csv")
-        plot_cycles(res.cycles, o / "replay.png", title=f"{Path(log).name}: {defense}")
-        last = res.gateway.last
-        sus = sorted(s for s, f in zip(last.sysids, last.suspects) if f) if last else []
-        console.print(f"{res.counters['records']} records, {len(res.cycles)} cycles in {res.wall_s:.2f} s; suspects {sus}")
-        console.print(f"wrote {o / 'replay.csv'} and {o / 'replay.png'}")
+        if target is not None:
+            try:
+                c = rebroadcast(logs, target, speed=1.0 if speed is None else speed, include_gcs=include_gcs, link_bits=bits)
+            except (TlogError, ValueError) as exc:
+                _fail(console, str(exc))
+                return
+            except KeyboardInterrupt:
+                console.print("stopped")
+                raise typer.Exit(130)
+            console.print(f"re-broadcast to {target}: {c['sent']} of {c['records']} records sent ({c['skipped_gcs']} ground-station packets left out, "
+                          f"{c['errors']} errors), {c['log_s']:.1f} s of log in {c['wall_s']:.1f} s")
+            if c["errors"] and not c["sent"]:
+                raise typer.Exit(1)
+            if report is None and not synthesize:
+                return
+        try:
+            with Progress(console=console, transient=True) as prog:
+                task = prog.add_task("reading", total=None)
+                res = forensic_report(logs, report, cfg, link_bits=bits, signing=signing, gap_s=gap, truth_rows=truth_rows,
+                                      landmarks_ned_m=landmarks, synthesize=synth_cfg,
+                                      on_record=lambda n: prog.update(task, completed=n, description=f"{n} records"),
+                                      on_cycle=lambda _c: None)
+        except (ValueError, LogError, TlogError) as exc:
+            _fail(console, str(exc))
+            return
+        for i in res.report["inputs"]:
+            for prob in i["problems"]:
+                console.print(f"[yellow]{Path(i['path']).name}:[/yellow] {prob}")
+        if not res.usable:
+            _fail(console, "nothing could be read: " + "; ".join(f"{Path(i['path']).name}: {', '.join(i['problems']) or 'no records'}" for i in res.report["inputs"]))
+            return
+        rep = res.report
+        veh = [v for v in rep["vehicles"] if v["role"] == "vehicle"]
+        console.print(f"{sum(i['records'] for i in rep['inputs'])} records, {len(veh)} vehicle(s): " +
+                      ", ".join(f"{v['label']} {v['flavour'] or ''} {v['vehicle_type'] or ''}".strip() for v in veh))
+        c = rep["consensus"]
+        if c is not None:
+            console.print(f"{c['cycles']} fused cycles; verdict {c['verdict']}; suspects {c['suspects']}")
+        s = rep["synthesized"]
+        if s is not None:
+            h = s["honest"]
+            console.print(f"synthesized: honest consensus error {h['defense_m']:.3f} m (defense) vs {h['baseline_m']:.3f} m (plain mean); "
+                          f"TPR {s['tpr']:.3f}, FPR {s['fpr']:.3f}")
+        for k, p in res.files.items():
+            console.print(f"wrote {p}")
 
     @app.command("demo")
     def demo(

@@ -473,6 +473,11 @@ def _decode_tlogs(log: FlightLog, scans: list[tuple[str, TlogScan, bool]], signi
     last_t = None
     last_in_file: dict[str, int] = {}
     n = 0
+    gcs = {255}
+    for _, sc, _ in scans:
+        gcs |= sc.gcs_sysids
+    names_ = [Path(n).name for n, _, _ in scans]
+    src_names = {n: (Path(n).name if names_.count(Path(n).name) == 1 else n) for n, _, _ in scans}
     H = _TlogHandlers(m)
     handlers = H.table
     for t_us, pkt, src in merged_records(scans):
@@ -517,7 +522,8 @@ def _decode_tlogs(log: FlightLog, scans: list[tuple[str, TlogScan, bool]], signi
                 name = names[mid] = msg.get_type()
             v.count(c, name, t)
             _gap(v, last_by_sys, s, t, gap)
-            ident.admit(s, c, src, t, mid)
+            if s not in gcs:  # ground stations are not vehicles the gateway binds (it drops sysid 255 as its own)
+                ident.admit(s, c, (src_names[src[0]], src[1]), t, mid)
             h = handlers.get(mid)
             if h is not None:
                 h(v, c, msg, t, log)
