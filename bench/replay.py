@@ -82,8 +82,8 @@ def run_decode(path: Path) -> int:
 def run_fast(path: Path) -> int:
     import fasttlogparser
 
-    msgs, _ids = fasttlogparser.parseTLog(str(path))
-    return sum(len(v.get("timestamp", v.get("time_usec", []))) if isinstance(v, dict) else len(v) for v in msgs.values()) if isinstance(msgs, dict) else len(msgs)
+    msgs, _ids = fasttlogparser.parseTLog(str(path))  # {message name: {field: column}}
+    return sum(len(next(iter(cols.values()))) for cols in msgs.values() if cols)
 
 
 def main() -> None:

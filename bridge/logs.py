@@ -170,6 +170,7 @@ class VehicleLog:
     """Silences longer than the gap threshold: (last message before, first after)."""
     _mode_key: Any = None
     _fix_type: int | None = None
+    _text_id: int = 0
 
     @property
     def flavour(self) -> str:
@@ -633,7 +634,14 @@ class _TlogHandlers:
 
     def text(self, v: VehicleLog, compid: int, msg: Any, t: float, log: FlightLog) -> None:
         txt = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
-        v.add_text(t, msg.severity, txt.rstrip("\x00").rstrip())
+        txt = txt.rstrip("\x00")
+        sid = getattr(msg, "id", 0)
+        if sid and v.texts and v._text_id == sid and getattr(msg, "chunk_seq", 0) > 0:  # a long text's next chunk (PX4)
+            t_, sev, prev = v.texts[-1]
+            v.texts[-1] = (t_, sev, (prev + txt).rstrip())
+            return
+        v._text_id = sid
+        v.add_text(t, msg.severity, txt.rstrip())
 
     def ack(self, v: VehicleLog, compid: int, msg: Any, t: float, log: FlightLog) -> None:
         cmd = self._cmd_names.get(msg.command, str(msg.command)).replace("MAV_CMD_", "")

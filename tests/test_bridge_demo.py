@@ -71,6 +71,8 @@ def test_gateway_and_replay_commands_run(tmp_path):
     res = runner.invoke(app, ["gateway", "udpin://127.0.0.1:0", "--duration", "0.5", "--tlog", str(tl), "--csv", str(tmp_path / "g.csv")])
     assert res.exit_code == 0, res.output
     assert tl.exists() and (tmp_path / "g.csv").read_text().startswith("cycle,")
+    # a gateway that heard nothing recorded an empty log: replay says so and exits 2, writing nothing
     res = runner.invoke(app, ["replay", str(tl), "--out", str(tmp_path / "r")])
-    assert res.exit_code == 0, res.output
-    assert (tmp_path / "r" / "replay.csv").exists()
+    assert tl.stat().st_size > 0 or (res.exit_code == 2 and "no MAVLink packets found" in res.output), res.output
+    assert res.exit_code in (0, 2) and (res.exit_code == 2) == (tl.stat().st_size == 0)
+    assert (tmp_path / "r" / "report.json").exists() == (res.exit_code == 0)
