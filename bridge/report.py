@@ -49,13 +49,16 @@ def choose_origin(flight: FlightLog, given: tuple[float, float, float] | None = 
 
 
 def track_ned(lat: Sequence[float], lon: Sequence[float], alt: Sequence[float], origin: tuple[float, float, float]) -> np.ndarray:
-    """``(T, 3)`` NED metres from ``origin`` (``sim.sitl.geo.geodetic_to_ned``, point by point)."""
-    from sim.sitl.geo import geodetic_to_ned
+    """``(T, 3)`` NED metres from ``origin``: ``sim.sitl.geo.geodetic_to_ned``'s flat-earth formula batched over
+    the points (tests pin the two equal)."""
+    from sim.sitl.geo import EARTH_RADIUS_M
 
-    o = origin
     if not len(lat):
         return np.zeros((0, 3))
-    return np.array([geodetic_to_ned(a, b, c, o[0], o[1], o[2]) for a, b, c in zip(lat, lon, alt)], dtype=np.float64)
+    la, lo, al = (np.asarray(x, dtype=np.float64) for x in (lat, lon, alt))
+    north = np.radians(la - origin[0]) * EARTH_RADIUS_M
+    east = np.radians(lo - origin[1]) * EARTH_RADIUS_M * np.cos(np.radians(origin[0]))
+    return np.stack([north, east, origin[2] - al], axis=-1)
 
 
 def _enum_name(enum: str, value: int | None, prefix: str) -> str | None:
@@ -327,8 +330,10 @@ def plot_report(flight: FlightLog, rep: dict[str, Any], path: str | Path, *, ext
     t0 = flight.t0_s or 0.0
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 6), gridspec_kw={"width_ratios": [1.15, 1]})
     tracks, homes, wps = [], [], []
+    Ps = []
     for v in vs:
         P = track_ned(v.track_lat, v.track_lon, v.track_alt, origin)
+        Ps.append(P)
         tracks.append(MapTrack(v.label, P[:, 0], P[:, 1]))
         if v.homes:
             H = track_ned([h[1] for h in v.homes], [h[2] for h in v.homes], [h[3] for h in v.homes], origin)
@@ -341,9 +346,8 @@ def plot_report(flight: FlightLog, rep: dict[str, Any], path: str | Path, *, ext
     plot_tracks(ax, [*tracks, *extra_tracks], homes=homes, waypoints=wps, landmarks=lms)
     map_axes(ax, f"tracks (origin {origin[0]:.6f}, {origin[1]:.6f}; start o, end ■)")
     finish_map(ax)
-    for v, tr in zip(vs, tracks):
+    for v, P in zip(vs, Ps):
         tt = np.asarray(v.track_t) - t0
-        P = track_ned(v.track_lat, v.track_lon, v.track_alt, origin)
         (line,) = ax2.plot(tt, -P[:, 2], lw=1.2, label=v.label)
         for a, b in v.armed:
             ax2.axvspan(a - t0, (b if b is not None else v.last_s or a) - t0, color=line.get_color(), alpha=0.08)

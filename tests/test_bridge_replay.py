@@ -399,3 +399,14 @@ def test_rebroadcast_cli_paces_with_the_recorded_timing(tmp_path):
     assert res.exit_code == 0, res.output
     assert f"re-broadcast to udpout://127.0.0.1:{g.port}: {len(list(iter_tlog(tl)))} of" in " ".join(res.output.split())
     assert "(0 ground-station packets left out, 0 errors)" in " ".join(res.output.split())
+
+
+def test_track_ned_is_the_sitl_geo_formula_batched():
+    from bridge.report import track_ned
+    from sim.sitl.geo import geodetic_to_ned
+
+    rng = np.random.default_rng(0)
+    o = (-35.363261, 149.16523, 584.0)
+    lat, lon, alt = o[0] + rng.normal(0, 1e-3, 50), o[1] + rng.normal(0, 1e-3, 50), o[2] + rng.normal(0, 10, 50)
+    ref = np.array([geodetic_to_ned(a, b, c, *o) for a, b, c in zip(lat, lon, alt)])
+    assert np.allclose(track_ned(lat, lon, alt, o), ref, rtol=0, atol=1e-9)
