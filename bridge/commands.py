@@ -313,7 +313,13 @@ def _truth_rows(path: str) -> Any:
     return lambda cycles: consensus_errors(cycles, header, t_s, pos)
 
 
-def _synth_cfg(byzantine: str, attack: str, noise: float, rate: float, rng: float, seed: int, scale: float) -> Any:
+def _consensus_errors() -> Any:
+    from bridge.demo import consensus_errors
+
+    return consensus_errors
+
+
+def _synth_cfg(byzantine: str, malicious: int | None, attack: str, noise: float, rate: float, rng: float, seed: int, scale: float) -> Any:
     from bridge.replay import SynthConfig
     from sim.sitl.cli import parse_attack
 
@@ -321,8 +327,8 @@ def _synth_cfg(byzantine: str, attack: str, noise: float, rate: float, rng: floa
     model = d.pop("model", "bias")
     if model == "bias":
         d = {"mu": 500.0, "sigma": 1000.0, **d}
-    return SynthConfig.from_flags(byzantine=byzantine, attack={"model": model, **d}, peer_noise_std_m=noise, report_rate_hz=rate,
-                                  sensing_range_m=rng, seed=seed, world_scale_m=scale)
+    return SynthConfig.from_flags(byzantine=byzantine, malicious=malicious, attack={"model": model, **d}, peer_noise_std_m=noise,
+                                  report_rate_hz=rate, sensing_range_m=rng, seed=seed, world_scale_m=scale)
 
 
 def register(app: typer.Typer) -> None:
@@ -495,7 +501,8 @@ def register(app: typer.Typer) -> None:
         speed: Optional[float] = typer.Option(None, "--speed", help="Pacing: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible (default 1 with --to, else 0)."),
         include_gcs: bool = typer.Option(False, "--include-gcs", help="With --to: also send the ground stations' packets (commands!), which are left out by default."),
         synthesize: bool = typer.Option(False, "--synthesize-reports", help="Build the peer reports each vehicle would have sent from the recorded positions, with liars, and score the defense on them."),
-        byzantine: str = typer.Option("", "--byzantine", help="With --synthesize-reports: liar sysids (e.g. 2,4) or a count (e.g. 2 = the last two vehicles)."),
+        byzantine: str = typer.Option("", "--byzantine", help="With --synthesize-reports: liar sysids among the vehicles numbered 1..N in the report's order, e.g. 2 or 2,4."),
+        malicious: Optional[int] = typer.Option(None, "--malicious", help="With --synthesize-reports and no --byzantine: this many liars drawn with --seed (default 40 %, rounded down)."),
         attack: str = typer.Option("bias", "--attack", help="With --synthesize-reports: model[,key=value...] of sim.attacks (scenario units; default bias N(500, 1000))."),
         peer_noise: float = typer.Option(0.0, "--peer-noise", help="With --synthesize-reports: sensing noise std (m) per axis."),
         report_rate: float = typer.Option(10.0, "--report-rate", help="With --synthesize-reports: report ticks per second."),
@@ -528,7 +535,7 @@ def register(app: typer.Typer) -> None:
             cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission, max_claim)
             signing = _signing(signing_key_file, True, ["x.tlog"]) if signing_key_file else None
             target = parse_target(to) if to is not None else None
-            synth_cfg = _synth_cfg(byzantine, attack, peer_noise, report_rate, sensing_range, seed, world_scale) if synthesize else None
+            synth_cfg = _synth_cfg(byzantine, malicious, attack, peer_noise, report_rate, sensing_range, seed, world_scale) if synthesize else None
             landmarks = _mission_landmarks(mission)
             truth_rows = _truth_rows(truth) if truth else None
         except (ValueError, LogError) as exc:
@@ -553,10 +560,10 @@ def register(app: typer.Typer) -> None:
             with Progress(console=console, transient=True) as prog:
                 task = prog.add_task("reading", total=None)
                 res = forensic_report(logs, report, cfg, link_bits=bits, signing=signing, gap_s=gap, truth_rows=truth_rows,
-                                      landmarks_ned_m=landmarks, synthesize=synth_cfg,
+                                      landmarks_ned_m=landmarks, synthesize=synth_cfg, errors_fn=_consensus_errors() if synth_cfg else None,
                                       on_record=lambda n: prog.update(task, completed=n, description=f"{n} records"),
                                       on_cycle=lambda _c: None)
-        except (ValueError, LogError, TlogError) as exc:
+        except (ValueError, LogError, TlogError) as exc:  # incl. --byzantine outside the log's vehicles
             _fail(console, str(exc))
             return
         for i in res.report["inputs"]:

@@ -29,7 +29,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace as dataclass_replace
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ from bridge.report import build_report, plot_report, report_markdown
 from bridge.signing import SigningPolicy
 from bridge.tlog import TlogError, TlogWriter, iter_tlog, read_tlog
 
-__all__ = ["TlogError", "TlogWriter", "ReplayResult", "ReportResult", "forensic_report", "iter_tlog", "parse_target",
+__all__ = ["TlogError", "TlogWriter", "ReplayResult", "ReportResult", "SynthConfig", "SynthResult", "synthesize_reports", "forensic_report", "iter_tlog", "parse_target",
            "read_tlog", "rebroadcast", "replay", "run_folder", "write_cycles_csv", "plot_cycles"]
 
 
@@ -225,13 +225,15 @@ def forensic_report(paths: Any, out_dir: str | os.PathLike | None = None, cfg: G
                     link_bits: bool | None = None, signing: SigningPolicy | None = None, gap_s: float = 2.0,
                     truth_rows: Callable[[list[CycleResult]], list[dict[str, Any]]] | None = None,
                     landmarks_ned_m: Sequence[Sequence[float]] | None = None, origin_source: str = "",
-                    synthesize: Any = None, on_cycle: Callable[[CycleResult], None] | None = None,
+                    synthesize: "SynthConfig | None" = None, errors_fn: Callable[..., list[dict[str, Any]]] | None = None,
+                    on_cycle: Callable[[CycleResult], None] | None = None,
                     on_record: Callable[[int], None] | None = None) -> ReportResult:
     """Read ``paths`` (:func:`bridge.logs.read_logs`), run the consensus analysis when the tlogs hold peer reports
     (:func:`replay` with ``cfg``), optionally the synthesized-liars evaluation (``synthesize``: a
     :class:`bridge.replay.SynthConfig`), and write the report into ``out_dir`` (default :func:`run_folder`).
 
-    ``truth_rows(cycles)``: per (cycle, receiver) errors vs a truth log (``bridge.demo.consensus_errors`` rows).
+    ``truth_rows(cycles)``: per (cycle, receiver) errors vs a truth log (``bridge.demo.consensus_errors`` rows);
+    ``errors_fn``: the error function for the synthesized evaluation (``bridge.demo.consensus_errors``).
     Nothing is written when no input could be read (``ReportResult.out_dir`` None, ``usable`` False)."""
     ps = _paths(paths)
     flight = read_logs(ps, link_bits=link_bits, signing=signing, gap_s=gap_s, on_record=on_record)
@@ -253,7 +255,7 @@ def forensic_report(paths: Any, out_dir: str | os.PathLike | None = None, cfg: G
         origin, osrc = None, ""
     synth = None
     if synthesize is not None:
-        synth = synthesize_reports(flight, synthesize, cfg, origin=origin)
+        synth = synthesize_reports(flight, synthesize, cfg, origin=origin, landmarks_ned_m=landmarks_ned_m, errors_fn=errors_fn)
     out = Path(out_dir) if out_dir is not None else run_folder(ps)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -293,9 +295,268 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
-def synthesize_reports(flight: FlightLog, cfg: Any, gw_cfg: GatewayConfig, *, origin: Any = None) -> Any:
-    """Placeholder until the SITL's shared sensing function is available (see the module docstring)."""
-    raise NotImplementedError("--synthesize-reports needs sim.sitl.sensing (the SITL's shared sensing + attack step)")
+# ---- real trajectories, synthetic liars ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """How :func:`synthesize_reports` builds the peer reports the recorded vehicles would have sent."""
+
+    byzantine: tuple[int, ...] = ()
+    """Liars, as synthetic sysids 1..N (the report's vehicles in order; ``mapping`` in the result)."""
+    malicious: int | None = None
+    """Number of liars drawn with ``seed`` when ``byzantine`` is empty (None: 40 %, rounded down, as the demo)."""
+    attack: tuple[tuple[str, Any], ...] = (("model", "bias"), ("mu", 500.0), ("sigma", 1000.0))
+    """``sim.attacks.attack_from_dict`` table (scenario units, x ``world_scale_m``), as items."""
+    peer_noise_std_m: float = 0.0
+    """The SITL's sensing noise (m, per axis; ``SitlConfig.peer_noise_std_m``)."""
+    report_rate_hz: float = 10.0
+    """Report ticks per second (the SITL's ``peer_report_rate_hz``)."""
+    sensing_range_m: float = math.inf
+    """Entities farther than this are not reported (``SitlConfig.sensing_range_m``)."""
+    seed: int = 0
+    """The sensing/attack RNG (the SITL's generator) and the liar draw."""
+    world_scale_m: float = 10.0
+    """Metres per scenario unit of the attack's parameters (``SitlConfig.world_scale_m``)."""
+    max_gap_s: float = 2.0
+    """A tick is used only where every vehicle has a recorded position within this many seconds."""
+
+    def __post_init__(self) -> None:
+        for name in ("peer_noise_std_m", "world_scale_m", "report_rate_hz", "max_gap_s"):
+            v = getattr(self, name)
+            low = ">= 0" if name == "peer_noise_std_m" else "> 0"
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name != "peer_noise_std_m" and v == 0):
+                raise ValueError(f"SynthConfig.{name} must be a finite number {low}, got {v!r}")
+        if not (isinstance(self.sensing_range_m, (int, float)) and self.sensing_range_m > 0):
+            raise ValueError(f"SynthConfig.sensing_range_m must be > 0, got {self.sensing_range_m!r}")
+        if self.malicious is not None and not (isinstance(self.malicious, int) and self.malicious >= 0):
+            raise ValueError(f"SynthConfig.malicious must be an int >= 0, got {self.malicious!r}")
+
+    @classmethod
+    def from_flags(cls, *, byzantine: str = "", malicious: int | None = None, attack: dict[str, Any] | None = None, **kw: Any) -> "SynthConfig":
+        """From the CLI's flags (``--byzantine 2,4`` sysids, ``--malicious K``); raises ``ValueError`` naming the flag."""
+        from sim.attacks import attack_from_dict
+        from sim.sitl.cli import parse_ids
+
+        ids = parse_ids(byzantine) if byzantine else ()
+        att = dict(attack or {"model": "bias", "mu": 500.0, "sigma": 1000.0})
+        attack_from_dict({**att, "malicious": (0,)}, where="--attack")  # validate now
+        try:
+            return cls(byzantine=tuple(ids), malicious=malicious, attack=tuple(att.items()), **kw)
+        except ValueError as exc:
+            msg = str(exc)
+            for fld, flag in _SYNTH_FLAGS.items():
+                msg = msg.replace(f"SynthConfig.{fld}", flag)
+            raise ValueError(msg) from None
+
+
+_SYNTH_FLAGS = {"peer_noise_std_m": "--peer-noise", "report_rate_hz": "--report-rate", "sensing_range_m": "--sensing-range",
+                "world_scale_m": "--world-scale", "malicious": "--malicious"}
+"""SynthConfig field -> the ``swarmguard replay`` flag that sets it (for error messages)."""
+
+
+@dataclass
+class SynthResult:
+    """What :func:`synthesize_reports` measured (``summary`` goes into the report)."""
+
+    summary: dict[str, Any]
+    rows: list[dict[str, Any]]
+    """Per (cycle, receiver): errors with the defense and the baseline vs the recorded truth, suspect, score."""
+    cycles: list[CycleResult]
+
+    def write_csv(self, path: str | os.PathLike) -> Path:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        keys = ["cycle", "t_s", "sim_t_s", "sysid", "byzantine", "err_defense_m", "err_mean_m", "suspect", "score"]
+        with open(p, "w", newline="") as f:
+            w = csv.DictWriter(f, keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(self.rows)
+        return p
+
+    def plot(self, path: str | os.PathLike) -> Path | None:
+        """Consensus error over time, defense (solid) vs plain mean (dotted), per honest vehicle."""
+        if not self.rows:
+            return None
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(8, 4))
+        liars = set(self.summary["byzantine"])
+        for s in sorted({r["sysid"] for r in self.rows}):
+            if s in liars:
+                continue
+            rs = [r for r in self.rows if r["sysid"] == s]
+            (ln,) = ax.plot([r["sim_t_s"] for r in rs], [max(r["err_defense_m"], 1e-4) for r in rs], lw=1.2, label=f"sysid {s} defense")
+            ax.plot([r["sim_t_s"] for r in rs], [max(r["err_mean_m"], 1e-4) for r in rs], ":", c=ln.get_color(), lw=1.0, label=f"sysid {s} plain mean")
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s from the log's start)")
+        ax.set_ylabel("consensus error (m)")
+        ax.set_title(f"synthesized reports, liars {sorted(liars)}: {self.summary['defense']} vs plain mean")
+        ax.grid(True, lw=0.4, alpha=0.5)
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        p = Path(path)
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        return p if p.is_file() else None
+
+
+def _sensing_swarm(n: int, landmarks: np.ndarray, liars: tuple[int, ...], scfg: SynthConfig) -> Any:
+    """The SITL's sensing + attack model (``sim.sitl.Swarm.peer_reports``: noise, range, ``sim.attacks`` on the
+    liars' perceptions, SWARM_PEER_REPORT chunking), driven with recorded positions instead of its physics."""
+    from sim.attacks import attack_from_dict
+    from sim.sitl import SitlConfig, Swarm
+
+    att = dict(scfg.attack)
+    attack = attack_from_dict({**att, "malicious": tuple(s - 1 for s in liars)}, where="--attack") if liars else None
+    cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=tuple(tuple(map(float, x)) for x in landmarks), byzantine=liars, attack=attack,
+                     peer_noise_std_m=scfg.peer_noise_std_m, sensing_range_m=scfg.sensing_range_m, world_scale_m=scfg.world_scale_m,
+                     seed=scfg.seed, peer_report_rate_hz=scfg.report_rate_hz)
+    return Swarm(cfg)
+
+
+def _sense(swarm: Any, pos_ned_m: np.ndarray, t_s: float) -> list[tuple[int, Any]]:
+    """One report tick of the SITL's sensing at the recorded positions ``(N, 3)`` NED m: ``[(vehicle index, msg)]``.
+
+    The one place that calls the SITL's sensing: its state is set to the recorded positions and time, then its
+    own ``peer_reports`` runs (the same code the simulated vehicles and the companion emulator use)."""
+    import torch
+
+    swarm.pos = torch.as_tensor(pos_ned_m, dtype=swarm.dtype, device=swarm.device).clone()
+    swarm.sim_time = float(t_s)
+    return swarm.peer_reports(t_s)
+
+
+def synthesize_reports(flight: FlightLog, scfg: SynthConfig, gw_cfg: GatewayConfig | None = None, *,
+                       origin: tuple[float, float, float] | None = None, landmarks_ned_m: Sequence[Sequence[float]] | None = None,
+                       errors_fn: Callable[..., list[dict[str, Any]]] | None = None) -> SynthResult:
+    """Real trajectories, synthetic liars: the peer reports each recorded vehicle would have sent, fused and scored.
+
+    The vehicles with a track become synthetic sysids 1..N (in the report's order); ticks at ``report_rate_hz``
+    where every vehicle has a recorded position within ``max_gap_s`` (positions interpolated linearly in the
+    frame); per tick each vehicle's GLOBAL_POSITION_INT (its recorded position and velocity) and the SITL's
+    sensing of every vehicle and landmark (:func:`_sense`) with the liars' ``sim.attacks`` corruption, encoded
+    as real MAVLink 2 bytes, decoded by :class:`bridge.decode.Decoder` and fed to a fresh
+    :class:`bridge.gateway.Gateway` (roster 1..N, ``gw_cfg``'s defense and baseline, the frame's origin).
+    ``errors_fn(cycles, header, t_s, pos)`` (``bridge.demo.consensus_errors``) gives per (cycle, receiver) the
+    errors vs the recorded positions; TPR/FPR compare each cycle's suspects with the liars."""
+    from bridge.decode import dialect
+    from bridge.report import choose_origin, track_ned
+
+    m = dialect()
+    vs = [v for v in flight.vehicles.values() if v.role == "vehicle" and len(v.track_t) >= 2]
+    if len(vs) < 2:
+        raise ValueError(f"--synthesize-reports needs at least 2 vehicles with recorded positions, the log has {len(vs)}")
+    o, _src = choose_origin(flight, origin)
+    n = len(vs)
+    mapping = {v.label: k + 1 for k, v in enumerate(vs)}
+    liars = tuple(scfg.byzantine)
+    if not liars:
+        k = n * 2 // 5 if scfg.malicious is None else scfg.malicious
+        rng = np.random.default_rng(scfg.seed)
+        liars = tuple(sorted(int(x) + 1 for x in rng.choice(n, size=min(k, n), replace=False))) if k else ()
+    bad = [s for s in liars if not 1 <= s <= n]
+    if bad:
+        raise ValueError(f"--byzantine {bad}: the log has {n} vehicles with positions (synthetic sysids 1..{n}: {mapping})")
+    lms = np.asarray(landmarks_ned_m if landmarks_ned_m else np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
+    tracks = [(np.asarray(v.track_t), track_ned(v.track_lat, v.track_lon, v.track_alt, o)) for v in vs]
+    t_lo, t_hi = max(t[0] for t, _ in tracks), min(t[-1] for t, _ in tracks)
+    period = 1.0 / scfg.report_rate_hz
+    grid = np.arange(t_lo, t_hi + 1e-9, period) if t_hi > t_lo else np.zeros(0)
+    ok = np.ones(len(grid), dtype=bool)
+    pos = np.zeros((len(grid), n, 3))
+    vel = np.zeros((len(grid), n, 3))
+    for k, (t, P) in enumerate(tracks):
+        j = np.clip(np.searchsorted(t, grid), 1, len(t) - 1)
+        near = np.minimum(np.abs(t[j] - grid), np.abs(t[j - 1] - grid))
+        ok &= (near <= scfg.max_gap_s) & (t[j] - t[j - 1] <= 2 * scfg.max_gap_s)
+        for ax in range(3):
+            pos[:, k, ax] = np.interp(grid, t, P[:, ax])
+        dt = np.maximum(t[j] - t[j - 1], 1e-3)
+        vel[:, k, :] = (P[j] - P[j - 1]) / dt[:, None]
+    grid, pos, vel = grid[ok], pos[ok], vel[ok]
+    if not len(grid):
+        raise ValueError("--synthesize-reports: the vehicles' recorded positions never overlap in time")
+    t0 = flight.t0_s or grid[0]
+    gcfg = dataclass_replace(gw_cfg or GatewayConfig(), sysids=tuple(range(1, n + 1)), origin=tuple(o),
+                             landmark_ids=tuple(range(len(lms))) if len(lms) else None)
+    gw = Gateway(gcfg)
+    dec = Decoder(allowed_sysids=gcfg.sysids, own_sysid=GCS_SYSID)
+    encs = [m.MAVLink(None, srcSystem=k + 1, srcComponent=1) for k in range(n)]
+    swarm = _sensing_swarm(n, lms, liars, scfg)
+    autop = [v.autopilot if v.autopilot is not None else m.MAV_AUTOPILOT_GENERIC for v in vs]
+    from sim.sitl.geo import ned_to_geodetic
+    import torch
+
+    cycles: list[CycleResult] = []
+    last_hb = -math.inf
+
+    def feed(k: int, msg: Any, now: float) -> None:
+        data = bytes(msg.pack(encs[k]))
+        encs[k].seq = (encs[k].seq + 1) % 256
+        for d in dec.feed(data, datagram=True, now_s=now):
+            cycles.extend(gw.handle(d, now))
+
+    for g in range(len(grid)):
+        rel_t = float(grid[g] - t0)
+        now = float(grid[g])
+        tb = int(round(rel_t * 1000.0)) & 0xFFFFFFFF
+        if now - last_hb >= 1.0 or g == 0:
+            last_hb = now
+            for k in range(n):
+                feed(k, m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, autop[k], m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 128, 0, 4, 3), now)
+        lat, lon, alt = ned_to_geodetic(torch.as_tensor(pos[g]), o[0], o[1], o[2])
+        for k in range(n):
+            vc = np.clip(np.round(vel[g, k] * 100), -32767, 32767).astype(int)
+            feed(k, m.MAVLink_global_position_int_message(tb, int(round(float(lat[k]) * 1e7)), int(round(float(lon[k]) * 1e7)),
+                                                          int(round(float(alt[k]) * 1000)), int(round(-pos[g, k, 2] * 1000)),
+                                                          int(vc[0]), int(vc[1]), int(vc[2]), 0), now)
+        swarm.sim_time = rel_t
+        for k, msg in _sense(swarm, pos[g], rel_t):
+            feed(k, msg, now)
+    cycles.extend(gw.poll(float(grid[-1]) + 1.0))
+    header = {"landmarks_ned_m": lms.tolist(), "malicious_sysids": list(liars)}
+    rows = errors_fn(cycles, header, grid - t0, pos) if errors_fn is not None else []
+    for r in rows:
+        r["sim_t_s"] = round(float(r["sim_t_s"]), 3)
+    per = []
+    tp = fn = fp = tn = 0
+    for s in range(1, n + 1):
+        flags = [bool(c.suspects[c.sysids.index(s)]) for c in cycles if s in c.sysids and c.mask[c.sysids.index(s)]]
+        liar = s in liars
+        k = sum(flags)
+        per.append({"sysid": s, "label": vs[s - 1].label, "liar": liar, "cycles": len(flags), "suspect_cycles": k,
+                    "tpr": (k / len(flags) if flags else None) if liar else None, "fpr": None if liar else (k / len(flags) if flags else None)})
+        if liar:
+            tp, fn = tp + k, fn + len(flags) - k
+        else:
+            fp, tn = fp + k, tn + len(flags) - k
+    hd = [r["err_defense_m"] for r in rows if not r["byzantine"] and math.isfinite(r["err_defense_m"])]
+    hb = [r["err_mean_m"] for r in rows if not r["byzantine"] and math.isfinite(r["err_mean_m"])]
+    per_d = [_nanmed(np.array([r["err_defense_m"] for r in rows if r["sysid"] == s], float)) for s in range(1, n + 1) if s not in liars]
+    per_b = [_nanmed(np.array([r["err_mean_m"] for r in rows if r["sysid"] == s], float)) for s in range(1, n + 1) if s not in liars]
+    summ = gw.summary(float(grid[-1]))
+    summary = {
+        "method": "recorded positions (interpolated to the report ticks) -> the SITL's sensing + sim.attacks (sim.sitl.Swarm.peer_reports) "
+                  "-> SWARM_PEER_REPORT + GLOBAL_POSITION_INT bytes -> Decoder -> Gateway; truth = the recorded positions",
+        "vehicles": mapping, "byzantine": list(liars), "attack": ",".join(f"{k}={v}" if k != "model" else str(v) for k, v in scfg.attack),
+        "world_scale_m": scfg.world_scale_m, "peer_noise_std_m": scfg.peer_noise_std_m, "report_rate_hz": scfg.report_rate_hz,
+        "sensing_range_m": scfg.sensing_range_m if math.isfinite(scfg.sensing_range_m) else None, "seed": scfg.seed,
+        "landmarks": len(lms), "cycles": len(cycles), "ticks": int(len(grid)),
+        "window_s": [round(float(grid[0] - t0), 3), round(float(grid[-1] - t0), 3)],
+        "defense": gcfg.defense, "baseline": gcfg.baseline,
+        "honest": {"defense_m": _nanmed(np.array(per_d, float)), "baseline_m": _nanmed(np.array(per_b, float)),
+                   "defense_p95_m": float(np.percentile(hd, 95)) if hd else None, "baseline_p95_m": float(np.percentile(hb, 95)) if hb else None,
+                   "what": "median over cycles per honest vehicle, then the median over honest vehicles (p95: over all honest vehicle-cycles)"},
+        "per_reporter": per, "tpr": tp / (tp + fn) if tp + fn else None, "fpr": fp / (fp + tn) if fp + tn else None,
+        "cycles_untrusted": (summ.get("verdict") or {}).get("cycles_untrusted"),
+        "suspects_last": [d["sysid"] for d in summ.get("suspects", [])],
+        "gateway_counters": {k: v for k, v in summ.get("counters", {}).items() if v},
+    }
+    return SynthResult(summary, rows, cycles)
 
 
 # ---- re-broadcast -------------------------------------------------------------------------------------

@@ -410,3 +410,72 @@ def test_track_ned_is_the_sitl_geo_formula_batched():
     lat, lon, alt = o[0] + rng.normal(0, 1e-3, 50), o[1] + rng.normal(0, 1e-3, 50), o[2] + rng.normal(0, 10, 50)
     ref = np.array([geodetic_to_ned(a, b, c, *o) for a, b, c in zip(lat, lon, alt)])
     assert np.allclose(track_ned(lat, lon, alt, o), ref, rtol=0, atol=1e-9)
+
+
+# ---- real trajectories, synthetic liars ---------------------------------------------------------------------
+
+
+def test_synthesized_reports_are_the_sitls_own_sensing():
+    """_sense drives the SITL's own peer_reports: the same bytes as a simulated swarm at the same state and seed."""
+    import torch
+
+    from bridge.replay import SynthConfig, _sense, _sensing_swarm
+
+    lms = np.array([[6.0, 1.0, -2.5], [-5.0, 4.0, -2.5]])
+    scfg = SynthConfig(byzantine=(2,), attack=(("model", "bias"), ("mu", 1.0), ("sigma", 0.5)), peer_noise_std_m=0.3, seed=5)
+    a, b = _sensing_swarm(3, lms, (2,), scfg), _sensing_swarm(3, lms, (2,), scfg)
+    pos = torch.tensor([[1.0, 2.0, -3.0], [-4.0, 0.5, -2.0], [0.0, -6.0, -2.5]], dtype=torch.float64)
+    for k in range(3):
+        a.pos = pos + k
+        a.sim_time = 0.1 * k
+        ref = a.peer_reports(0.1 * k)
+        got = _sense(b, (pos + k).numpy(), 0.1 * k)
+        assert [(i, msg.to_dict()) for i, msg in got] == [(i, msg.to_dict()) for i, msg in ref]
+
+
+def test_synthesize_on_an_honest_own_log(tmp_path):
+    from bridge.demo import consensus_errors
+    from bridge.replay import SynthConfig, synthesize_reports
+
+    tl = record(tmp_path / "honest.tlog", liars=(), ticks=60)
+    flight = read_logs([tl])
+    scfg = SynthConfig(byzantine=(3,), attack=(("model", "bias"), ("mu", 2.0), ("sigma", 1.0)), peer_noise_std_m=0.05)
+    res = synthesize_reports(flight, scfg, GatewayConfig(), landmarks_ned_m=[(6.0, 1.0, -2.5), (-5.0, 4.0, -2.5)], errors_fn=consensus_errors)
+    s = res.summary
+    assert s["vehicles"] == {"sysid 1": 1, "sysid 2": 2, "sysid 3": 3, "sysid 4": 4} and s["byzantine"] == [3] and s["landmarks"] == 2
+    assert s["cycles"] >= s["ticks"] - 2 > 40
+    # 20 m bias per coordinate (inside the claim bound): the plain mean is dragged, the defense is not
+    assert s["honest"]["defense_m"] < 0.2 < 2.0 < s["honest"]["baseline_m"]
+    assert s["tpr"] > 0.9 and s["fpr"] < 0.05 and s["suspects_last"] == [3]
+
+
+def test_synthesize_cli_on_the_real_arducopter_pair(tmp_path):
+    res = runner.invoke(app, ["replay", str(Path(__file__).parent / "fixtures" / "real" / "ap_copter_2veh_mavproxy.tlog"),
+                              "--synthesize-reports", "--byzantine", "2", "--attack", "bias,mu=2,sigma=1", "--report", str(tmp_path / "s")])
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "s" / "report.json").read_text())
+    s = rep["synthesized"]
+    assert s["byzantine"] == [2] and s["ticks"] > 100 and 16 <= s["window_s"][0] < 17  # from vehicle 2's first position
+    assert s["per_reporter"][1]["tpr"] > 0.9 and s["per_reporter"][0]["fpr"] < 0.05
+    assert (tmp_path / "s" / "synthesized.csv").is_file() and "## Synthesized peer reports" in (tmp_path / "s" / "report.md").read_text()
+    bad = runner.invoke(app, ["replay", str(Path(__file__).parent / "fixtures" / "real" / "ap_copter_2veh_mavproxy.tlog"),
+                              "--synthesize-reports", "--byzantine", "7"])
+    assert bad.exit_code == 2 and "--byzantine" in bad.output
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--attack", "nosuch"], "--attack"), (["--attack", "bias,mu=x"], "--attack"), (["--byzantine", "abc"], "--byzantine"),
+    (["--report-rate", "0"], "--report-rate"), (["--peer-noise", "nan"], "--peer-noise"), (["--sensing-range", "-1"], "--sensing-range"),
+    (["--world-scale", "0"], "--world-scale"), (["--malicious", "-1"], "--malicious"),
+])
+def test_synthesize_bad_flags_exit_2_naming_the_flag(tmp_path, flags, says):
+    log = Path(__file__).parent / "fixtures" / "real" / "ap_copter_2veh_mavproxy.tlog"
+    res = runner.invoke(app, ["replay", str(log), "--synthesize-reports", *flags, "--report", str(tmp_path / "r")])
+    assert res.exit_code == 2 and says in res.output and "Traceback" not in res.output, res.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_synthesize_needs_two_vehicles_with_positions(tmp_path):
+    log = Path(__file__).parent / "fixtures" / "real" / "px4_sih_short_flight.ulg"
+    res = runner.invoke(app, ["replay", str(log), "--synthesize-reports", "--report", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "at least 2 vehicles" in res.output, res.output
