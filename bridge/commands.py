@@ -582,8 +582,11 @@ def register(app: typer.Typer) -> None:
         s = rep["synthesized"]
         if s is not None:
             h = s["honest"]
-            console.print(f"synthesized: honest consensus error {h['defense_m']:.3f} m (defense) vs {h['baseline_m']:.3f} m (plain mean); "
-                          f"TPR {s['tpr']:.3f}, FPR {s['fpr']:.3f}")
+            def fmt(x: float | None, spec: str, unit: str = "") -> str:  # None: no liars (no TPR), no honest vehicle (no error, no FPR)
+                return "n/a" if x is None else format(x, spec) + unit
+
+            console.print(f"synthesized: liars {s['byzantine']}, honest consensus error {fmt(h['defense_m'], '.3g', ' m')} (defense) vs "
+                          f"{fmt(h['baseline_m'], '.3g', ' m')} (plain mean); TPR {fmt(s['tpr'], '.3f')}, FPR {fmt(s['fpr'], '.3f')}")
         for k, p in res.files.items():
             console.print(f"wrote {p}")
 

@@ -376,7 +376,8 @@ class SynthResult:
 
     def plot(self, path: str | os.PathLike) -> Path | None:
         """Consensus error over time, defense (solid) vs plain mean (dotted), per honest vehicle."""
-        if not self.rows:
+        liars = set(self.summary["byzantine"])
+        if not any(r["sysid"] not in liars for r in self.rows):  # nothing to draw: no cycles, or every vehicle lies
             return None
         import matplotlib
 
@@ -384,7 +385,6 @@ class SynthResult:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(8, 4))
-        liars = set(self.summary["byzantine"])
         for s in sorted({r["sysid"] for r in self.rows}):
             if s in liars:
                 continue

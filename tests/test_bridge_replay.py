@@ -479,3 +479,16 @@ def test_synthesize_needs_two_vehicles_with_positions(tmp_path):
     log = Path(__file__).parent / "fixtures" / "real" / "px4_sih_short_flight.ulg"
     res = runner.invoke(app, ["replay", str(log), "--synthesize-reports", "--report", str(tmp_path / "r")])
     assert res.exit_code == 2 and "at least 2 vehicles" in res.output, res.output
+
+
+def test_synthesize_cli_no_liars_and_all_liars_say_n_a(tmp_path):
+    """No liars: no TPR; every vehicle a liar: no honest error, no FPR, no plot -- stated, not a crash."""
+    tl = record(tmp_path / "honest.tlog", liars=(), ticks=20)
+    none = runner.invoke(app, ["replay", str(tl), "--synthesize-reports", "--malicious", "0", "--report", str(tmp_path / "a")])
+    assert none.exit_code == 0 and "liars []" in none.output and "TPR n/a" in none.output, none.output
+    s = json.loads((tmp_path / "a" / "report.json").read_text())["synthesized"]
+    assert s["byzantine"] == [] and s["tpr"] is None and s["fpr"] == 0.0
+    every = runner.invoke(app, ["replay", str(tl), "--synthesize-reports", "--byzantine", "1-4", "--attack", "bias,mu=2,sigma=1",
+                                "--report", str(tmp_path / "b")])
+    assert every.exit_code == 0 and "FPR n/a" in every.output and "error n/a" in every.output, every.output
+    assert not (tmp_path / "b" / "synthesized.png").exists() and (tmp_path / "b" / "synthesized.csv").is_file()
