@@ -7,6 +7,7 @@ import asyncio
 import json
 import os
 import random
+import socket
 import threading
 from pathlib import Path
 
@@ -492,3 +493,37 @@ def test_synthesize_cli_no_liars_and_all_liars_say_n_a(tmp_path):
                                 "--report", str(tmp_path / "b")])
     assert every.exit_code == 0 and "FPR n/a" in every.output and "error n/a" in every.output, every.output
     assert not (tmp_path / "b" / "synthesized.png").exists() and (tmp_path / "b" / "synthesized.csv").is_file()
+
+
+def test_rebroadcast_into_a_pymavlink_peer(tmp_path):
+    """A standard tool on the receiving end (pymavlink's udpin, as MAVProxy listens): the packets arrive byte for
+    byte as recorded (original sysids, sequence numbers; SWARM_PEER_REPORT too, which its dialect does not name)."""
+    from pymavlink import mavutil
+
+    tl = record(tmp_path / "own.tlog", ticks=10)
+    vehicle = [pkt for _, pkt in iter_tlog(tl) if pkt[5] != GCS_SYSID]
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:0")  # pymavlink's default dialect: no SWARM_PEER_REPORT
+    conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # a loaded machine may stall the reader
+    port = conn.port.getsockname()[1]
+    got: list[bytes] = []
+    done = threading.Event()
+
+    def rx():
+        for _ in range(len(vehicle) * 4):  # bounded
+            msg = conn.recv_match(blocking=True, timeout=0.5)
+            if msg is None and done.is_set():
+                break
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                got.append(bytes(msg.get_msgbuf()))
+
+    t = threading.Thread(target=rx, daemon=True)
+    t.start()
+    try:
+        c = rebroadcast(tl, f"udpout://127.0.0.1:{port}", speed=1)  # the recorded timing (1 s): a Python reader keeps up
+    finally:
+        done.set()
+        t.join(20)
+        conn.close()
+    assert c["sent"] == len(vehicle) > 100 and c["errors"] == 0
+    assert len(got) >= 0.9 * len(vehicle) and set(got) <= set(vehicle)
+    assert {p[5] for p in got} == {1, 2, 3, 4}
