@@ -228,4 +228,4 @@ def test_replay_map_plays_pauses_and_seeks(tmp_path, browser):
     finally:
         rc, out = _stop(proc, log, signal.SIGINT, timeout_s=30)
     assert rc == 0, out
-    assert (tmp_path / "r" / "replay.csv").exists()
+    assert (tmp_path / "r" / "consensus.csv").exists() and (tmp_path / "r" / "report.json").exists()
