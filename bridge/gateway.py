@@ -60,6 +60,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -86,6 +87,8 @@ _VEH = _m.SWARM_ENTITY_VEHICLE
 _LM = _m.SWARM_ENTITY_LANDMARK
 _PER_CHUNK = 16
 _EARTH_RADIUS_M = 6378137.0
+_NAN3 = (math.nan, math.nan, math.nan)
+_ZERO3 = (0.0, 0.0, 0.0)
 SUMMARY_SCHEMA = "swarmguard.summary/1"
 """``schema`` value of :meth:`Gateway.summary` (docs/bridge.md documents the fields)."""
 
@@ -223,6 +226,12 @@ class GatewayConfig:
     """CUSUM level (nats) above which a reporter is named a suspect."""
     device: str = "cpu"
     """Torch device of the fusion."""
+    kernels: bool = True
+    """On the CPU, fuse and score each cycle with the compiled kernels (``agents.consensus.kernels``, numba; compiled
+    or loaded from numba's cache when the gateway starts) where they apply: the median, ``geomed`` / ``geomed_su``
+    (fixed beta), the ``mean`` baseline, the verdict's flags and the residual scores; other defenses and baselines
+    run on torch. False (or numba missing, or another device): everything on torch. Both give the same numbers
+    (<= 1e-6 m, tested)."""
 
     def __post_init__(self) -> None:
         from agents.consensus import DEFENSES
@@ -261,6 +270,8 @@ class GatewayConfig:
         _int_in("max_pending_reports", self.max_pending_reports, 1, 64)
         if not isinstance(self.majority_check, bool):
             raise ValueError(f"GatewayConfig.majority_check must be a bool, got {self.majority_check!r}")
+        if not isinstance(self.kernels, bool):
+            raise ValueError(f"GatewayConfig.kernels must be a bool, got {self.kernels!r}")
         if self.origin is not None:
             o = tuple(self.origin)
             if len(o) != 3:
@@ -552,12 +563,50 @@ class Gateway:
         self._s_llre = np.zeros((256, 0), dtype=np.float32)
         self._s_rsum = np.zeros((256, 0, 3), dtype=np.float64)
         self._s_rcnt = np.zeros((256, 0), dtype=np.float64)
+        self._aranges: dict[int, np.ndarray] = {}
+        self._kfu_kind: int | None = None
+        self._layout_v = 0  # bumped by every relayout (the cycle's entity tuple is rebuilt only then)
+        self._entities_key: tuple | None = None
+        self._entities: tuple = ()
         if self.allowed is not None:  # the roster's vehicles are entities from the start (rows once admitted)
             self._relayout(sorted(self.allowed), [])
         self._dispatch = {_HB: self._on_heartbeat, _GPI: self._on_gpi, _LPN: self._on_lpn, _HOME: self._on_home,
                           _GPS: self._on_gps, _PEER: self._on_peer}
+        self._lanes = np.arange(_PER_CHUNK)
+        self._kern = self._start_kernels()
+        from agents.consensus import AggregatorDefense
+
+        self._kern_base = isinstance(self.baseline, AggregatorDefense) and self.baseline.name == "mean"
 
     # ---- helpers --------------------------------------------------------------------
+    def _start_kernels(self) -> Any:
+        """The compiled kernels module when this gateway uses it (compiled or loaded from numba's cache now, with a
+        note on stderr when that is a first compile), else None (the torch path)."""
+        if not self.cfg.kernels or self.device.type != "cpu":
+            return None
+        from agents.consensus import kernels
+
+        if not kernels.available():
+            return None
+        if not kernels.compiled() and kernels.needs_compile():
+            print("swarmguard: compiling fusion kernels... (numba; once after an install or an update, then cached)",
+                  file=sys.stderr, flush=True)
+        kernels.compile_kernels()
+        return kernels
+
+    def _arange(self, n: int) -> np.ndarray:
+        a = self._aranges.get(n)
+        if a is None:
+            a = self._aranges[n] = np.arange(n, dtype=np.int64)
+        return a
+
+    def _own(self, rows_sys: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """((R, 3) own positions (NaN = none), (R, 3) own velocities) of the vehicles ``rows_sys``."""
+        us = [self._vs[s] for s in rows_sys]
+        pos = np.array([_NAN3 if u.pos_ned_m is None else u.pos_ned_m for u in us], dtype=np.float64).reshape(-1, 3)
+        vel = np.array([_ZERO3 if u.pos_ned_m is None else u.vel_ned_m_s for u in us], dtype=np.float64).reshape(-1, 3)
+        return pos, vel
+
     def _set_geo_ref(self) -> None:
         o = self.origin
         if o is None:
@@ -874,7 +923,7 @@ class Gateway:
         if slot.got & bit:
             c["chunks_duplicate"] += 1
             return None
-        slot.chunks[chunk] = (msg.ids[:count], msg.north_m[:count], msg.east_m[:count], msg.down_m[:count])
+        slot.chunks[chunk] = (count, msg.ids, msg.north_m, msg.east_m, msg.down_m)  # (converted per tick)
         slot.got |= bit
         if slot.got != (1 << n) - 1:
             return None
@@ -931,28 +980,13 @@ class Gateway:
         if not cyc.reports:
             return
         c = self.counters
-        ids_l: list = []
-        n_l: list = []
-        e_l: list = []
-        d_l: list = []
-        rep_l: list = []
-        for j, (_, _, _, chunks) in enumerate(cyc.reports):
-            for ch in chunks:
-                k = len(ch[0])
-                if k:
-                    ids_l.extend(ch[0])
-                    n_l.extend(ch[1])
-                    e_l.extend(ch[2])
-                    d_l.extend(ch[3])
-                    rep_l.extend([j] * k)
         cyc.reports, reports = [], cyc.reports
-        k = len(ids_l)
-        if k == 0:
+        got = self._entries(reports)
+        if got is None:
             return
+        ids, rel, rep = got
+        k = len(ids)
         c["claims"] += k
-        ids = np.array(ids_l, dtype=np.int64)
-        rel = np.array((n_l, e_l, d_l), dtype=np.float64).T  # (k, 3)
-        rep = np.array(rep_l, dtype=np.int64)
         meta = np.array([(s, kind, *own) for s, kind, own, _ in reports], dtype=np.float64)  # (n_reports, 5)
         sys_ = meta[rep, 0].astype(np.int64)
         is_veh = meta[rep, 1] == _VEH
@@ -989,6 +1023,45 @@ class Gateway:
         # too-far claims never reach a fusion, but count as evidence against their reporter
         self._valid[r, cc] = ~far[ok]
         self._far[r, cc] = far[ok]
+
+    def _entries(self, reports: list) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Every entry of the reports' chunks -> ``(ids (k,) int64, offsets (k, 3) float64, report index (k,))``,
+        None when there is none. Chunks as kept by :meth:`_on_peer`: ``(count, ids, north_m, east_m, down_m)``."""
+        chunks = []
+        per = []
+        for _, _, _, chs in reports:
+            chunks.extend(chs)
+            per.append(len(chs))
+        if not chunks:
+            return None
+        try:  # the common case, full-length arrays of numbers: one conversion per field for the whole tick
+            cnt = np.array([ch[0] for ch in chunks], dtype=np.int64)
+            ids = np.array([ch[1] for ch in chunks], dtype=np.int64)
+            rel = np.array([ch[2:] for ch in chunks], dtype=np.float64)  # (nc, 3, 16)
+            ok = ids.shape == (len(chunks), _PER_CHUNK) and rel.shape == (len(chunks), 3, _PER_CHUNK)
+        except (ValueError, TypeError, OverflowError):
+            ok = False
+        if not ok:  # ragged or odd arrays: entry by entry, as sent
+            ids_l: list = []
+            rel_l: list = []
+            rep_l: list = []
+            j = 0
+            for r, nch in enumerate(per):
+                for ch in chunks[j:j + nch]:
+                    k = ch[0]
+                    ids_l.extend(ch[1][:k])
+                    rel_l.extend(zip(ch[2][:k], ch[3][:k], ch[4][:k]))
+                    rep_l.extend([r] * k)
+                j += nch
+            if not ids_l:
+                return None
+            return (np.array(ids_l, dtype=np.int64), np.array(rel_l, dtype=np.float64).reshape(-1, 3),
+                    np.array(rep_l, dtype=np.int64))
+        sel = self._lanes[None, :] < cnt[:, None]  # (nc, 16) the entries in use
+        if not sel.any():
+            return None
+        rep = np.repeat(self._arange(len(per)), per)  # (nc,) report of each chunk
+        return ids[sel], rel.transpose(0, 2, 1)[sel], np.broadcast_to(rep[:, None], sel.shape)[sel]
 
     def _lm_cols(self, ids: np.ndarray, ok: np.ndarray, now: float) -> np.ndarray:
         """Layout columns of landmark ids (-1 = not allowed); new allowed ids get a column."""
@@ -1142,6 +1215,7 @@ class Gateway:
     def _relayout(self, veh: list[int], lms: list[int], new_lm_t: float | None = None) -> None:
         """Change the layout (vehicles = rows and first columns, then landmarks); per-column state is carried over."""
         self.counters["relayouts"] += 1
+        self._layout_v += 1
         old_cols = [self._veh_col[s] for s in veh] + [self._lm_col[i] for i in lms]
         V, E = len(veh), len(veh) + len(lms)
         src = np.asarray(old_cols, dtype=np.int64)
@@ -1261,29 +1335,28 @@ class Gateway:
             lm_cols = V + np.nonzero(self._lm_est)[0]
         else:
             lm_cols = np.zeros(0, dtype=np.int64)
-        cols = np.concatenate([np.arange(V), lm_cols])
-        ix = np.ix_(rows, cols)
-        valid = self._valid[ix] & mask[:, None]
-        far = self._far[ix] & mask[:, None]
-        raw = self._claims[ix]
-        claims = np.where(valid[..., None], raw, np.nan)
-        self._valid[rows[mask]] = False
-        self._far[rows[mask]] = False
-        own_pos = np.full((len(rows_sys), 3), np.nan)
-        own_vel = np.zeros((len(rows_sys), 3))
-        for k, s in enumerate(rows_sys):
-            u = self._vs[s]
-            if u.pos_ned_m is not None:
-                own_pos[k], own_vel[k] = u.pos_ned_m, u.vel_ned_m_s
-        ref, fused = self._fuse_claims(claims, valid, self._warm[cols])
-        fin = np.isfinite(ref).all(-1)
-        self._warm[cols[fin]] = ref[fin]
-        base = self._baseline(claims, valid, ref)
+        cols = np.concatenate([self._arange(V), lm_cols])
+        own_pos, own_vel = self._own(rows_sys)
         tick_T = cyc.anchor.T
-        scored = valid | far
-        sclaims = np.where(scored[..., None], raw, np.nan)
-        trusted, verdict, disputed, flags_n = self._verdict(rows_sys, mask, sclaims, scored, claims, valid, ref, tick_T, now)
-        suspects, scores, flags = self._score(rows_sys, mask, sclaims, scored, ref, cols, trusted, flags_n)
+        if self._kern is not None:
+            claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags = self._cycle_kernels(
+                rows_sys, rows, mask, cols, tick_T, now)
+        else:
+            ix = np.ix_(rows, cols)
+            valid = self._valid[ix] & mask[:, None]
+            far = self._far[ix] & mask[:, None]
+            raw = self._claims[ix]
+            claims = np.where(valid[..., None], raw, np.nan)
+            self._valid[rows[mask]] = False
+            self._far[rows[mask]] = False
+            ref, fused = self._fuse_claims(claims, valid, self._warm[cols])
+            fin = np.isfinite(ref).all(-1)
+            self._warm[cols[fin]] = ref[fin]
+            base = self._baseline(claims, valid, ref)
+            scored = valid | far
+            sclaims = np.where(scored[..., None], raw, np.nan)
+            trusted, verdict, disputed, flags_n = self._verdict(rows_sys, mask, sclaims, scored, claims, valid, ref, tick_T, now)
+            suspects, scores, flags = self._score(rows_sys, mask, sclaims, scored, ref, cols, trusted, flags_n)
         c["cycles"] += 1
         if not trusted:
             c["cycles_untrusted"] += 1
@@ -1295,7 +1368,11 @@ class Gateway:
             if verdict != "ok":
                 c["cycles_ambiguous"] += 1
         report_t = np.array([contrib[s].t if s in contrib else np.nan for s in rows_sys])
-        entities = tuple((_VEH, s) for s in self._veh) + tuple((_LM, self._lms[k - V]) for k in lm_cols.tolist())
+        key = (self._layout_v, lm_cols.tobytes())
+        if key != self._entities_key:
+            self._entities_key = key
+            self._entities = tuple((_VEH, s) for s in self._veh) + tuple((_LM, self._lms[k - V]) for k in lm_cols.tolist())
+        entities = self._entities
         out = CycleResult(now, cyc.anchor.tb, tuple(rows_sys), entities, claims, fused, base, ref, suspects, scores, flags,
                           mask, own_pos, own_vel, trusted=trusted, verdict=verdict, disputed=disputed, report_t=report_t,
                           compute_s=time.perf_counter() - t0, tick=self._tick)
@@ -1305,20 +1382,89 @@ class Gateway:
             self._maintain(now)
         return [out]
 
+    def _kernel_fusion(self) -> tuple[float, bool] | None:
+        """``(beta, state_update)`` when the defense is one the compiled kernels compute (``geomed``; ``geomed_su``
+        with default solver options, no estimator and one beta), else None (the defense runs on torch)."""
+        kind = self._kfu_kind
+        if kind is None:
+            from agents.consensus import AggregatorDefense, GeoMedStateUpdate
+
+            d = self.defense
+            kind = 0
+            if isinstance(d, AggregatorDefense) and d.name == "geomed" and not d.options:
+                kind = 1
+            elif isinstance(d, GeoMedStateUpdate) and not d.geomed_options:
+                kind = 2
+            self._kfu_kind = kind
+        if kind == 1:
+            return 0.0, False
+        d = self.defense
+        if kind == 2 and d.estimator is None:
+            beta = d.current_beta()
+            if isinstance(beta, torch.Tensor):
+                if beta.numel() != 1:
+                    return None
+                beta = float(beta.reshape(()))
+            return float(beta), True
+        return None
+
+    def _cycle_kernels(self, rows_sys: list[int], rows: np.ndarray, mask: np.ndarray, cols: np.ndarray, tick_T: float,
+                       now: float) -> tuple:
+        """One cycle with the compiled kernels, on the layout arrays in place: fusion, baseline, verdict, scores
+        (the same numbers as the torch path: :meth:`_fuse_claims`, :meth:`_baseline`, :meth:`_verdict`,
+        :meth:`_score`). -> (claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags)."""
+        K = self._kern
+        cfg = self.cfg
+        idx = np.array(rows_sys, dtype=np.int64)
+        fu = self._kernel_fusion()
+        beta, su = fu if fu is not None else (0.0, False)
+        lc = K.layout_fuse(self._claims, self._valid, self._far, rows, mask, cols, self._warm, use_warm=True, beta=beta,
+                           state_update=su, baseline=self._kern_base, threshold=self._thr, alarm=cfg.residual_alarm,
+                           llr=self._s_llr, llr_entity=self._s_llre, sysids=idx)
+        claims, valid, ref = lc.claims, lc.valid, lc.median
+        fused = lc.fused if fu is not None else self._defense_torch(claims, valid, ref)
+        base = lc.mean if self._kern_base else self._baseline(claims, valid, ref)
+        if cfg.majority_check:
+            trusted, verdict, disputed = self._majority(rows_sys, mask, lc.outlier, lc.alarm, claims, valid, ref, tick_T, now)
+        else:
+            trusted, verdict, disputed = True, "ok", ()
+        if trusted:
+            fl, suspects = K.layout_score(self._claims, rows, cols, lc.scored, ref, lc.n, mask, idx, llr=self._s_llr,
+                                          llr_entity=self._s_llre, flags=self._s_flags, checks=self._s_checks,
+                                          rsum=self._s_rsum, rcnt=self._s_rcnt, steps=self._s_steps, cfg=self.scorer.cfg)
+            flags = fl.sum(-1)
+        else:
+            suspects, flags = np.zeros(len(rows_sys), dtype=bool), lc.n_flagged
+        scores = self._s_llr[idx].astype(np.float64)
+        return claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags
+
     def _fuse_claims(self, claims: np.ndarray, valid: np.ndarray, warm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The fusion of one cycle -- **the one call to swap for compiled kernels**.
+        """The fusion of one cycle (what :meth:`_fuse` computes, on plain arrays).
 
         Args:
             claims: ``(R, E, 3)`` float64 absolute claims, NaN where ``valid`` is False.
             valid: ``(R, E)`` bool.
-            warm: ``(E, 3)`` the previous cycle's medians (a warm start for compiled kernels; NaN = none; the
-                torch path here does not use it).
+            warm: ``(E, 3)`` the previous cycle's medians (the compiled kernels' warm start; NaN = none; the
+                torch path starts cold).
         Returns:
             ``reference (E, 3)``: the masked geometric median per entity (NaN where nobody claimed it);
             ``fused (R, E, 3)``: each receiver's estimate with the defense (``geomed``: the median;
             ``geomed_su``: the state update of the receiver's own claim and the median; others: the
             ``make_defense`` object), entities nobody claimed NaN.
+        With the compiled kernels (``GatewayConfig.kernels``) the median and the ``geomed`` / ``geomed_su``
+        estimates come from ``agents.consensus.kernels.layout_fuse``; otherwise, and for other defenses, torch.
         """
+        if self._kern is not None:
+            R, E, _ = claims.shape
+            fu = self._kernel_fusion()
+            beta, su = fu if fu is not None else (0.0, False)
+            lc = self._kern.layout_fuse(
+                np.ascontiguousarray(claims, dtype=np.float64), np.array(valid, dtype=bool), np.zeros((R, E), dtype=bool),
+                self._arange(R), np.ones(R, dtype=bool), self._arange(E), np.array(warm, dtype=np.float64).reshape(E, 3),
+                use_warm=True, beta=beta, state_update=su, baseline=False, threshold=self._thr, alarm=self.cfg.residual_alarm,
+                llr=np.zeros(256, np.float32), llr_entity=np.zeros((256, E), np.float32), sysids=np.zeros(R, np.int64))
+            fused = lc.fused if fu is not None else self._defense_torch(lc.claims, lc.valid, lc.median)
+            return lc.median, fused
         from agents.consensus import geometric_median
 
         dev = self.device
@@ -1336,12 +1482,23 @@ class Gateway:
         own = torch.where(v[..., None], rep, ref[None].expand_as(rep))
         fused = self._shortcut(own, ref, v, has)
         if fused is None:
-            mask = v.any(-1)
-            before = getattr(self.defense, "n_dropped", 0)
-            fused = self.defense(own[None], rep[None], mask[None])[0]
-            self.counters["defense_dropped"] += getattr(self.defense, "n_dropped", 0) - before
-            fused = torch.where(has[None, :, None], fused, torch.full_like(fused, math.nan))
+            return ref.cpu().numpy(), self._defense_torch(claims, valid, ref.cpu().numpy())
         return ref.cpu().numpy(), fused.cpu().numpy()
+
+    def _defense_torch(self, claims: np.ndarray, valid: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """``fused (R, E, 3)`` from the ``make_defense`` object on torch (own = the receiver's claim, else ``ref``);
+        NaN where nobody claimed the entity; NaN/inf reports it dropped are counted (``defense_dropped``)."""
+        dev = self.device
+        rep = torch.as_tensor(claims, dtype=torch.float64, device=dev)
+        v = torch.as_tensor(valid, device=dev)
+        refm = torch.as_tensor(ref, dtype=torch.float64, device=dev)
+        has = v.any(0)
+        own = torch.where(v[..., None], rep, refm[None].expand_as(rep))
+        mask = v.any(-1)
+        before = getattr(self.defense, "n_dropped", 0)
+        fused = self.defense(own[None], rep[None], mask[None])[0]
+        self.counters["defense_dropped"] += getattr(self.defense, "n_dropped", 0) - before
+        return torch.where(has[None, :, None], fused, torch.full_like(fused, math.nan)).cpu().numpy()
 
     def _shortcut(self, own: torch.Tensor, ref: torch.Tensor, valid: torch.Tensor, has: torch.Tensor) -> torch.Tensor | None:
         """The geometric-median defenses reuse the reference median instead of solving it again.
@@ -1379,13 +1536,19 @@ class Gateway:
         """(V, 3) each admitted vehicle's own position at the tick (its telemetry, extrapolated; NaN = none fresh)."""
         age = self.cfg.max_report_age_s
         out = np.full((len(self._veh), 3), np.nan)
+        rows, dts, ps, vs = [], [], [], []
         for j, s in enumerate(self._veh):
             u = self._vs[s]
             if u.pos_ned_m is None or now - u.pos_t > age or u.clock_off is None:
                 continue
             dt = (tick_T - u.clock_off) - u.pos_boot_ms * 1e-3
             if -age <= dt <= age:
-                out[j] = u.pos_ned_m + u.vel_ned_m_s * dt
+                rows.append(j)
+                dts.append(dt)
+                ps.append(u.pos_ned_m)
+                vs.append(u.vel_ned_m_s)
+        if rows:
+            out[rows] = np.array(ps) + np.array(vs) * np.array(dts)[:, None]
         return out
 
     def _verdict(self, rows_sys: list[int], mask: np.ndarray, sclaims: np.ndarray, scored: np.ndarray, claims: np.ndarray,
@@ -1406,16 +1569,22 @@ class Gateway:
             flags = scored & ~(res <= self._thr)
         if not self.cfg.majority_check:
             return True, "ok", (), flags
-        n_rep = int(mask.sum())
         nv = scored.sum(1)
         nf = flags.sum(1)
         outlier = mask & (nv > 0) & (2 * nf > nv)
         idx = np.asarray(rows_sys)
         alarm = mask & (np.maximum(self._s_llr[idx], self._s_llre[idx].max(axis=1, initial=0.0)) > self.cfg.residual_alarm)
+        return (*self._majority(rows_sys, mask, outlier, alarm, claims, valid, ref, tick_T, now), flags)
+
+    def _majority(self, rows_sys: list[int], mask: np.ndarray, outlier: np.ndarray, alarm: np.ndarray, claims: np.ndarray,
+                  valid: np.ndarray, ref: np.ndarray, tick_T: float, now: float) -> tuple[bool, str, tuple[int, ...]]:
+        """The verdict (:meth:`_verdict`) from the reporters' ``outlier`` / ``alarm`` flags (R,) -> (trusted, reason,
+        disputed)."""
+        n_rep = int(mask.sum())
         would = outlier | alarm
         if n_rep >= 2 and 2 * int(would.sum()) > n_rep:
             sus = [s for s, w in zip(rows_sys, would) if w]
-            return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", (), flags
+            return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", ()
         V = len(self._veh)
         tel = self._telemetry(tick_T, now)  # (V, 3)
         tol = self.cfg.telemetry_tolerance_m
@@ -1438,13 +1607,13 @@ class Gateway:
                         disputed.append(sj)
         if subjects:
             return (False, f"no trustworthy majority: the consensus contradicts the own telemetry of {subjects}, "
-                           f"confirmed by reporters {sorted(confirmers)}", tuple(disputed), flags)
+                           f"confirmed by reporters {sorted(confirmers)}", tuple(disputed))
         if int(outlier.sum()) >= 2:
             amb = self._second_cluster(rows_sys, outlier, claims, valid, tel, tol)
             if amb:
                 return True, f"ambiguous: reporters {amb} agree among themselves against the majority; telemetry does not decide", \
-                    tuple(disputed), flags
-        return True, "ok", tuple(disputed), flags
+                    tuple(disputed)
+        return True, "ok", tuple(disputed)
 
     def _second_cluster(self, rows_sys: list[int], outlier: np.ndarray, claims: np.ndarray, valid: np.ndarray, tel: np.ndarray,
                         tol: float) -> list[int]:
@@ -1452,25 +1621,30 @@ class Gateway:
         telemetry contradicts ([] = none)."""
         oi = np.nonzero(outlier)[0]
         X, M = claims[oi], valid[oi]  # (K, E, 3)
-        both = M[:, None] & M[None]
-        with np.errstate(invalid="ignore"):
-            close = both & (np.linalg.norm(X[:, None] - X[None], axis=-1) <= 2 * self._thr)
-        agree = 2 * close.sum(-1) > both.sum(-1)  # (K, K)
         best: list[int] = []
-        seen: set[int] = set()
-        for k in range(len(oi)):  # connected components of the agreement graph
-            if k in seen:
-                continue
-            comp, stack = [], [k]
-            while stack:
-                a = stack.pop()
-                if a in seen:
+        if self._kern is not None:  # the same graph and components, compiled (O(K^2 E) distances)
+            labels = self._kern.agree_components(claims, valid, oi.astype(np.int64), 2 * self._thr)
+            big = int(np.bincount(labels).argmax())  # the first of the largest
+            best = np.nonzero(labels == big)[0].tolist()
+        else:
+            both = M[:, None] & M[None]
+            with np.errstate(invalid="ignore"):
+                close = both & (np.linalg.norm(X[:, None] - X[None], axis=-1) <= 2 * self._thr)
+            agree = 2 * close.sum(-1) > both.sum(-1)  # (K, K)
+            seen: set[int] = set()
+            for k in range(len(oi)):  # connected components of the agreement graph
+                if k in seen:
                     continue
-                seen.add(a)
-                comp.append(a)
-                stack.extend(int(b) for b in np.nonzero(agree[a])[0] if b not in seen)
-            if len(comp) > len(best):
-                best = comp
+                comp, stack = [], [k]
+                while stack:
+                    a = stack.pop()
+                    if a in seen:
+                        continue
+                    seen.add(a)
+                    comp.append(a)
+                    stack.extend(int(b) for b in np.nonzero(agree[a])[0] if b not in seen)
+                if len(comp) > len(best):
+                    best = comp
         if len(best) < 2:
             return []
         V = len(self._veh)

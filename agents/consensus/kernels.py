@@ -60,6 +60,12 @@ __all__ = [
     "residual_suspects_np",
     "CycleFusion",
     "fuse_cycle",
+    "LayoutCycle",
+    "layout_fuse",
+    "layout_score",
+    "agree_components",
+    "needs_compile",
+    "compiled",
     "KIND_INTERIOR",
     "KIND_DATAPOINT",
     "KIND_UNCONVERGED",
@@ -145,12 +151,61 @@ def _k_sort(v, m):
         v[j + 1] = x
 
 
+def _k_select(a, m, k):
+    """Rearrange a[:m] so that a[k] is its k-th smallest value, everything before it <= it and
+    everything after it >= it (quickselect, three-way partition about a median-of-three pivot:
+    O(m) expected, duplicates cheap); returns a[k]."""
+    lo = 0
+    hi = m - 1
+    while hi > lo:
+        mid = (lo + hi) // 2
+        x, y, z = a[lo], a[mid], a[hi]
+        if x > y:
+            x, y = y, x
+        if y > z:
+            y = z
+            if x > y:
+                y = x
+        piv = y
+        lt = lo
+        gt = hi
+        i = lo
+        while i <= gt:
+            v = a[i]
+            if v < piv:
+                a[i] = a[lt]
+                a[lt] = v
+                lt += 1
+                i += 1
+            elif v > piv:
+                a[i] = a[gt]
+                a[gt] = v
+                gt -= 1
+            else:
+                i += 1
+        if k < lt:
+            hi = lt - 1
+        elif k > gt:
+            lo = gt + 1
+        else:
+            break
+    return a[k]
+
+
 def _k_median(v, m, tmp):
-    """Median of v[:m], the middle two averaged (``_median_uniform``)."""
+    """Median of v[:m], the middle two averaged (``_median_uniform``; by selection, the same
+    values a sort would pick)."""
     for i in range(m):
         tmp[i] = v[i]
-    _k_sort(tmp, m)
-    return 0.5 * (tmp[(m - 1) // 2] + tmp[m // 2])
+    k = (m - 1) // 2
+    lo = _k_select(tmp, m, k)
+    hi = lo
+    if m % 2 == 0:
+        hi = tmp[k + 1]
+        for i in range(k + 2, m):
+            if tmp[i] < hi:
+                hi = tmp[i]
+    return 0.5 * (lo + hi)
 
 
 def _k_wmedian(v, w, m, rel, tmp, order):
@@ -189,27 +244,64 @@ def _k_wmedian(v, w, m, rel, tmp, order):
 
 def _k_step(D, dist, w, m, d, delta, prm, p, vz, R, inv, H, L, z):
     """Newton direction (the Vardi-Zhang step where Newton is undefined) into p and the
-    Vardi-Zhang step into vz (``_step_blm``); returns (R = minus the smooth gradient in R, S)."""
+    Vardi-Zhang step into vz (``_step_blm``); returns (R = minus the smooth gradient in R, S).
+    One pass over the points accumulates R, S, eta and the Hessian (each sum in point order)."""
     tiny = prm[_P_TINY]
     any_co = False
-    for i in range(m):
-        if dist[i] <= delta:
-            any_co = True
-            break
     eta = 0.0
     S = 0.0
     for j in range(d):
         R[j] = 0.0
+    h00 = 0.0
+    h01 = 0.0
+    h02 = 0.0
+    h11 = 0.0
+    h12 = 0.0
+    h22 = 0.0
+    if d > 3:
+        for a in range(d):
+            for b in range(a, d):
+                H[a, b] = 0.0
     for i in range(m):
-        ds = max(dist[i], delta)
-        if any_co and dist[i] <= delta:
+        di = dist[i]
+        ds = max(di, delta)
+        if di <= delta:  # a point at the iterate (no weight in the smooth part)
+            any_co = True
             eta += w[i]
-            inv[i] = 0.0
+            iv = 0.0
         else:
-            inv[i] = w[i] / ds
-        S += inv[i]
+            iv = w[i] / ds
+        inv[i] = iv
+        S += iv
         for j in range(d):
-            R[j] += inv[i] * D[i, j]
+            R[j] += iv * D[i, j]
+        if d == 2:
+            # H = sum q (|D|^2 I - D D^T), q = inv / ds^2 (= sum inv (I - u u^T))
+            q = iv / (ds * ds)
+            t0 = q * D[i, 0]
+            t1 = q * D[i, 1]
+            h11 += t0 * D[i, 0]
+            h01 += t0 * D[i, 1]
+            h00 += t1 * D[i, 1]
+        elif d == 3:
+            # H = S I - sum inv u u^T, u = D / ds
+            u0 = D[i, 0] / ds
+            u1 = D[i, 1] / ds
+            u2 = D[i, 2] / ds
+            pr = iv * u0
+            h00 -= pr * u0
+            h01 -= pr * u1
+            h02 -= pr * u2
+            pr = iv * u1
+            h11 -= pr * u1
+            h12 -= pr * u2
+            pr = iv * u2
+            h22 -= pr * u2
+        else:
+            for a in range(d):
+                pr = iv * (D[i, a] / ds)
+                for b in range(a, d):
+                    H[a, b] -= pr * (D[i, b] / ds)
     S = max(S, tiny)
     if any_co:
         rn = 0.0
@@ -223,18 +315,7 @@ def _k_step(D, dist, w, m, d, delta, prm, p, vz, R, inv, H, L, z):
             vz[j] = R[j] / S
     ok = True
     if d == 2:
-        # H = sum q (|D|^2 I - D D^T), q = inv / ds^2 (= sum inv (I - u u^T)); Cramer's rule
-        h00 = 0.0
-        h01 = 0.0
-        h11 = 0.0
-        for i in range(m):
-            ds = max(dist[i], delta)
-            q = inv[i] / (ds * ds)
-            t0 = q * D[i, 0]
-            t1 = q * D[i, 1]
-            h11 += t0 * D[i, 0]
-            h01 += t0 * D[i, 1]
-            h00 += t1 * D[i, 1]
+        # Cramer's rule
         h01 = -h01
         det = h00 * h11 - h01 * h01
         tr = h00 + h11
@@ -245,16 +326,14 @@ def _k_step(D, dist, w, m, d, delta, prm, p, vz, R, inv, H, L, z):
             p[0] = (h11 * R[0] - h01 * R[1]) / det
             p[1] = (h00 * R[1] - h01 * R[0]) / det
     else:
-        # H = S I - sum inv u u^T, u = D / ds; unrolled Cholesky (``_spd_solve_planes``)
-        for a in range(d):
-            for b in range(a, d):
-                H[a, b] = 0.0
-        for i in range(m):
-            ds = max(dist[i], delta)
-            for a in range(d):
-                pr = inv[i] * (D[i, a] / ds)
-                for b in range(a, d):
-                    H[a, b] -= pr * (D[i, b] / ds)
+        # unrolled Cholesky (``_spd_solve_planes``)
+        if d == 3:
+            H[0, 0] = h00
+            H[0, 1] = h01
+            H[0, 2] = h02
+            H[1, 1] = h11
+            H[1, 2] = h12
+            H[2, 2] = h22
         for a in range(d):
             H[a, a] += S
         for j in range(d):
@@ -394,22 +473,37 @@ def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, 
         wsum += w[i]
         if w[i] != w[0]:
             uniform = False
-    # 1. the medoid: F at every data point from the distance of each pair once
-    for i in range(m):
-        F[i] = 0.0
-    for i in range(m - 1):
-        for k in range(i + 1, m):
+    warm = use_init
+    if warm:
+        for j in range(d):
+            warm = warm and math.isfinite(init_row[j])
+    if warm:
+        # 1. warm start: the centre is the data point nearest to it (O(m), no medoid: the
+        # data-point tests at the centre, every TEST_PERIOD-th step and at convergence still
+        # certify a median that sits on a data point)
+        for i in range(m):
             s = 0.0
             for j in range(d):
-                t = xs[k, j] - xs[i, j]
+                t = xs[i, j] - init_row[j]
                 s += t * t
-            s = math.sqrt(s)
-            if uniform:
-                F[k] += s
-                F[i] += s
-            else:
-                F[k] += s * w[i]
-                F[i] += s * w[k]
+            F[i] = s
+    else:
+        # 1. cold: the medoid, F at every data point from the distance of each pair once
+        for i in range(m):
+            F[i] = 0.0
+        for i in range(m - 1):
+            for k in range(i + 1, m):
+                s = 0.0
+                for j in range(d):
+                    t = xs[k, j] - xs[i, j]
+                    s += t * t
+                s = math.sqrt(s)
+                if uniform:
+                    F[k] += s
+                    F[i] += s
+                else:
+                    F[k] += s * w[i]
+                    F[i] += s * w[k]
     kc = _k_argmin(F, m)
     cmax = 0.0
     for j in range(d):
@@ -419,7 +513,7 @@ def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, 
         for j in range(d):
             Z[i, j] = xs[i, j] - c[j]
     _k_dists(Z, m, d, dc)
-    # scale: the (weighted) median distance to the medoid
+    # scale: the (weighted) median distance to the centre (medoid or nearest to the warm start)
     if uniform:
         scale = _k_median(dc, m, tmp)
     else:
@@ -435,10 +529,6 @@ def _k_solve_one(xs, w, m, d, init_row, use_init, prm, iprm, steps, out_row, Z, 
             out_row[j] = c[j]
         return 0, KIND_DATAPOINT
     # 2. the start: warm (init - c), else the first step off the medoid
-    warm = use_init
-    if warm:
-        for j in range(d):
-            warm = warm and math.isfinite(init_row[j])
     if warm:
         for j in range(d):
             y[j] = init_row[j] - c[j]
@@ -701,6 +791,7 @@ def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm, drift, sigma, zq
     R, E, d = rsum.shape
     alarm32 = np.float32(alarm)
     col = np.empty(R)
+    tmp = np.empty(R)
     for r in range(R):
         stat[r] = 0.0
     if drift:
@@ -713,8 +804,7 @@ def _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm, drift, sigma, zq
                         nv += 1
                 if nv == 0:
                     continue
-                _k_sort(col, nv)
-                centre = 0.5 * (col[(nv - 1) // 2] + col[nv // 2])
+                centre = _k_median(col, nv, tmp)  # (the middle two averaged, by selection: O(R))
                 for r in range(R):
                     cnt = rcnt[r, e]
                     if cnt > 0.0:
@@ -836,13 +926,295 @@ def _k_fuse_cycle(claims, mask, use_mask, init, use_init, prm, iprm, steps, beta
                     fused[r, e, j] = w_own * own + w_c * med[e, j]
 
 
+
+# ---------------------------------------------------------------- the gateway's cycle on its layout
+# bridge.gateway keeps its claims in preallocated layout arrays (rows = vehicles, columns =
+# vehicles then landmarks) and its residual state per sysid; these kernels read and write
+# them in place through index arrays (no gathers in Python). Indices into the layout fuse
+# parameters (``_LF_*``).
+_LF_BETA, _LF_THR, _LF_ALARM = 0, 1, 2
+
+
+def _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, iprm, steps, fprm, do_su, base_on,
+                   s_llr, s_llre, sysids, out_claims, out_valid, out_scored, ref, fused, base, nflag, outlier, alarm_o,
+                   n, iters, kinds):
+    """One gateway cycle's fusion on the layout (bridge.gateway ``_fuse``): reporter r is layout
+    row ``rows[r]`` (its report of this tick is in where ``rmask[r]``), entity e layout column
+    ``cols[e]``; claims (V, Ef, d), valid / far (V, Ef) bool (far: too-far claims, scored but never
+    fused); warm (Ef, d) the previous medians per column (read where ``use_warm``, NaN rows cold;
+    updated in place where this cycle has a median). Writes out_claims (R, E, d) (NaN = no valid
+    claim), out_valid / out_scored (R, E), ref (E, d) the median of the valid claims (NaN where
+    none), fused (R, E, d) (``do_su``: the state update of each receiver's own claim, the median
+    where it has none, with the median; else the median; NaN where no median), base (R, E, d) the
+    plain mean of the valid claims (if ``base_on``), nflag (R,) its scored claims beyond the residual
+    threshold ``fprm[_LF_THR]`` (NaN residuals beyond), outlier (R,) (most of them), alarm_o (R,) (its CUSUM,
+    per reporter or per entity over every column of ``s_llr`` / ``s_llre`` at ``sysids[r]``, above
+    ``fprm[_LF_ALARM]``), n (E,) valid claims, iters / kinds (E,); clears valid / far of the rows
+    that reported."""
+    V, Ef, d = claims.shape
+    R = rows.shape[0]
+    E = cols.shape[0]
+    thr = fprm[_LF_THR]
+    amax = 0.0
+    for r in range(R):
+        row = rows[r]
+        rm = rmask[r]
+        for e in range(E):
+            col = cols[e]
+            v = rm and valid[row, col]
+            out_valid[r, e] = v
+            out_scored[r, e] = v or (rm and far[row, col])
+            if v:
+                for j in range(d):
+                    x = claims[row, col, j]
+                    out_claims[r, e, j] = x
+                    amax = max(amax, abs(x))
+            else:
+                for j in range(d):
+                    out_claims[r, e, j] = np.nan
+    k = _k_rescale(amax, prm[_P_LIM])
+    fac = math.ldexp(1.0, -k)
+    back = math.ldexp(1.0, k)
+    (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand) = _k_new_work(max(R, 1), d)
+    xs = np.empty((max(R, 1), d))
+    ws = np.ones(max(R, 1))
+    irow = np.empty(d)
+    sm = np.empty(d)
+    for e in range(E):
+        m = np.int64(0)  # not a literal (see _k_geomed_batch)
+        for j in range(d):
+            sm[j] = 0.0
+        for r in range(R):
+            if out_valid[r, e]:
+                for j in range(d):
+                    x = out_claims[r, e, j]
+                    xs[m, j] = x * fac if k != 0 else x
+                    sm[j] += x
+                m += 1
+        n[e] = m
+        if m == 0:
+            for j in range(d):
+                ref[e, j] = np.nan
+                sm[j] = np.nan
+            iters[e] = 0
+            kinds[e] = KIND_EMPTY
+        else:
+            for j in range(d):
+                sm[j] = sm[j] / m
+                irow[j] = np.nan
+            if use_warm:
+                for j in range(d):
+                    irow[j] = warm[cols[e], j] * fac if k != 0 else warm[cols[e], j]
+            it, kind = _k_solve_one(xs, ws, m, d, irow, use_warm, prm, iprm, steps, ref[e], Z, D, Dn, dist, dn, dc, F,
+                                    tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand)
+            if k != 0:
+                for j in range(d):
+                    ref[e, j] = ref[e, j] * back
+            iters[e] = it
+            kinds[e] = kind
+            for j in range(d):
+                warm[cols[e], j] = ref[e, j]
+        if base_on:
+            for r in range(R):
+                for j in range(d):
+                    base[r, e, j] = sm[j]
+    # fused: own claim (the median where it has none); the state update (one implementation:
+    # _k_state_update) or the median where the entity has a median
+    for r in range(R):
+        for e in range(E):
+            if out_valid[r, e]:
+                for j in range(d):
+                    fused[r, e, j] = out_claims[r, e, j]
+            else:
+                for j in range(d):
+                    fused[r, e, j] = ref[e, j]
+    if do_su:
+        nf = np.empty(E)
+        for e in range(E):
+            nf[e] = float(n[e])
+        own = fused.copy()
+        _k_state_update(own, ref, fprm[_LF_BETA], nf, fused)
+        for e in range(E):
+            if n[e] == 0:
+                for r in range(R):
+                    for j in range(d):
+                        fused[r, e, j] = own[r, e, j]
+    else:
+        for e in range(E):
+            if n[e] > 0:
+                for r in range(R):
+                    for j in range(d):
+                        fused[r, e, j] = ref[e, j]
+    # the verdict's residual flags: scored claims (valid and too-far ones) beyond the threshold
+    alarm32 = np.float32(fprm[_LF_ALARM])
+    for r in range(R):
+        row = rows[r]
+        ns = 0
+        nfl = 0
+        for e in range(E):
+            if out_scored[r, e]:
+                ns += 1
+                col = cols[e]
+                s = 0.0
+                for j in range(d):
+                    t = claims[row, col, j] - ref[e, j]
+                    s += t * t
+                if not math.sqrt(s) <= thr:
+                    nfl += 1
+        nflag[r] = nfl
+        outlier[r] = rmask[r] and ns > 0 and 2 * nfl > ns
+        sy = sysids[r]
+        mx = np.float32(0.0)
+        for q in range(s_llre.shape[1]):
+            if s_llre[sy, q] > mx:
+                mx = s_llre[sy, q]
+        if s_llr[sy] > mx:
+            mx = s_llr[sy]
+        alarm_o[r] = rmask[r] and mx > alarm32  # (float32, as numpy compares the float32 state)
+    # the rows that reported are consumed
+    for r in range(R):
+        if rmask[r]:
+            row = rows[r]
+            for q in range(Ef):
+                valid[row, q] = False
+                far[row, q] = False
+
+
+def _k_layout_score(claims, rows, cols, scored, ref, n, rmask, sysids, thr, a, b_, drift, alarm, sigma, zq, min_steps,
+                    s_llr, s_llre, s_flags, s_checks, s_rsum, s_rcnt, s_steps, flag, sus):
+    """The residual (Lemma 1) update of one cycle on the gateway's per-sysid state: the scored
+    claims (``scored`` (R, E), read from the layout arrays as in _k_layout_fuse) of entities with a
+    median against ``ref`` (E, d); the state rows ``sysids[r]``, columns ``cols[e]`` of s_llr (256,)
+    f32, s_llre (256, Ef) f32, s_flags / s_checks / s_steps (256,) i64, s_rsum (256, Ef, d),
+    s_rcnt (256, Ef) are gathered, updated by _k_residual_update and written back. -> flag (R, E)
+    this cycle's flags, sus (R,) the suspects (_k_residual_suspects over these rows and columns)
+    among the rows that reported."""
+    R = rows.shape[0]
+    E = cols.shape[0]
+    d = claims.shape[2]
+    rep = np.empty((R, E, d))
+    med = np.zeros((E, d))
+    v = np.empty((R, E), np.bool_)
+    llr = np.empty(R, np.float32)
+    llr_e = np.empty((R, E), np.float32)
+    flags = np.empty(R, np.int64)
+    checks = np.empty(R, np.int64)
+    steps_ = np.empty(R, np.int64)
+    rsum = np.empty((R, E, d))
+    rcnt = np.empty((R, E))
+    for e in range(E):
+        if n[e] > 0:
+            for j in range(d):
+                med[e, j] = ref[e, j]
+    for r in range(R):
+        row = rows[r]
+        sy = sysids[r]
+        llr[r] = s_llr[sy]
+        flags[r] = s_flags[sy]
+        checks[r] = s_checks[sy]
+        steps_[r] = s_steps[sy]
+        for e in range(E):
+            col = cols[e]
+            v[r, e] = scored[r, e] and n[e] > 0
+            llr_e[r, e] = s_llre[sy, col]
+            rcnt[r, e] = s_rcnt[sy, col]
+            for j in range(d):
+                rep[r, e, j] = claims[row, col, j]
+                rsum[r, e, j] = s_rsum[sy, col, j]
+    _k_residual_update(rep, med, v, thr, a, b_, drift, llr, llr_e, flags, checks, rsum, rcnt, steps_, flag)
+    score = np.empty(R)
+    stat = np.empty(R)
+    thr_out = np.empty(R)
+    _k_residual_suspects(llr, llr_e, rsum, rcnt, steps_, alarm, drift, sigma, zq, min_steps, sus, score, stat, thr_out)
+    for r in range(R):
+        sus[r] = sus[r] and rmask[r]
+        sy = sysids[r]
+        s_llr[sy] = llr[r]
+        s_flags[sy] = flags[r]
+        s_checks[sy] = checks[r]
+        s_steps[sy] = steps_[r]
+        for e in range(E):
+            col = cols[e]
+            s_llre[sy, col] = llr_e[r, e]
+            s_rcnt[sy, col] = rcnt[r, e]
+            for j in range(d):
+                s_rsum[sy, col, j] = rsum[r, e, j]
+
+
+def _k_agree_components(X, M, oi, radius, labels):
+    """The majority verdict's second-cluster test (bridge.gateway ``_second_cluster``): reporters
+    ``oi`` (K,) of X (R, E, d) / M (R, E) agree when more than half of the entities both claim are
+    within ``radius`` of each other (decided pair by pair, stopping once the count decides); labels
+    (K,) <- the connected components of that graph, numbered in order of their lowest member.
+    Returns the number of components."""
+    K = oi.shape[0]
+    E = X.shape[1]
+    d = X.shape[2]
+    r2 = radius * radius
+    agree = np.zeros((K, K), np.bool_)
+    for a in range(K):
+        ia = oi[a]
+        nb = 0
+        for e in range(E):
+            if M[ia, e]:
+                nb += 1
+        agree[a, a] = nb > 0
+        for b in range(a + 1, K):
+            ib = oi[b]
+            both = 0
+            for e in range(E):
+                if M[ia, e] and M[ib, e]:
+                    both += 1
+            close = 0
+            left = both
+            ok = False
+            for e in range(E):
+                if M[ia, e] and M[ib, e]:
+                    left -= 1
+                    s = 0.0
+                    for j in range(d):
+                        t = X[ia, e, j] - X[ib, e, j]
+                        s += t * t
+                    if math.sqrt(s) <= radius:
+                        close += 1
+                    if 2 * close > both:
+                        ok = True
+                        break
+                    if 2 * (close + left) <= both:
+                        break
+            agree[a, b] = ok
+            agree[b, a] = ok
+    for a in range(K):
+        labels[a] = -1
+    nl = 0
+    stack = np.empty(K, np.int64)
+    for a in range(K):
+        if labels[a] >= 0:
+            continue
+        labels[a] = nl
+        top = 0
+        stack[0] = a
+        top = 1
+        while top > 0:
+            top -= 1
+            u = stack[top]
+            for b in range(K):
+                if agree[u, b] and labels[b] < 0:
+                    labels[b] = nl
+                    stack[top] = b
+                    top += 1
+        nl += 1
+    return nl
+
 _SOURCES = (
-    "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
+    "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_select", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
     "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
-    "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
+    "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle", "_k_layout_fuse", "_k_layout_score",
+    "_k_agree_components",
 )
 #: the kernels called from Python (the rest are helpers called only from compiled code)
-_ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle")
+_ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
+                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components")
 #: the plain Python sources (slow, but the same code: tests may run them uncompiled)
 PY_SOURCES = {name: globals()[name] for name in _SOURCES}
 
@@ -909,11 +1281,59 @@ def _compile() -> None:
         _COMPILED = True
 
 
+def needs_compile() -> bool:
+    """Best guess (before :func:`compile_kernels`) whether the kernels must be compiled (slow: a
+    fresh checkout or a changed kernels.py) rather than loaded from numba's cache: True unless
+    every entry point has a cache index at least as new as this file."""
+    import glob
+
+    if not available():
+        return False
+    src = os.path.abspath(__file__)
+    try:
+        mtime = os.path.getmtime(src)
+    except OSError:
+        return True
+    _cache_dir_fallback()
+    dirs = [os.path.join(os.path.dirname(src), "__pycache__")]
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        dirs.append(os.environ["NUMBA_CACHE_DIR"])
+    dirs.append(os.path.join(os.path.expanduser("~"), ".cache", "numba"))
+    stem = os.path.splitext(os.path.basename(src))[0]
+    for name in _ENTRY_POINTS:
+        found = False
+        for d in dirs:
+            for f in glob.glob(os.path.join(d, "**", f"{stem}.{name}-*.nbi"), recursive=True):
+                try:
+                    if os.path.getmtime(f) >= mtime:
+                        found = True
+                        break
+                except OSError:
+                    pass
+            if found:
+                break
+        if not found:
+            return True
+    return False
+
+
+_WARMED = False
+
+
+def compiled() -> bool:
+    """True once :func:`compile_kernels` has run in this process."""
+    return _WARMED
+
+
 def compile_kernels() -> float:
     """Compile (or load from the cache) every kernel for the signatures the API uses, now;
-    returns the seconds it took. Call it at start-up so the first real call is fast."""
+    returns the seconds it took (0 when this process already did). Call it at start-up so
+    the first real call is fast."""
     import time
 
+    global _WARMED
+    if _WARMED:
+        return 0.0
     t = time.perf_counter()
     pts = np.zeros((2, 3, 3))
     pts[:, 1] = 1.0
@@ -923,6 +1343,24 @@ def compile_kernels() -> float:
     fuse_cycle(pts.transpose(1, 0, 2).copy(), state=st)
     state_update_np(pts.transpose(1, 0, 2).copy(), pts[0, :2], 1.0, np.ones(2))
     residual_suspects_np(st, _default_cfg())
+    # the gateway's layout kernels, on the dtypes it passes (C-contiguous arrays)
+    V, Ef = 3, 4
+    cl = np.zeros((V, Ef, 3))
+    cl[1] = 1.0
+    va = np.ones((V, Ef), np.bool_)
+    rows = np.arange(V, dtype=np.int64)
+    cols = np.arange(Ef, dtype=np.int64)
+    sy = np.arange(1, V + 1, dtype=np.int64)
+    llr, llre = np.zeros(256, np.float32), np.zeros((256, Ef), np.float32)
+    for base in (True, False):
+        lc = layout_fuse(cl, va.copy(), np.zeros((V, Ef), np.bool_), rows, np.ones(V, np.bool_), cols, np.full((Ef, 3), np.nan),
+                         use_warm=base, beta=1.0, state_update=base, baseline=base, threshold=1.0, alarm=6.9, llr=llr,
+                         llr_entity=llre, sysids=sy)
+    layout_score(cl, rows, cols, lc.scored, lc.median, lc.n, np.ones(V, np.bool_), sy, llr=llr, llr_entity=llre,
+                 flags=np.zeros(256, np.int64), checks=np.zeros(256, np.int64), rsum=np.zeros((256, Ef, 3)),
+                 rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
+    agree_components(lc.claims, lc.valid, rows, 1.0)
+    _WARMED = True
     return time.perf_counter() - t
 
 
@@ -1154,6 +1592,9 @@ def _residual_consts(cfg, d: int):
     """Constants of ResidualScorer for ``cfg`` (its own definitions)."""
     from .resilience import ResidualConfig, ResidualScorer
 
+    last = _RES_LAST
+    if last[0] is cfg and last[1] == d:  # the same config object as the last call (a gateway, every cycle)
+        return last[2]
     if not isinstance(cfg, ResidualConfig):
         raise ValueError(f"cfg must be a ResidualConfig, got {type(cfg).__name__}")
     key = (cfg, d)
@@ -1165,10 +1606,12 @@ def _residual_consts(cfg, d: int):
             float(cfg.threshold(d)), float(sc._a), float(sc._b), bool(cfg.drift), float(cfg.alarm),
             float(max(cfg.sensor_noise, cfg.r_min)), float(sc._zq), int(cfg.drift_min_steps),
         )
+    _RES_LAST[:] = [cfg, d, got]
     return got
 
 
 _RES_CACHE: dict = {}
+_RES_LAST: list = [None, None, None]
 _NO_MASK = np.ones((0, 0), np.bool_)
 
 
@@ -1314,3 +1757,107 @@ def fuse_cycle(claims, valid=None, *, state: ResidualState, cfg=None, beta: floa
                   drift, alarm, sigma, zq, min_steps, state.llr, state.llr_entity, state.flags, state.checks, state.rsum, state.rcnt,
                   state.steps, med, fused, mean, flag, vout, n, sus, score, stat, thr_out, iters, kinds)
     return CycleFusion(med, fused, mean, flag, sus, score, vout, n, iters, kinds)
+
+
+@dataclass(frozen=True)
+class LayoutCycle:
+    """What :func:`layout_fuse` returns (R reporters, E entities of the cycle, d coordinates)."""
+
+    claims: np.ndarray
+    """(R, E, d) the valid claims (NaN = none)."""
+    valid: np.ndarray
+    """(R, E) bool claims fused."""
+    scored: np.ndarray
+    """(R, E) bool claims scored (the valid ones and the too-far ones)."""
+    median: np.ndarray
+    """(E, d) geometric median of the valid claims (NaN where none)."""
+    fused: np.ndarray
+    """(R, E, d) each receiver's estimate (the state update or the median; NaN where no median)."""
+    mean: np.ndarray | None
+    """(R, E, d) the plain mean of the valid claims (the baseline), or None."""
+    n_flagged: np.ndarray
+    """(R,) int64 scored claims beyond the residual threshold (NaN residuals included)."""
+    outlier: np.ndarray
+    """(R,) bool reporters of this tick with most of their scored claims flagged."""
+    alarm: np.ndarray
+    """(R,) bool reporters of this tick whose CUSUM (per reporter, or per entity over every column) is above the alarm."""
+    n: np.ndarray
+    """(E,) int64 valid claims per entity."""
+    iterations: np.ndarray
+    """(E,) int32 median iterations."""
+    kinds: np.ndarray
+    """(E,) int8 KIND_* per entity."""
+
+
+def layout_fuse(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, beta: float, state_update: bool,
+                baseline: bool, threshold: float, alarm: float, llr, llr_entity, sysids, tol=None,
+                max_iter: int = 200) -> LayoutCycle:
+    """One cycle of :class:`bridge.gateway.Gateway` on its layout arrays, in one compiled call.
+
+    Reporter r is layout row ``rows[r]`` (int64 (R,); its report of this tick is in where
+    ``rmask[r]``, bool (R,)), entity e layout column ``cols[e]`` (int64 (E,)). ``claims (V, Ef,
+    d)`` float64 absolute claims (m), ``valid`` / ``far`` ``(V, Ef)`` bool (far: beyond the
+    claim bound: scored, never fused); ``warm (Ef, d)`` float64: the previous medians per
+    column (the warm start where ``use_warm``; NaN rows start cold), overwritten with this
+    cycle's medians; ``llr (256,)`` / ``llr_entity (256, Ef)`` float32 the residual CUSUMs
+    per sysid, ``sysids (R,)`` int64 each row's. Per entity the geometric median of the valid
+    claims (:func:`geometric_median_np`'s algorithm), each receiver's state update
+    (:func:`state_update_np` with ``beta``; ``state_update=False``: the median), the plain mean
+    (``baseline``), and the majority verdict's residual flags against ``threshold`` (m) and
+    the CUSUM ``alarm``. The rows that reported have ``valid`` / ``far`` cleared (consumed).
+    Arguments are not checked (the gateway's own arrays): dtypes and shapes as stated.
+    """
+    _compile()
+    prm, iprm, steps = _params(np.float64, tol, max_iter)
+    R, E = rows.shape[0], cols.shape[0]
+    d = claims.shape[2]
+    fprm = np.array([float(beta), float(threshold), float(alarm)])
+    out_claims = np.empty((R, E, d))
+    out_valid = np.empty((R, E), np.bool_)
+    out_scored = np.empty((R, E), np.bool_)
+    med = np.empty((E, d))
+    fused = np.empty((R, E, d))
+    base = np.empty((R, E, d)) if baseline else np.empty((0, 0, d))
+    nflag = np.empty(R, np.int64)
+    outlier = np.empty(R, np.bool_)
+    alarm_o = np.empty(R, np.bool_)
+    n = np.empty(E, np.int64)
+    iters = np.empty(E, np.int32)
+    kinds = np.empty(E, np.int8)
+    _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, bool(use_warm), prm, iprm, steps, fprm, bool(state_update),
+                   bool(baseline), llr, llr_entity, sysids, out_claims, out_valid, out_scored, med, fused, base, nflag,
+                   outlier, alarm_o, n, iters, kinds)
+    return LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
+                       iters, kinds)
+
+
+def layout_score(claims, rows, cols, scored, median, n, rmask, sysids, *, llr, llr_entity, flags, checks, rsum, rcnt,
+                 steps, cfg=None) -> tuple[np.ndarray, np.ndarray]:
+    """The residual scoring of one :func:`layout_fuse` cycle on per-sysid state, compiled:
+    ``ResidualScorer.update`` of the scored claims (read from the layout arrays as there) of
+    entities with a median, against ``median`` (E, d), on the state rows ``sysids`` and columns
+    ``cols`` of ``llr (256,)`` f32, ``llr_entity (256, Ef)`` f32, ``flags`` / ``checks`` /
+    ``steps (256,)`` int64, ``rsum (256, Ef, d)``, ``rcnt (256, Ef)`` float64 (updated in place),
+    then ``ResidualScorer.suspects`` over those rows and columns. -> ``(flags (R, E) bool of this
+    cycle, suspects (R,) bool among the rows in rmask)``. Unchecked, like :func:`layout_fuse`."""
+    cfg = cfg if cfg is not None else _default_cfg()
+    d = claims.shape[2]
+    thr, a, b_, drift, alarm, sigma, zq, min_steps = _residual_consts(cfg, d)
+    _compile()
+    R, E = rows.shape[0], cols.shape[0]
+    flag = np.empty((R, E), np.bool_)
+    sus = np.empty(R, np.bool_)
+    _k_layout_score(claims, rows, cols, scored, median, n, rmask, sysids, thr, a, b_, drift, alarm, sigma, zq, min_steps,
+                    llr, llr_entity, flags, checks, rsum, rcnt, steps, flag, sus)
+    return flag, sus
+
+
+def agree_components(claims, valid, members, radius: float) -> np.ndarray:
+    """Connected components of the agreement graph of reporters ``members`` (int64 (K,) rows of
+    ``claims (R, E, d)`` float64 / ``valid (R, E)`` bool): two agree when more than half of the
+    entities both claim lie within ``radius`` of each other. -> labels (K,) int64, components
+    numbered in the order of their lowest member (the gateway's second-cluster test)."""
+    _compile()
+    labels = np.empty(members.shape[0], np.int64)
+    _k_agree_components(claims, valid, members, float(radius), labels)
+    return labels

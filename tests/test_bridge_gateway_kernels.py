@@ -1,0 +1,127 @@
+"""The gateway's compiled-kernel cycle (``GatewayConfig.kernels=True``, the default on the CPU)
+against its torch cycle (``kernels=False``): the same real MAVLink bytes from the SITL's state
+machines through both, every cycle's fields compared (fusion, median, baseline, residual flags,
+scores, suspects, verdict). Adversarial inputs: liars under the paper's bias, colluding liars
+(a second cluster), a liar majority (no trustworthy majority), lost and missing reports, and
+NaN / absurd claims injected into the bytes."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agents.consensus import kernels as K
+from bridge.gateway import Gateway, GatewayConfig
+from bridge.links import Decoder, dialect
+from sim.attacks import AttackConfig, BiasAttack
+from sim.sitl import SitlConfig, Swarm
+
+pytestmark = pytest.mark.skipif(not K.available(), reason="numba not installed")
+
+m = dialect()
+
+
+def _wire(cfg: SitlConfig, cycles: int, seed: int, poison: float = 0.0, drop: float = 0.0):
+    """(t, decoded msg) of ``cycles`` report cycles; ``poison``: share of peer-report entries set to NaN / 1e30,
+    ``drop``: share of messages lost (both drawn from ``seed``)."""
+    rng = np.random.default_rng(seed)
+    sw = Swarm(cfg)
+    encs = [m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(cfg.n_vehicles)]
+    dec = Decoder()
+    out = []
+    dt = 1.0 / cfg.peer_report_rate_hz / 2
+    for k in range(2 * cycles):
+        t = k * dt
+        for i, msg in sw.tick(t):
+            if drop and rng.random() < drop:
+                continue
+            if poison and msg.get_type() == "SWARM_PEER_REPORT":
+                for f in ("north_m", "east_m", "down_m"):
+                    vals = list(getattr(msg, f))
+                    for j in range(msg.count):
+                        u = rng.random()
+                        if u < poison / 2:
+                            vals[j] = math.nan
+                        elif u < poison:
+                            vals[j] = 1e30
+                    setattr(msg, f, vals)
+            data = bytes(msg.pack(encs[i]))
+            encs[i].seq = (encs[i].seq + 1) % 256
+            out.extend((t, d) for d in dec.feed(data, datagram=True))
+    return out
+
+
+def _both(cfg: SitlConfig, msgs, **gw):
+    base = dict(origin=(cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m), sysids=tuple(range(1, cfg.n_vehicles + 1)))
+    base.update(gw)
+    a = Gateway(GatewayConfig(kernels=True, **base))
+    b = Gateway(GatewayConfig(kernels=False, **base))
+    assert a._kern is not None and b._kern is None
+    ca, cb = [], []
+    for t, msg in msgs:
+        ca.extend(a.handle(msg, t))
+        cb.extend(b.handle(msg, t))
+    return ca, cb, a, b
+
+
+def _same(ca, cb):
+    assert len(ca) == len(cb) and len(ca) >= 4
+    for x, y in zip(ca, cb):
+        assert (x.time_boot_ms, x.sysids, x.entities, x.tick) == (y.time_boot_ms, y.sysids, y.entities, y.tick)
+        np.testing.assert_array_equal(x.mask, y.mask)
+        np.testing.assert_array_equal(x.reports, y.reports)  # NaN in the same places
+        for f in ("fused", "reference", "baseline"):
+            u, v = getattr(x, f), getattr(y, f)
+            assert (u is None) == (v is None), f
+            if u is not None:
+                np.testing.assert_array_equal(np.isnan(u), np.isnan(v), err_msg=f)
+                np.testing.assert_allclose(u, v, rtol=0, atol=1e-6, equal_nan=True, err_msg=f)
+        np.testing.assert_array_equal(x.flags, y.flags)
+        np.testing.assert_array_equal(x.suspects, y.suspects)
+        np.testing.assert_allclose(x.scores, y.scores, rtol=1e-5, atol=1e-5)
+        assert (x.trusted, x.verdict, x.disputed) == (y.trusted, y.verdict, y.disputed)
+
+
+def _cfg(n, liars, seed, bias=(5000.0, 0.0), n_lm=3):
+    g = torch.Generator().manual_seed(seed)
+    lms = tuple(tuple(float(v) for v in row) for row in
+                torch.cat([(torch.rand(n_lm, 2, generator=g) * 2 - 1) * 10.0, torch.full((n_lm, 1), -2.5)], 1))
+    return SitlConfig(n_vehicles=n, landmarks_ned_m=lms, byzantine=liars, seed=seed,
+                      attack=AttackConfig(BiasAttack(*bias), malicious=tuple(s - 1 for s in liars)))
+
+
+@pytest.mark.parametrize("defense", ["geomed_su", "geomed"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kernel_cycle_equals_torch_cycle_with_liars_losses_and_nan(defense, seed):
+    cfg = _cfg(9, (2, 5, 8), seed, bias=(8.0, 3.0))
+    msgs = _wire(cfg, 10, seed, poison=0.05, drop=0.05)
+    ca, cb, a, b = _both(cfg, msgs, defense=defense, defense_params={"beta": 1.0} if defense == "geomed_su" else {})
+    _same(ca, cb)
+    assert any(c.suspects.any() for c in ca)  # the scoring is exercised
+    assert a.counters["claims"] == b.counters["claims"] > 0
+
+
+def test_kernel_cycle_equals_torch_cycle_with_colluding_liars_and_a_liar_majority():
+    # 4 of 9 colluding under one bias: a second cluster the verdict must weigh
+    cfg = _cfg(9, (1, 3, 5, 7), 2, bias=(300.0, 0.0))
+    ca, cb, _, _ = _both(cfg, _wire(cfg, 8, 2))
+    _same(ca, cb)
+    # 6 of 9 lie: no trustworthy majority (the untrusted path skips the scoring on both)
+    cfg = _cfg(9, (1, 2, 3, 4, 5, 6), 3, bias=(300.0, 0.0))
+    ca, cb, _, _ = _both(cfg, _wire(cfg, 8, 3))
+    _same(ca, cb)
+    assert not all(c.trusted for c in ca)
+
+
+def test_kernel_cycle_equals_torch_cycle_at_32_vehicles_with_the_mean_baseline_off():
+    cfg = _cfg(32, tuple(range(2, 15)), 4, n_lm=20)
+    ca, cb, _, _ = _both(cfg, _wire(cfg, 6, 4, drop=0.02), baseline=None)
+    _same(ca, cb)
+    assert all(c.baseline is None for c in ca)
+
+
+def test_other_defenses_on_the_kernel_path_use_its_median():
+    cfg = _cfg(7, (2,), 5, bias=(50.0, 10.0))
+    ca, cb, _, _ = _both(cfg, _wire(cfg, 6, 5), defense="krum")
+    _same(ca, cb)
