@@ -1,32 +1,44 @@
-"""Gateway throughput: SWARM_PEER_REPORTs fused per second at N in {4, 9, 16, 32} vehicles.
+"""Gateway at wire speed: fused cycles/s, per-cycle latency and CPU share, N in {9, 32, 100}.
 
-The bytes are real: the project's SITL state machines (``sim.sitl.Swarm``, N vehicles,
-N landmarks, 40 % liars under the paper's bias) tick socket-free and every message is
-encoded per vehicle with pymavlink. Two timings of the same bytes, in one run:
+The bytes are real: the project's SITL state machines (``sim.sitl.Swarm``, N vehicles, N
+landmarks, 40 % liars under the paper's bias, 10 Hz peer reports, 20 Hz telemetry) tick
+socket-free and every message is encoded per vehicle with pymavlink. The same bytes go
+through :class:`bridge.links.Decoder` + :class:`bridge.gateway.Gateway` two ways, in
+interleaved rounds of one run:
 
-- baseline: pymavlink parsing alone (a robust-parsing dialect parser, one
-  ``parse_buffer`` per packet, what any MAVLink consumer pays);
-- gateway: :class:`bridge.links.Decoder` (same parsing + drop checks) + :class:`bridge.gateway.Gateway`
-  (reassembly, own-position extrapolation, geometric median, state update, mean
-  baseline, residual scoring) with the default config.
+- ours: the default config (``GatewayConfig.kernels=True``: each cycle's fusion, baseline,
+  verdict flags and residual scores in the compiled kernels, ``agents.consensus.kernels``);
+- baseline: the same gateway with ``kernels=False`` (the torch fusion and scoring, the
+  gateway before issue 11).
 
-A "report" is one vehicle's complete report cycle (all its chunks of both kinds).
-Figures: reports/s for both, their ratio, and the gateway's mean fusion time per cycle.
+Figures per N (median over rounds, range [min, max]):
 
-    python bench/gateway_rate.py --quick      # ~20-40 s on a loaded 2-core machine
+- ``cycles_per_s``: fused cycles per second of wall time for the whole stream (decode,
+  reassembly, admission, fusion, scoring);
+- ``fuse_ms_p50`` / ``fuse_ms_p99``: one cycle's fusion (``Gateway._fuse``: claims flushed
+  into the layout, median, state update, baseline, verdict, scores, the CycleResult);
+- ``cpu_share``: the process CPU time the whole stream took divided by the stream's
+  simulated duration (cycles / 10 Hz): the share of one core the gateway needs to keep up
+  with N vehicles x 10 Hz (1.0 = a full core).
+
+    python bench/gateway_rate.py --quick      # ~2-4 min on a loaded 2-core machine
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 
+import numpy as np
 import torch
 
+RATE_HZ = 10.0
 
-def make_bytes(n: int, cycles: int, seed: int = 0) -> tuple[list[tuple[float, bytes]], int, tuple[float, float, float]]:
-    """``(t, packet)`` for ``cycles`` report cycles of an N-vehicle swarm, the number of reports, and the home."""
+
+def make_bytes(n: int, cycles: int, seed: int = 0) -> tuple[list[tuple[float, bytes]], tuple[float, float, float]]:
+    """``(t, packet)`` for ``cycles`` report cycles of an N-vehicle swarm, and the home."""
     from bridge.links import dialect
     from sim.attacks import AttackConfig, BiasAttack
     from sim.sitl import SitlConfig, Swarm
@@ -37,91 +49,96 @@ def make_bytes(n: int, cycles: int, seed: int = 0) -> tuple[list[tuple[float, by
     k = int(0.4 * n + 0.5)
     liars = tuple(range(2, 2 + k))
     cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=lms, byzantine=liars, attack=AttackConfig(BiasAttack(), malicious=tuple(s - 1 for s in liars)),
-                     seed=seed, peer_report_rate_hz=10.0, telemetry_rate_hz=20.0)
+                     seed=seed, peer_report_rate_hz=RATE_HZ, telemetry_rate_hz=2 * RATE_HZ)
     sw = Swarm(cfg)
     encs = [m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(n)]
     out: list[tuple[float, bytes]] = []
-    reports = 0
     for step in range(2 * cycles):
-        t = step * 0.05
+        t = step * 0.5 / RATE_HZ
         for i, msg in sw.tick(t):
             out.append((t, bytes(msg.pack(encs[i]))))
             encs[i].seq = (encs[i].seq + 1) % 256
-        if step % 2 == 0:
-            reports += n
-    return out, reports, (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
+    return out, (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
 
 
-def time_parse(pkts: list[tuple[float, bytes]]) -> float:
-    from bridge.links import dialect
-
-    m = dialect()
-    p = m.MAVLink(None, srcSystem=255, srcComponent=190)
-    p.robust_parsing = True
-    t0 = time.perf_counter()
-    for _, data in pkts:
-        p.parse_buffer(data)
-    return time.perf_counter() - t0
-
-
-def time_gateway(pkts: list[tuple[float, bytes]], origin, n: int) -> tuple[float, int, float]:
+def run_gateway(pkts: list[tuple[float, bytes]], origin, n: int, kernels: bool) -> dict:
+    """One pass of the stream through a fresh decoder + gateway -> wall s, CPU s, cycles, per-cycle fuse s."""
     from bridge.gateway import Gateway, GatewayConfig
     from bridge.links import Decoder
 
     dec = Decoder()
-    gw = Gateway(GatewayConfig(origin=origin, sysids=tuple(range(1, n + 1))))  # the roster (no admission delay)
-    fuse_s = 0.0
-    cycles = 0
+    gw = Gateway(GatewayConfig(origin=origin, sysids=tuple(range(1, n + 1)), kernels=kernels))  # the roster
+    fuse: list[float] = []
     orig = gw._fuse
 
     def timed(now: float):
-        nonlocal fuse_s, cycles
         t = time.perf_counter()
         r = orig(now)
-        fuse_s += time.perf_counter() - t
-        cycles += len(r)
+        if r:
+            fuse.append(time.perf_counter() - t)
         return r
 
     gw._fuse = timed  # type: ignore[method-assign]  (measurement hook)
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for t, data in pkts:
         for msg in dec.feed(data, datagram=True):
             gw.handle(msg, t)
-    return time.perf_counter() - t0, cycles, fuse_s
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"wall_s": wall, "cpu_s": cpu, "cycles": len(fuse), "fuse_s": fuse}
+
+
+def _figures(r: dict) -> dict:
+    f = np.asarray(r["fuse_s"]) * 1e3
+    return {"cycles_per_s": r["cycles"] / r["wall_s"], "fuse_ms_p50": float(np.percentile(f, 50)),
+            "fuse_ms_p99": float(np.percentile(f, 99)), "cpu_share": r["cpu_s"] / (r["cycles"] / RATE_HZ)}
+
+
+UNITS = {"cycles_per_s": "cycles/s", "fuse_ms_p50": "ms", "fuse_ms_p99": "ms", "cpu_share": "cores at 10 Hz"}
+HIGHER_IS_BETTER = {"cycles_per_s": True, "fuse_ms_p50": False, "fuse_ms_p99": False, "cpu_share": False}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer cycles (fast)")
-    ap.add_argument("--sizes", default="4,9,16,32", help="comma-separated N")
-    ap.add_argument("--repeats", type=int, default=3, help="best of this many timings")
+    ap.add_argument("--quick", action="store_true", help="fewer cycles and rounds (fast)")
+    ap.add_argument("--sizes", default="9,32,100", help="comma-separated N")
+    ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3, --quick 2)")
+    ap.add_argument("--cycles", type=int, default=None, help="report cycles per stream (default 60, --quick 20)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    from agents.consensus import kernels
     from rich.progress import Progress
 
+    compile_s = kernels.compile_kernels() if kernels.available() else float("nan")
     sizes = [int(s) for s in args.sizes.split(",")]
-    cycles = 30 if args.quick else 200
-    results = {}
-    with Progress(transient=True) as prog:
-        task = prog.add_task("gateway_rate", total=len(sizes))
-        for n in sizes:
-            pkts, reports, origin = make_bytes(n, cycles)
-            parse_s = min(time_parse(pkts) for _ in range(args.repeats))
-            runs = [time_gateway(pkts, origin, n) for _ in range(args.repeats)]
-            gw_s, n_cycles, fuse_s = min(runs, key=lambda r: r[0])
-            results[f"N{n}"] = {
-                "packets": len(pkts),
-                "reports": reports,
-                "gateway_reports_per_s": round(reports / gw_s, 1),
-                "pymavlink_parse_reports_per_s": round(reports / parse_s, 1),
-                "ratio_gateway_to_parse": round(parse_s / gw_s, 4),
-                "gateway_fuse_ms_per_cycle": round(1e3 * fuse_s / max(n_cycles, 1), 3),
-                "cycles_fused": n_cycles,
-            }
-            prog.advance(task)
-    print(json.dumps({"bench": "gateway_rate", "quick": args.quick, "unit": "reports/s (fuse: ms per cycle)",
-                      "baseline": "pymavlink parse_buffer of the same bytes", "torch_threads": torch.get_num_threads(),
-                      "results": results}))
+    cycles = args.cycles or (20 if args.quick else 60)
+    rounds = args.rounds or (2 if args.quick else 3)
+    results: dict = {}
+    try:
+        with Progress(transient=True) as prog:
+            task = prog.add_task("gateway_rate", total=len(sizes) * rounds)
+            for n in sizes:
+                pkts, origin = make_bytes(n, cycles)
+                runs: dict[bool, list[dict]] = {True: [], False: []}
+                for k in range(rounds):  # interleaved, the order alternating
+                    for kern in ((True, False) if k % 2 == 0 else (False, True)):
+                        runs[kern].append(_figures(run_gateway(pkts, origin, n, kern)))
+                    prog.advance(task)
+                row: dict = {"packets": len(pkts), "cycles_per_round": cycles}
+                for name, unit in UNITS.items():
+                    ours = [r[name] for r in runs[True]]
+                    base = [r[name] for r in runs[False]]
+                    mo, mb = statistics.median(ours), statistics.median(base)
+                    row[name] = {"unit": unit, "ours": round(mo, 4), "ours_range": [round(min(ours), 4), round(max(ours), 4)],
+                                 "baseline": round(mb, 4), "baseline_range": [round(min(base), 4), round(max(base), 4)],
+                                 "ratio": round(mo / mb if HIGHER_IS_BETTER[name] else mb / mo, 3)}
+                results[f"N{n}"] = row
+    except KeyboardInterrupt:
+        pass  # Ctrl-C: report the sizes done
+    print(json.dumps({"bench": "gateway_rate", "quick": args.quick, "rounds": rounds, "rate_hz": RATE_HZ,
+                      "ours": "Gateway(GatewayConfig(kernels=True)): compiled fusion + scoring",
+                      "baseline": "Gateway(GatewayConfig(kernels=False)): torch fusion + scoring, same bytes, interleaved rounds",
+                      "ratio": "speed-up (ours better when > 1)", "kernel_compile_or_load_s": round(compile_s, 2),
+                      "torch_threads": torch.get_num_threads(), "results": results}))
 
 
 if __name__ == "__main__":
