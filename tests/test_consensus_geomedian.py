@@ -450,3 +450,34 @@ def test_masked_equal_weight_2d_groups_agree_with_general_path(dtype, monkeypatc
         yd, gd = y.double().numpy(), yg.double().numpy()
         spread_all = np.array([np.median(np.linalg.norm(Xr[i][mr[i]] - gd[i], axis=-1)) for i in range(len(X))])
         assert (np.linalg.norm(yd - gd, axis=-1) / np.maximum(np.linalg.norm(gd, axis=-1), spread_all)).max() <= 2e-5
+
+
+@pytest.mark.usefixtures("torch_solver")
+@pytest.mark.parametrize("d", [2, 3])
+def test_warm_start_at_a_far_data_point_still_finds_the_median_elsewhere(d):
+    # the warm centre is the data point nearest the start, not the medoid: start every problem on a liar's
+    # claim (far from the median) or on a point that is not the median, and get the cold answer anyway
+    rng = np.random.default_rng(11)
+    X = rng.normal(0.0, 1.0, (64, 9, d))
+    X[:, :3] += 400.0  # three colluding liars
+    X[:32, 3:6] = X[:32, 3:4]  # a coincident honest cluster: the median is that data point
+    Xt = torch.tensor(X)
+    cold = geometric_median(Xt)
+    for start in (Xt[:, 0], Xt[:, 8], torch.full((64, d), 1e4, dtype=torch.float64)):
+        warm = geometric_median(Xt, init=start.clone())
+        assert rel_err(warm.numpy(), cold.numpy(), X).max() <= 1e-8
+        if kernels_ok():  # the compiled solver's warm start: the same centre rule
+            from agents.consensus import kernels
+
+            assert rel_err(kernels.geometric_median_np(X, init=start.numpy().copy()), cold.numpy(), X).max() <= 1e-8
+    mixed = Xt[:, 0].clone()
+    mixed[::3] = math.nan  # NaN rows start cold, the others warm
+    assert rel_err(geometric_median(Xt, init=mixed).numpy(), cold.numpy(), X).max() <= 1e-8
+
+
+def kernels_ok() -> bool:
+    try:
+        from agents.consensus import kernels
+    except ImportError:
+        return False
+    return kernels.available()

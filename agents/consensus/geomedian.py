@@ -12,9 +12,13 @@ Solver (all problems at once, in a batch-last layout ``(d, n, problems)``):
    ``|| sum_{x_i != x_k} w_i (x_i - x_k)/||x_i - x_k|| || <= sum_{x_i == x_k} w_i``
    (the sub-gradient condition, eq. 19 of Lemma 1's proof); if the median is a data
    point it is the medoid. Medians sit exactly on a data point very often with liars
-   present (65 % of problems at N=3), which is where plain Weiszfeld crawls;
+   present (65 % of problems at N=3), which is where plain Weiszfeld crawls. With a
+   warm start (``init``, e.g. the previous cycle's median) the centre is instead the
+   data point nearest to it, found in O(n) (the O(n^2) medoid is what dominates large
+   n): that point gets the certificate, and a median on another data point is caught
+   by the tests of step 3;
 2. otherwise leave the medoid by the minimiser of its local cone + quadratic model
-   (d = 2) or the Vardi-Zhang step, then safeguarded Newton steps (Hessian
+   (d = 2) or the Vardi-Zhang step (a warm start: start there), then safeguarded Newton steps (Hessian
    ``sum_i w_i/d_i (I - u_i u_i^T)``) with a batched backtracking line search and the
    Vardi-Zhang step as the last resort, every candidate judged by the exact,
    cancellation-free change of F;
@@ -238,7 +242,8 @@ def geometric_median(
             default ``1e-6`` (float32) / ``1e-10`` (float64).
         max_iter: cap on iterations (never reached on the benchmark workload).
         init: optional ``(..., d)`` warm start (e.g. last step's median); rows with
-            NaN/inf start cold. Used where the medoid fails its certificate.
+            NaN/inf start cold. A warm problem is centred on the data point nearest to
+            its start (instead of the medoid), certified there, then iterated from it.
         device: compute on this device (default: the input's).
         return_info: also return a :class:`GeoMedInfo`.
 
@@ -607,6 +612,23 @@ def _delta_f(w: Tensor, D: Tensor, dist: Tensor, p: Tensor) -> tuple[Tensor, Ten
     return num.mul_(w).div_(den).sum(0).neg_(), Dn, dn
 
 
+def _warm_rows(init: Tensor | None) -> Tensor | None:
+    """(M,) bool: the problems whose warm start ``init (M, d)`` is finite (None without one)."""
+    return None if init is None else torch.isfinite(init).all(-1)
+
+
+def _sq_dist_to(Xt: Tensor, init: Tensor) -> Tensor:
+    """Squared distance of every point to its problem's warm start: Xt (d, n, M), init (M, d) -> (n, M)
+    (NaN for non-finite starts)."""
+    it = init.T
+    D = Xt[0] - it[0][None]
+    out = D * D
+    for j in range(1, Xt.shape[0]):
+        D = Xt[j] - it[j][None]
+        out.addcmul_(D, D)
+    return out
+
+
 def _medoid_f(Xt: Tensor, wt: Tensor, unit: bool) -> Tensor:
     """F at every data point, ``Xt (d, n, M)``, ``wt (n, M)`` -> ``(n, M)`` (``unit``: all
     weights are 1), from the distance of each pair once (i < j) into preallocated buffers:
@@ -789,15 +811,22 @@ def _solve_unit_2d(
     _, n, M = Xt.shape
     dtype, dev = Xt.dtype, Xt.device
     eps, tiny = torch.finfo(dtype).eps, torch.finfo(dtype).tiny
-    # 1. the medoid, its certificate (whose sums are also the first step's)
-    if n * n * M <= SMALL_BLOCK:
-        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
-        P.mul_(P)
-        diff = torch.sub(Xt[1][:, None, :], Xt[1][None, :, :])
-        Fk = P.addcmul_(diff, diff).sqrt_().sum(0)
+    # 1. the centre (the medoid; for a warm start the data point nearest to it, as in _solve),
+    # its certificate (whose sums are also the first step's)
+    warm = _warm_rows(init)
+    if warm is not None and bool(warm.all()):
+        Fk = _sq_dist_to(Xt, init)
     else:
-        Fk = _medoid_f(Xt, None, True)
-    c = _argmin_point(Xt, Fk)  # (2, M) the medoid
+        if n * n * M <= SMALL_BLOCK:
+            P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
+            P.mul_(P)
+            diff = torch.sub(Xt[1][:, None, :], Xt[1][None, :, :])
+            Fk = P.addcmul_(diff, diff).sqrt_().sum(0)
+        else:
+            Fk = _medoid_f(Xt, None, True)
+        if warm is not None and bool(warm.any()):
+            Fk = torch.where(warm[None], _sq_dist_to(Xt, init), Fk)
+    c = _argmin_point(Xt, Fk)  # (2, M) the centre
     Z = Xt - c[:, None, :]
     dc = _norm_planes(Z)
     scale = _median_all_valid(dc)
@@ -1038,18 +1067,27 @@ def _solve(X: Tensor, w: Tensor, *, tol, max_iter: int, init=None) -> tuple[Tens
             if counts.numel() == 1 or M >= MASKED_GROUP_MIN * counts.numel():
                 return _solve_masked_2d(X, vm, tol=tol, slack=slack, max_iter=max_iter, init=init)
         nv = valid.sum(0)
-    # medoid (data point of least F): if the median is a data point, it is the medoid.
+    # the centre: the medoid (data point of least F: if the median is a data point, it is the
+    # medoid), or for a warm start the data point nearest to it (no O(n^2) medoid: the
+    # data-point tests at the centre, every TEST_PERIOD-th step and at convergence certify a
+    # median on a data point)
     unit = uniform and all_valid
-    if n * n * M <= SMALL_BLOCK:  # few problems: the whole (n, n, M) block at once (fewer ops)
-        P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
-        P.mul_(P)
-        for j in range(1, d):
-            diff = torch.sub(Xt[j][:, None, :], Xt[j][None, :, :])
-            P.addcmul_(diff, diff)
-        P.sqrt_()
-        Fk = P.sum(0) if unit else (P * wt[:, None, :]).sum(0)
+    warm = _warm_rows(init)
+    if warm is not None and bool(warm.all()):
+        Fk = _sq_dist_to(Xt, init)
     else:
-        Fk = _medoid_f(Xt, wt, unit)
+        if n * n * M <= SMALL_BLOCK:  # few problems: the whole (n, n, M) block at once (fewer ops)
+            P = torch.sub(Xt[0][:, None, :], Xt[0][None, :, :])
+            P.mul_(P)
+            for j in range(1, d):
+                diff = torch.sub(Xt[j][:, None, :], Xt[j][None, :, :])
+                P.addcmul_(diff, diff)
+            P.sqrt_()
+            Fk = P.sum(0) if unit else (P * wt[:, None, :]).sum(0)
+        else:
+            Fk = _medoid_f(Xt, wt, unit)
+        if warm is not None and bool(warm.any()):
+            Fk = torch.where(warm[None], _sq_dist_to(Xt, init), Fk)
     oh = _onehot_min(Fk.add_(invalid_pen))
     c = torch.stack([(Xt[j] * oh).sum(0) for j in range(d)])  # (d, M) the medoid
     Z = Xt - c[:, None, :]  # (d, n, M) centred
