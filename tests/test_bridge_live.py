@@ -34,7 +34,12 @@ HOME = SitlConfig()
 ORIGIN = (HOME.home_lat_deg, HOME.home_lon_deg, HOME.home_alt_m)
 LANDMARKS = ((8.0, 1.0, -2.5), (-6.0, 6.0, -2.5), (1.0, -7.0, -2.5), (-4.0, -4.0, -2.5), (5.0, 7.0, -2.5))
 SPEEDUP = 2.0
-FLY_S = 7.0
+# the flight ends on simulated progress, not on the wall clock: once the fused cycles reach SIM_HORIZON_S of the
+# vehicles' time and MIN_CYCLES cycles were fused (on a loaded machine the same flight just takes longer), bounded by
+# WALL_LIMIT_S
+SIM_HORIZON_S = 20.0  # s of the vehicles' time (takeoff, then flight to the landmarks)
+MIN_CYCLES = 60
+WALL_LIMIT_S = 150.0
 
 
 def _gw_cfg():
@@ -75,6 +80,13 @@ def flight(tmp_path_factory):
         req = StreamRequester()
         edge = Edge(["udpin://127.0.0.1:0"], gw, controllers=[req, ctl], recorder=rec)
         edge.keep_cycles = True
+        done = asyncio.Event()
+
+        def on_cycle(cy):
+            if len(edge.cycles) >= MIN_CYCLES and cy.time_boot_ms >= 1000 * SIM_HORIZON_S:
+                done.set()
+
+        edge.on_cycle = on_cycle
         await edge.start()
         port = edge.links[0].local_port
         scfg = SitlConfig(n_vehicles=N, speedup=SPEEDUP, udp_remote_base=port, udp_remote_stride=0, udp_local_base=0,
@@ -82,10 +94,10 @@ def flight(tmp_path_factory):
                           landmarks_ned_m=LANDMARKS, truth_log=str(out / "truth.jsonl"), seed=3)
         with SitlThread(scfg):
             loop = asyncio.get_running_loop()
-            run = asyncio.ensure_future(edge.run(duration_s=FLY_S))
+            run = asyncio.ensure_future(edge.run(done, duration_s=WALL_LIMIT_S))
             await asyncio.sleep(1.0)
             sent = await loop.run_in_executor(None, _junk, port)
-            await asyncio.wait_for(run, FLY_S + 20)
+            await asyncio.wait_for(run, WALL_LIMIT_S + 20)
         rec.close()
         return edge, ctl, sent, req
 
@@ -131,7 +143,7 @@ def test_junk_packets_are_counted_not_crashing(flight):
 
 def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
     ctl, pos = flight["ctl"], flight["pos"]
-    assert all(ctl.phase(s) == "fly" for s in range(1, N + 1)), {s: ctl.phase(s) for s in range(1, N + 1)}
+    assert all(ctl.phase(s) == "fly" for s in range(1, N + 1)), ({s: ctl.phase(s) for s in range(1, N + 1)}, list(ctl.events)[-6:])
     assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0 and ctl.counters["reengaged"] == 0
     assert flight["req"].counters["requests_acked"] == 2 * N and not flight["req"].pending  # streams asked for and granted
     lm = np.asarray(LANDMARKS)
@@ -140,7 +152,7 @@ def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
             continue
         d0 = np.linalg.norm(lm[:, :2] - pos[0, s - 1, None, :2], axis=-1).min()
         d1 = np.linalg.norm(lm[:, :2] - pos[-1, s - 1, None, :2], axis=-1).min()
-        assert d1 < 0.5 * d0, (s, d0, d1)
+        assert d1 < 0.5 * d0, (s, d0, d1, list(ctl.events)[-6:])
         assert -pos[-1, s - 1, 2] > 2.0  # flying at the takeoff altitude
 
 
@@ -195,7 +207,8 @@ def test_replay_pacing_follows_the_log_clock(flight):
 def test_one_cycle_per_report_tick_with_real_sockets_and_replay(flight):
     """K report ticks in -> K fused cycles out over real sockets (and so in the replay, which reproduces them): read
     independently from the tlog (pymavlink), every tick with a report has exactly one cycle, in order; every report
-    of a cycle is that tick's; a report missing from its tick's cycle is one the gateway counted as late."""
+    of a cycle is that tick's (every kind of it); a report missing from its tick's cycle is one the gateway counted as
+    late (one per kind: ``reports_late`` counts complete reports of one entity kind, like ``reports_complete``)."""
     from bridge.replay import read_tlog
     from bridge_harness import raw_decode
     from test_bridge_cycles import expected_reports
@@ -213,8 +226,8 @@ def test_one_cycle_per_report_tick_with_real_sockets_and_replay(flight):
         ei = cy.entity_index()
         for r, s in enumerate(cy.sysids):
             want = ref.get((s, cy.time_boot_ms))
-            if not cy.mask[r]:
-                missing += want is not None
+            if not cy.mask[r]:  # each kind of its report (vehicles, landmarks) is a report the gateway counts late
+                missing += 0 if want is None else len({kind for kind, _ in want})
                 continue
             assert want is not None
             for e, p in want.items():
