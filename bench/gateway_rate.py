@@ -17,6 +17,8 @@ Figures per N (median over rounds, range [min, max]):
   reassembly, admission, fusion, scoring);
 - ``fuse_ms_p50`` / ``fuse_ms_p99``: one cycle's fusion (``Gateway._fuse``: claims flushed
   into the layout, median, state update, baseline, verdict, scores, the CycleResult);
+- ``packets_per_s_vs_raw_parse``: the whole gateway's packets/s against pymavlink's raw
+  parse of the same bytes alone (issue 11's second baseline, same rounds);
 - ``cpu_share``: the process CPU time the whole stream took divided by the stream's
   simulated duration (cycles / 10 Hz): the share of one core the gateway needs to keep up
   with N vehicles x 10 Hz (1.0 = a full core).
@@ -87,6 +89,18 @@ def run_gateway(pkts: list[tuple[float, bytes]], origin, n: int, kernels: bool) 
     return {"wall_s": wall, "cpu_s": cpu, "cycles": len(fuse), "fuse_s": fuse}
 
 
+def time_parse(pkts: list[tuple[float, bytes]]) -> float:
+    """Seconds pymavlink's raw parser (robust parsing, one ``parse_buffer`` per packet) takes for the stream."""
+    from bridge.links import dialect
+
+    p = dialect().MAVLink(None, srcSystem=255, srcComponent=190)
+    p.robust_parsing = True
+    t0 = time.perf_counter()
+    for _, data in pkts:
+        p.parse_buffer(data)
+    return time.perf_counter() - t0
+
+
 def _figures(r: dict) -> dict:
     f = np.asarray(r["fuse_s"]) * 1e3
     return {"cycles_per_s": r["cycles"] / r["wall_s"], "fuse_ms_p50": float(np.percentile(f, 50)),
@@ -119,11 +133,22 @@ def main() -> None:
             for n in sizes:
                 pkts, origin = make_bytes(n, cycles)
                 runs: dict[bool, list[dict]] = {True: [], False: []}
+                parse: list[float] = []  # the stream's packets/s through pymavlink's raw parse alone
+                ours_pps: list[float] = []
                 for k in range(rounds):  # interleaved, the order alternating
                     for kern in ((True, False) if k % 2 == 0 else (False, True)):
-                        runs[kern].append(_figures(run_gateway(pkts, origin, n, kern)))
+                        r = run_gateway(pkts, origin, n, kern)
+                        runs[kern].append(_figures(r))
+                        if kern:
+                            ours_pps.append(len(pkts) / r["wall_s"])
+                    parse.append(len(pkts) / time_parse(pkts))
                     prog.advance(task)
                 row: dict = {"packets": len(pkts), "cycles_per_round": cycles}
+                mo, mp = statistics.median(ours_pps), statistics.median(parse)
+                row["packets_per_s_vs_raw_parse"] = {
+                    "unit": "packets/s", "ours": round(mo, 1), "ours_range": [round(min(ours_pps), 1), round(max(ours_pps), 1)],
+                    "baseline": round(mp, 1), "baseline_range": [round(min(parse), 1), round(max(parse), 1)],
+                    "baseline_name": "pymavlink parse_buffer of the same bytes (no gateway)", "ratio": round(mo / mp, 3)}
                 for name, unit in UNITS.items():
                     ours = [r[name] for r in runs[True]]
                     base = [r[name] for r in runs[False]]
