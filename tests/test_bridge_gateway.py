@@ -64,15 +64,17 @@ def test_many_vehicles_chunked_reports_fuse_to_truth():
     assert tuple(s for s, f in zip(last.sysids, last.suspects) if f) == (3, 7, 11)
 
 
+@pytest.mark.parametrize("kernels", [True, False])
 @pytest.mark.parametrize("name", ["geomed", "geomed_su"])
-def test_geomedian_shortcut_equals_the_defense_itself(name):
+def test_geomedian_shortcut_equals_the_defense_itself(name, kernels):
     g = torch.Generator().manual_seed(0)
     R, E = 6, 9
     rep = torch.randn(R, E, 3, generator=g, dtype=torch.float64)
     rep[1] += 400.0
     rep[4, :3] = math.nan  # entities not reported by one reporter
     rep[:, 8] = math.nan  # an entity nobody reported
-    gw = Gateway(GatewayConfig(defense=name, defense_params={"beta": 1.0} if name == "geomed_su" else {}, baseline=None))
+    gw = Gateway(GatewayConfig(defense=name, defense_params={"beta": 1.0} if name == "geomed_su" else {}, baseline=None,
+                               kernels=kernels))  # the compiled cycle (default) and the torch cycle
     valid = torch.isfinite(rep).all(-1)
     fused = gw._fuse_claims(rep.numpy(), valid.numpy(), np.full((E, 3), np.nan))[1]
     from agents.consensus import geometric_median
@@ -140,7 +142,8 @@ def test_bad_reports_are_counted():
 def test_config_errors_name_the_field():
     for kw, word in [({"defense": "nope"}, "defense"), ({"max_report_age_s": 0}, "max_report_age_s"),
                      ({"sysids": (0,)}, "sysids"), ({"origin": (1, 2)}, "origin"), ({"origin": (100.0, 0, 0)}, "origin"),
-                     ({"residual_alarm": math.nan}, "residual_alarm"), ({"max_landmarks": -1}, "max_landmarks")]:
+                     ({"residual_alarm": math.nan}, "residual_alarm"), ({"max_landmarks": -1}, "max_landmarks"),
+                     ({"kernels": "yes"}, "kernels")]:
         with pytest.raises(ValueError, match=word):
             GatewayConfig(**kw)
     with pytest.raises(ValueError, match="gateway.colour"):
