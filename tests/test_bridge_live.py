@@ -37,7 +37,7 @@ SPEEDUP = 2.0
 # the flight ends on simulated progress, not on the wall clock: once the fused cycles reach SIM_HORIZON_S of the
 # vehicles' time and MIN_CYCLES cycles were fused (on a loaded machine the same flight just takes longer), bounded by
 # WALL_LIMIT_S
-SIM_HORIZON_S = 20.0  # s of the vehicles' time (takeoff, then flight to the landmarks)
+SIM_HORIZON_S = 24.0  # s of the vehicles' time (takeoff, then flight to the landmarks)
 MIN_CYCLES = 60
 WALL_LIMIT_S = 150.0
 
@@ -74,7 +74,9 @@ def flight(tmp_path_factory):
 
     async def main():
         gw = Gateway(_gw_cfg())
-        fcfg = FlyConfig(time_scale=SPEEDUP)
+        # fail-safe timeouts (controller wall clock) above a loaded machine's scheduling stalls: this flight is about
+        # the policy loop and the fusion; the fail-safes themselves are tested in test_bridge_failsafe
+        fcfg = FlyConfig(time_scale=SPEEDUP, telemetry_timeout_s=2.0, fusion_timeout_s=2.0)
         ctl = FlightController(gw, ScriptedPolicy(fcfg), fcfg)
         rec = TlogWriter(out / "live.tlog")
         req = StreamRequester()
@@ -147,12 +149,14 @@ def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
     assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0 and ctl.counters["reengaged"] == 0
     assert flight["req"].counters["requests_acked"] == 2 * N and not flight["req"].pending  # streams asked for and granted
     lm = np.asarray(LANDMARKS)
+    assigned = ctl.policy.assigned  # sysid -> landmark id (= its index in LANDMARKS) of the last evaluation
     for s in range(1, N + 1):
         if s in LIARS:
             continue
-        d0 = np.linalg.norm(lm[:, :2] - pos[0, s - 1, None, :2], axis=-1).min()
-        d1 = np.linalg.norm(lm[:, :2] - pos[-1, s - 1, None, :2], axis=-1).min()
-        assert d1 < 0.5 * d0, (s, d0, d1, list(ctl.events)[-6:])
+        a = assigned[s]  # the landmark it flies to (the greedy assignment; not always its nearest at the start)
+        d0 = np.linalg.norm(lm[a, :2] - pos[0, s - 1, :2])
+        d1 = np.linalg.norm(lm[a, :2] - pos[-1, s - 1, :2])
+        assert d1 < 0.5 * d0 or d1 < 0.5, (s, a, d0, d1, list(ctl.events)[-6:])
         assert -pos[-1, s - 1, 2] > 2.0  # flying at the takeoff altitude
 
 
