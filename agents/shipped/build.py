@@ -26,6 +26,8 @@ from pathlib import Path
 SHIPPED_DIR = Path(__file__).resolve().parent
 EVAL_EPISODES = 256
 EVAL_SEED = 20261217
+CURVE_EPISODES = 64
+"""Episodes per greedy evaluation of each intermediate checkpoint (``policy_ep<k>.pt``): the learning curve."""
 REFERENCES = ("random", "hover", "scripted_greedy", "scripted_index")
 
 #: what every shipped run shares: multirotor dynamics, the designated local reward (the learners
@@ -47,9 +49,10 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n9": {
         "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
-        # fewer episodes than N=3/5: one N=9 update costs ~1.6x an N=5 one, and the 2-core machine the
-        # shipped policies were built on ran at a load of ~13 (docs/learning.md gives the figures)
-        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "768", *HP],
+        # 768 episodes ended at the hover level (docs/learning.md); 6144, with a checkpoint every 1024
+        # episodes whose greedy evaluations are the sidecar's learning curve
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "6144", *HP,
+                 "--checkpoint-every", "1024"],
     },
     "coop_nav_n5_maddpg_undefended": {
         "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
@@ -99,6 +102,28 @@ def evaluate_run(name: str, run: Path) -> dict:
     return out
 
 
+def learning_curve(run: Path) -> list[dict]:
+    """Greedy evaluation (training setting, :data:`CURVE_EPISODES` episodes, seed :data:`EVAL_SEED`) of every
+    intermediate checkpoint of ``run`` and its final policy: ``[{"episode", "reward", "final_coverage_m"}, ...]``."""
+    import re
+
+    from agents.train import evaluate
+
+    cks = sorted(((int(re.fullmatch(r"policy_ep(\d+)\.pt", p.name).group(1)), p)
+                  for p in (run / "checkpoints").glob("policy_ep*.pt") if re.fullmatch(r"policy_ep(\d+)\.pt", p.name)))
+    if not cks:
+        return []
+    final = json.loads((run / "summary.json").read_text())["episodes"]
+    out = []
+    for ep, ck in [*cks, (final, run / "checkpoints" / "policy.pt")]:
+        if out and out[-1]["episode"] == ep:
+            continue
+        res = evaluate(run, episodes=CURVE_EPISODES, seed=EVAL_SEED, checkpoint=ck, references=())
+        out.append({"episode": ep, "reward": res["reward"], "final_coverage_m": res.get("final_coverage_m")})
+        print(f"{run.name} curve: episode {ep}: greedy reward {res['reward']:.1f}", file=sys.stderr)
+    return out
+
+
 def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
     cmd = train_command(name, runs)
     run = runs / name
@@ -111,6 +136,7 @@ def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
     config = json.loads((run / "config.json").read_text())
     summary = json.loads((run / "summary.json").read_text())
     evaluation = evaluate_run(name, run)
+    curve = learning_curve(run)
     pt = SHIPPED_DIR / f"{name}.pt"
     shutil.copyfile(run / "checkpoints" / "policy.pt", pt)
     side = {
@@ -124,6 +150,7 @@ def build(name: str, runs: Path, *, eval_only: bool = False) -> Path:
         "algo_config": config["algo_config"],
         "training": summary,
         "evaluation": evaluation,
+        **({"learning_curve": {"episodes_per_point": CURVE_EPISODES, "seed": EVAL_SEED, "points": curve}} if curve else {}),
         "built": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
     }
