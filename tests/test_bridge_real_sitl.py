@@ -13,58 +13,17 @@ home at arming; no message makes the gateway raise (``messages_bad`` = 0). Binds
 import asyncio
 import math
 import os
-import signal
 import socket
-import subprocess
-
-import pytest
 
 from bridge.gateway import Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.links import dialect
 from sim.sitl.geo import geodetic_to_ned
+from tests.real_sitl import AP_BIN, AP_DEF, AP_HOME, PX4_DIR, PX4_HOME, needs_ardupilot, needs_px4
+from tests.real_sitl import instances as _instances
+from tests.real_sitl import start as _start
+from tests.real_sitl import stop as _stop
 
 m = dialect()
-AP_BIN = os.environ.get("SWARMGUARD_ARDUPILOT_SITL", "")
-AP_DEF = os.environ.get("SWARMGUARD_ARDUPILOT_DEFAULTS", "")
-PX4_DIR = os.environ.get("SWARMGUARD_PX4_SITL", "")
-AP_HOME = (-35.363261, 149.165230, 584.0)
-PX4_HOME = (47.397742, 8.545594, 489.4)
-
-
-def _free(port: int, kind=socket.SOCK_STREAM) -> bool:
-    with socket.socket(socket.AF_INET, kind) as so:
-        try:
-            so.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
-
-
-def _instances(ports_of, n: int, kinds) -> list[int]:
-    """``n`` instance numbers whose fixed ports are all free now (another run may hold instance 0)."""
-    out = []
-    for i in range(5, 60):
-        if all(_free(p, k) for p, k in zip(ports_of(i), kinds)):
-            out.append(i)
-            if len(out) == n:
-                return out
-    pytest.skip("no free instance ports for the real SITL")
-
-
-def _start(args, cwd, env=None):
-    return subprocess.Popen(args, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-
-
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
 
 
 async def _watch(urls, gw, seconds, until=None, controllers=()):
@@ -91,8 +50,7 @@ async def _watch(urls, gw, seconds, until=None, controllers=()):
     return edge
 
 
-@pytest.mark.skipif(not (AP_BIN and os.access(AP_BIN, os.X_OK) and os.path.isfile(AP_DEF)),
-                    reason="no real ArduCopter SITL (set SWARMGUARD_ARDUPILOT_SITL and SWARMGUARD_ARDUPILOT_DEFAULTS)")
+@needs_ardupilot
 def test_real_ardupilot_traffic_pre_fix_zeros_nan_q_and_the_origin(tmp_path):
     procs = []
     tcp = socket.SOCK_STREAM
@@ -122,15 +80,14 @@ def test_real_ardupilot_traffic_pre_fix_zeros_nan_q_and_the_origin(tmp_path):
           f"{c['fields_nan']}, origin {gw.origin_source} ({math.hypot(*geodetic_to_ned(*gw.origin, *AP_HOME)[:2]):.2f} m from the SITL home)")
 
 
-@pytest.mark.skipif(not (PX4_DIR and os.access(os.path.join(PX4_DIR, "bin", "px4"), os.X_OK)),
-                    reason="no real PX4 SITL (set SWARMGUARD_PX4_SITL to its build/px4_sitl_default)")
+@needs_px4
 def test_real_px4_traffic_nan_fields_home_moves_and_the_origin_stays(tmp_path):
     run = tmp_path / "px4"
     run.mkdir()
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_HOME_LAT=str(PX4_HOME[0]),
                PX4_HOME_LON=str(PX4_HOME[1]), PX4_HOME_ALT=str(PX4_HOME[2]))
     udp = socket.SOCK_DGRAM
-    (i,) = _instances(lambda i: (14540 + i, 14580 + i, 18570 + i, 14280 + i, 13030 + i, 19450 + i), 1, (udp,) * 6)
+    (i,) = _instances(lambda i: (14540 + i, 14580 + i, 18570 + i, 14280 + i, 13030 + i, 19450 + i), 1, (udp,) * 6, last=9)
     proc = _start([os.path.join(PX4_DIR, "bin", "px4"), "-i", str(i), "-d", "-w", str(run), os.path.join(PX4_DIR, "etc")], run, env)
 
     class Arm:
