@@ -37,18 +37,28 @@ Fail-safes (docs/reliability.md), all timed on the ``now`` the controller is giv
   until then nobody is armed, and ``preflight_error`` is set after
   ``preflight_timeout_s`` (the ``fly`` command then exits with status 2).
 
-Policies map the latest :class:`bridge.gateway.CycleResult` + telemetry to a
-horizontal velocity per vehicle (north, east m/s):
+Readiness and arming (real autopilots): a vehicle is armed only once it is *ready* -- the gateway
+has its position after a GPS fix (ArduPilot is asked for GPS_RAW_INT, which it streams only on
+request, so the gateway can gate on ``fix_type``) and its HOME_POSITION is known; then arming is
+retried every ``arm_retry_s`` while the autopilot refuses (its EKF is not ready: ArduCopter arms
+~43 s after launch, ~20 s after its home), within ``arm_timeout_s`` of its first HEARTBEAT. The autopilot's STATUSTEXT warnings ("PreArm: Need Position
+Estimate", "Arming denied: ...") are kept per vehicle, shown as events, and a vehicle that is never
+armed fails with them as its reason (``fly`` then exits 1).
 
-- :class:`CheckpointPolicy` loads ``agents.checkpoint.load_policy``; the
-  observation of every vehicle is built **exactly as the batched env builds
-  it** (``sim.scenarios.cooperative_navigation``'s ``observation`` on the
-  fused estimates, own position/velocity from telemetry), in scenario units
-  (metres / ``world_scale_m``, x = east, y = north, origin = the gateway's
-  swarm frame origin); the discrete action becomes the velocity the mpe2 step
-  would give (``v' = (1 - damping) v + accel dt dir``), in m/s;
+Policies map the latest :class:`bridge.gateway.CycleResult` + telemetry to a
+horizontal velocity per vehicle (north, east m/s). The policy steps once per new fused cycle
+(``policy_on_cycle``; else on a ``policy_rate_hz`` timer) and its setpoints are sent at once:
+
+- :class:`CheckpointPolicy` loads ``agents.checkpoint.load_policy`` (a file, a run folder or a
+  shipped name); the observation of every vehicle is built by the policy's own
+  ``observation(pos_ned_m, vel_ned_m_s, est_ned_m)`` -- **exactly as the batched env builds it**
+  (own position/velocity from telemetry, the fused estimates of every vehicle and landmark, in the
+  swarm frame) -- and its ``velocity_setpoints`` give the (north, east) m/s to command, whatever the
+  checkpoint's dynamics (multirotor: the trained setpoint, capped at the trained ``max_speed_m_s`` as
+  the trained velocity loop caps it; mpe: the velocity of one mpe2 step);
 - :class:`ScriptedPolicy`: go to the assigned landmark, the assignment greedy
-  (nearest vehicle-landmark pair first) on each vehicle's fused view.
+  (nearest vehicle-landmark pair first, ``agents.policies.greedy_assignment``) on each vehicle's
+  fused view.
 """
 
 from __future__ import annotations
@@ -57,7 +67,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -67,7 +77,7 @@ from bridge.gateway import CycleResult, Gateway
 from bridge.links import dialect
 from sim.checks import check_number
 
-__all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "greedy_assignment", "mpe2_velocity"]
+__all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "policy_for_swarm"]
 
 _m = dialect()
 log = logging.getLogger("swarmguard.fly")
@@ -77,6 +87,8 @@ PX4_OFFBOARD = 6
 PX4_AUTO, PX4_AUTO_LOITER, PX4_AUTO_LAND = 4, 3, 6
 AP_GUIDED = 4
 AP_LAND, AP_BRAKE = 9, 17
+WARNING_SEVERITY = 4
+"""STATUSTEXT severities up to MAV_SEVERITY_WARNING are kept as a vehicle's reasons."""
 
 # vehicle phases
 WAIT, SET_GUIDED, ARM, TAKEOFF, CLIMB, PRESTREAM, OFFBOARD, FLY, FAILED = range(9)
@@ -87,18 +99,21 @@ PHASE_NAMES = ("wait", "set_guided", "arm", "takeoff", "climb", "prestream", "of
 class FlyConfig:
     """Settings of the policy loop. Bad values raise ``ValueError`` naming the field."""
 
-    world_scale_m: float = 10.0
-    """Metres per scenario unit (the SITL's ``world_scale_m``)."""
+    world_scale_m: float | None = None
+    """Metres per scenario unit; None = the checkpoint's trained scale (multirotor), else 10 m (the SITL's)."""
     takeoff_alt_m: float = 2.5
     """Takeoff and cruise altitude above home, metres."""
     policy_rate_hz: float = 10.0
-    """Policy evaluations per second of vehicle time (mpe2's step is 0.1 s)."""
+    """Policy evaluations per second of vehicle time (a multirotor checkpoint's ``1 / control_dt_s``; mpe2's step is 0.1 s)."""
+    policy_on_cycle: bool = True
+    """Step the policy once per new fused cycle (at most ``2 x policy_rate_hz``), not on a timer: the setpoint then acts
+    on the freshest estimates, and a lock-step run steps it exactly once per report tick."""
     setpoint_rate_hz: float = 20.0
-    """Setpoint stream rate (PX4 needs > 2 Hz, ArduPilot re-sends within 3 s)."""
+    """Setpoint stream rate (PX4 needs > 2 Hz, ArduPilot re-sends within 3 s); a new policy output is also sent at once."""
     time_scale: float = 1.0
     """Vehicle seconds per wall second (the SITL's speedup); rates are in vehicle time."""
     max_speed_m_s: float = 5.0
-    """Horizontal speed limit of the commanded velocity."""
+    """Horizontal speed limit of the commanded velocity (a checkpoint's trained limit must not exceed it)."""
     alt_gain_1_s: float = 1.0
     """Vertical velocity = gain x altitude error."""
     scripted_gain_1_s: float = 1.0
@@ -106,9 +121,16 @@ class FlyConfig:
     command_timeout_s: float = 0.5
     """Resend a COMMAND_LONG when no COMMAND_ACK came within this (wall s)."""
     command_retries: int = 40
-    """Give a vehicle up (phase failed) after this many sends of one command."""
+    """Give a vehicle up (phase failed) after this many sends of one command (arming: ``arm_timeout_s`` instead)."""
     retry_delay_s: float = 0.5
-    """Wait this long after a rejected command before retrying (e.g. ArduPilot 'need position')."""
+    """Wait this long after a rejected command before retrying it."""
+    arm_retry_s: float = 1.0
+    """Wait this long after a refused arming before the next try (vehicle s)."""
+    arm_timeout_s: float = 120.0
+    """A vehicle not armed this long after its first HEARTBEAT (vehicle s: readiness wait + refused tries) fails, with the
+    autopilot's reasons (real ArduCopter arms ~43 s after launch, PX4 ~5 s)."""
+    wait_ready: bool = True
+    """Arm only a ready vehicle: a position after a GPS fix (the gateway's) and its HOME_POSITION."""
     climb_timeout_s: float = 30.0
     """Give up when the takeoff altitude is not reached in this long (vehicle s)."""
     prestream_s: float = 0.3
@@ -136,17 +158,27 @@ class FlyConfig:
     """A checkpoint policy: arm nobody until the swarm matches it; after this long without a match it is an error."""
 
     def __post_init__(self) -> None:
-        for name in ("world_scale_m", "takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
+        if self.world_scale_m is not None:
+            check_number("FlyConfig.world_scale_m", self.world_scale_m, 0.0, low_open=True)
+        for name in ("takeoff_alt_m", "policy_rate_hz", "setpoint_rate_hz", "time_scale", "max_speed_m_s",
                      "alt_gain_1_s", "scripted_gain_1_s", "command_timeout_s", "climb_timeout_s", "gcs_heartbeat_hz", "mode_grace_s",
-                     "telemetry_timeout_s", "fusion_timeout_s", "stream_stop_s", "resume_s", "exit_timeout_s", "preflight_timeout_s"):
+                     "telemetry_timeout_s", "fusion_timeout_s", "stream_stop_s", "resume_s", "exit_timeout_s", "preflight_timeout_s",
+                     "arm_timeout_s"):
             check_number(f"FlyConfig.{name}", getattr(self, name), 0.0, low_open=True)
         check_number("FlyConfig.retry_delay_s", self.retry_delay_s, 0.0)
+        check_number("FlyConfig.arm_retry_s", self.arm_retry_s, 0.0)
         check_number("FlyConfig.prestream_s", self.prestream_s, 0.0)
         check_number("FlyConfig.exit_brake_s", self.exit_brake_s, 0.0)
-        if not isinstance(self.land_on_exit, bool):
-            raise ValueError(f"FlyConfig.land_on_exit must be a bool, got {self.land_on_exit!r}")
+        for name in ("land_on_exit", "policy_on_cycle", "wait_ready"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"FlyConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or self.command_retries < 1:
             raise ValueError(f"FlyConfig.command_retries must be an int >= 1, got {self.command_retries!r}")
+
+    @property
+    def scale_m(self) -> float:
+        """The world scale in use when no checkpoint sets it (10 m, the SITL's default)."""
+        return 10.0 if self.world_scale_m is None else float(self.world_scale_m)
 
 
 # ==== policies ================================================================================
@@ -176,26 +208,6 @@ def _entity_views(cycle: CycleResult, pos: np.ndarray) -> tuple[np.ndarray, np.n
     return veh, lms
 
 
-def greedy_assignment(dist: torch.Tensor) -> torch.Tensor:
-    """Greedy assignment, batched: ``dist (B, N, L)`` -> ``(B, N)`` landmark per agent (-1 = none).
-
-    Repeatedly takes the closest unassigned (agent, landmark) pair; NaN distances never match.
-    """
-    B, N, L = dist.shape
-    d = torch.nan_to_num(dist.clone(), nan=math.inf)
-    out = torch.full((B, N), -1, dtype=torch.int64)
-    ar = torch.arange(B)
-    for _ in range(min(N, L)):  # a loop over assignments, batched over B
-        flat = d.reshape(B, -1)
-        best = flat.argmin(-1)
-        okb = torch.isfinite(flat[ar, best])
-        a, lm = best // L, best % L
-        out[ar[okb], a[okb]] = lm[okb]
-        d[ar[okb], a[okb], :] = math.inf
-        d[ar[okb], :, lm[okb]] = math.inf
-    return out
-
-
 class ScriptedPolicy:
     """Go to the assigned landmark (greedy assignment on each vehicle's fused view)."""
 
@@ -205,6 +217,8 @@ class ScriptedPolicy:
         """sysid -> landmark id it is flying to (last evaluation)."""
 
     def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        from agents.policies import greedy_assignment
+
         veh, lms = _entity_views(cycle, pos)  # (R, R, 3), (R, L, 3)
         R, L = veh.shape[0], lms.shape[1]
         out = np.full((R, 2), np.nan)
@@ -227,22 +241,21 @@ class ScriptedPolicy:
 
 
 class CheckpointPolicy:
-    """A trained checkpoint (``agents.checkpoint``) flying cooperative navigation.
+    """A trained checkpoint (``agents.checkpoint``: a file, a run folder or a shipped name) flying cooperative navigation.
 
-    Agent i is the i-th vehicle by sysid; the checkpoint's ``n_agents`` must equal
-    the number of vehicles and of landmarks in the cycle: :class:`FlightController` arms
-    nobody until :meth:`check_swarm` agrees; a cycle that does not match later (a vehicle
-    lost) gives NaN velocities (hold) and ``mismatches`` counts it. The scenario must be
-    cooperative navigation and the observation size ``6 N`` (else ``ValueError``).
+    Agent i is the i-th vehicle by sysid, landmark l the l-th by id; the checkpoint's ``n_agents`` must equal
+    the number of vehicles and of landmarks in the cycle: :class:`FlightController` arms nobody until
+    :meth:`check_swarm` agrees; a cycle that does not match later (a vehicle lost) gives NaN velocities (hold)
+    and ``mismatches`` counts it. Raises ``ValueError`` (before anything flies) when the checkpoint is not
+    cooperative navigation with ``6 N`` observations, or its dynamics do not match ``cfg``
+    (:meth:`dynamics_mismatch`: world scale, policy rate, speed limit).
     """
 
     def __init__(self, path: str, cfg: FlyConfig | None = None, device: str = "cpu") -> None:
         from agents.checkpoint import load_policy
-        from sim import physics
-        from sim.scenarios import DISCRETE_DIRECTIONS
-        from sim.scenarios.cooperative_navigation import CooperativeNavigation, CooperativeNavigationConfig
 
         self.cfg = cfg or FlyConfig()
+        self.source = str(path)
         self.policy = load_policy(path, device=device)
         n = self.policy.n_agents
         scen = self.policy.meta.get("scenario", "cooperative_navigation")
@@ -251,21 +264,40 @@ class CheckpointPolicy:
         if n < 2:
             raise ValueError(f"{path}: checkpoint has {n} agents; cooperative navigation needs >= 2")
         self.n_agents = n
-        self.scenario = CooperativeNavigation(CooperativeNavigationConfig(n_agents=n))
-        want = self.scenario.obs_dims[0]
-        if self.policy.obs_dim != want:
+        if self.policy.obs_dim != 6 * n:
             raise ValueError(f"{path}: checkpoint observations have {self.policy.obs_dim} values; cooperative navigation with "
-                             f"{n} agents has {want} (observation size mismatch)")
-        self._dirs = torch.tensor(DISCRETE_DIRECTIONS, dtype=torch.float64)  # (5, 2) x=east, y=north
-        accel = float(self.scenario.agent_accel[0])
-        self._dv = accel * physics.DT / physics.MASS  # units/s per step
-        self._keep = 1.0 - physics.DAMPING
+                             f"{n} agents has {6 * n} (observation size mismatch)")
+        why = self.dynamics_mismatch(self.cfg)
+        if why:
+            raise ValueError(f"{path}: {why}")
+        mr = self.policy.multirotor
+        self.world_scale_m = mr.world_scale_m if mr is not None else self.cfg.scale_m
+        """Metres per scenario unit the observations use (the trained one for multirotor checkpoints)."""
+        self.max_speed_m_s = min(mr.max_speed_m_s, self.cfg.max_speed_m_s) if mr is not None else self.cfg.max_speed_m_s
+        """The commanded horizontal speed is capped here (multirotor: the trained velocity loop's cap)."""
         self.mismatches = 0
         """Evaluations skipped because the cycle's swarm did not match the checkpoint (e.g. the first, partial cycles)."""
         self.steps = 0
-        """Evaluations that produced actions."""
+        """Evaluations that produced setpoints."""
         self.last_obs: torch.Tensor | None = None
-        self.last_actions: torch.Tensor | None = None
+        self.last_setpoints: np.ndarray | None = None
+        """(N, 2) the last commanded (north, east) m/s."""
+
+    def dynamics_mismatch(self, cfg: FlyConfig) -> str | None:
+        """Why the checkpoint's dynamics do not match ``cfg`` (None: they do). A multirotor checkpoint flies at its trained
+        world scale and policy rate, and no slower than its trained speed limit; an mpe checkpoint at 10 Hz."""
+        mr = self.policy.multirotor
+        out = []
+        if mr is not None:
+            if cfg.world_scale_m is not None and not math.isclose(cfg.world_scale_m, mr.world_scale_m):
+                out.append(f"world scale {cfg.world_scale_m:g} m per unit, trained at {mr.world_scale_m:g}")
+            if not math.isclose(cfg.policy_rate_hz, 1.0 / mr.control_dt_s, rel_tol=1e-6):
+                out.append(f"policy rate {cfg.policy_rate_hz:g} Hz, trained at {1.0 / mr.control_dt_s:g} Hz (control_dt_s {mr.control_dt_s:g})")
+            if cfg.max_speed_m_s < mr.max_speed_m_s - 1e-9:
+                out.append(f"speed limit {cfg.max_speed_m_s:g} m/s, below the trained {mr.max_speed_m_s:g} m/s")
+        elif not math.isclose(cfg.policy_rate_hz, 10.0):
+            out.append(f"policy rate {cfg.policy_rate_hz:g} Hz; an mpe checkpoint steps at mpe2's 10 Hz")
+        return ("dynamics mismatch: " + "; ".join(out)) if out else None
 
     def check_swarm(self, cycle: CycleResult | None) -> str | None:
         """None when ``cycle``'s swarm matches the checkpoint (agents = vehicles = landmarks), else why not."""
@@ -278,49 +310,59 @@ class CheckpointPolicy:
                     f"{len(cycle.sysids)} reporting vehicles, {n_veh} vehicles and {n_lm} landmarks")
         return None
 
-    def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
-        """``(1, N, obs_dim)`` float32 observations in scenario units, or None if the swarm does not match."""
-        n, s = self.n_agents, self.cfg.world_scale_m
-        ei = cycle.entity_index()
+    def estimates(self, cycle: CycleResult) -> tuple[list[int], np.ndarray] | None:
+        """``(rows, est_ned_m (N, 2N, 3))``: the cycle's rows of the N vehicles in sysid order and each one's fused
+        estimate of every vehicle (sysid order) then every landmark (id order); None if the swarm does not match."""
+        n = self.n_agents
         if len(cycle.sysids) != n:
             return None
-        vcols = [ei.get((0, sid), -1) for sid in cycle.sysids]
-        lcols = [i for i, e in enumerate(cycle.entities) if e[0] == 1]
-        if min(vcols) < 0 or len(lcols) != n:
+        ei = cycle.entity_index()
+        order = sorted(range(n), key=lambda k: cycle.sysids[k])
+        sys_sorted = [cycle.sysids[k] for k in order]
+        vcols = [ei.get((0, sid), -1) for sid in sys_sorted]
+        lms = sorted((e[1], i) for i, e in enumerate(cycle.entities) if e[0] == 1)
+        if min(vcols) < 0 or len(lms) != n:
             return None
-        est = cycle.fused[:, vcols + lcols]  # (N, E, 3) NED
-        xy = lambda a: np.stack([a[..., 1], a[..., 0]], axis=-1) / s  # noqa: E731  NED -> (east, north) units
-        agent_pos = torch.as_tensor(xy(pos), dtype=torch.float32)[None]
-        agent_vel = torch.as_tensor(xy(vel), dtype=torch.float32)[None]
-        est_t = torch.as_tensor(xy(est), dtype=torch.float32)[None]
-        # the scenario's observation from receiver i's estimates est (B, N, N + L, 2) (landmark_pos is
-        # only used when est is None; pass receiver 0's view to satisfy the signature)
-        return self.scenario.observation(agent_pos, agent_vel, est_t[:, 0, n:], est_t)
+        cols = vcols + [i for _, i in lms]
+        return order, cycle.fused[order][:, cols]
+
+    def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
+        """``(1, N, obs_dim)`` float32 observations (agents in sysid order), or None if the swarm does not match."""
+        got = self.estimates(cycle)
+        if got is None:
+            return None
+        order, est = got
+        scale = None if self.policy.multirotor is not None else self.world_scale_m
+        return self.policy.observation(pos[order], vel[order], est, world_scale_m=scale)
 
     def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         R = len(cycle.sysids)
-        obs = self.observation(cycle, pos, vel)
-        if obs is None:
+        got = self.estimates(cycle)
+        if got is None:
             self.mismatches += 1
             return np.full((R, 2), np.nan)
-        a = self.policy.act(obs)[0]  # (N,)
+        order, est = got
+        scale = None if self.policy.multirotor is not None else self.world_scale_m
+        obs = self.policy.observation(pos[order], vel[order], est, world_scale_m=scale)
+        sp = self.policy.velocity_setpoints(obs, world_scale_m=scale)[0].double().numpy()  # (N, 2) north, east, sysid order
+        norm = np.linalg.norm(sp, axis=-1, keepdims=True)
+        sp = sp * np.minimum(1.0, self.max_speed_m_s / np.maximum(norm, 1e-12))
+        out = np.empty((R, 2))
+        out[order] = sp
         self.steps += 1
-        self.last_obs, self.last_actions = obs, a
-        return self.action_velocity(a, vel)
-
-    def action_velocity(self, actions: torch.Tensor, vel_ned: np.ndarray) -> np.ndarray:
-        """Discrete actions ``(N,)`` + current NED velocity ``(N, 3)`` -> commanded (north, east) m/s ``(N, 2)``."""
-        s = self.cfg.world_scale_m
-        v_units = torch.as_tensor(np.stack([vel_ned[:, 1], vel_ned[:, 0]], -1) / s, dtype=torch.float64)  # (N, 2) east, north
-        nxt = mpe2_velocity(v_units, self._dirs[actions], self._keep, self._dv) * s  # m/s east, north
-        out = torch.stack([nxt[:, 1], nxt[:, 0]], -1).numpy()
-        sp = np.linalg.norm(out, axis=-1, keepdims=True)
-        return out * np.minimum(1.0, self.cfg.max_speed_m_s / np.maximum(sp, 1e-9))
+        self.last_obs, self.last_setpoints = obs, out
+        return out
 
 
-def mpe2_velocity(vel: torch.Tensor, direction: torch.Tensor, keep: float, dv: float) -> torch.Tensor:
-    """The velocity after one mpe2 step: ``keep * vel + dv * direction`` (``(..., 2)``)."""
-    return keep * vel + dv * direction
+def policy_for_swarm(checkpoint: str | None, n_vehicles: int | None, cfg: FlyConfig | None = None) -> CheckpointPolicy | ScriptedPolicy:
+    """The fly loop's policy: ``checkpoint`` (a file, run folder or shipped name), or the scripted reference for None.
+    ``n_vehicles`` (a roster's size, when known) must match the checkpoint's agents (``ValueError`` otherwise)."""
+    if checkpoint is None:
+        return ScriptedPolicy(cfg)
+    pol = CheckpointPolicy(checkpoint, cfg)
+    if n_vehicles is not None and n_vehicles != pol.n_agents:
+        raise ValueError(f"{checkpoint}: trained for {pol.n_agents} agents, the swarm has {n_vehicles} vehicles")
+    return pol
 
 
 # ==== the controller ==========================================================================
@@ -353,6 +395,19 @@ class _Veh:
     """On exit: brake | mode | disarm | done."""
     exit_did: str = ""
     armed_seen: bool = False
+    first_hb_t: float = 0.0
+    """Controller time of its first HEARTBEAT (the arming budget runs from it)."""
+    waiting_for: str = ""
+    """What readiness it waits for before arming ("" = ready or not waiting)."""
+    texts: deque = field(default_factory=lambda: deque(maxlen=8))
+    """Its autopilot's last STATUSTEXT warnings (severity <= WARNING), oldest first."""
+    text_parts: dict = field(default_factory=dict)
+    """STATUSTEXT chunks in progress: id -> {chunk_seq: text}."""
+    arm_refusals: int = 0
+    flown: bool = False
+    """It reached the fly phase at least once."""
+    requested_t: float | None = None
+    """When the loop asked an ArduPilot vehicle for GPS_RAW_INT."""
 
 
 class FlightController:
@@ -373,12 +428,15 @@ class FlightController:
         self.vehicles: dict[int, _Veh] = {}
         self.counters = {"commands_sent": 0, "commands_acked": 0, "acked_by_heartbeat": 0, "commands_rejected": 0, "setpoints_sent": 0,
                          "policy_steps": 0, "vehicles_failed": 0, "reengaged": 0, "holds": 0, "streams_stopped": 0,
-                         "resumed": 0, "untrusted_steps": 0}
+                         "resumed": 0, "untrusted_steps": 0, "arm_refusals": 0, "statustexts": 0}
         self.events: deque[dict] = deque(maxlen=1000)
         self.on_event = on_event
         self._next_policy = 0.0
         self._next_setpoint = 0.0
         self._next_hb = 0.0
+        self._last_policy_t = -math.inf
+        self._policy_cycle: Any = None
+        self._pending_requests: list[tuple[float, int]] = []
         self.t0: float | None = None
         self._seen_cycle: Any = None
         self._cycle_t: dict[int, float] = {}
@@ -425,22 +483,31 @@ class FlightController:
                 gv = self.gateway.vehicles.get(sysid)
                 if gv is None or not gv.admitted:
                     return []  # only vehicles the gateway admitted are flown
-                v = self.vehicles[sysid] = _Veh(sysid, phase_t=now)
+                v = self.vehicles[sysid] = _Veh(sysid, phase_t=now, first_hb_t=now)
             v.autopilot, v.custom_mode, v.base_mode = msg.autopilot, msg.custom_mode, msg.base_mode
             if msg.base_mode & _m.MAV_MODE_FLAG_SAFETY_ARMED:
                 v.armed_seen = True
+            out: list[tuple[int, Any]] = []
+            if v.requested_t is None:
+                out = self._request_readiness(v, now)
             if v.cmd is not None and self._done_by_heartbeat(v):
                 self.counters["acked_by_heartbeat"] += 1  # its COMMAND_ACK was lost: the heartbeat shows it done
                 self._accepted(v, now)
-            if v.phase == WAIT and self.ready and not self.exiting:
-                self._start(v, now)
+            if v.phase == WAIT:
+                self._maybe_start(v, now)
+            elif v.phase == ARM and not self._px4(v) and v.custom_mode != AP_GUIDED and v.exit_step is None:
+                # ArduCopter reverts a mode set in its first seconds: arming outside GUIDED would take off in no mode we command
+                if (now - v.phase_t) * self.cfg.time_scale >= self.cfg.mode_grace_s:
+                    self._set_phase(v, SET_GUIDED, now)
             elif v.phase == FLY and not v.stopped and not self.exiting:
                 self._check_mode(v, now)
-            return []
+            return out
         v = self.vehicles.get(sysid)
         if v is None:
             return []
-        if mid == _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        if mid == _m.MAVLINK_MSG_ID_STATUSTEXT:
+            self._on_text(v, msg, now)
+        elif mid == _m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             if msg.get_srcComponent() == 1 and not (msg.lat == 0 and msg.lon == 0):
                 v.rel_alt_m = msg.relative_alt * 1e-3
         elif mid == _m.MAVLINK_MSG_ID_HOME_POSITION:
@@ -453,8 +520,101 @@ class FlightController:
             elif msg.result != _m.MAV_RESULT_IN_PROGRESS:
                 self.counters["commands_rejected"] += 1
                 cmd, params, _, sends = v.cmd
-                v.cmd = (cmd, params, now + self.cfg.retry_delay_s, sends)
+                delay = self.cfg.retry_delay_s
+                if cmd == _m.MAV_CMD_COMPONENT_ARM_DISARM and params[0] == 1.0:
+                    v.arm_refusals += 1
+                    self.counters["arm_refusals"] += 1
+                    delay = self.cfg.arm_retry_s / self.cfg.time_scale
+                    if v.arm_refusals == 1 or v.arm_refusals % 10 == 0:
+                        last = f": {v.texts[-1][1]!r}" if v.texts else ""
+                        self._event(now, v.sysid, "arm_refused", f"refused {v.arm_refusals} time(s) (result {msg.result}){last}; retrying")
+                v.cmd = (cmd, params, now + delay, sends)
         return []
+
+    def _request_readiness(self, v: _Veh, now: float) -> list[tuple[int, Any]]:
+        """Ask for what readiness needs, twice, 5 s apart (unacknowledged): HOME_POSITION now (MAV_CMD_REQUEST_MESSAGE;
+        else it comes every few seconds), and from ArduPilot GPS_RAW_INT (the fix the gateway gates positions on), which
+        it streams only when asked."""
+        v.requested_t = now
+        self._pending_requests.append((now + 5.0 / self.cfg.time_scale, v.sysid))
+        return self._readiness_requests(v)
+
+    def _readiness_requests(self, v: _Veh) -> list[tuple[int, Any]]:
+        out = []
+        if v.home_alt_amsl_m is None:
+            out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                                 float(_m.MAVLINK_MSG_ID_HOME_POSITION), 0, 0, 0, 0, 0, 0)))
+        if not self._px4(v):
+            out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                                 float(_m.MAVLINK_MSG_ID_GPS_RAW_INT), 5e5, 0, 0, 0, 0, 0)))
+        return out
+
+    def _on_text(self, v: _Veh, msg: Any, now: float) -> None:
+        """Keep the autopilot's warnings (PX4 splits long ones in 50-character chunks with one ``id``)."""
+        if msg.get_srcComponent() != 1:
+            return
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+        text = text.split("\x00", 1)[0]
+        tid, seq = int(getattr(msg, "id", 0) or 0), int(getattr(msg, "chunk_seq", 0) or 0)
+        if tid:
+            parts = v.text_parts.setdefault(tid, {})
+            parts[seq] = text
+            if len(text) >= 50:
+                if len(v.text_parts) > 16:
+                    v.text_parts.pop(next(iter(v.text_parts)))
+                return
+            text = "".join(parts[k] for k in sorted(parts))
+            v.text_parts.pop(tid, None)
+        text = text.strip()
+        if not text or msg.severity > WARNING_SEVERITY:
+            return
+        self.counters["statustexts"] += 1
+        repeat = v.texts and v.texts[-1][1] == text and now - v.texts[-1][0] < 10.0
+        if not repeat:
+            v.texts.append((now, text))
+            if v.phase != FLY and v.exit_step is None:
+                self._event(now, v.sysid, "autopilot", text)
+
+    def _readiness(self, v: _Veh) -> str:
+        """What ``v`` still lacks before arming ("" = ready)."""
+        gv = self.gateway.vehicles.get(v.sysid)
+        missing = []
+        if gv is None or gv.pos_ned_m is None:
+            missing.append("a position (GPS fix)")
+        if v.home_alt_amsl_m is None:
+            missing.append("HOME_POSITION")
+        return ", ".join(missing)
+
+    def _arm_overdue(self, v: _Veh, now: float) -> bool:
+        return (now - v.first_hb_t) * self.cfg.time_scale > self.cfg.arm_timeout_s
+
+    def _never_armed(self, v: _Veh, now: float) -> None:
+        why = f"not armed within {self.cfg.arm_timeout_s:g} s of its first heartbeat"
+        if v.waiting_for:
+            why += f" (still waiting for {v.waiting_for})"
+        if v.arm_refusals:
+            why += f"; arming refused {v.arm_refusals} time(s)"
+        if v.texts:
+            why += "; the autopilot said: " + "; ".join(repr(t) for _, t in list(v.texts)[-3:])
+        v.failure = why
+        self._event(now, v.sysid, "arm_failed", why)
+        self._set_phase(v, FAILED, now)
+
+    def _maybe_start(self, v: _Veh, now: float) -> None:
+        """Start a waiting vehicle once the swarm matches the policy and the vehicle is ready (or give it up)."""
+        if not self.ready or self.exiting:
+            return
+        if self.cfg.wait_ready:
+            missing = self._readiness(v)
+            if missing != v.waiting_for:
+                v.waiting_for = missing
+                if missing:
+                    self._event(now, v.sysid, "waiting", f"not arming before {missing}")
+            if missing:
+                if self._arm_overdue(v, now):
+                    self._never_armed(v, now)
+                return
+        self._start(v, now)
 
     def _accepted(self, v: _Veh, now: float) -> None:
         v.cmd = None
@@ -510,6 +670,8 @@ class FlightController:
 
     def _set_phase(self, v: _Veh, phase: int, now: float) -> None:
         v.phase, v.phase_t = phase, now
+        if phase == FLY:
+            v.flown = True
         mf = float(_m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         if phase == SET_GUIDED:
             v.cmd = (_m.MAV_CMD_DO_SET_MODE, (mf, float(AP_GUIDED), 0, 0, 0, 0, 0), now, 0)
@@ -602,7 +764,7 @@ class FlightController:
             self.ready = True
             for v in self.vehicles.values():
                 if v.phase == WAIT:
-                    self._start(v, now)
+                    self._maybe_start(v, now)
         elif now - (self.t0 if self.t0 is not None else now) >= self.cfg.preflight_timeout_s:
             self.preflight_error = why
             self._event(now, None, "preflight_failed", why)
@@ -670,7 +832,12 @@ class FlightController:
         cmd, params, due, sends = v.cmd
         if now < due:
             return []
-        if sends >= self.cfg.command_retries:
+        arming = cmd == _m.MAV_CMD_COMPONENT_ARM_DISARM and params[0] == 1.0 and v.exit_step is None
+        if arming:
+            if self._arm_overdue(v, now):
+                self._never_armed(v, now)
+                return []
+        elif sends >= self.cfg.command_retries:
             v.failure = f"command {cmd} not accepted after {sends} tries"
             if v.exit_step is not None:
                 v.cmd = None
@@ -690,16 +857,17 @@ class FlightController:
         return (v.sysid, _m.MAVLink_set_position_target_local_ned_message(
             tb, v.sysid, 1, _m.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, 0.0))
 
-    def _policy_step(self, now: float) -> None:
+    def _policy_step(self, now: float) -> bool:
+        """One policy evaluation on the latest cycle; True when it produced commands."""
         cyc = self.gateway.last
         if cyc is None:
-            return
+            return False
         if not cyc.trusted:
             self.counters["untrusted_steps"] += 1
-            return  # every vehicle holds (see _stale)
+            return False  # every vehicle holds (see _stale)
         gvs = self.gateway.vehicles
         if any(gvs.get(s) is None or gvs[s].pos_ned_m is None for s in cyc.sysids):
-            return
+            return False
         pos = np.stack([gvs[s].pos_ned_m for s in cyc.sysids])
         vel = np.stack([gvs[s].vel_ned_m_s for s in cyc.sysids])
         vne = self.policy.velocities(cyc, pos, vel)  # (R, 2)
@@ -714,6 +882,7 @@ class FlightController:
             if not (math.isfinite(n_) and math.isfinite(e_)):
                 n_, e_ = 0.0, 0.0
             v.vel_cmd = (float(n_), float(e_), vd)
+        return True
 
     def tick(self, now: float) -> list[tuple[int, Any]]:
         """Commands, setpoints and the GCS heartbeat due at time ``now``."""
@@ -728,13 +897,25 @@ class FlightController:
         if self.exiting:
             return out + self._exit_tick(now)
         self._preflight(now)
-        if now >= self._next_policy:
+        while self._pending_requests and now >= self._pending_requests[0][0]:
+            _, sid = self._pending_requests.pop(0)
+            if sid in self.vehicles and self.vehicles[sid].phase == WAIT:
+                out.extend(self._readiness_requests(self.vehicles[sid]))
+        stepped = False
+        if c.policy_on_cycle:
+            cyc = self.gateway.last
+            if cyc is not None and cyc is not self._policy_cycle and (now - self._last_policy_t) * c.policy_rate_hz * c.time_scale >= 0.5:
+                self._policy_cycle, self._last_policy_t = cyc, now
+                stepped = self._policy_step(now)
+        elif now >= self._next_policy:
             self._next_policy = now + 1.0 / (c.policy_rate_hz * c.time_scale)
-            self._policy_step(now)
-        send_sp = now >= self._next_setpoint
+            stepped = self._policy_step(now)
+        send_sp = stepped or now >= self._next_setpoint
         if send_sp:
             self._next_setpoint = now + 1.0 / (c.setpoint_rate_hz * c.time_scale)
         for v in self.vehicles.values():
+            if v.phase == WAIT:
+                self._maybe_start(v, now)
             if v.cmd is not None and v.phase not in (FLY, FAILED):
                 out.extend(self._command(v, now))
             if v.phase == CLIMB:
@@ -778,9 +959,30 @@ class FlightController:
         """Sysids in the FLY phase."""
         return sorted(s for s, v in self.vehicles.items() if v.phase == FLY)
 
+    def not_airborne(self) -> dict[int, str]:
+        """sysid -> why it never reached the fly phase (vehicles that did are left out)."""
+        out = {}
+        for s, v in sorted(self.vehicles.items()):
+            if v.flown:
+                continue
+            why = v.failure or f"phase {self.phase(s)}"
+            if not v.failure:
+                if v.waiting_for:
+                    why += f", waiting for {v.waiting_for}"
+                if v.arm_refusals:
+                    why += f", arming refused {v.arm_refusals} time(s)"
+                if v.texts:
+                    why += "; the autopilot said: " + "; ".join(repr(t) for _, t in list(v.texts)[-3:])
+            out[s] = why
+        return out
+
     def report(self) -> dict[str, Any]:
-        """The ``fly`` section of ``--summary-json``: phases, counters, fail-safe events, exit outcome."""
+        """The ``fly`` section of ``--summary-json``: phases, counters, fail-safe events, exit outcome, per-vehicle
+        readiness and the autopilot's warnings."""
         return {
+            "vehicles": {s: {"phase": self.phase(s), "flown": v.flown, "arm_refusals": v.arm_refusals, "waiting_for": v.waiting_for,
+                             "failure": v.failure, "statustexts": [t for _, t in v.texts]} for s, v in sorted(self.vehicles.items())},
+            "not_airborne": self.not_airborne(),
             "phases": {s: self.phase(s) for s in sorted(self.vehicles)},
             "counters": dict(self.counters),
             "events": list(self.events),

@@ -16,6 +16,9 @@ from bridge_harness import ORIGIN, LockStep
 from sim.attacks import AttackConfig, CollusionAttack
 from sim.sitl import SitlConfig
 
+from bridge.links import dialect
+
+m = dialect()
 FAR = ((25.0, 0.0, -2.5), (0.0, 25.0, -2.5), (-25.0, 0.0, -2.5))
 
 
@@ -161,7 +164,8 @@ def test_a_checkpoint_that_does_not_match_the_swarm_arms_nobody(tmp_path):
     ls = LockStep(cfg, gw, [ctl])
     ls.run_until(5.0)
     assert ctl.preflight_error and "2 agents" in ctl.preflight_error and "3 reporting vehicles" in ctl.preflight_error
-    assert not [x for _, _, x in ls.sent if x.get_type() == "COMMAND_LONG"] and not ls.sw.armed.any()
+    # (the loop asks for HOME_POSITION, a readiness request; no mode, arming or takeoff command)
+    assert {x.command for _, _, x in ls.sent if x.get_type() == "COMMAND_LONG"} <= {m.MAV_CMD_REQUEST_MESSAGE} and not ls.sw.armed.any()
     gw2 = Gateway(GatewayConfig(origin=ORIGIN, sysids=(1, 2)))
     ctl2 = FlightController(gw2, CheckpointPolicy(_checkpoint(tmp_path, 2), fcfg), fcfg)
     ls2 = LockStep(SitlConfig(n_vehicles=2, landmarks_ned_m=FAR[:2]), gw2, [ctl2])

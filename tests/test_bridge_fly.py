@@ -1,6 +1,7 @@
-"""Policy in the loop: observations exactly as the batched env builds them, mpe2 action velocities,
-greedy assignment, command retries, and real flights (ArduPilot over TCP with the scripted policy;
-PX4 over UDP with a briefly trained checkpoint from agents.train)."""
+"""Policy in the loop: observations exactly as the batched env builds them, setpoints as the policy's
+``velocity_setpoints`` (multirotor: the trained action; mpe: one mpe2 step), greedy assignment,
+readiness and arming retries, command retries, and real flights (ArduPilot over TCP with the scripted
+policy; PX4 over UDP with the shipped defended N=3 policy)."""
 
 import asyncio
 
@@ -10,8 +11,9 @@ import torch
 
 import sim
 from agents.train import TrainConfig, train
-from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy, greedy_assignment
-from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig
+from agents.policies import greedy_assignment
+from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
+from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.links import dialect
 from sim.sitl import SitlConfig, SitlThread
 
@@ -46,7 +48,7 @@ def _cycle_from_state(agent_pos, agent_vel, landmark_pos, alt=2.5):
     return cyc, pos, vel
 
 
-def test_observation_and_velocity_match_the_batched_env(checkpoint):
+def test_mpe_checkpoint_observation_and_velocity_match_the_batched_env(checkpoint):
     pol = CheckpointPolicy(str(checkpoint), FlyConfig(world_scale_m=SCALE, max_speed_m_s=1e6))
     g = torch.Generator().manual_seed(5)
     env = sim.make_env("cooperative_navigation", n_envs=1, n_agents=2, generator=g, dtype=torch.float64)
@@ -59,17 +61,47 @@ def test_observation_and_velocity_match_the_batched_env(checkpoint):
     np.testing.assert_allclose(obs.numpy(), env_obs.numpy(), atol=1e-5)
     actions = pol.policy.act(env_obs)
     assert torch.equal(pol.policy.act(obs), actions)
-    # the commanded velocity is the velocity the mpe2 step gives, in m/s (x = east, y = north)
-    for a in range(5):
-        env.set_state(agent_pos, agent_vel, lm)
-        act = torch.full((1, 2), a, dtype=torch.int64)
-        env.step(act)
-        v_env = env.agent_vel[0].numpy() * SCALE  # (N, 2) east, north
-        v_cmd = pol.action_velocity(act[0], vel)  # (N, 2) north, east
-        np.testing.assert_allclose(v_cmd[:, [1, 0]], v_env, atol=1e-9)
+    # the commanded velocity is the velocity the mpe2 step with the greedy action gives, in m/s (x = east, y = north)
+    env.step(actions)
+    v_cmd = pol.velocities(cyc, pos, vel)  # (N, 2) north, east
+    np.testing.assert_allclose(v_cmd[:, [1, 0]], env.agent_vel[0].numpy() * SCALE, atol=1e-5)
     # a swarm that does not match the checkpoint hovers (NaN = no command) and is counted
     cyc3, pos3, vel3 = _cycle_from_state(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2)))
     assert np.isnan(pol.velocities(cyc3, pos3, vel3)).all() and pol.mismatches == 1
+
+
+def test_shipped_policy_observation_and_setpoints_match_the_batched_multirotor_env():
+    """The shipped defended N=3 policy, by name: the observation equals the multirotor env's for the same state, the
+    commanded (north, east) velocity is the env's setpoint (the actor's, capped at the trained 5 m/s), vehicles and
+    landmarks taken in sysid / id order whatever the cycle's row order."""
+    pol = CheckpointPolicy("coop_nav_n3", FlyConfig())
+    assert pol.world_scale_m == SCALE and pol.n_agents == 3
+    env = sim.make_env("cooperative_navigation", n_envs=1, n_agents=3, dynamics="multirotor", continuous_actions=True,
+                       generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    agent_pos = torch.tensor([[[-0.6, 0.2], [0.7, -0.4], [0.1, 0.1]]], dtype=torch.float64)
+    agent_vel = torch.tensor([[[0.03, -0.01], [-0.02, 0.05], [0.0, 0.0]]], dtype=torch.float64)
+    lm = torch.tensor([[[0.1, 0.9], [-0.5, -0.8], [0.8, 0.8]]], dtype=torch.float64)
+    env_obs = env.set_state(agent_pos, agent_vel, lm)
+    cyc, pos, vel = _cycle_from_state(agent_pos[0].numpy(), agent_vel[0].numpy(), lm[0].numpy())
+    np.testing.assert_allclose(pol.observation(cyc, pos, vel).numpy(), env_obs.numpy(), atol=1e-5)
+    sp_env = pol.policy.act(env_obs)[0].double()  # (N, 2) east, north m/s
+    sp_env = sp_env * torch.clamp(5.0 / sp_env.norm(dim=-1, keepdim=True), max=1.0)
+    np.testing.assert_allclose(pol.velocities(cyc, pos, vel)[:, [1, 0]], sp_env.numpy(), atol=1e-4)
+    # rows of the cycle in another order (and landmark entities reversed): the same command per sysid
+    perm = [2, 0, 1]
+    ents = list(cyc.entities[:3]) + list(cyc.entities[3:])[::-1]
+    cols = [cyc.entities.index(e) for e in ents]
+    cyc2 = CycleResult(0.0, 0, tuple(cyc.sysids[k] for k in perm), tuple(ents), cyc.reports[perm][:, cols], cyc.fused[perm][:, cols],
+                       None, cyc.reference[cols], cyc.suspects[perm], cyc.scores[perm], cyc.flags[perm], cyc.mask[perm], pos[perm], vel[perm])
+    np.testing.assert_allclose(pol.velocities(cyc2, pos[perm], vel[perm]), pol.velocities(cyc, pos, vel)[perm], atol=1e-6)
+
+
+def test_a_checkpoint_flown_in_other_dynamics_is_an_error():
+    for kw, word in [({"world_scale_m": 2.0}, "world scale 2"), ({"policy_rate_hz": 20.0}, "policy rate 20"),
+                     ({"max_speed_m_s": 3.0}, "speed limit 3")]:
+        with pytest.raises(ValueError, match=f"dynamics mismatch: {word}"):
+            CheckpointPolicy("coop_nav_n3", FlyConfig(**kw))
+    assert CheckpointPolicy("coop_nav_n3", FlyConfig(world_scale_m=10.0, max_speed_m_s=8.0)).max_speed_m_s == 5.0
 
 
 def test_greedy_assignment_batched():
@@ -112,30 +144,85 @@ def test_only_vehicles_the_gateway_admitted_are_flown():
     assert list(ctl.vehicles) == [1]
 
 
-def test_commands_are_retried_until_acked_then_given_up():
-    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,))), cfg=FlyConfig(command_retries=3, command_timeout_s=0.5, retry_delay_s=0.2))
+def _ready(ctl, sysid, t):
+    """What a ready vehicle sends: its position after a fix and its home (at the origin)."""
+    _deliver(ctl, _from(m.MAVLink_home_position_message(int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), int(ORIGIN[2] * 1000),
+                                                        0, 0, 0, [1, 0, 0, 0], 0, 0, 0), sysid), t)
+    _deliver(ctl, _from(m.MAVLink_global_position_int_message(int(t * 1000), int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7),
+                                                              int(ORIGIN[2] * 1000), 0, 0, 0, 0, 0), sysid), t)
+
+
+def _commands(ctl, t):
+    return [x for _, x in ctl.tick(t) if x.get_type() == "COMMAND_LONG"]
+
+
+def test_arming_waits_for_readiness_retries_refusals_within_its_budget_and_says_why():
+    """Arming waits for a position and a home; refusals (STATUSTEXT reasons kept) are retried every ``arm_retry_s``
+    until ``arm_timeout_s`` after the first heartbeat, then the vehicle fails with the autopilot's words."""
+    cfg = FlyConfig(command_timeout_s=0.5, arm_retry_s=1.0, arm_timeout_s=10.0)
+    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)), cfg=cfg)
     _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
-    sent = [msg for _, msg in ctl.tick(0.0) if msg.get_type() == "COMMAND_LONG"]
+    assert not _commands(ctl, 0.0) and ctl.vehicles[1].waiting_for == "a position (GPS fix), HOME_POSITION"
+    _ready(ctl, 1, 1.0)
+    sent = _commands(ctl, 1.0)
     assert [(x.command, x.param1, x.confirmation) for x in sent] == [(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0)]
-    assert not [x for _, x in ctl.tick(0.3) if x.get_type() == "COMMAND_LONG"]  # within the timeout
-    resent = [x for _, x in ctl.tick(0.6) if x.get_type() == "COMMAND_LONG"]
-    assert resent and resent[0].confirmation == 1
-    # a rejection waits retry_delay_s, then tries again
-    ctl.handle(_from(m.MAVLink_command_ack_message(m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, 255, 190), 1), 0.7)
-    assert not [x for _, x in ctl.tick(0.8) if x.get_type() == "COMMAND_LONG"]
-    assert [x for _, x in ctl.tick(0.95) if x.get_type() == "COMMAND_LONG"]
-    ctl.tick(1.5)
-    ctl.tick(2.1)
-    assert ctl.phase(1) == "failed" and ctl.counters["vehicles_failed"] == 1 and ctl.counters["commands_rejected"] == 1
+    assert not _commands(ctl, 1.3)  # within the timeout
+    resent = _commands(ctl, 1.6)
+    assert resent and resent[0].confirmation == 1  # no ACK: sent again
+    t = 1.7
+    while t < 12.0:  # every try refused, with a reason
+        _deliver(ctl, _from(m.MAVLink_statustext_message(m.MAV_SEVERITY_CRITICAL, b"PreArm: Need Position Estimate"), 1), t)
+        ctl.handle(_from(m.MAVLink_command_ack_message(m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_RESULT_FAILED, 0, 0, 255, 190), 1), t)
+        assert not _commands(ctl, t + 0.5)  # waits arm_retry_s
+        t += 1.05
+        _commands(ctl, t)
+    v = ctl.vehicles[1]
+    assert ctl.phase(1) == "failed" and v.arm_refusals >= 8 and ctl.counters["vehicles_failed"] == 1
+    assert "not armed within 10 s" in v.failure and "PreArm: Need Position Estimate" in v.failure
+    assert ctl.not_airborne() == {1: v.failure} and [e for e in ctl.events if e["event"] == "autopilot"]
+    # PX4's long texts come in 50-character chunks with one id
+    ctl2 = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)), cfg=cfg)
+    _deliver(ctl2, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
+    txt = "Arming denied: Resolve system health failures first\t"
+    for k in range(2):
+        _deliver(ctl2, _from(m.MAVLink_statustext_message(m.MAV_SEVERITY_CRITICAL, txt[50 * k:50 * k + 50].encode(), 7, k), 1), 0.1)
+    assert [t for _, t in ctl2.vehicles[1].texts] == ["Arming denied: Resolve system health failures first"]
+
+
+def test_other_commands_are_retried_until_acked_then_given_up_and_ardupilot_takes_off_in_guided():
+    ctl = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)), cfg=FlyConfig(command_retries=3, command_timeout_s=0.5))
+    _deliver(ctl, _from(_hb(m.MAV_AUTOPILOT_PX4), 1), 0.0)
+    _ready(ctl, 1, 0.0)
+    assert _commands(ctl, 0.0)[0].command == m.MAV_CMD_COMPONENT_ARM_DISARM
+    ctl.handle(_from(m.MAVLink_command_ack_message(m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_RESULT_ACCEPTED, 0, 0, 255, 190), 1), 0.1)
+    for t in (0.1, 0.7, 1.3, 1.9):  # the takeoff, never acknowledged: 3 sends, then given up
+        _commands(ctl, t)
+    assert ctl.phase(1) == "failed" and "not accepted after 3 tries" in ctl.vehicles[1].failure
     # ArduPilot: GUIDED first, then arm, then takeoff with param7 = altitude above home
-    ap = FlightController(Gateway(GatewayConfig(sysids=(2,))))
+    ap = FlightController(Gateway(GatewayConfig(sysids=(2,), origin=ORIGIN)))
     _deliver(ap, _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 2), 0.0)
-    first = [x for _, x in ap.tick(0.0) if x.get_type() == "COMMAND_LONG"][0]
-    assert (first.command, first.param2) == (m.MAV_CMD_DO_SET_MODE, 4.0)
+    _ready(ap, 2, 0.0)
+    first = _commands(ap, 0.0)
+    assert [(x.command, x.param2) for x in first] == [(m.MAV_CMD_DO_SET_MODE, 4.0)]
     for cmd in (m.MAV_CMD_DO_SET_MODE, m.MAV_CMD_COMPONENT_ARM_DISARM):
         ap.handle(_from(m.MAVLink_command_ack_message(cmd, m.MAV_RESULT_ACCEPTED, 0, 0, 255, 190), 2), 0.1)
-    tk = [x for _, x in ap.tick(0.2) if x.get_type() == "COMMAND_LONG"][0]
+    tk = _commands(ap, 0.2)[0]
     assert (tk.command, tk.param7) == (m.MAV_CMD_NAV_TAKEOFF, 2.5)
+
+
+def test_ardupilot_is_asked_for_its_gps_fix_and_arming_waits_for_its_home():
+    ap = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)))
+    hb = _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 1)
+    ap.gateway.handle(hb, 0.0)
+    asked = ap.handle(hb, 0.0)
+    assert [(x.command, int(x.param1)) for _, x in asked] == [(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HOME_POSITION),
+                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GPS_RAW_INT)]
+    _deliver(ap, _from(m.MAVLink_global_position_int_message(0, int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), 0, 0, 0, 0, 0, 0), 1), 0.5)
+    assert not _commands(ap, 0.6) and ap.vehicles[1].waiting_for == "HOME_POSITION"
+    again = _commands(ap, 5.1)  # asked once more, 5 s later; still no arming
+    assert [x.command for x in again] == [m.MAV_CMD_REQUEST_MESSAGE, m.MAV_CMD_SET_MESSAGE_INTERVAL]
+    _ready(ap, 1, 6.0)
+    assert _commands(ap, 6.1)[-1].command == m.MAV_CMD_DO_SET_MODE
 
 
 def test_lost_offboard_mode_is_reengaged():
@@ -154,13 +241,17 @@ def test_lost_offboard_mode_is_reengaged():
     assert any(x.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for x in out)  # setpoints keep streaming
 
 
-def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE):
+def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE, limit_s=90.0):
+    """Fly ``n`` SITL vehicles over real sockets until every one has been in the fly phase for ``seconds`` of the
+    SITL's simulated time (bounded by ``limit_s`` wall s: a loaded machine stalls the first fusions for seconds);
+    returns (controller, start positions, end positions)."""
     async def main():
         gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=tuple(range(1, n + 1))))
         fcfg = FlyConfig(world_scale_m=scale, time_scale=speedup)
         ctl = FlightController(gw, policy_factory(fcfg), fcfg)
         urls = ["udpin://127.0.0.1:0"]
-        edge = Edge(urls, gw, controllers=[ctl]) if sitl_kw["autopilot"] == "px4" else None
+        ctls = [StreamRequester(sysids=gw.cfg.sysids), ctl]  # as the fly command runs it
+        edge = Edge(urls, gw, controllers=ctls) if sitl_kw["autopilot"] == "px4" else None
         kw = dict(sitl_kw)
         if edge is not None:
             await edge.start()
@@ -170,10 +261,22 @@ def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE):
         scfg = SitlConfig(n_vehicles=n, speedup=speedup, landmarks_ned_m=lms, **kw)
         with SitlThread(scfg) as sitl:
             if edge is None:
-                edge = Edge([f"tcp://127.0.0.1:{p}" for p in sitl.ports], gw, controllers=[ctl])  # one link per vehicle
+                edge = Edge([f"tcp://127.0.0.1:{p}" for p in sitl.ports], gw, controllers=ctls)  # one link per vehicle
                 await edge.start()
             p0 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
-            await asyncio.wait_for(edge.run(duration_s=seconds), seconds + 20)
+            stop = asyncio.Event()
+            run = asyncio.ensure_future(edge.run(stop))
+            loop = asyncio.get_running_loop()
+            t_end, t_fly = loop.time() + limit_s, None
+            while loop.time() < t_end and not run.done():
+                await asyncio.sleep(0.1)
+                sim_t = sitl.call(lambda s: s.swarm.sim_time)
+                if t_fly is None and len(ctl.flying()) == n:
+                    t_fly = sim_t
+                if t_fly is not None and sim_t - t_fly >= seconds:
+                    break
+            stop.set()
+            await asyncio.wait_for(run, 20)
             p1 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
         return ctl, p0, p1
 
@@ -182,7 +285,7 @@ def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE):
 
 def test_ardupilot_over_tcp_scripted_policy_reaches_landmarks():
     lms = ((6.0, 2.0, -2.5), (-5.0, 4.0, -2.5), (0.0, -6.0, -2.5))
-    ctl, p0, p1 = _fly({"autopilot": "ardupilot"}, ScriptedPolicy, 7.0, 3, lms)
+    ctl, p0, p1 = _fly({"autopilot": "ardupilot"}, ScriptedPolicy, 8.0, 3, lms)
     assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3, ctl.counters
     lm = np.asarray(lms)
     d0 = np.linalg.norm(p0[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
@@ -190,26 +293,25 @@ def test_ardupilot_over_tcp_scripted_policy_reaches_landmarks():
     assert d1 < 0.3 * d0, (d0, d1)
 
 
-def test_px4_flies_a_trained_checkpoint(checkpoint):
-    # 2 m per scenario unit: mpe2's speeds (~1-2 units/s) and accelerations (5 units/s^2) are then
-    # within what the SITL multirotor does (8 m/s^2), so the policy sees the dynamics it was trained on
-    lms = ((1.0, 0.6, -2.5), (-0.8, -1.2, -2.5))
+def test_px4_flies_the_shipped_defended_policy():
+    """The shipped N=3 policy, by name, at its trained 10 m per unit, on the PX4 flavour over UDP: the vehicles head for
+    their landmarks (agent i = sysid i + 1 to landmark i, the designated reward's)."""
+    lms = ((6.0, 2.0, -2.5), (-5.0, 4.0, -2.5), (0.0, -6.0, -2.5))
     pol_box = {}
 
     def make(fcfg):
-        pol_box["p"] = CheckpointPolicy(str(checkpoint), fcfg)
+        pol_box["p"] = CheckpointPolicy("coop_nav_n3", fcfg)
         return pol_box["p"]
 
-    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 6.0, 2, lms, scale=2.0)
+    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 8.0, 3, lms, scale=None)
     pol = pol_box["p"]
-    assert [ctl.phase(s) for s in (1, 2)] == ["fly", "fly"], ctl.counters
-    assert pol.steps > 10 and pol.mismatches < 5 and pol.last_actions is not None  # only the first, partial cycles mismatch
+    assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3, ctl.counters
+    assert pol.steps > 10 and pol.last_setpoints is not None
     assert ctl.counters["setpoints_sent"] > 20
-    # the checkpoint's actions bring the swarm nearer the landmarks (mpe2's coverage: summed nearest distance)
     lm = np.asarray(lms)
-    d0 = np.linalg.norm(p0[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
-    d1 = np.linalg.norm(p1[:, None, :2] - lm[None, :, :2], axis=-1).min(0).sum()
-    assert d1 < 0.8 * d0, (d0, d1)  # measured 3.42 -> 1.96..2.20 m over 3 runs
+    d0 = np.linalg.norm(p0[:, :2] - lm[:, :2], axis=-1).mean()
+    d1 = np.linalg.norm(p1[:, :2] - lm[:, :2], axis=-1).mean()
+    assert d1 < 0.5 * d0, (d0, d1)
 
 
 @pytest.mark.slow
