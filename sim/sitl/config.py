@@ -94,6 +94,10 @@ class SitlConfig:
     """Speed limit (integrate's max_speed)."""
     max_accel_m_s2: float = 8.0
     """Limit of the velocity controller's acceleration."""
+    multirotor: Any = None
+    """A ``sim.physics.MultirotorConfig``: armed vehicles' horizontal motion is ``sim.physics.velocity_loop`` with it (the
+    batched sim's multirotor dynamics; e.g. the flown checkpoint's ``Policy.multirotor``); None = the dead-beat loop
+    limited to ``max_accel_m_s2``."""
     position_gain_1_s: float = 1.0
     """Position controller gain: commanded velocity = gain * position error (+ feed-forward)."""
     land_speed_m_s: float | None = None
@@ -169,6 +173,11 @@ class SitlConfig:
         _finite("takeoff_alt_m", self.takeoff_alt_m, low=0.1, high=1000.0)
         for name in ("max_speed_m_s", "max_accel_m_s2", "position_gain_1_s", "vehicle_radius_m", "mass_kg", "contact_margin_m"):
             _finite(name, getattr(self, name), low=0.0, low_open=True)
+        if self.multirotor is not None:
+            from sim.physics import MultirotorConfig
+
+            if not isinstance(self.multirotor, MultirotorConfig):
+                raise ValueError(f"SitlConfig.multirotor must be a sim.physics.MultirotorConfig or None, got {type(self.multirotor).__name__}")
         if self.land_speed_m_s is not None:
             _finite("land_speed_m_s", self.land_speed_m_s, low=0.05, high=20.0)
         _finite("damping", self.damping, low=0.0, high=0.999)

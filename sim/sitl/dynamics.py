@@ -4,8 +4,10 @@
 guidance asks for, :meth:`sim.sitl.vehicle.Swarm.guidance`) and advances positions and
 velocities by one step with the project's batched point-mass physics
 (:func:`sim.physics.integrate` and :func:`sim.physics.contact_forces`, the functions the batched
-scenarios use). A shared multirotor velocity-loop function may replace the dead-beat loop
-below; nothing else in the SITL touches the physics.
+scenarios use). With ``loop`` (a :class:`sim.physics.MultirotorConfig`, ``SitlConfig.multirotor``)
+the horizontal motion of armed vehicles is :func:`sim.physics.velocity_loop` itself -- the batched
+sim's multirotor dynamics, same function, same parameters -- so a policy trained there flies the
+SITL the same way (a test pins equal trajectories); nothing else in the SITL touches the physics.
 
 Velocity loop: the commanded velocity is limited per vehicle (horizontal, climb, descent) and to
 ``max_speed``; the velocity change per step is limited to ``max_accel``, and the compensation of
@@ -13,6 +15,9 @@ the integrator's damping drag (``vel * damping / dt``) is added on top, unlimite
 commanded speed up to ``max_speed`` is flown. Disarmed vehicles in the air fall (gravity), on
 the ground nothing moves; the ground (down = 0) stops everything. Soft contact forces are
 computed only when two vehicles are within contact range (beyond it they are below 1e-16 N).
+With ``loop`` the horizontal velocity and position of armed vehicles come from ``velocity_loop``
+alone (first-order response, acceleration limit, speed cap; no damping drag, no contact forces,
+as in the batched multirotor env); the vertical axis keeps the loop above.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import torch
 from torch import Tensor
 
 from sim import physics
+from sim.physics import MultirotorConfig, velocity_loop
 
 __all__ = ["limit_velocity", "multirotor_step"]
 
@@ -49,9 +55,11 @@ def _any_in_contact(pos: Tensor, radius: float, margin: float) -> bool:
 
 
 def multirotor_step(pos: Tensor, vel: Tensor, v_cmd: Tensor, armed: Tensor, *, dt: float, damping: float, max_speed: float,
-                    max_accel: float, mass: float, radius: float, contact_force: float, contact_margin: float) -> tuple[Tensor, Tensor, Tensor]:
+                    max_accel: float, mass: float, radius: float, contact_force: float, contact_margin: float,
+                    loop: MultirotorConfig | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """One physics step. ``pos``/``vel``/``v_cmd`` (N, 3) NED m, m/s (``v_cmd`` already limited);
-    ``armed`` (N,) bool. Returns the new ``(pos, vel, accel)``, each (N, 3)."""
+    ``armed`` (N,) bool; ``loop``: horizontal motion of armed vehicles by ``sim.physics.velocity_loop``
+    with these parameters (None = the dead-beat loop). Returns the new ``(pos, vel, accel)``, each (N, 3)."""
     dv = (v_cmd - vel) / dt
     dnorm = torch.linalg.vector_norm(dv, dim=-1, keepdim=True)
     acc = dv * torch.clamp(max_accel / torch.clamp(dnorm, min=1e-9), max=1.0) + vel * (damping / dt)
@@ -67,4 +75,8 @@ def multirotor_step(pos: Tensor, vel: Tensor, v_cmd: Tensor, armed: Tensor, *, d
     new_pos[:, 2] = torch.clamp(new_pos[:, 2], max=0.0)
     new_vel[:, 2] = torch.where(below, torch.clamp(new_vel[:, 2], max=0.0), new_vel[:, 2])
     new_vel = torch.where((~armed & (new_pos[:, 2] >= 0.0))[:, None], torch.zeros_like(new_vel), new_vel)
+    if loop is not None and bool(armed.any()):
+        hp, hv = velocity_loop(pos[:, :2], vel[:, :2], v_cmd[:, :2], loop, dt_s=dt)
+        new_pos[:, :2] = torch.where(armed[:, None], hp, new_pos[:, :2])
+        new_vel[:, :2] = torch.where(armed[:, None], hv, new_vel[:, :2])
     return new_pos, new_vel, (new_vel - vel) / dt

@@ -1631,7 +1631,7 @@ class Swarm:
         self.pos, self.vel, self.accel = multirotor_step(
             self.pos, self.vel, v_cmd, self.armed, dt=c.physics_dt_s, damping=self.damping, max_speed=c.max_speed_m_s,
             max_accel=c.max_accel_m_s2, mass=c.mass_kg, radius=c.vehicle_radius_m, contact_force=c.contact_force,
-            contact_margin=c.contact_margin_m)
+            contact_margin=c.contact_margin_m, loop=c.multirotor)
         self.sim_time += c.physics_dt_s
         self.steps += 1
         if not bool(self.armed.any()) and bool((self.pos[:, 2] >= 0.0).all()) and not bool(self.vel.any()):
