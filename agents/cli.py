@@ -120,9 +120,29 @@ def register(app: typer.Typer) -> None:
             help="reference policy on the same episodes (repeatable; default random): random | hover | scripted_greedy | "
                  "scripted_index | scripted_nearest (scripted: multirotor cooperative navigation)"),
         sensor_noise: float = typer.Option(None, help="evaluate with this perception noise instead of the run's"),
+        sitl: bool = typer.Option(False, "--sitl", help="closed loop: the same episodes in the batched sim and through the "
+                                                        "embedded SITL + gateway + fly (lock-step, simulated time), with and "
+                                                        "without liars, beside the scripted reference (bridge.evaluate)"),
+        seeds: int = typer.Option(3, "--seeds", help="--sitl: episodes (seeds 0..N-1) per row"),
+        autopilot: str = typer.Option("px4", "--autopilot", help="--sitl: SITL flavour (px4 | ardupilot)"),
     ) -> None:
         """Evaluate a trained policy greedily beside reference policies; prints one JSON line."""
         import torch
+
+        if sitl:
+            torch.set_num_threads(1)
+            from agents.checkpoint import CheckpointError
+            from bridge.evaluate import closed_loop_table, format_table
+
+            if seeds < 1:
+                _fail(f"--seeds must be >= 1, got {seeds}")
+            try:
+                res = closed_loop_table(run, tuple(range(seeds)), autopilot=autopilot, progress=lambda m: typer.echo(m, err=True))
+            except (ValueError, CheckpointError) as exc:
+                _fail(str(exc))
+            typer.echo(format_table(res))
+            typer.echo(json.dumps({**res, "rows": [{k: v for k, v in r.items() if k != "episodes"} for r in res["rows"]]}))
+            return
 
         from agents.checkpoint import CheckpointError
         from agents.train import evaluate

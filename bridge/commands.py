@@ -355,12 +355,16 @@ def register(app: typer.Typer) -> None:
             console.print(f"stopped: {state['reason']}")
             raise typer.Exit(130)
 
+    _POLICY_HELP = ("auto = the shipped defended policy for the swarm's size (coop_nav_n3/n5/n9; `swarmguard policies`), "
+                    "scripted = the scripted go-to-landmark reference, or a checkpoint file / run folder / shipped name.")
+
     @app.command("fly")
     def fly(
         urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://)."),
-        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint (agents.checkpoint); default: scripted go-to-landmark."),
+        policy: str = typer.Option("auto", "--policy", help=_POLICY_HELP),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="A checkpoint file, run folder or shipped name (= --policy PATH)."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
-        world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit."),
+        world_scale: Optional[float] = typer.Option(None, "--world-scale", help="Metres per scenario unit (default: a multirotor checkpoint's trained scale, else 10)."),
         alt: float = typer.Option(2.5, "--alt", help="Takeoff / cruise altitude above home (m)."),
         max_speed: float = typer.Option(5.0, "--max-speed", help="Horizontal speed limit (m/s)."),
         rate: float = typer.Option(10.0, "--rate", help="Policy steps per second (vehicle time)."),
@@ -385,7 +389,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from agents.checkpoint import CheckpointError
-        from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
+        from bridge.fly import FlightController, FlyConfig, policy_for_swarm
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
@@ -400,8 +404,11 @@ def register(app: typer.Typer) -> None:
                              telemetry_timeout_s=telemetry_timeout, fusion_timeout_s=fusion_timeout, stream_stop_s=stream_stop,
                              land_on_exit=land_on_exit)
             gw = Gateway(_gateway_cfg(defense, "", 0.5, sysids, origin, "none", mission, max_claim))
-            pol = CheckpointPolicy(checkpoint, fcfg) if checkpoint else ScriptedPolicy(fcfg)
             roster = gw.cfg.sysids
+            n_known = len(roster) if roster is not None else (len(gw.cfg.landmark_ids) if gw.cfg.landmark_ids is not None else None)
+            pol, which = policy_for_swarm(checkpoint or policy, n_known, fcfg)
+            console.print(f"policy: {which}")
+            checkpoint = getattr(pol, "source", None)
             if checkpoint and roster is not None and len(roster) != pol.n_agents:
                 raise ValueError(f"--checkpoint {checkpoint}: trained for {pol.n_agents} agents, the roster has {len(roster)} vehicles {list(roster)}")
             if checkpoint and gw.cfg.landmark_ids is not None and len(gw.cfg.landmark_ids) != pol.n_agents:
@@ -431,7 +438,7 @@ def register(app: typer.Typer) -> None:
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
         console.print(f"stopped: {state['reason']}")
         if ctl.preflight_error is not None:
-            _fail(console, f"--checkpoint {checkpoint}: {ctl.preflight_error} (nobody was armed)")
+            _fail(console, f"--policy {checkpoint}: {ctl.preflight_error} (nobody was armed)")
         if state["signal"] is not None:
             raise typer.Exit(130)
         if ctl.counters["vehicles_failed"]:
@@ -494,7 +501,8 @@ def register(app: typer.Typer) -> None:
         attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...], e.g. bias,mu=500,sigma=1000 or replacement,low=-50,high=50 (scenario units)."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion (geomed, geomed_su, geomed_su_excl, mean, krum, ...)."),
         duration: float = typer.Option(30.0, "--duration", help="Seconds to fly."),
-        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint; default: scripted go-to-landmark."),
+        policy: str = typer.Option("auto", "--policy", help=_POLICY_HELP),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="A checkpoint file, run folder or shipped name (= --policy PATH)."),
         out: Optional[str] = typer.Option(None, "--out", help="Run folder (default runs/demo__<time>)."),
         speedup: float = typer.Option(1.0, "--speedup", help="SITL simulated seconds per wall second."),
         seed: int = typer.Option(0, "--seed", help="Landmarks, liar draw and attack noise."),
@@ -521,7 +529,7 @@ def register(app: typer.Typer) -> None:
             if model == "bias":
                 d = {"mu": 500.0, "sigma": 1000.0, **d}
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
-                             defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live,
+                             defense=defense, duration_s=duration, policy=checkpoint or policy, out_dir=out, speedup=speedup, seed=seed, live=live,
                              world_scale_m=world_scale, max_claim_distance_m=max_claim, summary_json=summary_json,
                              signing_key_file=signing_key_file, allow_unsigned=allow_unsigned)
             _signing(signing_key_file, allow_unsigned)

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
+from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy, resolve_policy
 from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.replay import TlogWriter
 
@@ -63,8 +63,9 @@ class DemoConfig:
     """Gateway fusion (``agents.consensus.make_defense`` name)."""
     duration_s: float = 30.0
     """Wall seconds to fly."""
-    checkpoint: str | None = None
-    """Policy checkpoint (``agents.checkpoint``); None = the scripted go-to-landmark policy."""
+    policy: str = "auto"
+    """``auto`` = the shipped defended policy for ``vehicles`` (``coop_nav_n3/5/9``; the scripted reference when none
+    ships for that size), ``scripted``, or a checkpoint file / run folder / shipped name (``bridge.fly.resolve_policy``)."""
     out_dir: str | None = None
     """Run folder; None = ``runs/demo__<time>``."""
     speedup: float = 1.0
@@ -207,15 +208,17 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
 
     console = console or Console()
     fly_cfg = FlyConfig(world_scale_m=cfg.world_scale_m, time_scale=cfg.speedup)
-    policy = CheckpointPolicy(cfg.checkpoint, fly_cfg) if cfg.checkpoint else ScriptedPolicy(fly_cfg)
-    if cfg.checkpoint and policy.n_agents != cfg.vehicles:
-        raise ValueError(f"--checkpoint {cfg.checkpoint}: trained for {policy.n_agents} agents, the demo flies {cfg.vehicles} (use --vehicles {policy.n_agents})")
+    checkpoint, which = resolve_policy(cfg.policy, cfg.vehicles)
+    policy = CheckpointPolicy(checkpoint, fly_cfg) if checkpoint else ScriptedPolicy(fly_cfg)
+    if checkpoint and policy.n_agents != cfg.vehicles:
+        raise ValueError(f"--policy {checkpoint}: trained for {policy.n_agents} agents, the demo flies {cfg.vehicles} (use --vehicles {policy.n_agents})")
+    console.print(f"policy: {which}")
     out = Path(cfg.out_dir) if cfg.out_dir else Path("runs") / f"demo__{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     liars = cfg.liars()
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
-                                                 "policy": "checkpoint" if cfg.checkpoint else "scripted"}, indent=2))
+                                                 "policy": checkpoint or "scripted", "policy_why": which}, indent=2))
     cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console))
     cycles, ctl, counters, gw_summary = cycles
     header, t_s, pos = read_truth(out / "truth.jsonl")
@@ -260,7 +263,8 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
             attack = attack_from_dict({"model": cfg.attack, **cfg.attack_params, "malicious": tuple(s - 1 for s in liars)}, where="--attack")
         scfg = SitlConfig(n_vehicles=cfg.vehicles, autopilot="px4", speedup=cfg.speedup, udp_remote_base=port, udp_remote_stride=0,
                           udp_local_base=0, world_scale_m=cfg.world_scale_m, byzantine=liars, attack=attack, seed=cfg.seed,
-                          landmarks_ned_m=lms, takeoff_alt_m=fly_cfg.takeoff_alt_m, truth_log=str(out / "truth.jsonl"))
+                          landmarks_ned_m=lms, takeoff_alt_m=fly_cfg.takeoff_alt_m, truth_log=str(out / "truth.jsonl"),
+                          multirotor=getattr(getattr(policy, "policy", None), "multirotor", None))  # the policy's velocity loop
         with SitlThread(scfg, signing=SigningPolicy(key)) as sitl:  # its own policy: the SITL verifies on its own
             view = asyncio.ensure_future(_live(cfg, edge, ctl, sitl, liars, lms, console))
             try:

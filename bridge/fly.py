@@ -77,7 +77,7 @@ from bridge.gateway import CycleResult, Gateway
 from bridge.links import dialect
 from sim.checks import check_number
 
-__all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "policy_for_swarm"]
+__all__ = ["CheckpointPolicy", "FlightController", "FlyConfig", "ScriptedPolicy", "VELOCITY_TYPE_MASK", "policy_for_swarm", "resolve_policy"]
 
 _m = dialect()
 log = logging.getLogger("swarmguard.fly")
@@ -354,15 +354,40 @@ class CheckpointPolicy:
         return out
 
 
-def policy_for_swarm(checkpoint: str | None, n_vehicles: int | None, cfg: FlyConfig | None = None) -> CheckpointPolicy | ScriptedPolicy:
-    """The fly loop's policy: ``checkpoint`` (a file, run folder or shipped name), or the scripted reference for None.
-    ``n_vehicles`` (a roster's size, when known) must match the checkpoint's agents (``ValueError`` otherwise)."""
+AUTO = "auto"
+"""``--policy auto`` (the default): the shipped defended policy for the swarm's size (``coop_nav_n<N>``)."""
+SCRIPTED = "scripted"
+"""``--policy scripted``: the scripted go-to-landmark reference."""
+
+
+def resolve_policy(spec: str | None, n_vehicles: int | None) -> tuple[str | None, str]:
+    """``(checkpoint or None for the scripted policy, why)`` for a ``--policy`` value: ``auto`` (or None) = the shipped
+    ``coop_nav_n<N>`` for ``n_vehicles`` (the scripted reference when the size is unknown or nothing ships for it, said
+    in ``why``), ``scripted``, or a checkpoint file / run folder / shipped name (returned as is)."""
+    from agents.checkpoint import shipped_names
+
+    if spec is None or spec == AUTO:
+        if n_vehicles is None:
+            return None, "scripted: the swarm's size is unknown (give --sysids or --mission to fly the shipped policy)"
+        name = f"coop_nav_n{n_vehicles}"
+        if name in shipped_names():
+            return name, f"shipped {name} (defended, the swarm's size {n_vehicles})"
+        return None, f"scripted: no shipped policy for {n_vehicles} vehicles (shipped: {', '.join(shipped_names())})"
+    if spec == SCRIPTED:
+        return None, "scripted (--policy scripted)"
+    return spec, f"checkpoint {spec}"
+
+
+def policy_for_swarm(spec: str | None, n_vehicles: int | None, cfg: FlyConfig | None = None) -> tuple[CheckpointPolicy | ScriptedPolicy, str]:
+    """The fly loop's policy for ``--policy spec`` (see :func:`resolve_policy`) and a line saying which it is.
+    ``n_vehicles`` (a roster's size, when known) must match a checkpoint's agents (``ValueError`` otherwise)."""
+    checkpoint, why = resolve_policy(spec, n_vehicles)
     if checkpoint is None:
-        return ScriptedPolicy(cfg)
+        return ScriptedPolicy(cfg), why
     pol = CheckpointPolicy(checkpoint, cfg)
     if n_vehicles is not None and n_vehicles != pol.n_agents:
         raise ValueError(f"{checkpoint}: trained for {pol.n_agents} agents, the swarm has {n_vehicles} vehicles")
-    return pol
+    return pol, why
 
 
 # ==== the controller ==========================================================================

@@ -1,9 +1,7 @@
 """Policy in the loop: observations exactly as the batched env builds them, setpoints as the policy's
 ``velocity_setpoints`` (multirotor: the trained action; mpe: one mpe2 step), greedy assignment,
-readiness and arming retries, command retries, and real flights (ArduPilot over TCP with the scripted
-policy; PX4 over UDP with the shipped defended N=3 policy)."""
-
-import asyncio
+readiness and arming retries, command retries, and flights in lock-step on simulated time over real MAVLink
+bytes (ArduPilot with the scripted policy; PX4 with the shipped defended N=3 policy and its velocity loop)."""
 
 import numpy as np
 import pytest
@@ -13,9 +11,10 @@ import sim
 from agents.train import TrainConfig, train
 from agents.policies import greedy_assignment
 from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
-from bridge.gateway import CycleResult, Edge, Gateway, GatewayConfig, StreamRequester
+from bridge.gateway import CycleResult, Gateway, GatewayConfig, StreamRequester
 from bridge.links import dialect
-from sim.sitl import SitlConfig, SitlThread
+from bridge.evaluate import LockStepLoop
+from sim.sitl import SitlConfig, Swarm
 
 m = dialect()
 HOME = SitlConfig()
@@ -241,49 +240,25 @@ def test_lost_offboard_mode_is_reengaged():
     assert any(x.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for x in out)  # setpoints keep streaming
 
 
-def _fly(sitl_kw, policy_factory, seconds, n, lms, speedup=2.0, scale=SCALE, limit_s=90.0):
-    """Fly ``n`` SITL vehicles over real sockets until every one has been in the fly phase for ``seconds`` of the
-    SITL's simulated time (bounded by ``limit_s`` wall s: a loaded machine stalls the first fusions for seconds);
-    returns (controller, start positions, end positions)."""
-    async def main():
-        gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=tuple(range(1, n + 1))))
-        fcfg = FlyConfig(world_scale_m=scale, time_scale=speedup)
-        ctl = FlightController(gw, policy_factory(fcfg), fcfg)
-        urls = ["udpin://127.0.0.1:0"]
-        ctls = [StreamRequester(sysids=gw.cfg.sysids), ctl]  # as the fly command runs it
-        edge = Edge(urls, gw, controllers=ctls) if sitl_kw["autopilot"] == "px4" else None
-        kw = dict(sitl_kw)
-        if edge is not None:
-            await edge.start()
-            kw.update(udp_remote_base=edge.links[0].local_port, udp_remote_stride=0, udp_local_base=0)
-        else:
-            kw.update(tcp_base=0)
-        scfg = SitlConfig(n_vehicles=n, speedup=speedup, landmarks_ned_m=lms, **kw)
-        with SitlThread(scfg) as sitl:
-            if edge is None:
-                edge = Edge([f"tcp://127.0.0.1:{p}" for p in sitl.ports], gw, controllers=ctls)  # one link per vehicle
-                await edge.start()
-            p0 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
-            stop = asyncio.Event()
-            run = asyncio.ensure_future(edge.run(stop))
-            loop = asyncio.get_running_loop()
-            t_end, t_fly = loop.time() + limit_s, None
-            while loop.time() < t_end and not run.done():
-                await asyncio.sleep(0.1)
-                sim_t = sitl.call(lambda s: s.swarm.sim_time)
-                if t_fly is None and len(ctl.flying()) == n:
-                    t_fly = sim_t
-                if t_fly is not None and sim_t - t_fly >= seconds:
-                    break
-            stop.set()
-            await asyncio.wait_for(run, 20)
-            p1 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
-        return ctl, p0, p1
-
-    return asyncio.run(main())
+def _fly(sitl_kw, policy_factory, seconds, n, lms, scale=SCALE, horizon_s=120.0):
+    """Fly ``n`` SITL vehicles in lock-step with the gateway and the controller (real MAVLink bytes, simulated time:
+    ``bridge.evaluate.LockStepLoop``) until every one has been in the fly phase for ``seconds``, within a generous
+    simulated ``horizon_s``; returns (controller, start positions, end positions)."""
+    gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=tuple(range(1, n + 1))))
+    fcfg = FlyConfig(world_scale_m=scale)
+    pol = policy_factory(fcfg)
+    ctl = FlightController(gw, pol, fcfg)
+    mr = getattr(getattr(pol, "policy", None), "multirotor", None)
+    sw = Swarm(SitlConfig(n_vehicles=n, landmarks_ned_m=lms, multirotor=mr, **sitl_kw))
+    loop = LockStepLoop(sw, gw, [StreamRequester(sysids=gw.cfg.sysids), ctl])  # as the fly command runs it
+    p0 = sw.pos.numpy().copy()
+    assert loop.run_until(horizon_s, lambda: len(ctl.flying()) == n), {s: ctl.phase(s) for s in ctl.vehicles}
+    t_fly = loop.t
+    loop.run_until(min(horizon_s + seconds, t_fly + seconds), lambda: False)
+    return ctl, p0, sw.pos.numpy().copy()
 
 
-def test_ardupilot_over_tcp_scripted_policy_reaches_landmarks():
+def test_ardupilot_scripted_policy_reaches_landmarks():
     lms = ((6.0, 2.0, -2.5), (-5.0, 4.0, -2.5), (0.0, -6.0, -2.5))
     ctl, p0, p1 = _fly({"autopilot": "ardupilot"}, ScriptedPolicy, 8.0, 3, lms)
     assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3, ctl.counters
@@ -293,9 +268,10 @@ def test_ardupilot_over_tcp_scripted_policy_reaches_landmarks():
     assert d1 < 0.3 * d0, (d0, d1)
 
 
-def test_px4_flies_the_shipped_defended_policy():
-    """The shipped N=3 policy, by name, at its trained 10 m per unit, on the PX4 flavour over UDP: the vehicles head for
-    their landmarks (agent i = sysid i + 1 to landmark i, the designated reward's)."""
+def test_px4_flies_the_shipped_defended_policy_to_its_landmarks():
+    """The shipped N=3 policy, by name, at its trained 10 m per unit, on the PX4 flavour with the policy's own velocity
+    loop (SitlConfig.multirotor): the vehicles close most of the distance to their designated landmarks (agent i =
+    sysid i + 1 to landmark i, the designated reward's) in 10 s (measured: 5.8 m -> 1.5 m mean)."""
     lms = ((6.0, 2.0, -2.5), (-5.0, 4.0, -2.5), (0.0, -6.0, -2.5))
     pol_box = {}
 
@@ -303,15 +279,15 @@ def test_px4_flies_the_shipped_defended_policy():
         pol_box["p"] = CheckpointPolicy("coop_nav_n3", fcfg)
         return pol_box["p"]
 
-    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 8.0, 3, lms, scale=None)
+    ctl, p0, p1 = _fly({"autopilot": "px4"}, make, 10.0, 3, lms, scale=None)
     pol = pol_box["p"]
     assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3, ctl.counters
-    assert pol.steps > 10 and pol.last_setpoints is not None
-    assert ctl.counters["setpoints_sent"] > 20
+    assert pol.steps > 50 and pol.last_setpoints is not None
+    assert ctl.counters["setpoints_sent"] > 50
     lm = np.asarray(lms)
-    d0 = np.linalg.norm(p0[:, :2] - lm[:, :2], axis=-1).mean()
-    d1 = np.linalg.norm(p1[:, :2] - lm[:, :2], axis=-1).mean()
-    assert d1 < 0.5 * d0, (d0, d1)
+    d0 = np.linalg.norm(p0[:, :2] - lm[:, :2], axis=-1)
+    d1 = np.linalg.norm(p1[:, :2] - lm[:, :2], axis=-1)
+    assert d1.mean() < 0.35 * d0.mean() and d1.max() < 4.0, (d0, d1)
 
 
 @pytest.mark.slow
