@@ -125,6 +125,8 @@ def register(app: typer.Typer) -> None:
                                                         "without liars, beside the scripted reference (bridge.evaluate)"),
         seeds: int = typer.Option(3, "--seeds", help="--sitl: episodes (seeds 0..N-1) per row"),
         autopilot: str = typer.Option("px4", "--autopilot", help="--sitl: SITL flavour (px4 | ardupilot)"),
+        sitl_reference: bool = typer.Option(True, "--sitl-reference/--no-sitl-reference",
+                                            help="--sitl: also fly the scripted reference"),
     ) -> None:
         """Evaluate a trained policy greedily beside reference policies; prints one JSON line."""
         import torch
@@ -137,7 +139,7 @@ def register(app: typer.Typer) -> None:
             if seeds < 1:
                 _fail(f"--seeds must be >= 1, got {seeds}")
             try:
-                res = closed_loop_table(run, tuple(range(seeds)), autopilot=autopilot, progress=lambda m: typer.echo(m, err=True))
+                res = closed_loop_table(run, tuple(range(seeds)), scripted=sitl_reference, autopilot=autopilot, progress=lambda m: typer.echo(m, err=True))
             except (ValueError, CheckpointError) as exc:
                 _fail(str(exc))
             typer.echo(format_table(res))

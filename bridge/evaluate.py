@@ -151,7 +151,7 @@ def episode(policy_name: str, seed: int, *, liars: bool, scripted: bool = False,
                       byzantine=tuple(i + 1 for i in liar_idx), attack=attack, peer_noise_std_m=cfg.sensor_noise * scale,
                       takeoff_alt_m=alt)
     origin = (scfg.home_lat_deg, scfg.home_lon_deg, scfg.home_alt_m)
-    gw = Gateway(GatewayConfig(defense=cfg.defense if cfg.defense != "none" else "geomed_su", origin=origin,
+    gw = Gateway(GatewayConfig(defense=cfg.defense if cfg.defense != "none" else "mean", origin=origin,  # undefended: mean
                                sysids=tuple(range(1, n + 1)), landmark_ids=tuple(range(len(lms))),
                                residual_noise_m=scfg.peer_noise_std_m))  # honest sensing noise: not a liar's residual
     ctl = FlightController(gw, ctl_pol, fcfg)

@@ -40,6 +40,7 @@ def test_demo_short_run_writes_its_files(tmp_path):
     assert len(recs) == s["tlog_records"]
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["byzantine_sysids"] == [3]
+    assert cfg["policy"] == "scripted" and "no shipped policy for 4" in cfg["policy_why"]  # --policy auto, nothing ships for N=4
     rep = replay(out / "traffic.tlog", GatewayConfig(origin=(47.397742, 8.545594, 488.0)))
     assert rep.counters["own_packets"] > 0 and rep.cycles and tuple(s for s, f in zip(rep.cycles[-1].sysids, rep.cycles[-1].suspects) if f) == (3,)
 
@@ -58,6 +59,10 @@ def test_demo_short_run_writes_its_files(tmp_path):
     (["gateway", "/nonexistent/x.tlog", "--duration", "1"], "no such file"),
     (["fly", "udpin://127.0.0.1:0", "--max-speed", "-1"], "max-speed"),
     (["fly", "udpin://127.0.0.1:0", "--checkpoint", "/nonexistent.pt"], "no checkpoint"),
+    (["fly", "udpin://127.0.0.1:0", "--policy", "/nonexistent.pt"], "no checkpoint"),
+    (["fly", "udpin://127.0.0.1:0", "--sysids", "1,2,3", "--policy", "coop_nav_n5"], "trained for 5 agents"),
+    (["fly", "udpin://127.0.0.1:0", "--sysids", "1,2,3", "--world-scale", "2"], "dynamics mismatch"),
+    (["demo", "--vehicles", "3", "--policy", "coop_nav_n5", "--duration", "1"], "trained for 5 agents"),
     (["replay", "/nonexistent.tlog"], "no such file"),
 ])
 def test_bad_flags_fail_cleanly(args, word):
