@@ -49,3 +49,14 @@ def test_policy_auto_picks_the_shipped_policy_for_the_swarm_size():
     with pytest.raises(ValueError, match="trained for 3 agents"):
         policy_for_swarm("coop_nav_n3", 5)
     assert math.isclose(pol.world_scale_m, 10.0)
+
+
+def test_eval_sitl_flag_errors():
+    from typer.testing import CliRunner
+
+    from bridge.cli import app
+
+    res = CliRunner().invoke(app, ["eval", "coop_nav_n3", "--sitl", "--seeds", "0"])
+    assert res.exit_code == 2 and "--seeds" in res.output, res.output
+    res = CliRunner().invoke(app, ["eval", "/nonexistent/policy.pt", "--sitl"])
+    assert res.exit_code == 2, res.output
