@@ -11,8 +11,11 @@ reports are corrupted (``sim.attacks``), each receiver fuses the reports with
 the ``fusion`` (default :class:`sim.comm.MeanFusion`) and its observation of
 other entities is ``estimate - own true position``. Own position and velocity
 (and the prey velocities in predator-prey) are always true. With
-``attack=None`` and ``sensor_noise=0`` the communication path is skipped and
-observations are exactly mpe2's.
+``attack=None``, ``sensor_noise=0`` and full sensing the communication path is
+skipped and observations are exactly mpe2's. ``sensing`` (:class:`sim.comm.SensingConfig`)
+limits what each agent perceives (radius, dropout); the fusion then gets a
+``(B, R, E)`` mask of which reports exist, and an entity nobody perceives shows
+in an observation at relative position 0.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import torch
 from torch import Tensor
 
 from sim.attacks import AttackConfig, apply_attack, check_attack_for_env, sample_malicious
-from sim.comm import Fusion, MeanFusion, perceive
+from sim.comm import Fusion, MeanFusion, SensingConfig, perceive, sensing_mask
 from sim.physics import contact_forces, integrate
 from sim.scenarios import DISCRETE_DIRECTIONS, SCENARIOS, Scenario
 
@@ -106,7 +109,10 @@ class VecEnv:
         dtype: torch.dtype,
         landmarks: Tensor | None = None,
         comm_generator: torch.Generator | None = None,
+        sensing: SensingConfig | None = None,
     ) -> None:
+        if sensing is not None and not isinstance(sensing, SensingConfig):
+            raise TypeError(f"sensing must be a sim.comm.SensingConfig or None, got {type(sensing).__name__}")
         if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         if not isinstance(max_cycles, int) or isinstance(max_cycles, bool) or max_cycles < 1:
@@ -145,7 +151,10 @@ class VecEnv:
         self.comm_generator = comm_generator
         """Comm RNG: liar draws, sensor noise, attack noise (``reset(seed)`` reseeds it with ``comm_seed(seed)``)."""
         self.dtype = dtype
-        self.comm_active = attack is not None or self.sensor_noise > 0
+        self.sensing = sensing if sensing is not None and sensing.partial else None
+        """Partial sensing limits (None = every agent perceives every entity)."""
+        self.comm_active = attack is not None or self.sensor_noise > 0 or self.sensing is not None
+        self._last_seen: Tensor | None = None
         if attack is not None:
             check_attack_for_env(attack, scenario.dim_p, self.sensor_noise)
         if attack is not None and attack.malicious is not None:
@@ -292,6 +301,9 @@ class VecEnv:
             "t": self.t,
             **extras,
         }
+        if self._last_seen is not None:
+            info["sensed"] = self._last_seen  # (B, N, E) bool: who perceived what at this observation
+
         return obs, reward, done.clone(), info
 
     # ------------------------------------------------------------ internals
@@ -323,16 +335,22 @@ class VecEnv:
         ent = torch.cat([self.agent_pos, self.landmark_pos], dim=1)  # (B, E, 2)
         E = ent.shape[1]
         own = perceive(ent, N, self.sensor_noise, self.comm_generator)  # (B, N, E, 2)
+        seen = None
+        if self.sensing is not None:
+            seen = sensing_mask(self.agent_pos, ent, self.sensing, self.comm_generator, self._self_entity)  # (B, N, E)
+            # no own view: the receiver's own position (relative 0, "nothing known")
+            own = torch.where(seen[..., None], own, self.agent_pos[:, :, None, :].expand_as(own))
+            self._last_seen = seen
         if self._single_team:
             reports = self._attack(own, self.malicious, self._self_entity)
-            est = self.fusion(own, reports, None)
+            est = self.fusion(own, reports, seen)
         else:
             est = torch.empty(B, N, E, 2, device=self.device, dtype=self.dtype)
             for team in s.teams:  # at most 2 teams (predators, prey); attacks and fusion act within a team
                 own_t = own[:, team]
                 reports_t = self._attack(own_t, self.malicious[:, team], team)
                 fuse = self.fusion if bool(s.swarm[team[0]]) else self._team_fusion
-                est[:, team] = fuse(own_t, reports_t, None)
+                est[:, team] = fuse(own_t, reports_t, None if seen is None else seen[:, team])
         if est.shape != (B, N, E, 2):
             raise ValueError(f"fusion {self._fusion_name} returned shape {tuple(est.shape)}, expected {(B, N, E, 2)}")
         # check each distinct value once: broadcast (stride-0) dims, e.g. MeanFusion's expanded mean, are read at index 0
@@ -364,6 +382,7 @@ def make_env(
     dtype: torch.dtype = torch.float32,
     landmarks: Any = None,
     comm_generator: torch.Generator | None = None,
+    sensing: SensingConfig | None = None,
     **scenario_kwargs: Any,
 ) -> VecEnv:
     """Build a batched environment.
@@ -390,6 +409,9 @@ def make_env(
         comm_generator: torch RNG for liar draws, sensor noise and attack noise, on ``device``
             (default: seeded with ``comm_seed(generator.initial_seed())``). Kept apart from
             ``generator`` so an attack never changes where episodes start.
+        sensing: partial sensing (:class:`sim.comm.SensingConfig`: ``radius``, ``dropout``); None or
+            the default config = every agent perceives every entity. Dropout draws come from
+            ``comm_generator``; under partial sensing ``info["sensed"] (B, N, E)`` says who perceived what.
         **scenario_kwargs: cooperative navigation: ``local_ratio``, ``local_reward``; predator-prey:
             ``num_good``, ``num_adversaries``, ``num_obstacles``.
 
@@ -436,4 +458,5 @@ def make_env(
         dtype=dtype,
         landmarks=landmarks,
         comm_generator=comm_generator,
+        sensing=sensing,
     )
