@@ -12,7 +12,8 @@ N agents (size 0.15, colliding, accel 5, no speed limit) must cover N landmarks
   landmark"). The observations are unchanged; the default ``"collisions"`` is mpe2's.
 - Observation (6N): ``[self_vel(2), self_pos(2), landmark_rel(2N), other_rel(2(N-1)), comm(2(N-1)) = 0]``.
 - Extras in ``info``: ``occupied_landmarks (B,)`` (landmarks with an agent within 0.1, mpe2's
-  benchmark), ``min_dists (B,)`` (sum of the min agent distances).
+  benchmark), ``min_dists (B,)`` (sum of the min agent distances), ``penalties (B, N)`` (the
+  collisions again: the penalty of the paper's ``rho = r_avg - pen_avg``).
 """
 
 from __future__ import annotations
@@ -110,5 +111,6 @@ class CooperativeNavigation(Scenario):
         extras = {
             "occupied_landmarks": (min_d < self.CAPTURE_RADIUS).sum(dim=1),
             "min_dists": min_dists,
+            "penalties": collisions,
         }
         return reward, collisions, extras

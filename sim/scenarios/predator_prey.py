@@ -14,7 +14,9 @@ Agents are ordered as in mpe2: the ``num_adversaries`` predators first
   prey ``2 * (num_good - 1)``; prey observations are zero-padded at the end to ``obs_dim``.
 - Teams: predators exchange reports among themselves (the ``swarm`` the fusion defends),
   prey among themselves.
-- Extras in ``info``: ``captures (B,)`` (touching (prey, predator) pairs).
+- Extras in ``info``: ``captures (B,)`` (touching (prey, predator) pairs), ``penalties (B, N)``
+  (team-mates touching each agent: predator-predator and prey-prey contacts; a penalty, never a
+  reward event, for the paper's ``rho = r_avg - pen_avg``).
 """
 
 from __future__ import annotations
@@ -105,6 +107,8 @@ class PredatorPrey(Scenario):
         self._coll_dist = self.agent_size[:, None] + self.agent_size[None, :]  # (N, N)
         # (i, j) pairs that count: adversary i with prey j
         self._adv_good = adv[:, None] & ~adv[None, :]
+        # (i, j) team-mate pairs, i != j (contacts among predators or among prey)
+        self._same_team = (adv[:, None] == adv[None, :]) & ~torch.eye(n, dtype=torch.bool, device=self.device)
 
     def sample_state(self, n_envs, generator, dtype):
         n, nl = self.n_agents, self.n_landmarks
@@ -133,4 +137,5 @@ class PredatorPrey(Scenario):
         adv_rew = (10.0 * captures.to(dt)).unsqueeze(1).expand_as(prey_rew)
         reward = torch.where(self.adversary, adv_rew, prey_rew)
         collisions = per_prey + per_adv
-        return reward, collisions, {"captures": captures}
+        penalties = ((d_aa < self._coll_dist) & self._same_team).sum(dim=-1)  # (B, N)
+        return reward, collisions, {"captures": captures, "penalties": penalties}
