@@ -54,7 +54,7 @@ def test_protocol_shapes_fallback_and_nan(name):
     truth, own, rep, mal, g = scene()
     out = fus(own, rep, None)
     assert out.shape == own.shape and torch.isfinite(out).all()
-    if name != "mean":  # robust: honest members' estimates near the truth despite 3/9 liars
+    if name not in ("mean", "mean_su"):  # robust: honest members' estimates near the truth despite 3/9 liars
         assert (out[~mal] - truth.expand_as(out)[~mal]).norm(dim=-1).max() < 0.2
     mask = torch.ones(16, 9, dtype=torch.bool)
     mask[0] = False  # nothing arrived in env 0 -> own perception

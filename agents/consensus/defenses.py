@@ -4,20 +4,27 @@ Every defense is called as ``fusion(own, reports, mask)``:
 
 - ``own (B, R, E, d)``: each team member's own (honest) perception,
 - ``reports (B, R, E, d)``: what each member broadcast (liars' corrupted),
-- ``mask (B, R)`` bool or None: True = that reporter's message arrived,
+- ``mask (B, R)`` bool or None: True = that reporter's message arrived; or ``(B, R, E)``
+  under partial sensing (``sim.comm.SensingConfig``): True = reporter r's report of
+  entity e exists, which is also receiver r's own view of e (elsewhere ``own`` holds the
+  env's "nothing known" value),
 
 and returns ``(B, R, E, d)``: each member's fused estimate of every entity.
 Reports that are NaN/inf are dropped (treated as not arrived for that entity) and
 counted in ``defense.n_dropped``.  Where no report of an entity is usable, a member
-falls back to its own perception.  ``reset(env_mask (B,) | None)`` clears per-episode
-state (only the stateful defenses have any).
+falls back to its own perception.  The state-update defenses blend a member's own
+perception in only where it has its own view.  ``reset(env_mask (B,) | None)`` clears
+per-episode state (only the stateful defenses have any).
 
 Names for :func:`make_defense`:
 
 ================  ====================================================================
+own               own perception only (no communication: the trivial defense)
 mean              mean of the arrived reports (the simulator's no-defense baseline)
+mean_su           mean + the paper's state update (an ablation)
 geomed            geometric median of the arrived reports
-geomed_su         geometric median + the paper's state update (Algorithm 1 line 21)
+geomed_su         geometric median + the paper's state update (Algorithm 1 line 21);
+                  ``beta``: a number, or ``"flags"`` (:class:`FlagBetaEstimator`)
 geomed_su_excl    + residual scoring (Lemma 1 threshold, CUSUM over entities and time)
                   and exclusion of suspects from the median (lines 14-15)
 coord_median      coordinate-wise median
@@ -38,6 +45,7 @@ from . import aggregators as agg
 from .geomedian import geometric_median
 from .resilience import (
     BetaConfig,
+    FlagBetaEstimator,
     PaperBetaEstimator,
     ResidualConfig,
     ResidualScorer,
@@ -52,28 +60,36 @@ __all__ = [
     "AggregatorDefense",
     "GeoMedStateUpdate",
     "GeoMedResidualExclusion",
+    "OwnOnly",
+    "StateUpdateDefense",
     "WMSRDefense",
 ]
 
 
-def _check_inputs(own: Tensor, reports: Tensor, mask: Tensor | None, where: str) -> tuple[Tensor, Tensor]:
-    """Validate and return ``(valid (B, R, E) bool, clean reports (B, R, E, d))``."""
+def _check_inputs(own: Tensor, reports: Tensor, mask: Tensor | None, where: str) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Validate and return ``(valid (B, R, E) bool, clean reports (B, R, E, d), own_view (B, R, E) bool | None)``.
+
+    ``own_view`` is the entity-level mask (partial sensing) or None (every member sees everything)."""
     if not isinstance(reports, Tensor) or reports.ndim != 4 or not reports.is_floating_point():
         raise ValueError(f"{where}: reports must be a float (B, R, E, d) tensor, got {getattr(reports, 'shape', type(reports))}")
     if not isinstance(own, Tensor) or own.shape != reports.shape:
         raise ValueError(f"{where}: own must have reports' shape {tuple(reports.shape)}, got {getattr(own, 'shape', None)}")
     B, R, E = reports.shape[:3]
-    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (B, R)):
-        raise ValueError(f"{where}: mask must be a bool (B, R)={(B, R)} tensor or None, got {getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
+    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape not in ((B, R), (B, R, E))):
+        raise ValueError(f"{where}: mask must be a bool (B, R)={(B, R)} or (B, R, E)={(B, R, E)} tensor or None, "
+                         f"got {getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
+    own_view = mask if mask is not None and mask.ndim == 3 else None
+    if mask is not None and mask.ndim == 2:
+        mask = mask[:, :, None].expand(B, R, E)
     if bool(torch.isfinite(reports.sum())):  # fast path: one reduction (huge values take the slow path)
         if mask is None:
-            return torch.ones((), dtype=torch.bool, device=reports.device).expand(B, R, E), reports
-        return mask[:, :, None].expand(B, R, E), reports
+            return torch.ones((), dtype=torch.bool, device=reports.device).expand(B, R, E), reports, own_view
+        return mask, reports, own_view
     finite = torch.isfinite(reports).all(-1)  # (B, R, E)
-    valid = finite if mask is None else finite & mask[:, :, None]
+    valid = finite if mask is None else finite & mask
     if not bool(finite.all()):
         reports = torch.where(finite[..., None], reports, torch.zeros((), dtype=reports.dtype, device=reports.device))
-    return valid, reports
+    return valid, reports, own_view
 
 
 class _Base:
@@ -84,10 +100,12 @@ class _Base:
         """Reports (reporter, entity) dropped because they were NaN/inf."""
 
     def _prep(self, own, reports, mask):
-        valid, clean = _check_inputs(own, reports, mask, type(self).__name__)
-        nd = int((~torch.isfinite(reports).all(-1)).sum()) if clean is not reports else 0
-        self.n_dropped += nd
-        return valid, clean
+        """-> ``(valid (B, R, E), clean reports, own_view (B, R, E) | None)``; counts dropped reports."""
+        valid, clean, own_view = _check_inputs(own, reports, mask, type(self).__name__)
+        if clean is not reports:
+            bad = ~torch.isfinite(reports).all(-1)
+            self.n_dropped += int((bad if own_view is None else bad & own_view).sum())
+        return valid, clean, own_view
 
     def reset(self, env_mask: Tensor | None = None) -> None:
         """Stateless: nothing to clear."""
@@ -146,51 +164,90 @@ class AggregatorDefense(_Base):
         self._fn = agg.AGGREGATORS[aggregator]
 
     def __call__(self, own: Tensor, reports: Tensor, mask: Tensor | None = None) -> Tensor:
-        valid, clean = self._prep(own, reports, mask)
+        valid, clean, _ = self._prep(own, reports, mask)
         if self.name == "mean" and bool(valid.all()):
             return clean.mean(1, keepdim=True).expand_as(own)
         cons, usable = _consensus(self._fn, clean, valid, **self.options)
         return _broadcast(cons, usable, own)
 
 
+class OwnOnly(_Base):
+    """No communication: every member keeps its own perception (where it has none, the env's
+    "nothing known" value). The trivial defense every other one must beat where sensing is partial."""
+
+    name = "own"
+
+    def __call__(self, own: Tensor, reports: Tensor, mask: Tensor | None = None) -> Tensor:
+        self._prep(own, reports, mask)
+        return own
+
+
 @dataclass(frozen=True)
 class StateUpdateConfig:
-    """Options of ``geomed_su``."""
+    """Options of the state-update defenses (``geomed_su``, ``mean_su``)."""
 
     beta: float = 0.0
     """Fixed estimate of the number of Byzantine agents (clamped to [0, min(N/2, N-1)]);
-    replaced per env by ``set_beta`` or by a ``PaperBetaEstimator`` passed as ``estimator``."""
+    replaced per env by ``set_beta`` or by an estimator passed as ``estimator``."""
 
     def __post_init__(self) -> None:
         if isinstance(self.beta, bool) or not isinstance(self.beta, (int, float)) or not (self.beta >= 0) or self.beta == float("inf"):
             raise ValueError(f"StateUpdateConfig.beta must be a finite number >= 0, got {self.beta!r}")
 
 
-class GeoMedStateUpdate(_Base):
-    """Geometric-median consensus + the paper's state update (Algorithm 1 line 21)::
+_RESIDUAL_FIELDS = tuple(f for f in ResidualConfig.__dataclass_fields__)
 
-        s_hat_i = (1+beta)/N * own_i + (N-beta-1)/N * geomed(arrived reports)
 
-    N is the number of reports of that entity that arrived. beta comes from, in
-    order: ``estimator.beta()`` when a :class:`PaperBetaEstimator` is attached, the
-    last ``set_beta(...)``, else ``beta``. The paper's line 14 drops beta agents from
-    the median but names no rule for which; this defense keeps them all (see
+class StateUpdateDefense(_Base):
+    """A consensus + the paper's state update (Algorithm 1 line 21)::
+
+        s_hat_i = (1+beta)/N * own_i + (N-beta-1)/N * consensus(arrived reports)
+
+    N is the number of reports of that entity that arrived; the blend applies only where
+    member i has its own view of the entity (partial sensing), elsewhere it gets the
+    consensus. beta comes from, in order: the ``estimator`` (``beta="flags"`` builds a
+    :class:`FlagBetaEstimator` from the ``ResidualConfig`` options, e.g. ``sensor_noise``;
+    a :class:`PaperBetaEstimator` is fed rewards by the resilient learner), the last
+    ``set_beta(...)``, else the fixed ``beta``. An estimator with ``observe`` sees every
+    step's reports and consensus before beta is read. The paper's line 14 drops beta agents
+    from the median but names no rule for which; this defense keeps them all (see
     ``geomed_su_excl`` for a rule).
     """
 
-    name = "geomed_su"
+    name = "su"
 
-    def __init__(self, beta: float = 0.0, estimator: PaperBetaEstimator | None = None, **geomed_options) -> None:
+    def __init__(self, aggregator: str = "geomed", beta: float | str = 0.0, estimator=None, **options) -> None:
         super().__init__()
-        self.cfg = StateUpdateConfig(beta=beta)
-        bad = sorted(set(geomed_options) - {"tol", "max_iter"})
+        if aggregator not in _AGG_OPTIONS:
+            raise ValueError(f"state update: unknown aggregator {aggregator!r}; choose one of {sorted(_AGG_OPTIONS)}")
+        self.name = f"{aggregator}_su"
+        residual = {k: options.pop(k) for k in list(options) if k in _RESIDUAL_FIELDS}
+        bad = sorted(set(options) - set(_AGG_OPTIONS[aggregator]))
         if bad:
-            raise ValueError(f"geomed_su: unknown option(s) {bad}; valid: ['beta', 'estimator', 'tol', 'max_iter']")
-        if estimator is not None and not isinstance(estimator, PaperBetaEstimator):
-            raise ValueError(f"geomed_su: estimator must be a PaperBetaEstimator, got {type(estimator).__name__}")
+            valid = ["beta", "estimator", *_AGG_OPTIONS[aggregator], *_RESIDUAL_FIELDS]
+            raise ValueError(f"{self.name}: unknown option(s) {bad}; valid: {valid}")
+        if beta == "flags":
+            if estimator is not None:
+                raise ValueError(f"{self.name}: give beta='flags' or an estimator, not both")
+            estimator = FlagBetaEstimator(**residual)
+            beta = 0.0
+        elif residual:
+            raise ValueError(f"{self.name}: options {sorted(residual)} apply only with beta='flags'")
+        if isinstance(beta, str):
+            raise ValueError(f"{self.name}: beta must be a number >= 0 or 'flags', got {beta!r}")
+        self.cfg = StateUpdateConfig(beta=beta)
+        if estimator is not None and not (callable(getattr(estimator, "beta", None)) and callable(getattr(estimator, "reset", None))):
+            raise ValueError(f"{self.name}: estimator must have beta() and reset() (FlagBetaEstimator, PaperBetaEstimator), "
+                             f"got {type(estimator).__name__}")
         self.estimator = estimator
-        self.geomed_options = geomed_options
+        self.aggregator = aggregator
+        self.options = options
+        self._fn = agg.AGGREGATORS[aggregator]
         self._beta: Tensor | float = float(beta)
+
+    @property
+    def geomed_options(self) -> dict:
+        return self.options
 
     def set_beta(self, beta) -> None:
         """beta: float or ``(B,)`` tensor (used until the next ``set_beta``)."""
@@ -202,19 +259,41 @@ class GeoMedStateUpdate(_Base):
     def current_beta(self):
         return self.estimator.beta() if self.estimator is not None else self._beta
 
+    def suspects(self) -> Tensor:
+        """``(B, R)`` bool: the reporters the estimator counts (only with ``beta="flags"``)."""
+        fn = getattr(self.estimator, "suspects", None)
+        if fn is None:
+            raise RuntimeError(f"{self.name}.suspects: only with a flag estimator (beta='flags')")
+        return fn()
+
     def __call__(self, own: Tensor, reports: Tensor, mask: Tensor | None = None) -> Tensor:
-        valid, clean = self._prep(own, reports, mask)
-        cons, usable = _consensus(geometric_median, clean, valid, **self.geomed_options)
+        valid, clean, own_view = self._prep(own, reports, mask)
+        cons, usable = _consensus(self._fn, clean, valid, **self.options)
+        observe = getattr(self.estimator, "observe", None)
+        if observe is not None:
+            observe(clean, cons if self.aggregator == "geomed" else None, valid)
         n = valid.sum(1).to(own.dtype)[:, None, :, None]  # (B, 1, E, 1)
         beta = self.current_beta()
         if isinstance(beta, Tensor):
             beta = beta.to(device=own.device, dtype=own.dtype).reshape(-1, 1, 1, 1)
         out = state_update(own, cons[:, None], beta, n)
+        if own_view is not None:
+            out = torch.where(own_view[..., None], out, cons[:, None].expand_as(out))
         return torch.where(usable[:, None, :, None], out, own)
 
     def reset(self, env_mask: Tensor | None = None) -> None:
         if self.estimator is not None:
             self.estimator.reset(env_mask)
+
+
+class GeoMedStateUpdate(StateUpdateDefense):
+    """Geometric-median consensus + the paper's state update (Algorithm 1 line 21), the
+    resilient learner's defense; see :class:`StateUpdateDefense`."""
+
+    name = "geomed_su"
+
+    def __init__(self, beta: float | str = 0.0, estimator=None, **options) -> None:
+        super().__init__("geomed", beta=beta, estimator=estimator, **options)
 
 
 class GeoMedResidualExclusion(_Base):
@@ -234,19 +313,23 @@ class GeoMedResidualExclusion(_Base):
 
     name = "geomed_su_excl"
 
-    def __init__(self, *, state_update: bool = True, beta: float = 0.0, tol=None, max_iter: int = 200, **residual) -> None:
+    def __init__(self, *, state_update: bool = True, beta: float = 0.0, beta_from_exclusions: bool = False, tol=None,
+                 max_iter: int = 200, **residual) -> None:
         super().__init__()
         check_config_kwargs(ResidualConfig, residual, "geomed_su_excl")
         self.cfg = ResidualConfig(**residual)
         StateUpdateConfig(beta=beta)
-        if not isinstance(state_update, bool):
-            raise ValueError(f"geomed_su_excl: state_update must be a bool, got {state_update!r}")
+        for name, v in (("state_update", state_update), ("beta_from_exclusions", beta_from_exclusions)):
+            if not isinstance(v, bool):
+                raise ValueError(f"geomed_su_excl: {name} must be a bool, got {v!r}")
         self.use_state_update = state_update
+        self.beta_from_exclusions = beta_from_exclusions
         self.beta = float(beta)
         self.geomed_options = {"tol": tol, "max_iter": max_iter}
         self.scorer = ResidualScorer(self.cfg)
         self.excluded: Tensor | None = None
         self.last_flags: Tensor | None = None
+        self._last_beta: Tensor | None = None
 
     def suspects(self) -> Tensor:
         """``(B, R)`` bool, reporters excluded from the consensus at the last step."""
@@ -254,8 +337,12 @@ class GeoMedResidualExclusion(_Base):
             raise RuntimeError("geomed_su_excl.suspects: no step taken yet")
         return self.excluded.clone()
 
+    def current_beta(self):
+        """``(B,)`` the beta of the last step's state update."""
+        return self._last_beta if self._last_beta is not None else self.beta
+
     def __call__(self, own: Tensor, reports: Tensor, mask: Tensor | None = None) -> Tensor:
-        valid, clean = self._prep(own, reports, mask)
+        valid, clean, own_view = self._prep(own, reports, mask)
         B, R, E, d = clean.shape
         if self.excluded is None or self.excluded.shape != (B, R) or self.excluded.device != clean.device:
             self.excluded = torch.zeros(B, R, dtype=torch.bool, device=clean.device)
@@ -274,10 +361,18 @@ class GeoMedResidualExclusion(_Base):
             usable = usable.index_copy(0, idx, u2)
         self.excluded = new
         if not self.use_state_update:
+            self._last_beta = None
             return _broadcast(cons, usable, own)
-        n = valid.sum(1).to(own.dtype)[:, None, :, None]
-        beta = torch.clamp(new.sum(-1).to(own.dtype), min=self.beta).reshape(B, 1, 1, 1)
-        out = state_update(own, cons[:, None], clamp_beta(beta, n), n)
+        if self.beta_from_exclusions:  # the paper's weights with beta = #excluded, N = arrived reports
+            n = valid.sum(1).to(own.dtype)[:, None, :, None]
+            beta = torch.clamp(new.sum(-1).to(own.dtype), min=self.beta)
+        else:  # the excluded are out of the median: blend with N = trusted reports and the fixed beta
+            n = (valid & ~new[:, :, None]).sum(1).to(own.dtype)[:, None, :, None]
+            beta = torch.full((B,), self.beta, dtype=own.dtype, device=own.device)
+        self._last_beta = beta
+        out = state_update(own, cons[:, None], clamp_beta(beta.reshape(B, 1, 1, 1), n), n)
+        if own_view is not None:
+            out = torch.where(own_view[..., None], out, cons[:, None].expand_as(out))
         return torch.where(usable[:, None, :, None], out, own)
 
     def reset(self, env_mask: Tensor | None = None) -> None:
@@ -303,7 +398,9 @@ class WMSRDefense(_Base):
         self.f = f
 
     def __call__(self, own: Tensor, reports: Tensor, mask: Tensor | None = None) -> Tensor:
-        valid, clean = self._prep(own, reports, mask)
+        valid, clean, own_view = self._prep(own, reports, mask)
+        if own_view is not None:
+            raise ValueError("wmsr trims around each member's own value; it needs full sensing (a (B, R) mask or None)")
         B, R, E, d = clean.shape
         pts = clean.transpose(1, 2)[:, None].expand(B, R, E, R, d)  # (B, recv, E, send, d)
         not_self = ~torch.eye(R, dtype=torch.bool, device=clean.device)  # (recv, send)
@@ -317,7 +414,9 @@ class WMSRDefense(_Base):
 
 
 DEFENSES = {
+    "own": lambda **kw: OwnOnly(**kw),
     "mean": lambda **kw: AggregatorDefense("mean", **kw),
+    "mean_su": lambda **kw: StateUpdateDefense("mean", **kw),
     "geomed": lambda **kw: AggregatorDefense("geomed", **kw),
     "geomed_su": lambda **kw: GeoMedStateUpdate(**kw),
     "geomed_su_excl": lambda **kw: GeoMedResidualExclusion(**kw),
@@ -347,4 +446,4 @@ def make_defense(name: str, **kw):
         raise ValueError(f"make_defense({name!r}): {e}") from None
 
 
-__all__ += ["BetaConfig", "PaperBetaEstimator", "ResidualConfig", "StateUpdateConfig"]
+__all__ += ["BetaConfig", "FlagBetaEstimator", "PaperBetaEstimator", "ResidualConfig", "StateUpdateConfig"]

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import torch
 from scipy.stats import chi2
@@ -45,8 +45,11 @@ __all__ = [
     "state_update",
     "clamp_beta",
     "paper_beta",
+    "BetaCalibration",
     "BetaConfig",
+    "FlagBetaEstimator",
     "PaperBetaEstimator",
+    "calibrated_beta",
     "ResidualConfig",
     "ResidualScorer",
     "check_config_kwargs",
@@ -118,11 +121,14 @@ def state_update(own: Tensor, consensus: Tensor, beta, n) -> Tensor:
 
 @dataclass(frozen=True)
 class BetaConfig:
-    """Calibration of the paper's ``beta = f(rho, N)`` (see module docstring)."""
+    """A hand-set two-point calibration of the paper's ``beta = f(rho, N)`` (see module docstring).
 
-    rho_clean: float = 0.0
+    Both points are required: there is no calibration that fits every scenario (rewards
+    differ by scenario, team size and reward option). :class:`BetaCalibration` measures one."""
+
+    rho_clean: float
     """rho = r_avg - pen_avg of an attack-free run (beta = 0 at or above it)."""
-    rho_attacked: float = -1.0
+    rho_attacked: float
     """rho when half the swarm lies (beta = N/2 at or below it); must be < rho_clean."""
     integer: bool = True
     """Floor beta to an integer (needed for "median of N - beta agents")."""
@@ -138,8 +144,63 @@ class BetaConfig:
             raise ValueError(f"BetaConfig.integer must be a bool, got {self.integer!r}")
 
 
+@dataclass(frozen=True)
+class BetaCalibration:
+    """A measured calibration of ``beta = f(rho, N)``: the clean reference policy's rho curve per liar count.
+
+    ``rho[k][t]`` is the mean over the calibration episodes of the running ``rho = r_avg - pen_avg``
+    after step ``t + 1`` of an episode when ``k`` of the team's reporters lie (``k = 0 .. K``,
+    ``K = floor(N/2)``); ``f`` inverts that curve at the step count (see
+    :func:`calibrated_beta`). Made by :func:`agents.calibration.calibrate_reward_beta`
+    from a finished clean run and stored with every run that uses it (``beta_calibration.json``).
+    """
+
+    rho: tuple[tuple[float, ...], ...]
+    """``(K + 1, T)`` mean running rho after each step, for k = 0 .. K liars."""
+    rho_std: tuple[float, ...] = ()
+    """``(T,)`` std over the calibration episodes of the running rho with no liar (how noisy one env's rho is)."""
+    integer: bool = False
+    """Floor beta to an integer."""
+    source: dict = field(default_factory=dict)
+    """Where the calibration came from (clean run, attack, fusion, episodes, seed)."""
+
+    def __post_init__(self) -> None:
+        rho = tuple(tuple(float(v) for v in row) for row in self.rho)
+        if len(rho) < 2 or not rho[0] or any(len(row) != len(rho[0]) for row in rho):
+            raise ValueError(f"BetaCalibration.rho must be (K+1, T) with K >= 1, T >= 1; got row lengths {[len(r) for r in rho]}")
+        if not all(math.isfinite(v) for row in rho for v in row):
+            raise ValueError("BetaCalibration.rho must be finite")
+        object.__setattr__(self, "rho", rho)
+        std = tuple(float(v) for v in self.rho_std)
+        if std and (len(std) != len(rho[0]) or not all(math.isfinite(v) and v >= 0 for v in std)):
+            raise ValueError(f"BetaCalibration.rho_std must be empty or T={len(rho[0])} finite numbers >= 0")
+        object.__setattr__(self, "rho_std", std)
+        if not isinstance(self.integer, bool):
+            raise ValueError(f"BetaCalibration.integer must be a bool, got {self.integer!r}")
+        if not isinstance(self.source, dict):
+            raise ValueError("BetaCalibration.source must be a dict")
+
+    @property
+    def max_beta(self) -> int:
+        """K: the largest liar count calibrated."""
+        return len(self.rho) - 1
+
+    @property
+    def steps(self) -> int:
+        return len(self.rho[0])
+
+    def to_dict(self) -> dict:
+        return {"rho": [list(r) for r in self.rho], "rho_std": list(self.rho_std), "integer": self.integer,
+                "source": self.source}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BetaCalibration":
+        check_config_kwargs(cls, data, "BetaCalibration")
+        return cls(**data)
+
+
 def paper_beta(rho: Tensor, n, cfg: BetaConfig) -> Tensor:
-    """``f(rho, N)`` of Algorithm 1 line 13 (our documented choice): ``(B,)`` -> ``(B,)``."""
+    """``f(rho, N)`` of Algorithm 1 line 13 with a two-point :class:`BetaConfig`: ``(B,)`` -> ``(B,)``."""
     n_t = torch.as_tensor(n, dtype=rho.dtype, device=rho.device)
     frac = (cfg.rho_clean - rho) / (cfg.rho_clean - cfg.rho_attacked)
     beta = (n_t / 2 * frac).clamp_min(0)
@@ -147,22 +208,61 @@ def paper_beta(rho: Tensor, n, cfg: BetaConfig) -> Tensor:
     return torch.floor(beta) if cfg.integer else beta
 
 
+def calibrated_beta(rho: Tensor, step: Tensor, cal: BetaCalibration) -> Tensor:
+    """``f(rho, N)`` from a measured :class:`BetaCalibration`: ``rho (B,)``, ``step (B,)`` (steps so far,
+    >= 1; beyond T the last column is used) -> ``beta (B,)`` in ``[0, K]``.
+
+    At step t the calibration's curve ``k -> rho_k(t)`` is made non-increasing (cumulative
+    minimum over k) and inverted piecewise-linearly: ``rho >= rho_0(t)`` gives 0,
+    ``rho <= rho_K(t)`` gives K, in between the liar count whose clean-policy rho it matches."""
+    table = torch.tensor(cal.rho, dtype=torch.float64, device=rho.device).T  # (T, K+1)
+    table = torch.cummin(table, dim=1).values
+    t = (step.to(torch.int64).clamp(1, cal.steps) - 1).to(rho.device)
+    col = table[t]  # (B, K+1)
+    hi, lo = col[:, :-1], col[:, 1:]
+    width = (hi - lo).clamp_min(1e-12)
+    frac = ((hi - rho.to(torch.float64)[:, None]) / width).clamp(0.0, 1.0)
+    frac = torch.where(hi - lo > 1e-12, frac, torch.zeros_like(frac))  # a flat segment adds nothing
+    beta = frac.sum(-1)
+    beta = torch.floor(beta) if cal.integer else beta
+    return beta.to(rho.dtype)
+
+
 class PaperBetaEstimator:
     """Lines 10-13 of Algorithm 1, per env: running averages of reward and penalty
     over the episode so far, ``rho = r_avg - pen_avg``, ``beta = f(rho, N)``.
 
-    ``update(reward (B, N), penalty (B, N) | None)`` after each env step;
-    ``beta() -> (B,)``; ``reset(env_mask (B,) | None)`` at episode starts.
+    ``f`` is a measured :class:`BetaCalibration` (the clean reference policy's rho per liar
+    count and step) or a hand-set two-point :class:`BetaConfig`. ``pool=True`` maps the mean rho
+    of the B envs instead of each env's own: one episode's rho varies with its start far more
+    than with the liars (N=5: std 0.36 per step against a gap of 0.85 between 0 and 1 liar of
+    the paper's bias), and the B envs of a training batch all hold the same number of liars. ``update(reward (B, N),
+    penalty (B, N) | None)`` after each env step; ``beta() -> (B,)``; ``reset(env_mask (B,) | None)``
+    at episode starts. The penalty is the scenario's ``info["penalties"]`` (collisions among
+    team-mates), never a reward event.
     """
 
-    def __init__(self, n_envs: int, n_agents: int, cfg: BetaConfig | None = None, device="cpu"):
+    source = "reward"
+
+    def __init__(self, n_envs: int, n_agents: int, cfg: BetaConfig | BetaCalibration, device="cpu", *, pool: bool = False):
+        if not isinstance(pool, bool):
+            raise ValueError(f"PaperBetaEstimator: pool must be a bool, got {pool!r}")
+        self.pool = pool
         if n_envs < 1 or n_agents < 1:
             raise ValueError(f"PaperBetaEstimator: n_envs and n_agents must be >= 1, got {n_envs}, {n_agents}")
-        self.cfg = cfg or BetaConfig()
+        if not isinstance(cfg, (BetaConfig, BetaCalibration)):
+            raise ValueError(f"PaperBetaEstimator: cfg must be a BetaConfig or BetaCalibration, got {type(cfg).__name__}")
+        if isinstance(cfg, BetaCalibration) and cfg.max_beta > n_agents // 2:
+            raise ValueError(f"PaperBetaEstimator: calibration has K={cfg.max_beta} liars, more than N/2 for N={n_agents}")
+        self.cfg = cfg
         self.n_agents = n_agents
         self.r_sum = torch.zeros(n_envs, dtype=torch.float64, device=device)
         self.p_sum = torch.zeros(n_envs, dtype=torch.float64, device=device)
         self.count = torch.zeros(n_envs, dtype=torch.float64, device=device)
+
+    @property
+    def calibration(self) -> BetaCalibration | None:
+        return self.cfg if isinstance(self.cfg, BetaCalibration) else None
 
     def update(self, reward: Tensor, penalty: Tensor | None = None) -> None:
         """reward, penalty: ``(B, N)`` this step's per-agent reward and penalty (e.g. collisions)."""
@@ -176,13 +276,22 @@ class PaperBetaEstimator:
         self.count += 1
 
     def rho(self) -> Tensor:
-        """``(B,)`` r_avg - pen_avg (0 before the first update)."""
+        """``(B,)`` r_avg - pen_avg (0 before the first update); with ``pool`` the mean over the envs
+        at the same step count, for every env."""
         c = self.count.clamp_min(1)
-        return self.r_sum / c - self.p_sum / c
+        rho = self.r_sum / c - self.p_sum / c
+        if not self.pool:
+            return rho
+        # pool envs that have taken the same number of steps (in the batched loop: all of them)
+        same = self.count[:, None] == self.count[None, :]
+        return (same.to(rho.dtype) @ rho) / same.sum(-1).to(rho.dtype)
 
     def beta(self) -> Tensor:
         """``(B,)`` estimated number of Byzantine agents (0 before the first update)."""
-        b = paper_beta(self.rho(), self.n_agents, self.cfg)
+        if isinstance(self.cfg, BetaCalibration):
+            b = calibrated_beta(self.rho(), self.count, self.cfg)
+        else:
+            b = paper_beta(self.rho(), self.n_agents, self.cfg)
         return torch.where(self.count > 0, b, torch.zeros_like(b))
 
     def reset(self, env_mask: Tensor | None = None) -> None:
@@ -224,6 +333,9 @@ class ResidualConfig:
     """Per-reporter, per-step false-alarm probability of the drift test's chi-square threshold."""
     drift_min_steps: int = 3
     """Steps of evidence a reporter needs before the drift test may flag it."""
+    min_reports: int = 3
+    """An entity's reports are scored only when at least this many arrived: with two, the
+    median cannot tell which one is wrong (partial sensing leaves many entities with 1-2 reports)."""
 
     def __post_init__(self) -> None:
         check_number("ResidualConfig.sensor_noise", self.sensor_noise, 0.0)
@@ -241,6 +353,8 @@ class ResidualConfig:
         check_number("ResidualConfig.drift_false_alarm", self.drift_false_alarm, 0.0, 1.0, low_open=True, high_open=True)
         if isinstance(self.drift_min_steps, bool) or not isinstance(self.drift_min_steps, int) or self.drift_min_steps < 1:
             raise ValueError(f"ResidualConfig.drift_min_steps must be an int >= 1, got {self.drift_min_steps!r}")
+        if isinstance(self.min_reports, bool) or not isinstance(self.min_reports, int) or self.min_reports < 1:
+            raise ValueError(f"ResidualConfig.min_reports must be an int >= 1, got {self.min_reports!r}")
 
     def threshold(self, d: int) -> float:
         """``(1 + C_alpha) * max(r, r_min)`` for d-dimensional reports."""
@@ -301,13 +415,16 @@ class ResidualScorer:
         Args:
             reports: ``(B, R, E, d)``.
             median: ``(B, E, d)`` the consensus the residuals are measured against.
-            valid: ``(B, R, E)`` bool, which reports took part (arrived and finite).
+            valid: ``(B, R, E)`` bool, which reports took part (arrived and finite); entities with
+                fewer than ``min_reports`` valid reports are not scored.
         Returns:
             ``(B, R, E)`` bool flags of this step.
         """
         B, R, E, d = reports.shape
         self._ensure(B, R, E, d, reports.device)
         self._drift_cache = None
+        if self.cfg.min_reports > 1:
+            valid = valid & (valid.sum(1, keepdim=True) >= self.cfg.min_reports)
         thr = self.cfg.threshold(d)
         diff = reports - median[:, None]
         res = torch.linalg.vector_norm(diff, dim=-1)  # (B, R, E)
@@ -401,3 +518,67 @@ class ResidualScorer:
         m = env_mask.to(self.llr.device)
         for t in tensors:
             t.masked_fill_(m.reshape(-1, *([1] * (t.ndim - 1))), 0)
+
+
+class FlagBetaEstimator:
+    """beta from the reporters' residual flags (beyond the paper): per env, the number of
+    reporters the :class:`ResidualScorer` currently suspects (Lemma-1 CUSUM or drift alarm),
+    at most ``floor(n_arrived / 2)``.
+
+    The defense that owns it calls ``observe(reports (B, R, E, d), median (B, E, d) | None,
+    valid (B, R, E))`` every step before reading ``beta()``; with ``median=None`` (a defense
+    whose consensus is not the geometric median, e.g. ``mean_su``) the estimator takes the
+    geometric median of the valid reports itself. Unlike the paper's reward estimate it needs
+    no calibration run and answers *who*, not only how many: ``suspects() (B, R)``.
+    ``reset(env_mask)`` at episode starts clears the evidence.
+    """
+
+    source = "flags"
+
+    def __init__(self, cfg: ResidualConfig | None = None, **residual) -> None:
+        if cfg is not None and residual:
+            raise ValueError("FlagBetaEstimator: give a ResidualConfig or its fields, not both")
+        check_config_kwargs(ResidualConfig, residual, "FlagBetaEstimator")
+        self.cfg = cfg or ResidualConfig(**residual)
+        self.scorer = ResidualScorer(self.cfg)
+        self._beta: Tensor | None = None
+        self._suspects: Tensor | None = None
+
+    def observe(self, reports: Tensor, median: Tensor | None, valid: Tensor) -> None:
+        if median is None:
+            from .geomedian import geometric_median
+
+            v = valid.transpose(1, 2)  # (B, E, R)
+            usable = v.any(-1)
+            v = v | ~usable[..., None]
+            median = geometric_median(reports.transpose(1, 2), mask=None if bool(v.all()) else v)
+        else:
+            usable = valid.any(1)
+        self.scorer.update(reports, median, valid & usable[:, None, :])
+        arrived = valid.any(-1)  # (B, R)
+        sus = self.scorer.exclusion(arrived)  # suspects, most suspicious first, fewer than half
+        self._suspects = sus
+        cap = torch.div(arrived.sum(-1), 2, rounding_mode="floor")
+        self._beta = torch.minimum(sus.sum(-1), cap).to(torch.float32)
+
+    def beta(self) -> Tensor | float:
+        """``(B,)`` suspects per env (0.0 before the first ``observe``)."""
+        return 0.0 if self._beta is None else self._beta
+
+    def suspects(self) -> Tensor:
+        """``(B, R)`` bool: the reporters counted in beta."""
+        if self._suspects is None:
+            raise RuntimeError("FlagBetaEstimator.suspects: no step observed yet")
+        return self._suspects.clone()
+
+    def reset(self, env_mask: Tensor | None = None) -> None:
+        self.scorer.reset(env_mask)
+        if self._beta is None:
+            return
+        if env_mask is None:
+            self._beta.zero_()
+            self._suspects.zero_()
+        else:
+            m = env_mask.to(self._beta.device)
+            self._beta.masked_fill_(m, 0.0)
+            self._suspects.masked_fill_(m[:, None], False)
