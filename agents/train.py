@@ -16,8 +16,10 @@ setting and one seed.  The run folder (``<out_dir>/<run_name>/``) holds:
 of the B envs), ``env_steps`` (agent-team steps so far), ``reward`` (mean over
 the B episodes of the team's mean per-agent return, mpe2 reward conventions),
 ``reward_std`` (std over the B episodes), ``collisions`` (mean per agent per
-episode), ``wall_s``, then the latest learner losses (``loss/...``) and, with
-the resilient learner, ``consensus/beta``.
+episode), ``wall_s``, then the latest learner losses (``loss/...``) and, with a
+state-update defense, ``consensus/beta`` (mean beta over the batch's steps); with a
+defense that names suspects (``geomed_su_excl``, ``beta="flags"``), ``detect/tpr`` and
+``detect/fpr`` (fraction of liars / honest reporters suspected at the last step).
 
 The team whose reward is reported is every agent for cooperative navigation
 and the predators (``adversary_*``) for predator-prey.
@@ -80,6 +82,10 @@ class TrainConfig:
     """Overrides of the learner's hyper-parameters (see each learner's Config)."""
     sensor_noise: float = 0.0
     """Std of the agents' perception noise (world units)."""
+    sensing_radius: float | None = None
+    """Partial sensing: an agent perceives entities only within this distance (world units); None = everywhere."""
+    sensing_dropout: float = 0.0
+    """Partial sensing: probability that an agent misses an entity at a step, in [0, 1)."""
     device: str = "cpu"
     """Torch device for env and networks."""
     out_dir: str = "runs"
@@ -117,6 +123,10 @@ class TrainConfig:
             raise ValueError("TrainConfig.malicious > 0 needs an attack (e.g. attack='bias')")
         if not (self.sensor_noise >= 0 and math.isfinite(self.sensor_noise)):
             raise ValueError(f"TrainConfig.sensor_noise must be a finite number >= 0, got {self.sensor_noise}")
+        try:
+            self.sensing()
+        except ValueError as exc:
+            raise ValueError(f"TrainConfig.sensing_radius / sensing_dropout: {exc}") from None
         for name in ("algo_params", "attack_params", "defense_params", "scenario_params"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"TrainConfig.{name} must be a dict, got {type(getattr(self, name)).__name__}")
@@ -129,6 +139,14 @@ class TrainConfig:
 
         if self.defense != "none" and self.defense not in DEFENSES:
             raise ValueError(f"TrainConfig.defense must be 'none' or one of {sorted(DEFENSES)}, got {self.defense!r}")
+
+    def sensing(self):
+        """The run's :class:`sim.comm.SensingConfig`, or None with full sensing."""
+        if self.sensing_radius is None and self.sensing_dropout == 0:
+            return None
+        from sim.comm import SensingConfig
+
+        return SensingConfig(radius=self.sensing_radius, dropout=self.sensing_dropout)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
@@ -172,6 +190,10 @@ def _check_scenario_params(cfg: "TrainConfig") -> None:
 
 RESILIENT_DEFAULT_DEFENSE = "geomed_su"
 """The paper's defense (geometric median + state update); used by ``algo=resilient`` unless set."""
+RESILIENT_DEFAULT_BETA = "flags"
+"""The resilient learner's beta estimate unless ``defense_params`` sets ``beta``: the reporters'
+residual flags (:class:`agents.consensus.FlagBetaEstimator`). ``beta="reward"`` is the paper's
+reward-based estimate (calibrated from a clean run, see :mod:`agents.calibration`)."""
 
 
 # --- building the pieces ------------------------------------------------------------------------
@@ -192,17 +214,40 @@ def build_attack(cfg: TrainConfig, team_size: int):
     return AttackConfig(model=model, fraction=frac)
 
 
-def build_defense(cfg: TrainConfig, team_size: int):
-    """``(fusion, beta_estimator)`` for ``cfg.defense``; fusion None = the env's default mean fusion."""
+#: defenses that score reporters' residuals and so need the sensor noise (``ResidualConfig.sensor_noise``)
+_RESIDUAL_DEFENSES = ("geomed_su_excl",)
+
+
+def defense_params(cfg: TrainConfig) -> dict[str, Any]:
+    """``cfg.defense_params`` completed with what the run knows: the sensor noise for residual
+    scoring (``geomed_su_excl``, ``beta="flags"``) unless given, and the resilient learner's
+    default beta estimate (``"flags"``) for its state-update defenses."""
+    params = dict(cfg.defense_params)
+    if cfg.algo == "resilient" and cfg.defense in ("geomed_su", "mean_su") and "beta" not in params:
+        params["beta"] = RESILIENT_DEFAULT_BETA
+    if (cfg.defense in _RESIDUAL_DEFENSES or params.get("beta") == "flags") and "sensor_noise" not in params:
+        params["sensor_noise"] = cfg.sensor_noise
+    return params
+
+
+def build_defense(cfg: TrainConfig, team_size: int, *, run: Path | None = None):
+    """``(fusion, reward_beta_estimator | None)`` for ``cfg.defense``; fusion None = the env's default
+    mean fusion. ``run``: the run folder a reward-beta calibration is stored in."""
     if cfg.defense == "none":
         return None, None
-    if cfg.algo == "resilient":
+    params = defense_params(cfg)
+    if params.get("beta") == "reward":
         from agents.learners.resilient import make_resilient_defense
 
-        return make_resilient_defense(cfg.defense, cfg.defense_params, cfg.n_envs, team_size, cfg.device)
+        if cfg.algo != "resilient":
+            raise ValueError("TrainConfig.defense_params: beta='reward' needs algo='resilient' (it feeds the rewards)")
+        return make_resilient_defense(cfg, params, team_size, run=run)
     from agents.consensus import make_defense
 
-    return make_defense(cfg.defense, **cfg.defense_params), None
+    try:
+        return make_defense(cfg.defense, **params), None
+    except ValueError as exc:
+        raise ValueError(f"TrainConfig.defense_params: {exc}") from None
 
 
 def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | None = None, fusion=None, attack=None):
@@ -217,6 +262,7 @@ def build_env(cfg: TrainConfig, generator: torch.Generator, *, n_envs: int | Non
         attack=attack,
         fusion=fusion,
         sensor_noise=cfg.sensor_noise,
+        sensing=cfg.sensing(),
         generator=generator,
         device=cfg.device,
         **_scenario_kwargs(cfg),  # cfg.agents: coop-nav's n_agents, predator-prey's num_adversaries
@@ -250,7 +296,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
 
     env_gen = torch.Generator().manual_seed(cfg.seed)
     learn_gen = torch.Generator().manual_seed(cfg.seed + 1_000_003)
-    defense, estimator = build_defense(cfg, team_size(cfg))
+    defense, estimator = build_defense(cfg, team_size(cfg), run=run)
     if env is None:
         env, team = build_env(cfg, env_gen, fusion=defense, attack=build_attack(cfg, team_size(cfg)))
     else:
@@ -276,6 +322,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     next_ckpt = cfg.checkpoint_every or None
     progress = _progress(cfg.progress)
     meta = _ckpt_meta(cfg, env, learner)
+    probe = DefenseProbe(defense, team)
     try:
         with progress:
             task = progress.add_task(f"{cfg.algo} {cfg.scenario} N={N}", total=n_batches * B, reward=float("nan"), sps=0.0)
@@ -293,13 +340,15 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     col = info["collisions"].float() if "collisions" in info else torch.zeros_like(reward)
                     ep_col += col
                     if after_step is not None:
-                        after_step(reward[:, team], col[:, team])
+                        after_step(reward[:, team], penalties(info, reward)[:, team])
+                    probe.step()
                     obs = next_obs
                     env_steps += B
                     if bool(done.all()):
                         break
                 ep_logs = learner.end_episode(ep_ret[:, team], {"episode_penalties": ep_col[:, team], **info})
                 logs.update(ep_logs)
+                logs.update(probe.end_episode(info["malicious"]))
                 obs = env.reset()
                 episodes_done = (k + 1) * B
                 team_ret = ep_ret[:, team].mean(-1)  # (B,)
@@ -311,7 +360,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     "reward_std": float(team_ret.std()) if B > 1 else 0.0,
                     "collisions": float(ep_col[:, team].mean()),
                     "wall_s": round(wall, 3),
-                    **{key: logs.get(key, float("nan")) for key in _log_keys(learner)},
+                    **{key: logs.get(key, float("nan")) for key in _log_keys(learner) + probe.keys},
                 }
                 rows.append(row)
                 if k % cfg.log_every == 0 or k == n_batches - 1:
@@ -357,10 +406,61 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def _log_keys(learner) -> list[str]:
-    keys = {"a2c": ["loss/policy", "loss/value", "loss/entropy"]}.get(learner.algo, ["loss/critic", "loss/actor", "q/mean"])
-    if learner.algo == "resilient":
-        keys = keys + ["consensus/beta"]
-    return keys
+    return {"a2c": ["loss/policy", "loss/value", "loss/entropy"]}.get(learner.algo, ["loss/critic", "loss/actor", "q/mean"])
+
+
+def penalties(info: dict, reward: Tensor) -> Tensor:
+    """``(B, N)`` this step's penalties for the paper's ``rho = r_avg - pen_avg``: the scenario's
+    ``info["penalties"]`` (collisions among team-mates; never captures), zeros if it has none."""
+    pen = info.get("penalties")
+    return pen.to(reward.dtype) if pen is not None else torch.zeros_like(reward)
+
+
+class DefenseProbe:
+    """What a defense says about the liars, per batch of episodes: the mean of its beta over the
+    steps (``consensus/beta``, state-update defenses) and, at each episode's last step, the
+    fraction of liars and of honest reporters it suspects (``detect/tpr``, ``detect/fpr``; NaN
+    where there are none). ``team (T,)``: the reporters' agent indices."""
+
+    def __init__(self, defense, team: Tensor) -> None:
+        self.defense = defense
+        self.team = team
+        self._beta_fn = getattr(defense, "current_beta", None)
+        sus = getattr(defense, "suspects", None)
+        est = getattr(defense, "estimator", None)
+        self._suspects_fn = sus if sus is not None and (est is None or hasattr(est, "suspects")) else None
+        self.keys = ([] if self._beta_fn is None else ["consensus/beta"]) + \
+                    ([] if self._suspects_fn is None else ["detect/tpr", "detect/fpr"])
+        self._beta_sum = 0.0
+        self._beta_n = 0
+
+    def step(self) -> None:
+        if self._beta_fn is None:
+            return
+        b = self._beta_fn()
+        self._beta_sum += float(b.float().mean()) if isinstance(b, Tensor) else float(b)
+        self._beta_n += 1
+
+    def end_episode(self, malicious: Tensor) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if self._beta_n:
+            out["consensus/beta"] = self._beta_sum / self._beta_n
+            self._beta_sum, self._beta_n = 0.0, 0
+        if self._suspects_fn is not None:
+            try:
+                sus = self._suspects_fn()
+            except RuntimeError:  # the fusion never ran (no communication in this env)
+                return out
+            out.update(detection(sus, malicious[:, self.team.to(malicious.device)]))
+        return out
+
+
+def detection(suspects: Tensor, liars: Tensor) -> dict[str, float]:
+    """``suspects``, ``liars`` ``(B, R)`` bool -> ``{"detect/tpr", "detect/fpr"}`` (NaN without liars / honest)."""
+    liars = liars.to(suspects.device)
+    n_l, n_h = int(liars.sum()), int((~liars).sum())
+    return {"detect/tpr": float((suspects & liars).sum()) / n_l if n_l else float("nan"),
+            "detect/fpr": float((suspects & ~liars).sum()) / n_h if n_h else float("nan")}
 
 
 def _ckpt_meta(cfg: TrainConfig, env, learner) -> dict[str, Any]:
@@ -456,16 +556,23 @@ def load_run_config(run: str | Path) -> TrainConfig:
     return TrainConfig.from_dict(json.loads(path.read_text())["train"])
 
 
+EVAL_SEED = 12345
+"""Seed of the evaluation episodes: every run evaluated with it plays the same episode starts."""
+
+
 @torch.no_grad()
-def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpoint: str | Path | None = None,
-             overrides: dict[str, Any] | None = None, n_envs: int | None = None) -> dict[str, Any]:
+def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, checkpoint: str | Path | None = None,
+             overrides: dict[str, Any] | None = None, n_envs: int | None = None, random: bool = True) -> dict[str, Any]:
     """Greedy evaluation of a run's final policy (or ``checkpoint``) beside a random policy.
 
     ``overrides`` changes the run's setting (e.g. ``{"attack": "bias", "malicious": 2}``
     or ``{"defense": "geomed_su"}``) to test the policy elsewhere.  Returns the
     team's mean per-agent episode return ``reward`` (± ``reward_std`` over
-    episodes), ``collisions`` per agent per episode, and the same for a uniform
-    random policy on identical episodes (``random_reward``).
+    episodes), ``collisions`` per agent per episode, ``beta`` (mean over steps, state-update
+    defenses), ``tpr`` / ``fpr`` (defenses that name suspects: fraction of liars / honest
+    reporters suspected at each episode's last step, NaN where there are none), and with
+    ``random`` the same for a uniform random policy on identical episodes (``random_reward``).
+    The episode starts depend only on ``seed``, so runs evaluated with the same seed share them.
     """
     from agents.checkpoint import load_policy
     from agents.policies import RandomPolicy
@@ -475,11 +582,15 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
         cfg = TrainConfig.from_dict({**cfg.to_dict(), **overrides})
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    stored = Path(run) / "beta_calibration.json"
+    if cfg.defense_params.get("beta") == "reward" and stored.is_file() and "calibration" in cfg.defense_params:
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "defense_params": {**cfg.defense_params, "calibration": str(stored)}})
     policy = load_policy(checkpoint or (Path(run) / "checkpoints" / "policy.pt"), device=cfg.device)
     B = n_envs or min(episodes, 64)
     out: dict[str, Any] = {"run": str(run), "episodes": 0}
-    makers = {"policy": lambda: policy.act,
-              "random": lambda: RandomPolicy(policy.n_agents, generator=torch.Generator().manual_seed(seed)).act}
+    makers = {"policy": lambda: policy.act}
+    if random:
+        makers["random"] = lambda: RandomPolicy(policy.n_agents, generator=torch.Generator().manual_seed(seed)).act
     for name, make in makers.items():
         defense, estimator = build_defense(replace_n_envs(cfg, B), team_size(cfg))
         env, team = build_env(cfg, torch.Generator().manual_seed(seed), n_envs=B, fusion=defense,
@@ -488,7 +599,8 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
             raise ValueError(f"policy is for {policy.n_agents} agents / obs_dim {policy.obs_dim}; "
                              f"the env has {env.n_agents} / {env.obs_dim}")
         act = make()
-        rets, cols = [], []
+        probe = DefenseProbe(defense, team)
+        rets, cols, betas, tprs, fprs = [], [], [], [], []
         n_batches = math.ceil(episodes / B)
         obs = env.reset(seed=seed)
         for _ in range(n_batches):
@@ -500,9 +612,14 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
                 col = info.get("collisions", torch.zeros_like(reward)).float()
                 ep_col += col
                 if estimator is not None:
-                    estimator.update(reward[:, team], col[:, team])
+                    estimator.update(reward[:, team], penalties(info, reward)[:, team])
+                probe.step()
                 if bool(done.all()):
                     break
+            logs = probe.end_episode(info["malicious"])
+            betas.append(logs.get("consensus/beta", float("nan")))
+            tprs.append(logs.get("detect/tpr", float("nan")))
+            fprs.append(logs.get("detect/fpr", float("nan")))
             rets.append(ep_ret[:, team].mean(-1))
             cols.append(ep_col[:, team].mean(-1))
             obs = env.reset()
@@ -512,10 +629,19 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = 12345, checkpo
         out[f"{key}reward"] = float(r.mean())
         out[f"{key}reward_std"] = float(r.std()) if r.numel() > 1 else 0.0
         out[f"{key}collisions"] = float(c.mean())
+        if name == "policy":
+            out["beta"] = _nanmean(betas)
+            out["tpr"] = _nanmean(tprs)
+            out["fpr"] = _nanmean(fprs)
         out["episodes"] = int(r.numel())
     out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents",
-                                                   "scenario_params", "sensor_noise")}
+                                                   "scenario_params", "sensor_noise", "sensing_radius", "sensing_dropout")}
     return out
+
+
+def _nanmean(xs: list[float]) -> float:
+    good = [x for x in xs if x == x]
+    return sum(good) / len(good) if good else float("nan")
 
 
 def replace_n_envs(cfg: TrainConfig, n_envs: int) -> TrainConfig:
