@@ -55,6 +55,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0),
         max_cycles: int = typer.Option(25, help="episode length"),
         sensor_noise: float = typer.Option(0.0, help="perception noise std (world units)"),
+        sensing_radius: float = typer.Option(None, help="partial sensing: perceive entities within this distance only"),
+        sensing_dropout: float = typer.Option(0.0, help="partial sensing: probability of missing an entity per step"),
         hp: list[str] = typer.Option(None, "--hp", help="learner hyper-parameter KEY=VALUE (repeatable)"),
         attack_param: list[str] = typer.Option(None, "--attack-param", help="attack model field KEY=VALUE, e.g. mu=500"),
         defense_param: list[str] = typer.Option(None, "--defense-param", help="make_defense option KEY=VALUE"),
@@ -78,6 +80,7 @@ def register(app: typer.Typer) -> None:
             cfg = TrainConfig(
                 scenario=scenario, algo=algo, defense=defense, attack=attack, malicious=malicious, agents=agents,
                 episodes=episodes, n_envs=n_envs, seed=seed, max_cycles=max_cycles, sensor_noise=sensor_noise,
+                sensing_radius=sensing_radius, sensing_dropout=sensing_dropout,
                 algo_params=_kv(hp, "--hp"), attack_params=_kv(attack_param, "--attack-param"),
                 defense_params=_kv(defense_param, "--defense-param"), scenario_params=_kv(scenario_param, "--scenario-param"),
                 out_dir=str(out), run_name=name,
@@ -130,9 +133,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command("experiment")
     def experiment_cmd(
-        name: str = typer.Argument(..., help="fig4a | fig4b | fig5 | fig6 | fig7 | fig7_in_arena | list"),
+        name: str = typer.Argument(..., help="an experiment name (see `swarmguard experiment list`) or list"),
         quick: bool = typer.Option(False, help="CI size (few episodes, 2 seeds)"),
-        seeds: int = typer.Option(None, help="seeds per setting (default 3, quick 2)"),
+        seeds: int = typer.Option(None, help="seeds per setting (default 5, quick 2)"),
         episodes: int = typer.Option(None, help="override the episodes per run"),
         workers: int = typer.Option(None, help="parallel processes (default: CPU count)"),
         backend: str = typer.Option("local", help="local | ray"),
@@ -140,20 +143,40 @@ def register(app: typer.Typer) -> None:
         only: list[str] = typer.Option(None, "--only", help="run only settings whose label contains this (repeatable)"),
         scenario_param: list[str] = typer.Option(
             None, "--scenario-param",
-            help="scenario argument KEY=VALUE for every run, e.g. local_reward=designated (use another --out)"),
+            help="scenario argument KEY=VALUE for every run, e.g. local_reward=collisions (use another --out)"),
+        results: Path = typer.Option(None, "--results", help="also write RESULTS/<name>.json (the committed results file)"),
+        eval_episodes: int = typer.Option(None, "--eval-episodes", help="greedy evaluation episodes per run (default 256)"),
     ) -> None:
-        """Run one of the paper's experiments; writes curves.png, table.md, results.json."""
+        """Run a named experiment: train what is missing, evaluate, write results.json, table.md, curves.png."""
         from agents.experiments import list_experiments, run_experiment
 
         if name == "list":
             for n, title, k in list_experiments():
-                typer.echo(f"{n:6s} {k:2d} settings  {title}")
+                typer.echo(f"{n:14s} {k:2d} settings  {title}")
             return
         try:
             extra = {"scenario_params": _kv(scenario_param, "--scenario-param")} if scenario_param else None
             folder = run_experiment(name, quick=quick, seeds=seeds, episodes=episodes, workers=workers,
-                                    backend=backend, out_dir=out, only=tuple(only) if only else None, extra=extra)
+                                    backend=backend, out_dir=out, only=tuple(only) if only else None, extra=extra,
+                                    results_dir=results, eval_episodes=eval_episodes)
         except (ValueError, RuntimeError) as exc:
             _fail(str(exc))
         typer.echo(str(folder))
         typer.echo((folder / "table.md").read_text())
+
+    @app.command("report")
+    def report_cmd(
+        results: Path = typer.Option(Path("docs/results"), "--results", help="folder of the results files"),
+        figures: Path = typer.Option(Path("docs/learning"), "--figures", help="where the curves go"),
+    ) -> None:
+        """Regenerate every table, plot and generated doc block from the results files (no training)."""
+        from agents.report import report_all
+
+        if not results.is_dir():
+            _fail(f"--results {results}: not a folder")
+        try:
+            done = report_all(results, figures)
+        except (ValueError, KeyError) as exc:
+            _fail(f"{type(exc).__name__}: {exc}")
+        for doc, names in done.items():
+            typer.echo(f"{doc}: {', '.join(names) if names else 'no generated blocks'}")

@@ -1,28 +1,34 @@
-"""The paper's experiments (Figs 4a, 4b, 5, 6, 7) as named grids of training runs.
+"""Named experiments: grids of training runs, their greedy evaluation, and a results file.
 
-``run_experiment(name, quick=False, seeds=None, workers=None, backend="local")``
-trains every (setting, seed) of the experiment — in parallel processes on this
-machine by default, or as Ray tasks with ``backend="ray"`` (optional extra
-``swarmguard[ray]``; ``RAY_ADDRESS`` selects a cluster) — then writes into
-``<out_dir>/<name>[-quick]/``:
+``run_experiment(name, quick=False, seeds=None, workers=None, backend="local", out_dir=..., results_dir=None)``
+trains every (setting, seed) of the experiment that is not already trained — in parallel
+processes on this machine by default, or as Ray tasks with ``backend="ray"`` (optional extra
+``swarmguard[ray]``; ``RAY_ADDRESS`` selects a cluster) —, evaluates each final policy
+greedily on the fixed evaluation episodes (:data:`EVAL_EPISODES` episodes of seed
+:data:`agents.train.EVAL_SEED`, the same starts for every line), measures the scripted
+references on the same episodes, and writes ``<out_dir>/<name>[-quick]/results.json``
+(and ``<results_dir>/<name>.json``: the small committed file every table and plot is made
+from, see :mod:`agents.report`), plus ``table.md`` and ``curves.png`` beside it.
 
-- ``runs/``        one run folder per (setting, seed) (see :mod:`agents.train`);
-- ``curves.png``   learning curves, mean ± std over seeds, one line per setting;
-- ``table.md``     our numbers beside the paper's;
-- ``results.json`` the same numbers, machine-readable.
+Runs live in ``<out_dir>/runs/<run name>``, named by their config (a readable prefix and a
+hash of every field that changes what a run computes), so experiments that share a line (the
+clean N=5 run is in most of them) share its runs. A finished run is reused only when its
+recorded config equals the planned one; one written by another config is kept as
+``<run>.stale-<time>`` and trained again. Interrupting keeps every finished run; running the
+command again trains only what is missing.
 
-Reward figures are the team's mean per-agent episode return (mpe2 reward
-conventions, see ``docs/learning.md``); "mean" is the average over all training
-episodes (what the paper quotes), "final" the average over the last 10 %.
-
-Sizes: the full size is the paper's (5000 episodes, 3 seeds); ``quick`` trains
-few episodes with 2 seeds so the whole grid runs in CI (its numbers are a
-smoke test, not results).
+Every experiment here is beyond the paper's literal setup in one respect: the reward is the
+*designated* local reward (``local_reward="designated"``, agent i also pays its distance to
+landmark i), with which the learners navigate (with mpe2's reward they stall at the hover
+level for N >= 5, so a defense would protect policies that use nothing they perceive). Each
+cooperative-navigation run is also scored on mpe2's reward (``eval_mpe2``). Perception noise
+is :data:`SENSOR_NOISE` everywhere.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -31,26 +37,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.train import TrainConfig
+from agents.train import EVAL_SEED, TrainConfig
 
 BIAS = {"mu": 500.0, "sigma": 1000.0}
 SENSOR_NOISE = 0.05
-"""Perception noise std (world units, 2.5 % of the arena's width) in every figure: each agent
-perceives every entity with N(0, 0.05^2) noise per coordinate and reports what it perceives.
-Without noise the geometric median of the honest reports *is* the truth and the defense's
-job is trivial; with it, the state update's blend of own perception and consensus matters."""
+"""Perception noise std (world units, 2.5 % of the arena's width) in every experiment: each agent
+perceives every entity it senses with N(0, 0.05^2) noise per coordinate and reports what it
+perceives. Without noise the geometric median of the honest reports *is* the truth."""
+DESIGNATED = {"local_reward": "designated"}
+REPLACEMENT_NORMAL = {"distribution": "normal", **BIAS}
+"""Fig 7's replacement: the paper's caption gives N(500, 1000) for the corrupted data."""
+EVAL_EPISODES = 256
+"""Greedy evaluation episodes per run (one batch, seed :data:`agents.train.EVAL_SEED`)."""
+CURVE_POINTS = 60
+"""Points per stored learning curve (results files stay small)."""
 
 
 @dataclass(frozen=True)
 class Setting:
-    """One line of a figure: a label, the TrainConfig fields that define it, the paper's number."""
+    """One line of an experiment: a label, the TrainConfig fields that define it, its references."""
 
     label: str
     overrides: dict
     paper: float | None = None
     """The paper's average reward for this line (None where the paper gives none)."""
     clean_ref: str | None = None
-    """Label of the attack-free setting this defended line is compared with (the 10 % target)."""
+    """Label of the attack-free line this one is compared with (paired by seed)."""
+    undefended_ref: str | None = None
+    """Label of the undefended line under the same attack (paired by seed)."""
+    group: str = ""
+    """Panel / table block the line belongs to (e.g. "radius 0.5")."""
+    kind: str = ""
+    """What the line is (``clean``, ``mean``, ``own``, ``geomed_su``, ...): colours and the headline."""
 
 
 @dataclass(frozen=True)
@@ -59,135 +77,268 @@ class Experiment:
     title: str
     base: dict
     settings: tuple[Setting, ...]
-    episodes: int = 5000
-    quick_episodes: int = 128
+    episodes: int = 3000
+    seeds: int = 5
+    quick_episodes: int = 64
     note: str = ""
-    quick_overrides: dict = field(default_factory=dict)
+    paper_figure: str = ""
+    """The paper's figure this reproduces ("" = not in the paper)."""
+
+
+# --- the rows -----------------------------------------------------------------------------------
+ROWS: dict[str, tuple[str, dict]] = {
+    "own": ("own perception only", {"algo": "maddpg", "defense": "own"}),
+    "mean": ("mean (undefended MADDPG)", {"algo": "maddpg"}),
+    "mean_su": ("mean + state update (flag β)", {"algo": "maddpg", "defense": "mean_su", "defense_params": {"beta": "flags"}}),
+    "geomed": ("geometric median, no state update", {"algo": "maddpg", "defense": "geomed"}),
+    "geomed_su": ("geometric median + state update, flag β (resilient)", {"algo": "resilient"}),
+    "geomed_su_reward": ("geometric median + state update, paper's reward β",
+                         {"algo": "resilient", "defense_params": {"beta": "reward", "calibration": "@clean"}}),
+    "coord_median": ("coordinate median", {"algo": "maddpg", "defense": "coord_median"}),
+    "trimmed_mean": ("trimmed mean", {"algo": "maddpg", "defense": "trimmed_mean"}),
+    "krum": ("Krum", {"algo": "maddpg", "defense": "krum"}),
+    "excl": ("residual exclusion (geomed_su_excl)", {"algo": "maddpg", "defense": "geomed_su_excl"}),
+}
+"""The ablation rows: key -> (label, TrainConfig fields). ``"@clean"`` is the clean line's run
+folder of the same seed (the reward β is calibrated from it)."""
+ABLATION = ("own", "mean", "mean_su", "geomed", "geomed_su", "geomed_su_reward", "coord_median", "trimmed_mean",
+            "krum", "excl")
+SWEEP = ("own", "mean", "geomed_su", "excl")
+
+
+def _rows(att: dict, keys, *, clean: str, prefix: str = "", group: str = "", extra: dict | None = None,
+          paper: dict | None = None) -> list[Setting]:
+    """Settings for ``keys`` of :data:`ROWS` under attack fields ``att``."""
+    out = []
+    undefended = f"{prefix}{ROWS['mean'][0]}" if "mean" in keys else None
+    for k in keys:
+        label, ov = ROWS[k]
+        fields = {**(extra or {}), **att, **ov}
+        if "defense_params" in ov and "defense_params" in (extra or {}):
+            fields["defense_params"] = {**extra["defense_params"], **ov["defense_params"]}
+        out.append(Setting(f"{prefix}{label}", fields, (paper or {}).get(k), clean,
+                           None if k == "mean" else undefended, group, k))
+    return out
+
+
+def _clean(label: str = "clean (MADDPG, no liars)", extra: dict | None = None, group: str = "", paper=None) -> Setting:
+    return Setting(label, {**(extra or {}), "algo": "maddpg"}, paper, None, None, group, "clean")
+
+
+def _bias(k: int, params=None) -> dict:
+    return {"attack": "bias", "attack_params": dict(params or BIAS), "malicious": k}
+
+
+def _grid_ablation() -> tuple[Setting, ...]:
+    return (_clean(), *_rows(_bias(2), ABLATION, clean="clean (MADDPG, no liars)"))
+
+
+SENSING_RADII = (0.8, 0.5, 0.3)
+
+
+def _grid_sensing() -> tuple[Setting, ...]:
+    out: list[Setting] = []
+    for r in SENSING_RADII:
+        g = f"radius {r:g}"
+        ex = {"sensing_radius": r}
+        clean = f"r={r:g}: clean (MADDPG, no liars)"
+        out.append(_clean(clean, ex, g))
+        keys = ABLATION if r == 0.5 else SWEEP
+        out += _rows(_bias(2), keys, clean=clean, prefix=f"r={r:g}: ", group=g, extra=ex)
+    return tuple(out)
+
+
+ATTACKS = {
+    "colluding": ("colluding, shift 0.3 (shared direction)", {"attack": "colluding", "attack_params": {"magnitude": 0.3}}),
+    "stealthy": ("ALIE (z_max)", {"attack": "stealthy", "attack_params": {}}),
+    "on_off": ("on-off bias N(500,1000), 5 on / 5 off",
+               {"attack": "on_off", "attack_params": {"inner": {"model": "bias", **BIAS}, "on_steps": 5, "off_steps": 5}}),
+    "self_position": ("self-position lie, offset (0.3, 0.3)",
+                      {"attack": "self_position", "attack_params": {"offset": (0.3, 0.3)}}),
+}
+
+
+def _grid_attacks() -> tuple[Setting, ...]:
+    out: list[Setting] = [_clean()]
+    for key, (name, att) in ATTACKS.items():
+        keys = ("mean", "geomed_su", "excl") if key in ("stealthy", "self_position") else ("mean", "geomed_su")
+        out += _rows({**att, "malicious": 2}, keys, clean="clean (MADDPG, no liars)", prefix=f"{name}: ", group=name)
+    return tuple(out)
+
+
+FIG7_LIARS = (2, 3)
+"""40 and 60 % of N=5 (20 % was cut for time)."""
+
+
+def _grid_fig7() -> tuple[Setting, ...]:
+    paper_base = {1: -72, 2: -85, 3: -59}
+    out: list[Setting] = [_clean(paper=-17)]
+    for k in FIG7_LIARS:
+        att = {"attack": "replacement", "attack_params": REPLACEMENT_NORMAL, "malicious": k}
+        keys = ("mean", "geomed_su") + (("own", "excl") if k == 3 else ())
+        out += _rows(att, keys, clean="clean (MADDPG, no liars)", prefix=f"{20 * k}% liars: ", group=f"{20 * k}% liars",
+                     paper={"mean": paper_base[k], "geomed_su": -17 if k < 3 else None})
+    return tuple(out)
+
+
+FIG6_LEVELS = ((0.0, 1.0), (500.0, 1000.0))
+"""The paper's end points (its middle levels are not named; N(10,10) and N(100,100) were cut for time)."""
+
+
+def _grid_fig6() -> tuple[Setting, ...]:
+    paper_base = {(0.0, 1.0): -81, (500.0, 1000.0): -159}
+    out: list[Setting] = [_clean(paper=-15)]
+    for mu, sigma in FIG6_LEVELS:
+        out += _rows(_bias(2, {"mu": mu, "sigma": sigma}), ("mean", "geomed_su"), clean="clean (MADDPG, no liars)",
+                     prefix=f"bias N({mu:g},{sigma:g}): ", group=f"N({mu:g},{sigma:g})",
+                     paper={"mean": paper_base[(mu, sigma)], "geomed_su": -15})
+    return tuple(out)
+
+
+FIG5_N = (3, 5, 9)
+FIG5_EPISODES = {3: 3000, 5: 3000, 9: 5000}
 
 
 def _grid_fig5() -> tuple[Setting, ...]:
     paper_res = {3: -6, 5: -21, 7: -33, 9: -64}
     paper_base = {3: -41, 5: -62, 7: -93, 9: -122}
-    out = []
-    for n in (3, 5, 7, 9):
+    out: list[Setting] = []
+    for n in FIG5_N:
         k = max(1, round(0.4 * n))
-        att = {"agents": n, "attack": "bias", "attack_params": BIAS, "malicious": k}
-        out.append(Setting(f"N={n} clean", {"agents": n, "algo": "maddpg"}))
-        out.append(Setting(f"N={n} MADDPG, {k} liars", {**att, "algo": "maddpg"}, paper_base[n]))
-        out.append(Setting(f"N={n} resilient, {k} liars", {**att, "algo": "resilient"}, paper_res[n], f"N={n} clean"))
+        ex = {"agents": n, "episodes": FIG5_EPISODES[n]}
+        clean = f"N={n}: clean (MADDPG, no liars)"
+        out.append(_clean(clean, ex, f"N={n}"))
+        out += _rows(_bias(k), ("mean", "geomed_su"), clean=clean, prefix=f"N={n}, {k} liars: ", group=f"N={n}",
+                     extra=ex, paper={"mean": paper_base[n], "geomed_su": paper_res[n]})
     return tuple(out)
 
 
-FIG6_LEVELS = ((0.0, 1.0), (10.0, 10.0), (100.0, 100.0), (500.0, 1000.0))
+def _grid_fig4a() -> tuple[Setting, ...]:
+    ex = {"agents": 9, "episodes": 5000}
+    return (_clean(extra=ex), *_rows(_bias(3), ("mean", "geomed_su"), clean="clean (MADDPG, no liars)", extra=ex,
+                                     paper={"mean": -121, "geomed_su": -48}))
 
 
-def _grid_fig6() -> tuple[Setting, ...]:
-    paper_base = (-81, -93, -102, -159)
-    out = [Setting("clean", {"algo": "maddpg"}, -15)]
-    for (mu, sigma), pb in zip(FIG6_LEVELS, paper_base):
-        att = {"attack": "bias", "attack_params": {"mu": mu, "sigma": sigma}, "malicious": 2}
-        out.append(Setting(f"MADDPG, bias N({mu:g},{sigma:g})", {**att, "algo": "maddpg"}, pb))
-        out.append(Setting(f"resilient, bias N({mu:g},{sigma:g})", {**att, "algo": "resilient"}, -15, "clean"))
+def _grid_fig4b() -> tuple[Setting, ...]:
+    att = _bias(1)
+    clean = "clean (MADDPG, no liars)"
+    out = [_clean(),
+           Setting("A2C, undefended", {**att, "algo": "a2c"}, -2, clean, "mean (undefended MADDPG)", "", "a2c"),
+           Setting("DDPG, undefended", {**att, "algo": "ddpg"}, 1, clean, "mean (undefended MADDPG)", "", "ddpg")]
+    out += _rows(att, ("mean", "own", "geomed_su", "excl"), clean=clean, paper={"mean": 3, "geomed_su": 11})
     return tuple(out)
 
 
-REPLACEMENT_NORMAL = {"distribution": "normal", **BIAS}
-"""Fig 7's replacement: the paper's caption gives N(500, 1000) for the corrupted data, so
-liars report positions drawn from it in place of the truth (``ReplacementAttack``)."""
+GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig5", "fig4b", "fig6")
+"""The order the full grid was run in (priority first); fig4a was not run."""
 
 
-def _grid_fig7(params: dict | None) -> tuple[Setting, ...]:
-    """Fig 7's grid; ``params`` = the replacement's attack_params (None: sim's default, no paper numbers)."""
-    paper_base = {1: -72, 2: -85, 3: -59}
-    paper = params is not None
-    out = [Setting("clean", {"algo": "maddpg"}, -17 if paper else None)]
-    for k in (1, 2, 3):
-        att = {"attack": "replacement", "malicious": k, **({"attack_params": params} if params else {})}
-        pct = 20 * k
-        out.append(Setting(f"MADDPG, {pct}% liars", {**att, "algo": "maddpg"}, paper_base[k] if paper else None))
-        out.append(Setting(f"resilient, {pct}% liars", {**att, "algo": "resilient"}, -17 if paper and k < 3 else None,
-                           "clean" if k < 3 else None))
-    return tuple(out)
-
-
-def _grid_fig4(paper: dict[str, float | None], liars: int) -> tuple[Setting, ...]:
-    att = {"attack": "bias", "attack_params": BIAS, "malicious": liars}
-    return (
-        Setting("A2C under attack", {**att, "algo": "a2c"}, paper["a2c"]),
-        Setting("DDPG under attack", {**att, "algo": "ddpg"}, paper["ddpg"]),
-        Setting("MADDPG under attack", {**att, "algo": "maddpg"}, paper["maddpg"]),
-        Setting("resilient under attack", {**att, "algo": "resilient"}, paper["resilient"], "no attack (MADDPG)"),
-        Setting("no attack (MADDPG)", {"algo": "maddpg"}, None),
-    )
-
+_COOP = {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE, "scenario_params": DESIGNATED}
 
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in (
+        Experiment("ablation", "Ablation: cooperative navigation, N=5, 2 liars, bias N(500,1000), full sensing",
+                   _COOP, _grid_ablation(),
+                   note="Every member perceives every entity (noise 0.05): the setting of Figs 5-7 at N=5. "
+                        "All lines are MADDPG; they differ only in how a member fuses the reports."),
+        Experiment("sensing", "Partial sensing: cooperative navigation, N=5, 2 liars, bias N(500,1000), sensing radius 0.8 / 0.5 / 0.3",
+                   _COOP, _grid_sensing(),
+                   note="An agent perceives only entities within the radius (itself always) and reports only those; "
+                        "entities nobody perceives show at relative position 0. The full-sensing lines are the "
+                        "ablation experiment's."),
+        Experiment("attacks", "Attacks beyond the paper: cooperative navigation, N=5, 2 liars, full sensing",
+                   _COOP, _grid_attacks(),
+                   note="Colluding liars share one shift per env and step; ALIE reports the honest mean + z_max "
+                        "honest stds; on-off alternates the paper's bias with honest reports; the self-position "
+                        "liar shifts only its own reported position. Detection: fraction of liars (TPR) and of "
+                        "honest reporters (FPR) the defense suspects at each evaluation episode's last step."),
+        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement N(500,1000), 40 / 60 % liars",
+                   _COOP, _grid_fig7(), paper_figure="7",
+                   note="Liars report positions drawn from N(500, 1000) per coordinate instead of the truth. "
+                        "At 60 % the liars are a majority: no median-based defense can hold. The 20 % level was cut."),
+        Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias N(0,1) and N(500,1000)",
+                   _COOP, _grid_fig6(), paper_figure="6",
+                   note="The paper's two named end points; middle levels were cut for time."),
+        Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
+                   _COOP, _grid_fig5(), paper_figure="5",
+                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 3000."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
-                   {"scenario": "cooperative_navigation", "agents": 9, "sensor_noise": SENSOR_NOISE},
-                   _grid_fig4({"a2c": -74, "ddpg": -100, "maddpg": -121, "resilient": -48}, 3)),
+                   {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
+                   note="Not run in this round (cut for time: 15 runs at N=9); fig5's N=9 line (4 liars) brackets it, "
+                        "and fig4b has the A2C/DDPG baselines."),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
-                   {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE},
-                   _grid_fig4({"a2c": -2, "ddpg": 1, "maddpg": 3, "resilient": 11}, 1),
-                   note="Reward = the predators' mean per-agent return; the prey learns with the same algorithm."),
-        Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 7, 9, 40 % liars, bias N(500,1000)",
-                   {"scenario": "cooperative_navigation", "sensor_noise": SENSOR_NOISE}, _grid_fig5(),
-                   note="40 % of N rounded: 1, 2, 3, 4 liars. Baseline = MADDPG."),
-        Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias from N(0,1) to N(500,1000)",
-                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE}, _grid_fig6(),
-                   note="The paper names only the end points; the middle levels N(10,10), N(100,100) are ours. "
-                        "Paper numbers for the baseline are listed in order of increasing bias."),
-        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement attack N(500,1000), 20/40/60 % liars",
-                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE},
-                   _grid_fig7(REPLACEMENT_NORMAL),
-                   note="Replacement as the paper's caption gives it: liars report positions drawn from N(500, 1000) "
-                        "per coordinate instead of the truth. At 60 % the liars are a majority: no median-based "
-                        "defense is expected to hold."),
-        Experiment("fig7_in_arena", "Not in the paper: Fig 7's grid with in-arena replacement U(-1,1)^2",
-                   {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE},
-                   _grid_fig7(None),
-                   note="Stealthier replacement (sim's ReplacementAttack default): fakes drawn uniformly inside the "
-                        "arena, [-1, 1]^2, so no range check can reject them. No paper numbers."),
+                   {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
+                   episodes=5000, paper_figure="4b",
+                   note="Reward = the predators' mean per-agent return (mpe2's); the prey learns with the same "
+                        "algorithm and is never attacked."),
     )
 }
 
 
-# --- running ------------------------------------------------------------------------------------
+# --- planning -------------------------------------------------------------------------------------
+#: TrainConfig fields that do not change what a run computes
+_NOT_RESULT_FIELDS = ("progress", "out_dir", "run_name", "tensorboard", "checkpoint_every", "log_every")
+
+
+def _result_fields(cfg: TrainConfig) -> dict:
+    return {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
+
+
+def run_name(cfg: TrainConfig) -> str:
+    """A run folder name from the config: readable prefix + hash of every result field but the seed."""
+    fields = _result_fields(cfg)
+    fields.pop("seed")
+    digest = hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]
+    att = "clean" if cfg.attack == "none" else f"{cfg.attack}{cfg.malicious}"
+    sens = "" if cfg.sensing() is None else f"_r{cfg.sensing_radius}" + (f"_p{cfg.sensing_dropout}" if cfg.sensing_dropout else "")
+    scen = {"cooperative_navigation": "cn", "predator_prey": "pp"}[cfg.scenario]
+    return f"{scen}{cfg.agents}_{cfg.algo}_{cfg.defense}_{att}{sens}_e{cfg.episodes}_{digest}__s{cfg.seed}"
+
+
 def plan(name: str, *, quick: bool = False, seeds: int | None = None, episodes: int | None = None,
          out_dir: str | Path = "runs/experiments", extra: dict | None = None,
          only: tuple[str, ...] | None = None) -> tuple[Path, list[tuple[str, int, TrainConfig]]]:
     """The experiment's folder and its ``(label, seed, TrainConfig)`` jobs (validated before anything runs).
 
-    ``only``: keep the settings whose label contains one of these substrings (the
-    table still lists the others, as "not run")."""
+    ``only``: keep the settings whose label contains one of these substrings, plus the clean lines
+    they are compared with."""
     try:
         exp = EXPERIMENTS[name]
     except KeyError:
         raise ValueError(f"unknown experiment {name!r}; choose one of {sorted(EXPERIMENTS)}") from None
-    n_seeds = seeds if seeds is not None else (2 if quick else 3)
+    n_seeds = seeds if seeds is not None else (2 if quick else exp.seeds)
     if n_seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {n_seeds}")
-    n_ep = episodes if episodes is not None else (exp.quick_episodes if quick else exp.episodes)
     folder = Path(out_dir) / (name + ("-quick" if quick else ""))
-    jobs = []
+    runs_dir = Path(out_dir) / ("runs-quick" if quick else "runs")
     settings = [s for s in exp.settings if not only or any(o in s.label for o in only)]
     if not settings:
         raise ValueError(f"only={list(only or ())} matches no setting of {name}; labels: {[s.label for s in exp.settings]}")
-    for s in settings:
-        for seed in range(n_seeds):
-            fields = {**exp.base, **s.overrides, **(exp.quick_overrides if quick else {}), **(extra or {})}
-            fields.update(episodes=n_ep, seed=seed, progress=False, out_dir=str(folder / "runs"),
-                          run_name=f"{_slug(s.label)}__s{seed}", checkpoint_every=0)
-            jobs.append((s.label, seed, TrainConfig.from_dict(fields)))
+    needed = {s.clean_ref for s in settings if s.clean_ref}
+    settings = [s for s in exp.settings if s in settings or s.label in needed]
+    by_label = {s.label: s for s in exp.settings}
+    jobs: list[tuple[str, int, TrainConfig]] = []
+    for seed in range(n_seeds):
+        cfgs: dict[str, TrainConfig] = {}
+        for s in sorted(settings, key=lambda s: "@clean" in json.dumps(s.overrides)):  # clean lines first
+            fields = {**exp.base, **s.overrides, **(extra or {})}
+            fields["episodes"] = episodes if episodes is not None else (
+                exp.quick_episodes if quick else fields.get("episodes", exp.episodes))
+            fields.update(seed=seed, progress=False, out_dir=str(runs_dir), checkpoint_every=0, tensorboard=False)
+            dp = fields.get("defense_params") or {}
+            if dp.get("calibration") == "@clean":
+                ref = cfgs[by_label[s.clean_ref].label]
+                fields["defense_params"] = {**dp, "calibration": str(Path(ref.out_dir).resolve() / str(ref.run_name))}
+            cfg = TrainConfig.from_dict(fields)
+            cfg = TrainConfig.from_dict({**cfg.to_dict(), "run_name": run_name(cfg)})
+            cfgs[s.label] = cfg
+        jobs += [(s.label, seed, cfgs[s.label]) for s in settings]
     return folder, jobs
 
 
-def _slug(label: str) -> str:
-    keep = "".join(c if c.isalnum() else "_" for c in label)
-    while "__" in keep:
-        keep = keep.replace("__", "_")
-    return keep.strip("_")
+def _depends(cfg: TrainConfig) -> bool:
+    return "calibration" in cfg.defense_params
 
 
 def _run_one(cfg: TrainConfig) -> str:
@@ -202,40 +353,51 @@ def _run_one(cfg: TrainConfig) -> str:
 def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, workers: int | None = None,
                    backend: str = "local", episodes: int | None = None, out_dir: str | Path = "runs/experiments",
                    extra: dict | None = None, progress: bool = True, skip_existing: bool = True,
-                   only: tuple[str, ...] | None = None) -> Path:
-    """Train the experiment's grid and write its curves, table and results; returns its folder.
+                   only: tuple[str, ...] | None = None, results_dir: str | Path | None = None,
+                   eval_episodes: int | None = None) -> Path:
+    """Train, evaluate and collect the experiment; returns its folder (module docstring).
 
-    ``backend``: "local" (a ``multiprocessing`` pool of ``workers`` processes,
-    default the CPU count) or "ray".  Runs whose ``summary.json`` already exists
-    are reused when ``skip_existing``.
+    ``backend``: "local" (a ``multiprocessing`` pool of ``workers`` processes, default the CPU
+    count) or "ray". Runs whose calibration depends on another run's policy train after it.
+    ``results_dir``: also write ``<results_dir>/<name>.json`` (the committed results file).
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra, only=only)
     folder.mkdir(parents=True, exist_ok=True)
-    todo = [cfg for _, _, cfg in jobs if not (skip_existing and _reusable(cfg))]
-    if todo:
+    seen: set[str] = set()
+    todo = []
+    for _, _, cfg in jobs:
+        if cfg.run_name not in seen and not (skip_existing and _reusable(cfg)):
+            todo.append(cfg)
+        seen.add(str(cfg.run_name))
+    title = EXPERIMENTS[name].title
+    for phase in ([c for c in todo if not _depends(c)], [c for c in todo if _depends(c)]):
+        if not phase:
+            continue
         if backend == "ray":
-            _run_ray(todo, progress, EXPERIMENTS[name].title)
+            _run_ray(phase, progress, title)
         else:
-            _run_local(todo, workers or os.cpu_count() or 1, progress, EXPERIMENTS[name].title)
-    return report(name, folder, jobs)
+            _run_local(phase, workers or os.cpu_count() or 1, progress, title)
+    n_eval = eval_episodes or (32 if quick else EVAL_EPISODES)
+    results = collect(name, jobs, eval_episodes=n_eval, progress=progress)
+    results["quick"] = quick
+    (folder / "results.json").write_text(json.dumps(results, indent=1))
+    if results_dir is not None:
+        Path(results_dir).mkdir(parents=True, exist_ok=True)
+        (Path(results_dir) / f"{name}.json").write_text(json.dumps(results, indent=1))
+    from agents.report import render_experiment
 
-
-#: TrainConfig fields that do not change what a run computes
-_NOT_RESULT_FIELDS = ("progress", "out_dir", "run_name", "tensorboard", "checkpoint_every", "log_every")
+    render_experiment(results, folder / "table.md", folder / "curves.png")
+    return folder
 
 
 def _reusable(cfg: TrainConfig) -> bool:
-    """Whether the run folder of ``cfg`` already holds a finished run *of this config*.
-
-    A finished folder written by a different config (older code defaults, another
-    setting under the same label) is not reused: it is renamed to
-    ``<name>.stale-<time>`` (never deleted) and the run is trained again."""
+    """Whether the run folder of ``cfg`` already holds a finished run *of this config* (module doc)."""
     run = Path(cfg.out_dir) / str(cfg.run_name)
     if not (run / "summary.json").exists():
         return False
-    want = {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
+    want = _result_fields(cfg)
     try:
         have = json.loads((run / "config.json").read_text())["train"]
         have = {k: v for k, v in have.items() if k not in _NOT_RESULT_FIELDS}
@@ -291,99 +453,39 @@ def _run_ray(cfgs: list[TrainConfig], progress: bool = True, title: str = "") ->
             bar.advance(task, len(done))
 
 
-# --- reporting ----------------------------------------------------------------------------------
-def _read_metrics(run: Path) -> tuple[list[float], list[float]]:
-    with open(run / "metrics.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    return [float(r["episode"]) for r in rows], [float(r["reward"]) for r in rows]
-
-
-def _mean_std(xs: list[float]) -> tuple[float, float]:
-    m = sum(xs) / len(xs)
-    s = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
-    return m, s
-
-
-def report(name: str, folder: Path, jobs: list[tuple[str, int, TrainConfig]]) -> Path:
-    """Aggregate the finished runs of ``jobs`` into curves.png, table.md and results.json."""
-    exp = EXPERIMENTS[name]
-    by_label: dict[str, list[Path]] = {}
-    for label, _, cfg in jobs:
-        run = Path(cfg.out_dir) / cfg.run_name
-        if (run / "summary.json").exists():
-            by_label.setdefault(label, []).append(run)
-    results: dict[str, Any] = {}
-    curves: dict[str, tuple[list[float], list[float], list[float]]] = {}
-    for s in exp.settings:
-        runs = by_label.get(s.label, [])
-        if not runs:
-            continue
-        sums = [json.loads((r / "summary.json").read_text()) for r in runs]
-        m, sd = _mean_std([x["reward_mean"] for x in sums])
-        fm, fsd = _mean_std([x["reward_last10pct"] for x in sums])
-        results[s.label] = {"reward_mean": m, "reward_mean_std": sd, "reward_final": fm, "reward_final_std": fsd,
-                            "seeds": len(runs), "episodes": sums[0]["episodes"], "paper": s.paper,
-                            "wall_s_per_run": _mean_std([x["wall_s"] for x in sums])[0]}
-        series = [_read_metrics(r) for r in runs]
-        n = min(len(y) for _, y in series)
-        x = series[0][0][:n]
-        ys = [_smooth(y[:n]) for _, y in series]
-        mean = [sum(col) / len(col) for col in zip(*ys)]
-        std = [_mean_std(list(col))[1] for col in zip(*ys)]
-        curves[s.label] = (x, mean, std)
-    for s in exp.settings:
-        if s.clean_ref and s.label in results and s.clean_ref in results:
-            ref = results[s.clean_ref]
-            for key in ("reward_mean", "reward_final"):
-                gap = (results[s.label][key] - ref[key]) / abs(ref[key]) if ref[key] else float("nan")
-                results[s.label][f"gap_vs_clean_{key.split('_')[1]}"] = gap
-    ref = reference_returns([cfg for _, _, cfg in jobs])
-    (folder / "results.json").write_text(json.dumps({"experiment": name, "title": exp.title, "results": results,
-                                                     "random_policy": ref["random"], "hover_policy": ref["hover"]},
-                                                    indent=2))
-    changed = sorted({json.dumps(cfg.scenario_params, sort_keys=True) for _, _, cfg in jobs}
-                     - {json.dumps(exp.base.get("scenario_params", {}), sort_keys=True)})
-    note = f"Run with scenario_params {', '.join(changed)} (not the experiment's default)." if changed else ""
-    _plot(folder / "curves.png", exp.title + (" [" + ", ".join(changed) + "]" if changed else ""), curves, ref)
-    (folder / "table.md").write_text(_table(exp, results, ref, note))
-    return folder
-
-
-REFERENCES = ("random", "hover")
-"""Scripted reference policies every table and plot shows: ``random`` = uniform random actions,
-``hover`` = always the no-op action (agents move only where contacts push them apart; in
-predator-prey the prey hovers too). A learner that ends near ``hover`` has learned little
-more than to stop wandering."""
-
-
-def reference_returns(cfgs, episodes: int = 256, seed: int = 0) -> dict[str, dict[str, float]]:
-    """Mean per-agent return of each :data:`REFERENCES` policy, attack-free, for each team size among
-    the runs ``cfgs`` (TrainConfigs, e.g. an experiment's jobs; their scenario and scenario_params
-    are kept): ``{"random": {"N=5": -34.8, ...}, "hover": {...}}``."""
+# --- evaluation and collection --------------------------------------------------------------------
+def evaluate_run(run: Path, cfg: TrainConfig, *, episodes: int = EVAL_EPISODES) -> dict[str, Any]:
+    """Greedy evaluation of a finished run on the fixed episodes, cached in ``run/eval.json``:
+    ``{"eval": {...}, "eval_mpe2": {...} | None}`` (``eval_mpe2``: cooperative navigation runs with
+    another local reward, scored on mpe2's)."""
     import torch
 
-    from agents.policies import RandomPolicy
-    from agents.train import build_env
+    from agents.train import evaluate
 
-    out: dict[str, dict[str, float]] = {k: {} for k in REFERENCES}
-    for run_cfg in cfgs:
-        key = f"N={run_cfg.agents}"
-        if key in out["random"]:
-            continue
-        fields = {**run_cfg.to_dict(), "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
-                  "defense": "none", "defense_params": {}, "n_envs": episodes, "progress": False}
-        env, team = build_env(TrainConfig.from_dict(fields), torch.Generator())
-        hover = torch.zeros(env.n_envs, env.n_agents, dtype=torch.int64)
-        policies = {"random": RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed)).act,
-                    "hover": lambda obs: hover}
-        for kind in REFERENCES:
-            obs = env.reset(seed=seed)  # reseeds the env: every reference plays the same episodes
-            ret = torch.zeros(env.n_envs, env.n_agents)
-            for _ in range(env.max_cycles):
-                obs, r, done, _ = env.step(policies[kind](obs))
-                ret += r
-            out[kind][key] = float(ret[:, team].mean())
-    return out
+    torch.set_num_threads(1)
+    spec = {"episodes": episodes, "seed": EVAL_SEED, "version": 1}
+    path = run / "eval.json"
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            if data.get("spec") == spec:
+                return data
+        except ValueError:
+            pass
+    keep = ("reward", "reward_std", "collisions", "beta", "tpr", "fpr")
+    res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False)
+    data: dict[str, Any] = {"spec": spec, "eval": {k: res[k] for k in keep}, "eval_mpe2": None}
+    if cfg.scenario == "cooperative_navigation" and cfg.scenario_params.get("local_reward", "collisions") != "collisions":
+        over = {"scenario_params": {**cfg.scenario_params, "local_reward": "collisions"}}
+        res2 = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over)
+        data["eval_mpe2"] = {k: res2[k] for k in ("reward", "reward_std")}
+    path.write_text(json.dumps(data, indent=1))
+    return data
+
+
+def _read_metrics(run: Path) -> list[dict[str, float]]:
+    with open(run / "metrics.csv", newline="") as f:
+        return [{k: float(v) if v not in ("", "nan") else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
 
 
 def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
@@ -397,83 +499,132 @@ def _smooth(y: list[float], frac: float = 0.05) -> list[float]:
     return out
 
 
-def _plot(path: Path, title: str, curves: dict, ref: dict[str, dict[str, float]] | None = None) -> None:
-    """Mean ± std curves; a grid over team sizes (labels "N=k ...") gets one panel per N,
-    with the same colour for the same line kind in every panel."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ref = ref or {}
-    groups: dict[str, dict] = {}
-    for label, c in curves.items():
-        head, _, rest = label.partition(" ")
-        key = head if head.startswith("N=") and rest else ""
-        groups.setdefault(key, {})[rest if key else label] = c
-    panels = list(groups.items()) if len(groups) > 1 else [("", curves)]
-    colour: dict[str, Any] = {}  # one colour per line kind, in order of first appearance
-    for _, group in panels:
-        for kind in group:
-            colour.setdefault(kind, plt.get_cmap("tab10")(len(colour) % 10))
-    cols = min(2, len(panels))
-    rows = (len(panels) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 10, 4.2 if rows == 1 else 3.2 * rows), dpi=110,
-                             squeeze=False, sharex=True)
-    for ax, (key, group) in zip(axes.flat, panels):
-        for label, (x, m, sd) in group.items():
-            ax.plot(x, m, lw=1.3, label=label, color=colour.get(label))
-            ax.fill_between(x, [a - b for a, b in zip(m, sd)], [a + b for a, b in zip(m, sd)], alpha=0.15, color=colour.get(label))
-        for kind, per_n in ref.items():
-            for k, v in per_n.items():
-                if key and k != key:
-                    continue
-                ax.axhline(v, color="grey", ls="--" if kind == "random" else ":", lw=0.8)
-                ax.annotate(f"{kind} policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
-        ax.set_title(key or title, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2 if len(group) > 5 else 1)
-        ax.set_ylabel("mean episode reward (per agent)", fontsize=8)
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("training episode")
-    if len(panels) > 1:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+def _thin(xs: list[float], n: int = CURVE_POINTS) -> list[int]:
+    if len(xs) <= n:
+        return list(range(len(xs)))
+    return sorted({round(i * (len(xs) - 1) / (n - 1)) for i in range(n)})
 
 
-def _fmt(m: float, s: float) -> str:
-    return f"{m:.1f} ± {s:.1f}"
+def _train_stats(rows: list[dict[str, float]], summary: dict) -> dict[str, Any]:
+    r = [row["reward"] for row in rows]
+    third = max(1, len(r) // 3)
+    out = {"reward_mean": summary["reward_mean"], "reward_last10pct": summary["reward_last10pct"],
+           "reward_mid_third": sum(r[third:2 * third]) / max(1, len(r[third:2 * third])),
+           "reward_last_third": sum(r[-third:]) / third, "wall_s": summary["wall_s"], "episodes": summary["episodes"]}
+    for key, name in (("consensus/beta", "beta"), ("detect/tpr", "tpr"), ("detect/fpr", "fpr")):
+        vals = [row[key] for row in rows if key in row and row[key] == row[key]]
+        out[name] = sum(vals) / len(vals) if vals else None
+    return out
 
 
-def _table(exp: Experiment, results: dict, ref: dict[str, dict[str, float]] | None = None, note: str = "") -> str:
-    lines = [f"### {exp.title}", ""]
-    for text in (exp.note, note):
-        if text:
-            lines += [text, ""]
-    lines += ["| setting | seeds | episodes | ours: mean over training | ours: last 10 % | paper (mean over training) | gap vs clean (mean / last 10 %) |",
-              "|---|---|---|---|---|---|---|"]
+def collect(name: str, jobs: list[tuple[str, int, TrainConfig]], *, eval_episodes: int = EVAL_EPISODES,
+            progress: bool = False) -> dict[str, Any]:
+    """The experiment's results (module docstring; schema in :mod:`agents.report`) from its finished runs."""
+    import subprocess
+
+    exp = EXPERIMENTS[name]
+    labels = {label for label, _, _ in jobs}
+    settings = []
     for s in exp.settings:
-        r = results.get(s.label)
-        if r is None:
-            lines.append(f"| {s.label} | 0 | – | not run | not run | {s.paper if s.paper is not None else '–'} | – |")
+        if s.label not in labels:
             continue
-        gap = "–"
-        if "gap_vs_clean_mean" in r:
-            gap = f"{100 * r['gap_vs_clean_mean']:+.1f} % / {100 * r['gap_vs_clean_final']:+.1f} %"
-        lines.append(f"| {s.label} | {r['seeds']} | {r['episodes']} | {_fmt(r['reward_mean'], r['reward_mean_std'])} | "
-                     f"{_fmt(r['reward_final'], r['reward_final_std'])} | {s.paper if s.paper is not None else '–'} | {gap} |")
-    names = {"random": "random policy", "hover": "hover policy (no-op)"}
-    for kind, per_n in (ref or {}).items():
-        for k, v in per_n.items():
-            lines.append(f"| {names.get(kind, kind)}, {k}, no attack (reference) | – | – | {v:.1f} | {v:.1f} | – | – |")
-    conv = "the rewards of the scenario_params above" if note else "mpe2 conventions"
-    lines += ["", f"Rewards: team mean per-agent episode return, {conv} (± = std over seeds). "
-              "The paper's reward convention is not stated; compare orderings and gaps, not absolute values.", ""]
-    return "\n".join(lines)
+        runs = []
+        curves = []
+        episodes_axis: list[float] = []
+        cfg0 = None
+        for label, seed, cfg in jobs:
+            if label != s.label:
+                continue
+            run = Path(cfg.out_dir) / str(cfg.run_name)
+            if not (run / "summary.json").is_file():
+                continue
+            cfg0 = cfg0 or cfg
+            rows = _read_metrics(run)
+            summary = json.loads((run / "summary.json").read_text())
+            ev = evaluate_run(run, cfg, episodes=eval_episodes)
+            runs.append({"seed": seed, "run": run.name, "train": _train_stats(rows, summary),
+                         "eval": ev["eval"], "eval_mpe2": ev["eval_mpe2"]})
+            y = _smooth([row["reward"] for row in rows])
+            idx = _thin(y)
+            episodes_axis = [rows[i]["episode"] for i in idx] if not episodes_axis else episodes_axis
+            curves.append([round(y[i], 3) for i in idx][:len(episodes_axis)])
+        if cfg0 is None:
+            continue
+        n = min(len(c) for c in curves)
+        settings.append({"label": s.label, "kind": s.kind, "group": s.group, "paper": s.paper, "clean_ref": s.clean_ref,
+                         "undefended_ref": s.undefended_ref,
+                         "config": {k: v for k, v in _result_fields(cfg0).items() if k != "seed"},
+                         "runs": runs, "curve": {"episode": episodes_axis[:n], "seeds": [c[:n] for c in curves]}})
+    cfgs = [cfg for _, _, cfg in jobs]
+    try:
+        here = Path(__file__).parent
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                                timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "agents", "sim"],
+                               capture_output=True, text=True, cwd=here.parent, timeout=10).stdout.strip()
+        commit += "+dirty" if commit and dirty else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {"experiment": name, "title": exp.title, "note": exp.note, "paper_figure": exp.paper_figure,
+            "command": f"swarmguard experiment {name}", "code_commit": commit,
+            "created": time.strftime("%Y-%m-%d %H:%M"),
+            "eval": {"episodes": eval_episodes, "seed": EVAL_SEED,
+                     "what": "greedy final policy, the run's own attack and defense, the same episode starts for every line"},
+            "settings": settings, "references": reference_returns(cfgs, episodes=eval_episodes)}
+
+
+# --- references -----------------------------------------------------------------------------------
+REFERENCES = ("random", "hover", "nearest", "by_index", "hungarian")
+"""Scripted reference policies of every results file: ``random`` (uniform actions), ``hover`` (the
+no-op throughout), and for cooperative navigation the scripts of :class:`agents.policies.ScriptedNavigation`
+(``nearest``, ``by_index``, ``hungarian``), all attack-free on the evaluation episodes."""
+
+
+def _ref_key(cfg: TrainConfig) -> str:
+    s = cfg.sensing()
+    return f"N={cfg.agents}" + ("" if s is None else f", r={cfg.sensing_radius:g}" +
+                                (f", p={cfg.sensing_dropout:g}" if cfg.sensing_dropout else ""))
+
+
+def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, dict[str, dict[str, float]]]:
+    """Mean per-agent return (and, for designated-reward runs, on mpe2's reward) of each
+    :data:`REFERENCES` policy, attack-free (mean fusion of noisy reports, the runs' sensing), on the
+    evaluation episodes, for each team size and sensing among ``cfgs``:
+    ``{"N=5": {"random": {"reward": -50.4, "reward_mpe2": -36.0}, ...}, "N=5, r=0.5": {...}}``."""
+    import torch
+
+    from agents.policies import HoverPolicy, RandomPolicy, ScriptedNavigation
+    from agents.train import build_env
+
+    torch.set_num_threads(1)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for run_cfg in cfgs:
+        key = _ref_key(run_cfg)
+        if key in out:
+            continue
+        out[key] = {}
+        variants = {"reward": run_cfg.scenario_params}
+        if run_cfg.scenario == "cooperative_navigation" and run_cfg.scenario_params.get("local_reward", "collisions") != "collisions":
+            variants["reward_mpe2"] = {**run_cfg.scenario_params, "local_reward": "collisions"}
+        kinds = REFERENCES if run_cfg.scenario == "cooperative_navigation" else ("random", "hover")
+        for col, sp in variants.items():
+            fields = {**run_cfg.to_dict(), "attack": "none", "malicious": 0, "attack_params": {}, "algo": "maddpg",
+                      "defense": "none", "defense_params": {}, "n_envs": episodes, "progress": False, "scenario_params": sp}
+            env, team = build_env(TrainConfig.from_dict(fields), torch.Generator())
+            for kind in kinds:
+                if kind == "random":
+                    pol = RandomPolicy(env.n_agents, generator=torch.Generator().manual_seed(seed)).act
+                elif kind == "hover":
+                    pol = HoverPolicy(env.n_agents).act
+                else:
+                    pol = ScriptedNavigation(kind, env.n_agents).act
+                obs = env.reset(seed=seed)  # reseeds the env: every reference plays the same episodes
+                ret = torch.zeros(env.n_envs, env.n_agents)
+                for _ in range(env.max_cycles):
+                    obs, r, done, _ = env.step(pol(obs))
+                    ret += r
+                out[key].setdefault(kind, {})[col] = round(float(ret[:, team].mean()), 3)
+    return out
 
 
 def list_experiments() -> list[tuple[str, str, int]]:
@@ -481,7 +632,5 @@ def list_experiments() -> list[tuple[str, str, int]]:
     return [(e.name, e.title, len(e.settings)) for e in EXPERIMENTS.values()]
 
 
-__all__ = ["EXPERIMENTS", "REFERENCES", "Experiment", "Setting", "list_experiments", "plan", "reference_returns", "report",
-           "run_experiment"]
-
-
+__all__ = ["ABLATION", "EVAL_EPISODES", "EXPERIMENTS", "REFERENCES", "ROWS", "Experiment", "Setting", "collect",
+           "evaluate_run", "list_experiments", "plan", "reference_returns", "run_experiment", "run_name"]

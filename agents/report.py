@@ -1,0 +1,370 @@
+"""Tables, plots and the numbers in the docs, regenerated from the committed results files.
+
+``swarmguard report`` (= :func:`report_all`) reads every ``docs/results/*.json`` written by
+``swarmguard experiment NAME --results docs/results`` and writes, for each,
+``docs/results/<name>.md`` (its tables) and ``docs/learning/<name>.png`` (its curves); then it
+replaces the generated blocks of ``docs/learning.md``, ``docs/consensus.md`` and ``README.md``
+(between ``<!-- BEGIN generated:<name> -->`` and ``<!-- END generated:<name> -->``) with them.
+Nothing in those blocks is typed by hand.
+
+Statistics (all over seeds; a run's number is its own mean over its episodes):
+
+- a line's value: mean over its seeds with a 95 % confidence interval, Student t with n-1
+  degrees of freedom, written ``mean [low, high]``;
+- a comparison of two lines: the per-seed differences of runs with the same seed (same
+  initial states, the same learner initialisation; paired), mean with its 95 % interval and
+  the two-sided paired t-test p-value;
+- the *training-curve statistic* (mean reward over all training episodes, over the last 10 %,
+  and the drift last third minus middle third) and the *greedy evaluation* (final policy,
+  argmax actions, the fixed evaluation episodes shared by every line) are separate tables.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+RESULTS_DIR = Path("docs/results")
+FIGURES_DIR = Path("docs/learning")
+DOCS = (Path("docs/learning.md"), Path("docs/consensus.md"), Path("README.md"))
+
+
+# --- statistics -----------------------------------------------------------------------------------
+def ci95(xs: list[float]) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean and its 95 % Student-t interval (NaN bounds for n < 2)."""
+    xs = [x for x in xs if x is not None and x == x]
+    if not xs:
+        return float("nan"), float("nan"), float("nan")
+    n = len(xs)
+    m = sum(xs) / n
+    if n < 2:
+        return m, float("nan"), float("nan")
+    from scipy.stats import t
+
+    sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (n - 1))
+    h = float(t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return m, m - h, m + h
+
+
+def paired(a: dict[int, float], b: dict[int, float]) -> dict[str, float]:
+    """Differences ``a[s] - b[s]`` over the seeds both have: mean, 95 % interval, paired t-test p, n."""
+    seeds = sorted(set(a) & set(b))
+    d = [a[s] - b[s] for s in seeds if a[s] is not None and b[s] is not None]
+    m, lo, hi = ci95(d)
+    p = float("nan")
+    if len(d) >= 2:
+        from scipy.stats import ttest_1samp
+
+        sd = math.sqrt(sum((x - m) ** 2 for x in d) / (len(d) - 1))
+        p = 0.0 if sd == 0 and m != 0 else (1.0 if sd == 0 else float(ttest_1samp(d, 0.0).pvalue))
+    return {"mean": m, "low": lo, "high": hi, "p": p, "n": len(d)}
+
+
+def _f(x: float | None, nd: int = 1) -> str:
+    return "–" if x is None or x != x else f"{x:.{nd}f}"
+
+
+def fmt_ci(m: float, lo: float, hi: float, nd: int = 1) -> str:
+    if m != m:
+        return "–"
+    if lo != lo:
+        return _f(m, nd)
+    return f"{m:.{nd}f} [{lo:.{nd}f}, {hi:.{nd}f}]"
+
+
+def fmt_diff(d: dict[str, float], nd: int = 1) -> str:
+    if d["n"] == 0 or d["mean"] != d["mean"]:
+        return "–"
+    p = d["p"]
+    ps = "" if p != p else (" (p<0.001)" if p < 0.001 else f" (p={p:.2f})" if p >= 0.01 else f" (p={p:.3f})")
+    return f"{d['mean']:+.{nd}f} [{d['low']:+.{nd}f}, {d['high']:+.{nd}f}]{ps}"
+
+
+# --- per-line numbers -----------------------------------------------------------------------------
+def values(setting: dict, path: str) -> dict[int, float]:
+    """``{seed: value}`` of one run field, ``path`` like ``"eval.reward"`` or ``"train.reward_last10pct"``."""
+    out = {}
+    for run in setting["runs"]:
+        v: Any = run
+        for part in path.split("."):
+            v = v.get(part) if isinstance(v, dict) else None
+        if v is not None:
+            out[run["seed"]] = float(v)
+    return out
+
+
+def line_ci(setting: dict, path: str) -> tuple[float, float, float]:
+    return ci95(list(values(setting, path).values()))
+
+
+def _by_label(results: dict) -> dict[str, dict]:
+    return {s["label"]: s for s in results["settings"]}
+
+
+def compare(results: dict, label: str, ref_label: str | None, path: str) -> dict[str, float]:
+    lines = _by_label(results)
+    if not ref_label or ref_label not in lines or label not in lines:
+        return {"mean": float("nan"), "low": float("nan"), "high": float("nan"), "p": float("nan"), "n": 0}
+    return paired(values(lines[label], path), values(lines[ref_label], path))
+
+
+def _has_mpe2(results: dict) -> bool:
+    return any(r.get("eval_mpe2") for s in results["settings"] for r in s["runs"])
+
+
+def _reward_name(results: dict) -> str:
+    return "designated reward" if _has_mpe2(results) else "reward"
+
+
+# --- tables ---------------------------------------------------------------------------------------
+def experiment_tables(results: dict, results_file: str = "") -> str:
+    """The markdown block of one experiment: setting, greedy-evaluation table, training table, references."""
+    name = results["experiment"]
+    lines = [f"#### {results['title']}", ""]
+    if results.get("note"):
+        lines += [results["note"], ""]
+    rf = results_file or f"docs/results/{name}.json"
+    seeds = sorted({len(s["runs"]) for s in results["settings"]})
+    lines += [f"Command: `{results['command']} --results docs/results`; results file `{rf}` "
+              f"(code {results.get('code_commit') or '?'}, {results.get('created', '')}); seeds per line: "
+              f"{'/'.join(map(str, seeds))}. Values: mean over seeds [95 % CI]; Δ: paired by seed [95 % CI] (p, paired t-test).", ""]
+    mpe2 = _has_mpe2(results)
+    rname = _reward_name(results)
+    ev = results["eval"]
+    lines += [f"Greedy evaluation: final policy, argmax actions, {ev['episodes']} fixed episodes (seed {ev['seed']}, the "
+              "same starts for every line), under the line's own attack and defense.", ""]
+    head = ["line", "seeds", f"eval, {rname}"] + (["eval, mpe2 reward"] if mpe2 else []) + \
+           ["Δ vs clean", "Δ vs undefended", "β", "TPR", "FPR"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in results["settings"]:
+        row = [s["label"], str(len(s["runs"])), fmt_ci(*line_ci(s, "eval.reward"))]
+        if mpe2:
+            row.append(fmt_ci(*line_ci(s, "eval_mpe2.reward")))
+        row += [fmt_diff(compare(results, s["label"], s.get("clean_ref"), "eval.reward")),
+                fmt_diff(compare(results, s["label"], s.get("undefended_ref"), "eval.reward")),
+                fmt_ci(*line_ci(s, "eval.beta"), nd=2), fmt_ci(*line_ci(s, "eval.tpr"), nd=2),
+                fmt_ci(*line_ci(s, "eval.fpr"), nd=3)]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Training curve (exploring policy, the line's own training episodes):", ""]
+    head = ["line", "seeds", "episodes", "mean over training", "last 10 %", "last ⅓ − middle ⅓", "Δ last 10 % vs clean",
+            "β (training)", "paper", "wall s/run"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in results["settings"]:
+        drift = [values(s, "train.reward_last_third").get(k, None) for k in values(s, "train.reward_mid_third")]
+        mids = values(s, "train.reward_mid_third")
+        lasts = values(s, "train.reward_last_third")
+        drift = [lasts[k] - mids[k] for k in mids if k in lasts]
+        eps = sorted({int(r["train"]["episodes"]) for r in s["runs"]})
+        wall = ci95(list(values(s, "train.wall_s").values()))[0]
+        row = [s["label"], str(len(s["runs"])), "/".join(map(str, eps)), fmt_ci(*line_ci(s, "train.reward_mean")),
+               fmt_ci(*line_ci(s, "train.reward_last10pct")), fmt_ci(*ci95(drift)),
+               fmt_diff(compare(results, s["label"], s.get("clean_ref"), "train.reward_last10pct")),
+               fmt_ci(*line_ci(s, "train.beta"), nd=2), "–" if s.get("paper") is None else f"{s['paper']:g}",
+               _f(wall, 0)]
+        lines.append("| " + " | ".join(row) + " |")
+    refs = results.get("references") or {}
+    if refs:
+        kinds = sorted({k for per in refs.values() for k in per}, key=lambda k: REF_ORDER.index(k) if k in REF_ORDER else 99)
+        cols = sorted({c for per in refs.values() for v in per.values() for c in v})
+        lines += ["", f"Scripted references (attack-free, mean fusion, the same {ev['episodes']} evaluation episodes):", ""]
+        head = ["reference"] + [f"{key}, {'mpe2 reward' if c == 'reward_mpe2' else rname}" for key in refs for c in cols
+                                if any(c in v for v in refs[key].values())]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for kind in kinds:
+            row = [REF_NAMES.get(kind, kind)]
+            for key in refs:
+                for c in cols:
+                    if any(c in v for v in refs[key].values()):
+                        row.append(_f(refs[key].get(kind, {}).get(c)))
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+REF_ORDER = ["random", "hover", "nearest", "by_index", "hungarian"]
+REF_NAMES = {"random": "random policy", "hover": "hover (no-op)", "nearest": "script: nearest landmark",
+             "by_index": "script: landmark of own index", "hungarian": "script: Hungarian assignment (scipy)"}
+KIND_COLOURS = {"clean": "black", "mean": "tab:red", "own": "tab:orange", "mean_su": "tab:pink", "geomed": "tab:olive",
+                "geomed_su": "tab:blue", "geomed_su_reward": "tab:cyan", "coord_median": "tab:purple",
+                "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "a2c": "gold", "ddpg": "peru"}
+
+
+def plot_experiment(results: dict, path: Path) -> None:
+    """Learning curves: mean over seeds with its 95 % band, one panel per group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[dict]] = {}
+    for s in results["settings"]:
+        groups.setdefault(s.get("group") or "", []).append(s)
+    if "" in groups and len(groups) > 1:  # ungrouped lines (the shared clean one) go into every panel
+        common = groups.pop("")
+        for g in groups.values():
+            g[:0] = [c for c in common if c["label"] not in {x["label"] for x in g}]
+    panels = list(groups.items())
+    cols = min(2, len(panels))
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 11, 4.4 if rows == 1 else 3.6 * rows), dpi=100,
+                             squeeze=False)
+    from scipy.stats import t as student
+
+    for ax, (gname, lines) in zip(axes.flat, panels):
+        for s in lines:
+            seeds = s["curve"]["seeds"]
+            x = s["curve"]["episode"]
+            if not seeds or not x:
+                continue
+            n = len(seeds)
+            m = [sum(c) / n for c in zip(*seeds)]
+            if n > 1:
+                q = float(student.ppf(0.975, n - 1)) / math.sqrt(n)
+                h = [q * math.sqrt(sum((v - mu) ** 2 for v in c) / (n - 1)) for c, mu in zip(zip(*seeds), m)]
+            else:
+                h = [0.0] * len(m)
+            colour = KIND_COLOURS.get(s.get("kind", ""), None)
+            label = s["label"].split(": ", 1)[-1] if gname else s["label"]
+            ax.plot(x, m, lw=1.2, label=label, color=colour)
+            ax.fill_between(x, [a - b for a, b in zip(m, h)], [a + b for a, b in zip(m, h)], alpha=0.15, color=colour)
+        ax.set_title(gname or results["title"], fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, ncol=2 if len(lines) > 6 else 1)
+        ax.set_xlabel("training episode", fontsize=8)
+        ax.set_ylabel(f"mean episode {_reward_name(results)} (per agent)", fontsize=7)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    if len(panels) > 1:
+        fig.suptitle(results["title"], fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def render_experiment(results: dict, table_path: Path, plot_path: Path | None = None) -> None:
+    """Write an experiment's table (markdown) and, with ``plot_path``, its curves."""
+    kind = results.get("kind", "grid")
+    text = RENDERERS[kind](results)
+    table_path.write_text(text)
+    if plot_path is not None and kind == "grid":
+        plot_experiment(results, plot_path)
+
+
+# --- the beta study and detection tables ----------------------------------------------------------
+def beta_tables(results: dict) -> str:
+    lines = [f"#### {results['title']}", "", results.get("note", ""), "",
+             f"Command: `{results['command']} --results docs/results`; results file `docs/results/{results['experiment']}.json` "
+             f"(code {results.get('code_commit') or '?'}, {results.get('created', '')}). Mean over the clean runs' seeds "
+             "[95 % CI] of each run's mean β over all steps of the evaluation episodes.", ""]
+    head = ["scenario", "attack", "liars", "flag β (geomed_su)", "reward β, mean fusion (calibration conditions)",
+            "reward β, geomed_su (as in the resilient learner)", "flag TPR", "flag FPR"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in results["rows"]:
+        lines.append("| " + " | ".join([row["scenario"], row["attack"], str(row["liars"]),
+                                        fmt_ci(*ci95(row["flags"]), nd=2), fmt_ci(*ci95(row["reward_mean_fusion"]), nd=2),
+                                        fmt_ci(*ci95(row["reward_defended"]), nd=2), fmt_ci(*ci95(row["tpr"]), nd=2),
+                                        fmt_ci(*ci95(row["fpr"]), nd=3)]) + " |")
+    cost = results.get("cost_ms") or {}
+    if cost:
+        lines += ["", "Cost per env step at B = 32 (median of the timed calls, ms; this shared machine, so ratios matter more "
+                  "than absolute values):", "", "| part | ms |", "|---|---|"]
+        lines += [f"| {k} | {v:.3f} |" for k, v in cost.items()]
+    return "\n".join(lines) + "\n"
+
+
+def detection_tables(results: dict) -> str:
+    lines = [f"#### {results['title']}", "", results.get("note", ""), "",
+             f"Command: `{results['command']} --results docs/results`; results file `docs/results/{results['experiment']}.json` "
+             f"(code {results.get('code_commit') or '?'}).", ""]
+    head = ["attack (sim.attacks)", "TPR (last step)", "FPR (last step)", "FPR (any step)", "steps to detect",
+            "error: mean", "error: geomed_su_excl", "error: … with β = #excluded (old)", "error: … no state update"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results["rows"]:
+        lines.append("| " + " | ".join([r["attack"], _f(r["tpr"], 3), _f(r["fpr"], 3), _f(r["fpr_any"], 3),
+                                        _f(r["steps_to_detect"], 1), _f(r["err_mean"], 4), _f(r["err_defense"], 4),
+                                        _f(r["err_defense_old"], 4), _f(r["err_no_su"], 4)]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def headline_table(all_results: dict[str, dict]) -> str:
+    """README's table: greedy evaluation reward of the main lines at every sensing radius (and fig 7's 60 %)."""
+    cols: list[tuple[str, dict, str]] = []
+    if "ablation" in all_results:
+        cols.append(("full sensing", all_results["ablation"], ""))
+    if "sensing" in all_results:
+        for g in dict.fromkeys(s["group"] for s in all_results["sensing"]["settings"]):
+            cols.append((g.replace("radius", "sensing radius"), all_results["sensing"], g))
+    if not cols:
+        return ""
+    kinds = [("clean", "clean, no liars"), ("mean", "undefended (mean)"), ("own", "own perception only"),
+             ("geomed_su", "resilient (geomed + state update, flag β)"), ("excl", "residual exclusion")]
+    lines = ["| N=5, 2 of 5 lie (bias N(500,1000)); greedy eval, designated reward | " +
+             " | ".join(c[0] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+    for kind, name in kinds:
+        row = [name]
+        for _, res, g in cols:
+            hit = [s for s in res["settings"] if s.get("kind") == kind and (s.get("group") or "") == g]
+            row.append(fmt_ci(*line_ci(hit[0], "eval.reward")) if hit else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing") if n in all_results)
+    return "\n".join(lines) + f"\n\nMean over 5 seeds [95 % CI]; from {src} (`swarmguard report`).\n"
+
+
+RENDERERS = {"grid": experiment_tables, "beta": beta_tables, "detection": detection_tables}
+
+
+# --- the docs -------------------------------------------------------------------------------------
+_BLOCK = re.compile(r"(<!-- BEGIN generated:(?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- END generated:(?P=name) -->)", re.S)
+
+
+def splice(text: str, blocks: dict[str, str]) -> tuple[str, list[str]]:
+    """Replace every ``<!-- BEGIN generated:NAME -->...<!-- END generated:NAME -->`` whose NAME is in
+    ``blocks``; returns the new text and the names replaced."""
+    done = []
+
+    def sub(m: re.Match) -> str:
+        name = m.group("name")
+        if name not in blocks:
+            return m.group(0)
+        done.append(name)
+        return m.group(1) + blocks[name].rstrip("\n") + "\n" + m.group(4)
+
+    return _BLOCK.sub(sub, text), done
+
+
+def report_all(results_dir: str | Path = RESULTS_DIR, figures_dir: str | Path = FIGURES_DIR,
+               docs: tuple[Path, ...] = DOCS) -> dict[str, list[str]]:
+    """Regenerate every table, plot and doc block from the results files; returns ``{doc: [blocks]}``."""
+    results_dir, figures_dir = Path(results_dir), Path(figures_dir)
+    all_results = {}
+    for path in sorted(results_dir.glob("*.json")):
+        data = json.loads(path.read_text())
+        all_results[data["experiment"]] = data
+    blocks: dict[str, str] = {}
+    for name, res in all_results.items():
+        kind = res.get("kind", "grid")
+        text = RENDERERS[kind](res)
+        (results_dir / f"{name}.md").write_text(text)
+        if kind == "grid":
+            plot_experiment(res, figures_dir / f"{name}.png")
+            text += f"\n![{name}](learning/{name}.png)\n"
+        blocks[name] = text
+    head = headline_table(all_results)
+    if head:
+        blocks["headline"] = head
+    done = {}
+    for doc in docs:
+        if not doc.is_file():
+            continue
+        new, names = splice(doc.read_text(), blocks)
+        if names:
+            doc.write_text(new)
+        done[str(doc)] = names
+    return done
+
+
+__all__ = ["ci95", "compare", "experiment_tables", "fmt_ci", "fmt_diff", "headline_table", "paired", "plot_experiment",
+           "render_experiment", "report_all", "splice", "values"]
