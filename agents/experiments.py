@@ -77,7 +77,7 @@ class Experiment:
     title: str
     base: dict
     settings: tuple[Setting, ...]
-    episodes: int = 3000
+    episodes: int = 2000
     seeds: int = 5
     quick_episodes: int = 64
     note: str = ""
@@ -133,7 +133,10 @@ def _grid_ablation() -> tuple[Setting, ...]:
     return (_clean(), *_rows(_bias(2), ABLATION, clean="clean (MADDPG, no liars)"))
 
 
-SENSING_RADII = (0.8, 0.5, 0.3)
+SENSING_RADII = (0.8, 0.4)
+SENSING_ABLATION_RADIUS = 0.4
+"""The radius where the sweep's lines are joined by more of the ablation (geometric median without
+the state update, mean + state update)."""
 
 
 def _grid_sensing() -> tuple[Setting, ...]:
@@ -143,7 +146,7 @@ def _grid_sensing() -> tuple[Setting, ...]:
         ex = {"sensing_radius": r}
         clean = f"r={r:g}: clean (MADDPG, no liars)"
         out.append(_clean(clean, ex, g))
-        keys = ABLATION if r == 0.5 else SWEEP
+        keys = SWEEP + (("geomed", "mean_su") if r == SENSING_ABLATION_RADIUS else ())
         out += _rows(_bias(2), keys, clean=clean, prefix=f"r={r:g}: ", group=g, extra=ex)
     return tuple(out)
 
@@ -166,8 +169,8 @@ def _grid_attacks() -> tuple[Setting, ...]:
     return tuple(out)
 
 
-FIG7_LIARS = (2, 3)
-"""40 and 60 % of N=5 (20 % was cut for time)."""
+FIG7_LIARS = (3,)
+"""60 % of N=5 (20 and 40 % were cut for time: the ablation's 40 % bias lines are their analogue)."""
 
 
 def _grid_fig7() -> tuple[Setting, ...]:
@@ -196,7 +199,7 @@ def _grid_fig6() -> tuple[Setting, ...]:
 
 
 FIG5_N = (3, 5, 9)
-FIG5_EPISODES = {3: 3000, 5: 3000, 9: 5000}
+FIG5_EPISODES = {3: 2000, 5: 2000, 9: 5000}
 
 
 def _grid_fig5() -> tuple[Setting, ...]:
@@ -222,14 +225,12 @@ def _grid_fig4a() -> tuple[Setting, ...]:
 def _grid_fig4b() -> tuple[Setting, ...]:
     att = _bias(1)
     clean = "clean (MADDPG, no liars)"
-    out = [_clean(),
-           Setting("A2C, undefended", {**att, "algo": "a2c"}, -2, clean, "mean (undefended MADDPG)", "", "a2c"),
-           Setting("DDPG, undefended", {**att, "algo": "ddpg"}, 1, clean, "mean (undefended MADDPG)", "", "ddpg")]
-    out += _rows(att, ("mean", "own", "geomed_su", "excl"), clean=clean, paper={"mean": 3, "geomed_su": 11})
+    out = [_clean()]
+    out += _rows(att, ("mean", "geomed_su", "own"), clean=clean, paper={"mean": 3, "geomed_su": 11})
     return tuple(out)
 
 
-GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig5", "fig4b", "fig6")
+GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig4b", "fig5", "fig6")
 """The order the full grid was run in (priority first); fig4a was not run."""
 
 
@@ -242,7 +243,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    _COOP, _grid_ablation(),
                    note="Every member perceives every entity (noise 0.05): the setting of Figs 5-7 at N=5. "
                         "All lines are MADDPG; they differ only in how a member fuses the reports."),
-        Experiment("sensing", "Partial sensing: cooperative navigation, N=5, 2 liars, bias N(500,1000), sensing radius 0.8 / 0.5 / 0.3",
+        Experiment("sensing", "Partial sensing: cooperative navigation, N=5, 2 liars, bias N(500,1000), sensing radius 0.8 / 0.4",
                    _COOP, _grid_sensing(),
                    note="An agent perceives only entities within the radius (itself always) and reports only those; "
                         "entities nobody perceives show at relative position 0. The full-sensing lines are the "
@@ -253,16 +254,17 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "honest stds; on-off alternates the paper's bias with honest reports; the self-position "
                         "liar shifts only its own reported position. Detection: fraction of liars (TPR) and of "
                         "honest reporters (FPR) the defense suspects at each evaluation episode's last step."),
-        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement N(500,1000), 40 / 60 % liars",
+        Experiment("fig7", "Fig 7: cooperative navigation, N=5, replacement N(500,1000), 60 % liars",
                    _COOP, _grid_fig7(), paper_figure="7",
                    note="Liars report positions drawn from N(500, 1000) per coordinate instead of the truth. "
-                        "At 60 % the liars are a majority: no median-based defense can hold. The 20 % level was cut."),
+                        "At 60 % the liars are a majority: no median-based defense can hold. The 20 and 40 % levels were "
+                        "cut for time (the ablation's 40 % bias lines are their analogue)."),
         Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias N(0,1) and N(500,1000)",
                    _COOP, _grid_fig6(), paper_figure="6",
                    note="The paper's two named end points; middle levels were cut for time."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
                    _COOP, _grid_fig5(), paper_figure="5",
-                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 3000."),
+                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
                    note="Not run in this round (cut for time: 15 runs at N=9); fig5's N=9 line (4 liars) brackets it, "
@@ -271,7 +273,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
                    episodes=5000, paper_figure="4b",
                    note="Reward = the predators' mean per-agent return (mpe2's); the prey learns with the same "
-                        "algorithm and is never attacked."),
+                        "algorithm and is never attacked. The A2C and DDPG baselines were cut for time."),
     )
 }
 
@@ -363,6 +365,9 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if name in STUDIES:
+        return run_study(name, quick=quick, seeds=seeds, out_dir=out_dir, results_dir=results_dir, progress=progress,
+                         workers=workers)
     folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra, only=only)
     folder.mkdir(parents=True, exist_ok=True)
     seen: set[str] = set()
@@ -627,10 +632,197 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
     return out
 
 
+# --- studies without their own training: beta, synthetic detection -------------------------------
+STUDIES = {
+    "beta": "The two beta estimates on the clean runs' policies with 0 .. N/2 liars (cooperative navigation N=5, "
+            "predator-prey 3 v 1)",
+    "detection": "Detection rates and consensus error of geomed_su_excl against sim.attacks (synthetic reports, "
+                 "N=9, 3 liars, noise 0.01)",
+}
+
+
+def _meta(name: str, title: str, note: str) -> dict[str, Any]:
+    import subprocess
+
+    try:
+        here = Path(__file__).parent
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                                timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {"experiment": name, "title": title, "note": note, "command": f"swarmguard experiment {name}",
+            "code_commit": commit, "created": time.strftime("%Y-%m-%d %H:%M")}
+
+
+BETA_ATTACKS = {
+    "cooperative_navigation": (("bias N(500,1000)", "bias", BIAS), ("colluding 0.3", "colluding", {"magnitude": 0.3})),
+    "predator_prey": (("bias N(500,1000)", "bias", BIAS),),
+}
+
+
+def beta_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
+               episodes: int = EVAL_EPISODES, progress: bool = True, workers: int = 1) -> dict[str, Any]:
+    """Both beta estimates with k = 0 .. floor(N/2) liars, on the policies of the clean lines of
+    ``ablation`` (cooperative navigation, N=5) and ``fig4b`` (predator-prey), one run per seed.
+
+    Per clean run and liar count, ``episodes`` fresh episodes (seed :data:`EVAL_SEED`, actions sampled
+    from the policy as in training): the flag beta of ``geomed_su`` (mean over steps) with its TPR/FPR,
+    and the pooled reward beta calibrated from that run (mean over steps and at the last step), once
+    under plain mean fusion (the calibration's conditions) and once under ``geomed_su`` (what the
+    resilient learner's estimator sees). Also the per-step cost of each estimate at B = 32."""
+    import statistics
+    import timeit
+
+    import torch
+
+    from agents.calibration import calibrate_reward_beta
+    from agents.checkpoint import load_policy
+    from agents.consensus import FlagBetaEstimator, PaperBetaEstimator, geometric_median, make_defense
+    from agents.train import DefenseProbe, build_attack, build_env, penalties
+
+    torch.set_num_threads(1)
+    rows = []
+    for scenario, exp_name in (("cooperative_navigation", "ablation"), ("predator_prey", "fig4b")):
+        _, jobs = plan(exp_name, quick=quick, seeds=seeds, out_dir=out_dir, only=("clean (MADDPG",))
+        todo = [cfg for _, _, cfg in jobs if not _reusable(cfg)]
+        if todo:
+            _run_local(todo, workers, progress, f"beta: {exp_name} clean runs")
+        for label, attack, params in BETA_ATTACKS[scenario]:
+            acc: dict[int, dict[str, list[float]]] = {}
+            for _, seed, clean in jobs:
+                run = Path(clean.out_dir) / str(clean.run_name)
+                K = clean.agents // 2
+                cal_cfg = TrainConfig.from_dict({**clean.to_dict(), "attack": attack, "attack_params": params, "malicious": 1})
+                cal = calibrate_reward_beta(run, cal_cfg, episodes=128 if not quick else 16)
+                policy = load_policy(run / "checkpoints" / "policy.pt")
+                for k in range(K + 1):
+                    fields = {**clean.to_dict(), "attack": attack if k else "none", "attack_params": params if k else {},
+                              "malicious": k, "n_envs": episodes}
+                    cfg = TrainConfig.from_dict(fields)
+                    out = acc.setdefault(k, {key: [] for key in ("flags", "tpr", "fpr", "reward_mean_fusion",
+                                                                 "reward_mean_fusion_last", "reward_defended")})
+                    for fusion_name in ("mean", "geomed_su"):
+                        fus = make_defense("geomed_su", beta="flags", sensor_noise=cfg.sensor_noise) \
+                            if fusion_name == "geomed_su" else None
+                        env, team = build_env(cfg, torch.Generator().manual_seed(EVAL_SEED), fusion=fus,
+                                              attack=build_attack(cfg, cfg.agents))
+                        est = PaperBetaEstimator(episodes, cfg.agents, cal, pool=True)
+                        probe = DefenseProbe(fus, team)
+                        g = torch.Generator().manual_seed(EVAL_SEED + 1)
+                        obs = env.reset(seed=EVAL_SEED)
+                        rb = []
+                        for _ in range(env.max_cycles):
+                            obs, r, _, info = env.step(policy.act(obs, generator=g))
+                            est.update(r[:, team], penalties(info, r)[:, team])
+                            rb.append(float(est.beta().mean()))
+                            probe.step()
+                        logs = probe.end_episode(info["malicious"])
+                        if fusion_name == "mean":
+                            out["reward_mean_fusion"].append(sum(rb) / len(rb))
+                            out["reward_mean_fusion_last"].append(rb[-1])
+                        else:
+                            out["reward_defended"].append(sum(rb) / len(rb))
+                            out["flags"].append(logs["consensus/beta"])
+                            out["tpr"].append(logs["detect/tpr"])
+                            out["fpr"].append(logs["detect/fpr"])
+            for k, vals in sorted(acc.items()):
+                rows.append({"scenario": scenario, "attack": label, "liars": k, **vals})
+    # cost per step at the training batch size
+    g = torch.Generator().manual_seed(0)
+    B, R, E = 32, 5, 10
+    rep = torch.randn(B, R, E, 2, generator=g)
+    valid = torch.ones(B, R, E, dtype=torch.bool)
+    med = geometric_median(rep.transpose(1, 2))
+    flags = FlagBetaEstimator(sensor_noise=0.05)
+    rew = PaperBetaEstimator(B, R, _cost_calibration(), pool=True)
+    rr, pp = torch.randn(B, R, generator=g), torch.zeros(B, R)
+
+    def t(fn):
+        return statistics.median(timeit.repeat(fn, number=20, repeat=7)) / 20 * 1000
+
+    cost = {"geometric median of the reports (the consensus itself)": t(lambda: geometric_median(rep.transpose(1, 2))),
+            "flag beta: residual scoring + suspects": t(lambda: flags.observe(rep, med, valid)),
+            "reward beta: update + pooled beta": t(lambda: (rew.update(rr, pp), rew.beta()))}
+    meta = _meta("beta", "The two β estimates: near 0 without liars, tracking the liars under attack",
+                 "Policies: the final policies of the clean lines (5 seeds) of the ablation (cooperative navigation, "
+                 "N=5, noise 0.05, designated reward) and of fig4b (predator-prey, 3 predators). The reward β is "
+                 "calibrated from each clean run (128 episodes of seed 20000 per liar count, the same attack, mean "
+                 "fusion) and measured on 256 other episodes (seed 12345), pooled over them.")
+    return {"kind": "beta", **meta, "rows": rows, "cost_ms": cost,
+            "eval": {"episodes": episodes, "seed": EVAL_SEED}}
+
+
+def _cost_calibration():
+    from agents.consensus import BetaCalibration
+
+    return BetaCalibration(rho=[[-1.0] * 25, [-2.0] * 25, [-3.0] * 25])
+
+
+DETECTION_ATTACKS = (
+    ("BiasAttack() N(500, 1000)", "bias", {}),
+    ("ReplacementAttack() U(−1, 1)", "replacement", {}),
+    ("CollusionAttack(magnitude=1.0)", "colluding", {"magnitude": 1.0}),
+    ("CollusionAttack(magnitude=0.2)", "colluding", {"magnitude": 0.2}),
+    ("StealthyAttack() (ALIE z_max)", "stealthy", {}),
+    ("StealthyAttack(z=3.0)", "stealthy", {"z": 3.0}),
+    ("OnOffAttack(BiasAttack, 3 on / 5 off)", "on_off", {"inner": {"model": "bias"}, "on_steps": 3, "off_steps": 5}),
+    ("SelfPositionLie(offset=(0.5, 0.5))", "self_position", {"offset": (0.5, 0.5)}),
+    ("SelfPositionLie(offset=(0.05, 0))", "self_position", {"offset": (0.05, 0.0)}),
+    ("no attack", None, {}),
+)
+
+
+def detection_study() -> dict[str, Any]:
+    """:func:`agents.consensus.detection.detection_rates` for every attack of :data:`DETECTION_ATTACKS`
+    (64 envs, 9 reporters, 18 entities, 25 steps, noise 0.01, 30 % liars), the consensus error of
+    ``geomed_su_excl`` as it is, with the old state-update weights (``beta_from_exclusions=True``)
+    and without the state update."""
+    import torch
+
+    from agents.consensus.detection import detection_rates
+    from sim.attacks import attack_from_dict
+
+    torch.set_num_threads(1)
+    rows = []
+    for label, model, params in DETECTION_ATTACKS:
+        att = attack_from_dict({"model": model or "bias", **params, "fraction": 0.3}).model
+        frac = 0.3 if model else 0.0
+        res = {}
+        for key, kw in (("now", {}), ("old", {"beta_from_exclusions": True}), ("no_su", {"state_update": False})):
+            res[key] = detection_rates(att, fraction=frac, generator=torch.Generator().manual_seed(0), **kw)
+        r = res["now"]
+        rows.append({"attack": label, "tpr": r["tpr"] if model else float("nan"), "fpr": r["fpr"], "fpr_any": r["fpr_any"],
+                     "steps_to_detect": r["steps_to_detect"], "err_mean": r["err_mean"], "err_defense": r["err_defense"],
+                     "err_defense_old": res["old"]["err_defense"], "err_no_su": res["no_su"]["err_defense"]})
+    meta = _meta("detection", "Detection rates (synthetic reports)",
+                 "N = 9 reporters, 30 % liars (3), E = 18 entities moving, sensor noise σ = 0.01, 25 steps, 64 envs "
+                 "(192 liars, 384 honest reporters); liars and corruption from sim.attacks; errors over the last "
+                 "half of the steps, honest members' estimates.")
+    return {"kind": "detection", **meta, "rows": rows}
+
+
+def run_study(name: str, *, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
+              results_dir: str | Path | None = None, progress: bool = True, workers: int | None = None) -> Path:
+    """Run a study of :data:`STUDIES` and write its results (as :func:`run_experiment`)."""
+    res = beta_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1,
+                     episodes=32 if quick else EVAL_EPISODES) if name == "beta" else detection_study()
+    folder = Path(out_dir) / (name + ("-quick" if quick else ""))
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "results.json").write_text(json.dumps(res, indent=1))
+    if results_dir is not None:
+        Path(results_dir).mkdir(parents=True, exist_ok=True)
+        (Path(results_dir) / f"{name}.json").write_text(json.dumps(res, indent=1))
+    from agents.report import render_experiment
+
+    render_experiment(res, folder / "table.md")
+    return folder
+
+
 def list_experiments() -> list[tuple[str, str, int]]:
-    """(name, title, number of settings) of every experiment."""
-    return [(e.name, e.title, len(e.settings)) for e in EXPERIMENTS.values()]
+    """(name, title, number of settings) of every experiment and study (0 settings)."""
+    return [(e.name, e.title, len(e.settings)) for e in EXPERIMENTS.values()] + [(k, v, 0) for k, v in STUDIES.items()]
 
 
-__all__ = ["ABLATION", "EVAL_EPISODES", "EXPERIMENTS", "REFERENCES", "ROWS", "Experiment", "Setting", "collect",
-           "evaluate_run", "list_experiments", "plan", "reference_returns", "run_experiment", "run_name"]
+__all__ = ["ABLATION", "EVAL_EPISODES", "EXPERIMENTS", "GRID_ORDER", "REFERENCES", "ROWS", "STUDIES", "Experiment",
+           "Setting", "beta_study", "collect", "detection_study", "evaluate_run", "list_experiments", "plan",
+           "reference_returns", "run_experiment", "run_name", "run_study"]
