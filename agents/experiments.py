@@ -164,7 +164,7 @@ ATTACKS = {
 def _grid_attacks() -> tuple[Setting, ...]:
     out: list[Setting] = [_clean()]
     for key, (name, att) in ATTACKS.items():
-        keys = ("mean", "geomed_su", "excl") if key in ("stealthy", "self_position") else ("mean", "geomed_su")
+        keys = ("mean", "geomed_su")  # residual exclusion's rates on these attacks: the detection study
         out += _rows({**att, "malicious": 2}, keys, clean="clean (MADDPG, no liars)", prefix=f"{name}: ", group=name)
     return tuple(out)
 
@@ -226,11 +226,11 @@ def _grid_fig4b() -> tuple[Setting, ...]:
     att = _bias(1)
     clean = "clean (MADDPG, no liars)"
     out = [_clean()]
-    out += _rows(att, ("mean", "geomed_su", "own"), clean=clean, paper={"mean": 3, "geomed_su": 11})
+    out += _rows(att, ("mean", "geomed_su"), clean=clean, paper={"mean": 3, "geomed_su": 11})
     return tuple(out)
 
 
-GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig4b", "fig5", "fig6")
+GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig4b", "beta", "fig5", "fig6")
 """The order the full grid was run in (priority first); fig4a was not run."""
 
 
@@ -273,7 +273,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
                    episodes=5000, paper_figure="4b",
                    note="Reward = the predators' mean per-agent return (mpe2's); the prey learns with the same "
-                        "algorithm and is never attacked. The A2C and DDPG baselines were cut for time."),
+                        "algorithm and is never attacked. The A2C and DDPG baselines (and own-only) were cut for time."),
     )
 }
 
@@ -625,10 +625,18 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
                     pol = ScriptedNavigation(kind, env.n_agents).act
                 obs = env.reset(seed=seed)  # reseeds the env: every reference plays the same episodes
                 ret = torch.zeros(env.n_envs, env.n_agents)
+                own_view = anyone = 0.0
                 for _ in range(env.max_cycles):
-                    obs, r, done, _ = env.step(pol(obs))
+                    obs, r, done, info = env.step(pol(obs))
                     ret += r
+                    if "sensed" in info and col == "reward":
+                        lm = info["sensed"][:, team][:, :, env.n_agents:]  # (B, team, landmarks)
+                        own_view += float(lm.float().mean()) / env.max_cycles
+                        anyone += float(lm.any(1).float().mean()) / env.max_cycles
                 out[key].setdefault(kind, {})[col] = round(float(ret[:, team].mean()), 3)
+                if own_view and kind in ("hover", "random"):
+                    out[key].setdefault(f"coverage ({kind})", {}).update(
+                        {"own view of a landmark": round(own_view, 3), "some member sees it": round(anyone, 3)})
     return out
 
 

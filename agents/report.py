@@ -165,7 +165,10 @@ def experiment_tables(results: dict, results_file: str = "") -> str:
                fmt_ci(*line_ci(s, "train.beta"), nd=2), "–" if s.get("paper") is None else f"{s['paper']:g}",
                _f(wall, 0)]
         lines.append("| " + " | ".join(row) + " |")
-    refs = results.get("references") or {}
+    refs = {k: {kind: v for kind, v in per.items() if not kind.startswith("coverage")}
+            for k, per in (results.get("references") or {}).items()}
+    cover = {(k, kind): v for k, per in (results.get("references") or {}).items() for kind, v in per.items()
+             if kind.startswith("coverage")}
     if refs:
         kinds = sorted({k for per in refs.values() for k in per}, key=lambda k: REF_ORDER.index(k) if k in REF_ORDER else 99)
         cols = sorted({c for per in refs.values() for v in per.values() for c in v})
@@ -180,6 +183,13 @@ def experiment_tables(results: dict, results_file: str = "") -> str:
                     if any(c in v for v in refs[key].values()):
                         row.append(_f(refs[key].get(kind, {}).get(c)))
             lines.append("| " + " | ".join(row) + " |")
+    if cover:
+        lines += ["", "Sensing coverage on the evaluation episodes (fraction of (member, landmark) pairs perceived by the "
+                  "member itself, and of landmarks perceived by some member; mean over steps):", "",
+                  "| sensing | policy | own view of a landmark | some member sees it |", "|---|---|---|---|"]
+        for (k, kind), v in cover.items():
+            lines.append(f"| {k} | {kind[len('coverage ('):-1]} | {_f(v['own view of a landmark'], 2)} | "
+                         f"{_f(v['some member sees it'], 2)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -313,6 +323,117 @@ def headline_table(all_results: dict[str, dict]) -> str:
     return "\n".join(lines) + f"\n\nMean over 5 seeds [95 % CI]; from {src} (`swarmguard report`).\n"
 
 
+def grid_table(all_results: dict[str, dict]) -> str:
+    """What was run: lines, runs, episodes and the measured training time of every grid."""
+    lines = ["| experiment | lines | runs (new) | seeds | episodes per run | training wall time, all runs | per run (mean) |",
+             "|---|---|---|---|---|---|---|"]
+    seen: set[str] = set()
+    total = 0.0
+    for name, res in all_results.items():
+        if res.get("kind", "grid") != "grid":
+            continue
+        runs = [r for s in res["settings"] for r in s["runs"]]
+        new = [r for r in runs if r["run"] not in seen]
+        seen |= {r["run"] for r in runs}
+        wall = sum(r["train"]["wall_s"] for r in new)
+        total += wall
+        eps = sorted({int(r["train"]["episodes"]) for r in runs})
+        seeds = sorted({len(s["runs"]) for s in res["settings"]})
+        mean = sum(r["train"]["wall_s"] for r in runs) / max(1, len(runs))
+        lines.append(f"| {name} | {len(res['settings'])} | {len(runs)} ({len(new)}) | {'/'.join(map(str, seeds))} | "
+                     f"{'/'.join(map(str, eps))} | {wall / 3600:.1f} h | {mean:.0f} s |")
+    lines.append(f"| **all** | | {len(seen)} distinct | | | **{total / 3600:.1f} h** | |")
+    return "\n".join(lines) + "\n\nRuns shared between experiments (the same config) are counted once, where they first appear.\n"
+
+
+# --- claims ---------------------------------------------------------------------------------------
+def find(res: dict, kind: str, group: str | None = None) -> dict | None:
+    """The line of ``kind`` (and ``group``; None = any) in an experiment's results."""
+    for s in res["settings"]:
+        if s.get("kind") == kind and (group is None or (s.get("group") or "") == group):
+            return s
+    return None
+
+
+def claim(res: dict | None, a: str, b: str, *, group: str | None = None, path: str = "eval.reward",
+          group_b: str | None = None) -> str:
+    """"Δ [CI] (p)" of line kind ``a`` minus line kind ``b`` (paired by seed), or "–"."""
+    if res is None:
+        return "–"
+    la, lb = find(res, a, group), find(res, b, group if group_b is None else group_b)
+    if la is None or lb is None:
+        return "–"
+    return fmt_diff(paired(values(la, path), values(lb, path)))
+
+
+def level(res: dict | None, kind: str, group: str | None = None, path: str = "eval.reward", nd: int = 1) -> str:
+    if res is None:
+        return "–"
+    s = find(res, kind, group)
+    return fmt_ci(*line_ci(s, path), nd=nd) if s else "–"
+
+
+def findings(all_results: dict[str, dict]) -> str:
+    """The results section's claims, each with its interval, computed from the results files."""
+    A, S, T = all_results.get("ablation"), all_results.get("sensing"), all_results.get("attacks")
+    out = []
+    if A:
+        out.append(f"- **Full sensing (ablation).** Greedy evaluation, designated reward: clean "
+                   f"{level(A, 'clean')}, undefended {level(A, 'mean')}, own perception only {level(A, 'own')}, resilient "
+                   f"{level(A, 'geomed_su')}. Resilient − clean {claim(A, 'geomed_su', 'clean')}; own-only − resilient "
+                   f"{claim(A, 'own', 'geomed_su')}; resilient − undefended {claim(A, 'geomed_su', 'mean')}.")
+        out.append(f"- **What the state update adds (full sensing):** geometric median + state update − median alone "
+                   f"{claim(A, 'geomed_su', 'geomed')}; mean + state update − mean {claim(A, 'mean_su', 'mean')}; "
+                   f"paper's reward β − flag β (both geomed + state update) {claim(A, 'geomed_su_reward', 'geomed_su')}; "
+                   f"residual exclusion − resilient {claim(A, 'excl', 'geomed_su')}; coordinate median − resilient "
+                   f"{claim(A, 'coord_median', 'geomed_su')}; trimmed mean − resilient {claim(A, 'trimmed_mean', 'geomed_su')}; "
+                   f"Krum − resilient {claim(A, 'krum', 'geomed_su')}.")
+    if S:
+        for g in dict.fromkeys(s["group"] for s in S["settings"]):
+            out.append(f"- **{g}:** clean {level(S, 'clean', g)}, undefended {level(S, 'mean', g)}, own-only "
+                       f"{level(S, 'own', g)}, resilient {level(S, 'geomed_su', g)}, residual exclusion {level(S, 'excl', g)}. "
+                       f"Resilient − own-only {claim(S, 'geomed_su', 'own', group=g)}; resilient − undefended "
+                       f"{claim(S, 'geomed_su', 'mean', group=g)}; clean − resilient {claim(S, 'clean', 'geomed_su', group=g)}; "
+                       f"exclusion − resilient {claim(S, 'excl', 'geomed_su', group=g)}.")
+            if find(S, "geomed", g):
+                out.append(f"  At {g}: median + state update − median alone {claim(S, 'geomed_su', 'geomed', group=g)}; "
+                           f"mean + state update − mean {claim(S, 'mean_su', 'mean', group=g)}.")
+    if T:
+        for g in dict.fromkeys(s["group"] for s in T["settings"] if s["group"]):
+            ex = f"; exclusion − resilient {claim(T, 'excl', 'geomed_su', group=g)}, its TPR {level(T, 'excl', g, 'eval.tpr', 2)}, " \
+                 f"FPR {level(T, 'excl', g, 'eval.fpr', 3)}" if find(T, "excl", g) else ""
+            out.append(f"- **{g}:** undefended {level(T, 'mean', g)}, resilient {level(T, 'geomed_su', g)} (clean "
+                       f"{level(T, 'clean')}); resilient − undefended {claim(T, 'geomed_su', 'mean', group=g)}; resilient − "
+                       f"clean {claim(T, 'geomed_su', 'clean', group=g, group_b='')}; flag TPR "
+                       f"{level(T, 'geomed_su', g, 'eval.tpr', 2)}, FPR {level(T, 'geomed_su', g, 'eval.fpr', 3)}{ex}.")
+    F7 = all_results.get("fig7")
+    if F7:
+        for g in dict.fromkeys(s["group"] for s in F7["settings"] if s["group"]):
+            out.append(f"- **Fig 7, {g} (replacement N(500,1000)):** undefended {level(F7, 'mean', g)}, resilient "
+                       f"{level(F7, 'geomed_su', g)}, own-only {level(F7, 'own', g)}, exclusion {level(F7, 'excl', g)}, clean "
+                       f"{level(F7, 'clean')}; resilient − clean {claim(F7, 'geomed_su', 'clean', group=g, group_b='')}; "
+                       f"own-only − resilient {claim(F7, 'own', 'geomed_su', group=g)}.")
+    B4 = all_results.get("fig4b")
+    if B4:
+        out.append(f"- **Fig 4b (predator-prey, 1 of 3 predators lies):** clean {level(B4, 'clean')}, undefended "
+                   f"{level(B4, 'mean')}, resilient {level(B4, 'geomed_su')}, own-only {level(B4, 'own')}; resilient − "
+                   f"undefended {claim(B4, 'geomed_su', 'mean')}; resilient − clean {claim(B4, 'geomed_su', 'clean')}.")
+    F5 = all_results.get("fig5")
+    if F5:
+        for g in dict.fromkeys(s["group"] for s in F5["settings"] if s["group"]):
+            out.append(f"- **Fig 5, {g}:** clean {level(F5, 'clean', g)}, undefended {level(F5, 'mean', g)}, resilient "
+                       f"{level(F5, 'geomed_su', g)}; resilient − clean {claim(F5, 'geomed_su', 'clean', group=g)}.")
+    F6 = all_results.get("fig6")
+    if F6:
+        for g in dict.fromkeys(s["group"] for s in F6["settings"] if s["group"]):
+            out.append(f"- **Fig 6, bias {g}:** undefended {level(F6, 'mean', g)}, resilient {level(F6, 'geomed_su', g)}; "
+                       f"resilient − undefended {claim(F6, 'geomed_su', 'mean', group=g)}.")
+    if not out:
+        return ""
+    return "\n".join(out) + "\n\nGreedy evaluation (final policy, fixed episodes), designated reward, mean over seeds [95 % CI]; " \
+        "Δ paired by seed [95 % CI] (paired t-test p). Generated by `swarmguard report` from `docs/results/*.json`.\n"
+
+
 RENDERERS = {"grid": experiment_tables, "beta": beta_tables, "detection": detection_tables}
 
 
@@ -352,9 +473,10 @@ def report_all(results_dir: str | Path = RESULTS_DIR, figures_dir: str | Path = 
             plot_experiment(res, figures_dir / f"{name}.png")
             text += f"\n![{name}](learning/{name}.png)\n"
         blocks[name] = text
-    head = headline_table(all_results)
-    if head:
-        blocks["headline"] = head
+    for key, fn in (("headline", headline_table), ("grid", grid_table), ("findings", findings)):
+        text = fn(all_results)
+        if text:
+            blocks[key] = text
     done = {}
     for doc in docs:
         if not doc.is_file():

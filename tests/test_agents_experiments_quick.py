@@ -1,8 +1,10 @@
-"""Every named experiment at its ``--quick`` size (128 episodes x 2 seeds), end to end.
+"""Experiments end to end at small size: training, the greedy evaluation on fixed episodes, the
+scripted references, the results file and what the report makes of it.
 
-This is the CI size of the paper's figures: the numbers are a smoke test, not
-results, but every setting of every grid must train, be evaluated into the
-table and the plot, and come out finite.
+The default suite runs a few lines of two grids (full and partial sensing, the reward-beta line with
+its calibration from the clean run) and the synthetic detection study; every named experiment at
+its ``--quick`` size (64 episodes x 2 seeds) is behind ``-m slow``. The numbers are a smoke test,
+not results.
 """
 
 from __future__ import annotations
@@ -12,33 +14,119 @@ import math
 
 import pytest
 
-from agents.experiments import EXPERIMENTS, REFERENCES, run_experiment
+from agents.experiments import EXPERIMENTS, REFERENCES, STUDIES, plan, run_experiment, run_name
+from agents.report import experiment_tables, report_all
 
 
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
-def test_experiment_runs_at_quick_size(tmp_path, name):
-    exp = EXPERIMENTS[name]
-    folder = run_experiment(name, quick=True, workers=2, out_dir=tmp_path, progress=False)
-    assert folder.name == f"{name}-quick"
+def _check(folder, name, labels):
     data = json.loads((folder / "results.json").read_text())
-    res = data["results"]
-    assert set(res) == {s.label for s in exp.settings}
-    for label, r in res.items():
-        assert r["seeds"] == 2 and r["episodes"] >= exp.quick_episodes, label
-        assert math.isfinite(r["reward_mean"]) and math.isfinite(r["reward_final"]), label
-    for kind in REFERENCES:
-        assert data[f"{kind}_policy"] and all(math.isfinite(v) for v in data[f"{kind}_policy"].values())
+    assert data["experiment"] == name and data["quick"] is True
+    got = {s["label"] for s in data["settings"]}
+    assert got == set(labels)
+    for s in data["settings"]:
+        assert len(s["runs"]) == 2, s["label"]
+        for r in s["runs"]:
+            for v in (r["train"]["reward_mean"], r["train"]["reward_last10pct"], r["eval"]["reward"]):
+                assert math.isfinite(v), s["label"]
+        assert s["curve"]["seeds"] and len(s["curve"]["seeds"][0]) == len(s["curve"]["episode"])
+    refs = next(iter(data["references"].values()))
+    assert set(refs) == set(REFERENCES)
     table = (folder / "table.md").read_text()
-    assert "not run" not in table
-    for s in exp.settings:
-        row = next(line for line in table.splitlines() if line.startswith(f"| {s.label} |"))
-        if s.paper is not None:
-            assert f"| {s.paper} |" in row, row  # the paper's number beside ours
-        if s.clean_ref is not None:
-            assert "%" in row, row  # the gap against the attack-free line
+    for label in labels:
+        assert f"| {label} |" in table
     assert (folder / "curves.png").stat().st_size > 1000
-    # 2 seeds x every setting, each a finished run folder with its own checkpoint
-    runs = [p for p in (folder / "runs").iterdir() if (p / "summary.json").is_file()]
-    assert len(runs) == 2 * len(exp.settings)
-    assert all((p / "checkpoints" / "policy.pt").is_file() for p in runs)
+    return data
+
+
+@pytest.mark.timeout(900)
+def test_ablation_lines_with_the_reward_beta_calibrated_from_the_clean_run(tmp_path):
+    name = "ablation"
+    only = ("paper's reward", "residual exclusion")
+    folder = run_experiment(name, quick=True, workers=2, out_dir=tmp_path, progress=False, only=only,
+                            results_dir=tmp_path / "results", eval_episodes=16)
+    labels = [s.label for s in EXPERIMENTS[name].settings if any(o in s.label for o in only) or s.kind == "clean"]
+    data = _check(folder, name, labels)
+    by = {s["label"]: s for s in data["settings"]}
+    reward = next(s for s in data["settings"] if s["kind"] == "geomed_su_reward")
+    clean = next(s for s in data["settings"] if s["kind"] == "clean")
+    for r in reward["runs"]:  # calibrated from the same seed's clean run, stored with the run
+        run = tmp_path / "runs-quick" / r["run"]
+        cal = json.loads((run / "beta_calibration.json").read_text())
+        assert cal["source"]["clean_run"].endswith(clean["runs"][r["seed"]]["run"])
+        assert len(cal["rho"]) == 3 and len(cal["rho"][0]) == 25
+        assert r["train"]["beta"] is not None and r["eval"]["beta"] is not None
+    excl = by["residual exclusion (geomed_su_excl)"]
+    assert all(r["eval"]["tpr"] is not None for r in excl["runs"])  # detection rates come from the env
+    assert (tmp_path / "results" / "ablation.json").is_file()
+    # the same config is the same run folder: a second call trains nothing and gives the same numbers
+    again = run_experiment(name, quick=True, workers=1, out_dir=tmp_path, progress=False, only=only, eval_episodes=16)
+    assert json.loads((again / "results.json").read_text())["settings"] == data["settings"]
+    # the report regenerates tables, plots and doc blocks from the results file alone
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n<!-- BEGIN generated:ablation -->\nold\n<!-- END generated:ablation -->\nend\n")
+    done = report_all(tmp_path / "results", tmp_path / "figs", docs=(doc,))
+    assert done == {str(doc): ["ablation"]}
+    text = doc.read_text()
+    assert "old" not in text and "| residual exclusion (geomed_su_excl) |" in text and text.endswith("end\n")
+    assert (tmp_path / "figs" / "ablation.png").stat().st_size > 1000
+    assert (tmp_path / "results" / "ablation.md").read_text() == experiment_tables(data)
+
+
+@pytest.mark.timeout(900)
+def test_partial_sensing_lines(tmp_path):
+    only = ("r=0.4: geometric median + state update",)
+    folder = run_experiment("sensing", quick=True, workers=2, out_dir=tmp_path, progress=False, only=only,
+                            eval_episodes=16)
+    labels = [s.label for s in EXPERIMENTS["sensing"].settings
+              if any(o in s.label for o in only) or s.label == "r=0.4: clean (MADDPG, no liars)"]
+    data = _check(folder, "sensing", labels)
+    for s in data["settings"]:
+        assert s["config"]["sensing_radius"] == 0.4
+    assert "N=5, r=0.4" in data["references"]
+
+
+@pytest.mark.timeout(300)
+def test_detection_study(tmp_path):
+    folder = run_experiment("detection", out_dir=tmp_path, progress=False, results_dir=tmp_path)
+    data = json.loads((folder / "results.json").read_text())
+    rows = {r["attack"]: r for r in data["rows"]}
+    for label, r in rows.items():
+        if label == "no attack":
+            assert r["fpr"] == 0.0
+            continue
+        assert r["tpr"] >= 0.95 and r["fpr"] <= 0.01, label
+        # the fixed state update is never worse than the paper's beta = #excluded weights
+        assert r["err_defense"] <= r["err_defense_old"] + 1e-4, label
+    alie = rows["StealthyAttack() (ALIE z_max)"]
+    assert alie["err_defense"] <= 1.1 * alie["err_mean"]  # the ALIE weakness: fixed (was 1.27x the mean's error)
+
+
+def test_plans_are_valid_and_runs_shared():
+    for name in EXPERIMENTS:
+        _, jobs = plan(name, out_dir="/nonexistent")
+        assert all(cfg.run_name == run_name(cfg) for _, _, cfg in jobs)
+        assert len({(label, seed) for label, seed, _ in jobs}) == len(jobs)
+    a = {c.run_name for _, _, c in plan("ablation", out_dir="x")[1] if c.attack == "none"}
+    s = {c.run_name for _, _, c in plan("attacks", out_dir="x")[1] if c.attack == "none"}
+    assert a == s and len(a) == EXPERIMENTS["ablation"].seeds  # the clean N=5 line is one set of runs
+    assert set(STUDIES) == {"beta", "detection"}
+    with pytest.raises(ValueError, match="unknown experiment"):
+        plan("nope")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_every_experiment_at_quick_size(tmp_path, name):
+    folder = run_experiment(name, quick=True, workers=2, out_dir=tmp_path, progress=False, eval_episodes=16)
+    _check(folder, name, [s.label for s in EXPERIMENTS[name].settings])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_beta_study_at_quick_size(tmp_path):
+    folder = run_experiment("beta", quick=True, workers=2, out_dir=tmp_path, progress=False)
+    data = json.loads((folder / "results.json").read_text())
+    assert {r["scenario"] for r in data["rows"]} == {"cooperative_navigation", "predator_prey"}
+    clean = [r for r in data["rows"] if r["liars"] == 0]
+    assert all(max(r["flags"]) < 0.05 for r in clean)

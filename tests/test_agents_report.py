@@ -1,0 +1,83 @@
+"""The report's statistics and doc splicing, and the scripted reference policies."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy import stats
+
+import sim
+from agents.policies import HoverPolicy, RandomPolicy, ScriptedNavigation
+from agents.report import ci95, claim, findings, fmt_ci, fmt_diff, headline_table, paired, splice
+
+
+def test_ci95_is_the_student_t_interval():
+    xs = [1.0, 2.0, 4.0, 7.0, 11.0]
+    m, lo, hi = ci95(xs)
+    want = stats.t.interval(0.95, len(xs) - 1, loc=sum(xs) / 5, scale=stats.sem(xs))
+    assert m == pytest.approx(5.0) and (lo, hi) == pytest.approx(want)
+    assert ci95([3.0])[0] == 3.0 and math.isnan(ci95([3.0])[1])
+    assert math.isnan(ci95([])[0]) and ci95([None, 2.0, float("nan")])[0] == 2.0
+    assert fmt_ci(*ci95(xs)) == f"5.0 [{want[0]:.1f}, {want[1]:.1f}]"
+
+
+def test_paired_comparison_matches_scipy_and_uses_common_seeds():
+    a = {0: 1.0, 1: 2.5, 2: 2.0, 3: 4.0, 4: 9.9}
+    b = {0: 0.5, 1: 2.0, 2: 2.2, 3: 3.0, 5: 0.0}  # seed 4 and 5 unpaired
+    d = paired(a, b)
+    assert d["n"] == 4
+    ref = stats.ttest_rel([1.0, 2.5, 2.0, 4.0], [0.5, 2.0, 2.2, 3.0])
+    assert d["p"] == pytest.approx(ref.pvalue) and d["mean"] == pytest.approx(0.45)
+    assert fmt_diff(d) == "+0.4 [-0.3, +1.2] (p=0.17)"  # 0.45 rounds to 0.4 (binary float)
+    assert paired({0: 1.0}, {1: 1.0})["n"] == 0 and fmt_diff(paired({0: 1.0}, {1: 1.0})) == "–"
+
+
+def _res(kinds_values: dict[str, list[float]], group: str = "") -> dict:
+    return {"experiment": "ablation", "title": "t", "settings": [
+        {"label": k, "kind": k, "group": group, "runs": [{"seed": i, "eval": {"reward": v}, "train": {}} for i, v in enumerate(vs)]}
+        for k, vs in kinds_values.items()]}
+
+
+def test_claims_and_headline_are_computed_from_the_runs():
+    res = _res({"clean": [-30, -31, -29], "mean": [-60, -55, -58], "geomed_su": [-30.5, -31.5, -29.0], "own": [-35, -36, -34]})
+    assert claim(res, "geomed_su", "mean").startswith("+27.")
+    assert claim(res, "geomed_su", "excl") == "–"
+    text = findings({"ablation": res})
+    assert "resilient − undefended +27." in text and "[" in text
+    head = headline_table({"ablation": res})
+    assert "| undefended (mean) | -57.7 [" in head
+
+
+def test_splice_replaces_only_named_blocks():
+    text = "a\n<!-- BEGIN generated:x -->\nold x\n<!-- END generated:x -->\nb\n<!-- BEGIN generated:y -->\nold y\n<!-- END generated:y -->\n"
+    new, done = splice(text, {"x": "new x\n"})
+    assert done == ["x"] and "new x\n<!-- END generated:x -->" in new and "old y" in new and "old x" not in new
+    assert splice(new, {"x": "new x\n"})[0] == new  # idempotent
+
+
+def test_scripted_references_order_and_react_to_what_they_see():
+    """On the same episodes: Hungarian >= by-index and nearest > hover > random (mpe2 reward, N=5);
+    the scripts act on the observation, so under the paper's bias with mean fusion they collapse."""
+    def score(pol, attack=None, n=5):
+        env = sim.make_env("cooperative_navigation", n_envs=128, n_agents=n, attack=attack,
+                           generator=torch.Generator().manual_seed(0))
+        obs = env.reset(seed=7)
+        ret = torch.zeros(128, n)
+        for _ in range(25):
+            obs, r, _, _ = env.step(pol(obs))
+            ret += r
+        return float(ret.mean())
+
+    s = {k: score(ScriptedNavigation(k, 5)) for k in ("nearest", "by_index", "hungarian")}
+    hover = score(HoverPolicy(5))
+    rand = score(RandomPolicy(5, generator=torch.Generator().manual_seed(0)))
+    assert s["hungarian"] > s["by_index"] and s["hungarian"] > s["nearest"]
+    assert min(s.values()) > hover > rand
+    from sim.attacks import AttackConfig, BiasAttack
+
+    attacked = score(ScriptedNavigation("hungarian", 5), AttackConfig(model=BiasAttack(), fraction=0.4))
+    assert attacked < hover
+    with pytest.raises(ValueError, match="kind"):
+        ScriptedNavigation("nope", 5)
