@@ -135,8 +135,8 @@ def _grid_ablation() -> tuple[Setting, ...]:
 
 SENSING_RADII = (0.8, 0.4)
 SENSING_ABLATION_RADIUS = 0.4
-"""The radius where the sweep's lines are joined by more of the ablation (geometric median without
-the state update, mean + state update)."""
+"""The radius where the sweep's lines (clean, own-only, undefended, resilient) are joined by residual
+exclusion and the geometric median without the state update."""
 
 
 def _grid_sensing() -> tuple[Setting, ...]:
@@ -146,7 +146,7 @@ def _grid_sensing() -> tuple[Setting, ...]:
         ex = {"sensing_radius": r}
         clean = f"r={r:g}: clean (MADDPG, no liars)"
         out.append(_clean(clean, ex, g))
-        keys = SWEEP + (("geomed", "mean_su") if r == SENSING_ABLATION_RADIUS else ())
+        keys = ("own", "mean", "geomed_su") + (("excl", "geomed") if r == SENSING_ABLATION_RADIUS else ())
         out += _rows(_bias(2), keys, clean=clean, prefix=f"r={r:g}: ", group=g, extra=ex)
     return tuple(out)
 
@@ -230,7 +230,7 @@ def _grid_fig4b() -> tuple[Setting, ...]:
     return tuple(out)
 
 
-GRID_ORDER = ("ablation", "sensing", "attacks", "fig7", "fig4b", "beta", "fig5", "fig6")
+GRID_ORDER = ("ablation", "sensing", "fig4b", "beta", "attacks_eval", "fig7", "attacks", "fig5", "fig6")
 """The order the full grid was run in (priority first); fig4a was not run."""
 
 
@@ -271,9 +271,10 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "and fig4b has the A2C/DDPG baselines."),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
-                   episodes=5000, paper_figure="4b",
+                   episodes=2000, paper_figure="4b",
                    note="Reward = the predators' mean per-agent return (mpe2's); the prey learns with the same "
-                        "algorithm and is never attacked. The A2C and DDPG baselines (and own-only) were cut for time."),
+                        "algorithm and is never attacked. 2000 episodes (the paper's 5000 and the A2C / DDPG baselines were "
+                        "cut for time)."),
     )
 }
 
@@ -642,6 +643,8 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
 
 # --- studies without their own training: beta, synthetic detection -------------------------------
 STUDIES = {
+    "attacks_eval": "Attacks beyond the paper at deployment: the clean N=5 policies under each attack with each defense "
+                    "(greedy, the fixed evaluation episodes, in-environment detection rates)",
     "beta": "The two beta estimates on the clean runs' policies with 0 .. N/2 liars (cooperative navigation N=5, "
             "predator-prey 3 v 1)",
     "detection": "Detection rates and consensus error of geomed_su_excl against sim.attacks (synthetic reports, "
@@ -809,11 +812,69 @@ def detection_study() -> dict[str, Any]:
     return {"kind": "detection", **meta, "rows": rows}
 
 
+ATTACKS_EVAL = {**{k: v for k, v in ATTACKS.items()},
+                "bias": ("bias N(500,1000) (the training attack of the ablation)", {"attack": "bias", "attack_params": BIAS}),
+                "replacement60": ("replacement N(500,1000), 60 % liars",
+                                  {"attack": "replacement", "attack_params": REPLACEMENT_NORMAL, "malicious": 3})}
+ATTACKS_EVAL_DEFENSES = (("mean", "mean (undefended)", {}), ("own", "own perception only", {}),
+                         ("geomed_su", "geometric median + state update, flag β", {"beta": "flags"}),
+                         ("geomed_su_excl", "residual exclusion", {}))
+
+
+def attacks_eval_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
+                       episodes: int = EVAL_EPISODES, progress: bool = True, workers: int = 1) -> dict[str, Any]:
+    """The clean lines' final policies of ``ablation`` (one per seed) under every attack of
+    :data:`ATTACKS_EVAL` (2 liars unless stated) with every defense of :data:`ATTACKS_EVAL_DEFENSES`:
+    greedy reward, mean beta and the per-reporter TPR / FPR on the fixed evaluation episodes. The
+    policies never saw a liar; the defense alone stands between them and the attack."""
+    import torch
+
+    from agents.train import evaluate
+
+    torch.set_num_threads(1)
+    _, jobs = plan("ablation", quick=quick, seeds=seeds, out_dir=out_dir, only=("clean (MADDPG",))
+    todo = [cfg for _, _, cfg in jobs if not _reusable(cfg)]
+    if todo:
+        _run_local(todo, workers, progress, "attacks_eval: ablation clean runs")
+    rows = []
+    for key, (label, att) in ATTACKS_EVAL.items():
+        for dname, dlabel, dparams in ATTACKS_EVAL_DEFENSES:
+            vals: dict[str, list[float]] = {"reward": [], "reward_mpe2": [], "beta": [], "tpr": [], "fpr": []}
+            for _, seed, clean in jobs:
+                run = Path(clean.out_dir) / str(clean.run_name)
+                over = {"malicious": 2, **att, "defense": dname, "defense_params": dparams}
+                res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over)
+                sp = {**clean.scenario_params, "local_reward": "collisions"}
+                res2 = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False,
+                                overrides={**over, "scenario_params": sp})
+                for k in ("reward", "beta", "tpr", "fpr"):
+                    vals[k].append(res[k])
+                vals["reward_mpe2"].append(res2["reward"])
+            rows.append({"attack": label, "key": key, "liars": att.get("malicious", 2), "defense": dlabel,
+                         "seeds": [seed for _, seed, _ in jobs], **vals})
+    clean_vals = []
+    for _, seed, clean in jobs:
+        clean_vals.append(evaluate_run(Path(clean.out_dir) / str(clean.run_name), clean, episodes=episodes)["eval"]["reward"])
+    meta = _meta("attacks_eval", "Attacks beyond the paper at deployment (clean-trained policies, N=5)",
+                 "The 5 clean policies of the ablation (trained without liars) evaluated greedily on the 256 fixed "
+                 "episodes with 2 of 5 liars (3 for the 60 % replacement) and each defense; noise 0.05, full sensing. "
+                 "TPR / FPR: fraction of liars / honest reporters the defense suspects at each episode's last step "
+                 "(defenses that name suspects).")
+    return {"kind": "attacks_eval", **meta, "rows": rows, "clean": clean_vals,
+            "eval": {"episodes": episodes, "seed": EVAL_SEED}}
+
+
 def run_study(name: str, *, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
               results_dir: str | Path | None = None, progress: bool = True, workers: int | None = None) -> Path:
     """Run a study of :data:`STUDIES` and write its results (as :func:`run_experiment`)."""
-    res = beta_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1,
-                     episodes=32 if quick else EVAL_EPISODES) if name == "beta" else detection_study()
+    n = 32 if quick else EVAL_EPISODES
+    if name == "beta":
+        res = beta_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1, episodes=n)
+    elif name == "attacks_eval":
+        res = attacks_eval_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1,
+                                 episodes=n)
+    else:
+        res = detection_study()
     folder = Path(out_dir) / (name + ("-quick" if quick else ""))
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "results.json").write_text(json.dumps(res, indent=1))
@@ -832,5 +893,5 @@ def list_experiments() -> list[tuple[str, str, int]]:
 
 
 __all__ = ["ABLATION", "EVAL_EPISODES", "EXPERIMENTS", "GRID_ORDER", "REFERENCES", "ROWS", "STUDIES", "Experiment",
-           "Setting", "beta_study", "collect", "detection_study", "evaluate_run", "list_experiments", "plan",
+           "Setting", "attacks_eval_study", "beta_study", "collect", "detection_study", "evaluate_run", "list_experiments", "plan",
            "reference_returns", "run_experiment", "run_name", "run_study"]
