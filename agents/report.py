@@ -427,6 +427,25 @@ def findings(all_results: dict[str, dict]) -> str:
                        f"{level(T, 'clean')}); resilient − undefended {claim(T, 'geomed_su', 'mean', group=g)}; resilient − "
                        f"clean {claim(T, 'geomed_su', 'clean', group=g, group_b='')}; flag TPR "
                        f"{level(T, 'geomed_su', g, 'eval.tpr', 2)}, FPR {level(T, 'geomed_su', g, 'eval.fpr', 3)}{ex}.")
+    AE = all_results.get("attacks_eval")
+    if AE:
+        by: dict[str, dict[str, dict]] = {}
+        for r in AE["rows"]:
+            by.setdefault(r["attack"], {})[r["defense"].split(" ")[0]] = r
+        for att, rows in by.items():
+            parts = []
+            for key, name in (("mean", "undefended"), ("own", "own-only"), ("geometric", "resilient"), ("residual", "exclusion")):
+                if key in rows:
+                    r = rows[key]
+                    det = f" (TPR {fmt_ci(*ci95(r['tpr']), nd=2)}, FPR {fmt_ci(*ci95(r['fpr']), nd=3)})" \
+                        if any(v == v for v in r["tpr"]) else ""
+                    parts.append(f"{name} {fmt_ci(*ci95(r['reward']))}{det}")
+            res_ = rows.get("geometric")
+            und = rows.get("mean")
+            gain = fmt_diff(paired(dict(zip(res_["seeds"], res_["reward"])), dict(zip(und["seeds"], und["reward"])))) \
+                if res_ and und else "–"
+            out.append(f"- **At deployment, {att}:** " + ", ".join(parts) + f"; resilient − undefended {gain} "
+                       f"(no liars: {fmt_ci(*ci95(AE['clean']))}).")
     F7 = all_results.get("fig7")
     if F7:
         for g in dict.fromkeys(s["group"] for s in F7["settings"] if s["group"]):
