@@ -109,26 +109,30 @@ def test_cli_train_writes_run(tmp_path):
 
 
 def test_experiment_with_scenario_params(tmp_path):
-    """--scenario-param reaches every run and the references, and the table says so."""
+    """--scenario-param reaches every run and the references."""
     r = CliRunner().invoke(app, ["experiment", "fig7", "--quick", "--episodes", "16", "--seeds", "1", "--workers", "1",
-                                 "--only", "clean", "--scenario-param", "local_reward=designated", "--out", str(tmp_path)])
+                                 "--only", "clean", "--scenario-param", "local_reward=collisions", "--out", str(tmp_path),
+                                 "--eval-episodes", "8"])
     assert r.exit_code == 0, r.output
-    folder = tmp_path / "fig7-quick"
-    cfg = json.loads((folder / "runs" / "clean__s0" / "config.json").read_text())["train"]
-    assert cfg["scenario_params"] == {"local_reward": "designated"}
-    table = (folder / "table.md").read_text()
-    assert 'scenario_params {"local_reward": "designated"}' in table and "mpe2 conventions" not in table
+    runs = [p for p in (tmp_path / "runs-quick").iterdir() if (p / "summary.json").is_file()]
+    assert len(runs) == 1
+    cfg = json.loads((runs[0] / "config.json").read_text())["train"]
+    assert cfg["scenario_params"] == {"local_reward": "collisions"}
     from agents.experiments import plan, reference_returns
 
-    jobs = [c for _, _, c in plan("fig7", quick=True, out_dir=tmp_path, extra={"scenario_params": {"local_reward": "designated"}})[1]]
-    des, plain = reference_returns(jobs[:1], episodes=32), reference_returns([plan("fig7")[1][0][2]], episodes=32)
-    assert des["hover"]["N=5"] < plain["hover"]["N=5"]  # the designated reward adds a distance penalty
+    plain = [c for _, _, c in plan("fig7", quick=True, out_dir=tmp_path, extra={"scenario_params": {"local_reward": "collisions"}})[1]]
+    des = reference_returns([plan("fig7")[1][0][2]], episodes=32)["N=5"]
+    col = reference_returns(plain[:1], episodes=32)["N=5"]
+    assert des["hover"]["reward"] < col["hover"]["reward"]  # the designated reward adds a distance penalty
+    assert des["hover"]["reward_mpe2"] == pytest.approx(col["hover"]["reward"])  # ... and is also scored on mpe2's
+    assert "reward_mpe2" not in col["hover"]
 
 
 def test_experiment_grid_and_report(tmp_path):
     folder, jobs = plan("fig5", quick=True, out_dir=tmp_path)
-    assert len(jobs) == 12 * 2 and {c.agents for _, _, c in jobs} == {3, 5, 7, 9}
+    assert len(jobs) == 9 * 2 and {c.agents for _, _, c in jobs} == {3, 5, 9}
     assert {c.malicious for _, _, c in jobs if c.agents == 5 and c.attack == "bias"} == {2}
+    assert {c.episodes for _, _, c in plan("fig5", out_dir=tmp_path)[1] if c.agents == 9} == {5000}
     with pytest.raises(ValueError, match="unknown experiment"):
         plan("nope")
     _, part = plan("fig5", quick=True, out_dir=tmp_path, only=("N=3",))
@@ -136,20 +140,22 @@ def test_experiment_grid_and_report(tmp_path):
     with pytest.raises(ValueError, match="matches no setting"):
         plan("fig5", only=("N=11",))
     folder = run_experiment("fig7", quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False,
-                            extra={"n_envs": 8})
+                            extra={"n_envs": 8}, eval_episodes=8)
     table = (folder / "table.md").read_text()
-    assert "| resilient, 40% liars | 1 | 16 |" in table and "-85" in table
-    res = json.loads((folder / "results.json").read_text())["results"]
-    assert set(res) == {"clean", "MADDPG, 20% liars", "resilient, 20% liars", "MADDPG, 40% liars",
-                        "resilient, 40% liars", "MADDPG, 60% liars", "resilient, 60% liars"}
-    assert "gap_vs_clean_mean" in res["resilient, 20% liars"]
-    assert "| hover policy (no-op), N=5, no attack (reference) |" in table and "| random policy, N=5," in table
+    res = json.loads((folder / "results.json").read_text())
+    labels = [s["label"] for s in res["settings"]]
+    assert labels == ["clean (MADDPG, no liars)", "60% liars: mean (undefended MADDPG)",
+                      "60% liars: geometric median + state update, flag β (resilient)", "60% liars: own perception only",
+                      "60% liars: residual exclusion (geomed_su_excl)"]
+    assert "| 60% liars: mean (undefended MADDPG) | 1 | 16 |" in table and "| -59 |" in table  # the paper's number
+    assert "| hover (no-op) |" in table and "| script: Hungarian assignment (scipy) |" in table
     assert (folder / "curves.png").stat().st_size > 1000
-    # fig7 replaces positions with the caption's N(500, 1000); fig7_in_arena with sim's in-arena default
-    for name, params in (("fig7", {"distribution": "normal", "mu": 500.0, "sigma": 1000.0}), ("fig7_in_arena", {})):
-        attacked = [c for _, _, c in plan(name, out_dir=tmp_path)[1] if c.attack != "none"]
-        assert len(attacked) == 18 and all(c.attack == "replacement" and c.attack_params == params for c in attacked), name
-    # every full-size figure runs with perception noise (the defense is trivial without it)
+    # fig7 replaces positions with the caption's N(500, 1000)
+    attacked = [c for _, _, c in plan("fig7", out_dir=tmp_path)[1] if c.attack != "none"]
+    assert len(attacked) == 4 * 5 and all(c.attack == "replacement" and c.malicious == 3 and
+                                          c.attack_params == {"distribution": "normal", "mu": 500.0, "sigma": 1000.0}
+                                          for c in attacked)
+    # every experiment runs with perception noise (the defense is trivial without it)
     from agents.experiments import EXPERIMENTS, SENSOR_NOISE
 
     assert SENSOR_NOISE > 0
@@ -161,11 +167,11 @@ def test_reference_policies_match_a_direct_computation():
     """hover = the no-op action every step (agents move only where contact forces push them apart)."""
     import torch
 
-    from agents.experiments import EXPERIMENTS, plan, reference_returns
+    from agents.experiments import EXPERIMENTS, REFERENCES, plan, reference_returns
     from agents.train import TrainConfig, build_env
 
     ref = reference_returns([c for _, _, c in plan("fig7")[1]], episodes=64, seed=3)
-    assert set(ref) == {"random", "hover"} and set(ref["hover"]) == {"N=5"}
+    assert set(ref) == {"N=5"} and set(ref["N=5"]) == set(REFERENCES)
     cfg = TrainConfig.from_dict({**EXPERIMENTS["fig7"].base, "n_envs": 64, "progress": False})
     env, team = build_env(cfg, torch.Generator().manual_seed(3))
     env.reset(seed=3)
@@ -173,26 +179,35 @@ def test_reference_policies_match_a_direct_computation():
     ret = torch.zeros_like(start)
     for _ in range(25):
         ret += env.step(torch.zeros(64, 5, dtype=torch.int64))[1]
-    assert ref["hover"]["N=5"] == pytest.approx(float(ret[:, team].mean()), rel=1e-5)
+    hover = ref["N=5"]["hover"]["reward"]
+    assert hover == pytest.approx(float(ret[:, team].mean()), rel=1e-5)
     # without contacts nobody would move at all; contacts only push agents apart, off the start state
-    assert abs(ref["hover"]["N=5"] - float(25 * start[:, team].mean())) < 0.2 * abs(ref["hover"]["N=5"])
-    assert ref["hover"]["N=5"] > ref["random"]["N=5"]  # random agents drift away from the landmarks
+    assert abs(hover - float(25 * start[:, team].mean())) < 0.2 * abs(hover)
+    assert hover > ref["N=5"]["random"]["reward"]  # random agents drift away from the landmarks
+    assert ref["N=5"]["hungarian"]["reward"] > hover
 
 
 def test_experiment_reuses_only_runs_of_the_same_config(tmp_path, capsys):
-    kw = dict(quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False, only=("clean",))
-    folder = run_experiment("fig7", extra={"n_envs": 8}, **kw)
-    summary = folder / "runs" / "clean__s0" / "summary.json"
+    kw = dict(quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False, only=("clean",),
+              eval_episodes=8)
+    run_experiment("fig7", extra={"n_envs": 8}, **kw)
+    (run,) = [p for p in (tmp_path / "runs-quick").iterdir()]
+    summary = run / "summary.json"
     first = summary.read_text()
     mtime = summary.stat().st_mtime_ns
     run_experiment("fig7", extra={"n_envs": 8, "progress": True}, **kw)  # progress does not change the result
     assert summary.stat().st_mtime_ns == mtime
-    run_experiment("fig7", extra={"n_envs": 8, "sensor_noise": 0.0}, **kw)  # another config: trained again
-    stale = [p for p in (folder / "runs").iterdir() if p.name.startswith("clean__s0.stale-")]
-    assert len(stale) == 1 and (stale[0] / "summary.json").read_text() == first  # the old run is kept, not lost
-    assert summary.stat().st_mtime_ns != mtime and "sensor_noise" in capsys.readouterr().out
-    cfg = json.loads((folder / "runs" / "clean__s0" / "config.json").read_text())["train"]
-    assert cfg["sensor_noise"] == 0.0
+    run_experiment("fig7", extra={"n_envs": 8, "sensor_noise": 0.0}, **kw)  # another config: another run folder
+    assert len(list((tmp_path / "runs-quick").iterdir())) == 2 and summary.stat().st_mtime_ns == mtime
+    # a folder of this name written by another config (e.g. older code defaults) is kept aside, not reused
+    cfg_path = run / "config.json"
+    data = json.loads(cfg_path.read_text())
+    data["train"]["max_cycles"] = 30
+    cfg_path.write_text(json.dumps(data))
+    run_experiment("fig7", extra={"n_envs": 8}, **kw)
+    stale = [p for p in (tmp_path / "runs-quick").iterdir() if ".stale-" in p.name]
+    assert len(stale) == 1 and (stale[0] / "summary.json").read_text() == first
+    assert "max_cycles" in capsys.readouterr().out and summary.is_file()
 
 
 def test_experiment_backend_errors(tmp_path):
