@@ -469,7 +469,7 @@ def evaluate_run(run: Path, cfg: TrainConfig, *, episodes: int = EVAL_EPISODES) 
     from agents.train import evaluate
 
     torch.set_num_threads(1)
-    spec = {"episodes": episodes, "seed": EVAL_SEED, "version": 1}
+    spec = {"episodes": episodes, "seed": EVAL_SEED, "version": 2}
     path = run / "eval.json"
     if path.is_file():
         try:
@@ -479,12 +479,11 @@ def evaluate_run(run: Path, cfg: TrainConfig, *, episodes: int = EVAL_EPISODES) 
         except ValueError:
             pass
     keep = ("reward", "reward_std", "collisions", "beta", "tpr", "fpr")
-    res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False)
-    data: dict[str, Any] = {"spec": spec, "eval": {k: res[k] for k in keep}, "eval_mpe2": None}
-    if cfg.scenario == "cooperative_navigation" and cfg.scenario_params.get("local_reward", "collisions") != "collisions":
-        over = {"scenario_params": {**cfg.scenario_params, "local_reward": "collisions"}}
-        res2 = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over)
-        data["eval_mpe2"] = {k: res2[k] for k in ("reward", "reward_std")}
+    mpe2 = cfg.scenario == "cooperative_navigation" and cfg.scenario_params.get("local_reward", "collisions") != "collisions"
+    res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False,
+                   also_score={"mpe2": {"local_reward": "collisions"}} if mpe2 else None)
+    data: dict[str, Any] = {"spec": spec, "eval": {k: res[k] for k in keep},
+                            "eval_mpe2": {"reward": res["reward_mpe2"]} if mpe2 else None}
     path.write_text(json.dumps(data, indent=1))
     return data
 
@@ -843,13 +842,10 @@ def attacks_eval_study(*, quick: bool = False, seeds: int | None = None, out_dir
             for _, seed, clean in jobs:
                 run = Path(clean.out_dir) / str(clean.run_name)
                 over = {"malicious": 2, **att, "defense": dname, "defense_params": dparams}
-                res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over)
-                sp = {**clean.scenario_params, "local_reward": "collisions"}
-                res2 = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False,
-                                overrides={**over, "scenario_params": sp})
-                for k in ("reward", "beta", "tpr", "fpr"):
+                res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over,
+                               also_score={"mpe2": {"local_reward": "collisions"}})
+                for k in ("reward", "reward_mpe2", "beta", "tpr", "fpr"):
                     vals[k].append(res[k])
-                vals["reward_mpe2"].append(res2["reward"])
             rows.append({"attack": label, "key": key, "liars": att.get("malicious", 2), "defense": dlabel,
                          "seeds": [seed for _, seed, _ in jobs], **vals})
     clean_vals = []

@@ -562,7 +562,8 @@ EVAL_SEED = 12345
 
 @torch.no_grad()
 def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, checkpoint: str | Path | None = None,
-             overrides: dict[str, Any] | None = None, n_envs: int | None = None, random: bool = True) -> dict[str, Any]:
+             overrides: dict[str, Any] | None = None, n_envs: int | None = None, random: bool = True,
+             also_score: dict[str, dict] | None = None) -> dict[str, Any]:
     """Greedy evaluation of a run's final policy (or ``checkpoint``) beside a random policy.
 
     ``overrides`` changes the run's setting (e.g. ``{"attack": "bias", "malicious": 2}``
@@ -573,6 +574,9 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, che
     reporters suspected at each episode's last step, NaN where there are none), and with
     ``random`` the same for a uniform random policy on identical episodes (``random_reward``).
     The episode starts depend only on ``seed``, so runs evaluated with the same seed share them.
+    ``also_score``: ``{name: scenario_params}`` — the same episodes also scored with the
+    scenario's reward under those arguments (``reward_<name>``), e.g. ``{"mpe2": {"local_reward":
+    "collisions"}}``; the policy, the observations and any reward-based beta still see the run's reward.
     """
     from agents.checkpoint import load_policy
     from agents.policies import RandomPolicy
@@ -600,15 +604,20 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, che
                              f"the env has {env.n_agents} / {env.obs_dim}")
         act = make()
         probe = DefenseProbe(defense, team)
+        scorers = {k: _scenario(cfg, sp) for k, sp in (also_score or {}).items()} if name == "policy" else {}
+        extra = {k: [] for k in scorers}
         rets, cols, betas, tprs, fprs = [], [], [], [], []
         n_batches = math.ceil(episodes / B)
         obs = env.reset(seed=seed)
         for _ in range(n_batches):
             ep_ret = torch.zeros(B, env.n_agents)
             ep_col = torch.zeros(B, env.n_agents)
+            ep_extra = {k: torch.zeros(B, env.n_agents) for k in scorers}
             for _t in range(env.max_cycles):
                 obs, reward, done, info = env.step(act(obs))
                 ep_ret += reward
+                for k, sc in scorers.items():
+                    ep_extra[k] += sc.reward(env.agent_pos, env.landmark_pos)[0]
                 col = info.get("collisions", torch.zeros_like(reward)).float()
                 ep_col += col
                 if estimator is not None:
@@ -622,6 +631,8 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, che
             fprs.append(logs.get("detect/fpr", float("nan")))
             rets.append(ep_ret[:, team].mean(-1))
             cols.append(ep_col[:, team].mean(-1))
+            for k in scorers:
+                extra[k].append(ep_extra[k][:, team].mean(-1))
             obs = env.reset()
         r = torch.cat(rets)[:episodes]
         c = torch.cat(cols)[:episodes]
@@ -629,6 +640,8 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, che
         out[f"{key}reward"] = float(r.mean())
         out[f"{key}reward_std"] = float(r.std()) if r.numel() > 1 else 0.0
         out[f"{key}collisions"] = float(c.mean())
+        for k in scorers:
+            out[f"reward_{k}"] = float(torch.cat(extra[k])[:episodes].mean())
         if name == "policy":
             out["beta"] = _nanmean(betas)
             out["tpr"] = _nanmean(tprs)
@@ -637,6 +650,15 @@ def evaluate(run: str | Path, *, episodes: int = 100, seed: int = EVAL_SEED, che
     out["setting"] = {k: getattr(cfg, k) for k in ("scenario", "algo", "defense", "attack", "malicious", "agents",
                                                    "scenario_params", "sensor_noise", "sensing_radius", "sensing_dropout")}
     return out
+
+
+def _scenario(cfg: TrainConfig, scenario_params: dict):
+    """The run's scenario object with other scenario arguments (to score the same states another way)."""
+    from sim.scenarios import SCENARIOS as SCENARIO_CLASSES
+
+    scen_cls, cfg_cls = SCENARIO_CLASSES[cfg.scenario]
+    other = TrainConfig.from_dict({**cfg.to_dict(), "scenario_params": {**cfg.scenario_params, **scenario_params}})
+    return scen_cls(cfg_cls(**_scenario_kwargs(other)), device=cfg.device)
 
 
 def _nanmean(xs: list[float]) -> float:

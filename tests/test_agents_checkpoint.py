@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from agents.checkpoint import CheckpointError, load_policy, read_checkpoint, save_checkpoint
 from agents.experiments import plan, run_experiment
 from agents.learners import make_learner
-from agents.train import TrainConfig, train
+from agents.train import TrainConfig, evaluate, train
 from bridge.cli import app
 
 
@@ -258,3 +258,17 @@ def test_ray_backend_runs_the_same_grid(tmp_path):
     local = run_experiment("fig7", backend="local", workers=1, skip_existing=False, **{**kw, "out_dir": tmp_path / "local"})
     res_local = json.loads((local / "results.json").read_text())["results"]
     assert res["clean"]["reward_mean"] == pytest.approx(res_local["clean"]["reward_mean"], abs=1e-6)  # same seed, same run
+
+
+def test_evaluate_also_scores_the_same_episodes_with_another_reward(tmp_path):
+    """also_score re-scores the states of the one rollout: equal to a separate rollout under that reward
+    (for a defense that does not read rewards), and the run's own reward is unchanged."""
+    cfg = dict(scenario="cooperative_navigation", algo="maddpg", agents=3, episodes=16, n_envs=8, out_dir=str(tmp_path),
+               progress=False, checkpoint_every=0, sensor_noise=0.05, scenario_params={"local_reward": "designated"},
+               tensorboard=False)
+    run = train(TrainConfig(**cfg, run_name="d"))
+    both = evaluate(run, episodes=16, n_envs=16, random=False, also_score={"mpe2": {"local_reward": "collisions"}})
+    own = evaluate(run, episodes=16, n_envs=16, random=False)
+    other = evaluate(run, episodes=16, n_envs=16, random=False, overrides={"scenario_params": {"local_reward": "collisions"}})
+    assert both["reward"] == pytest.approx(own["reward"])
+    assert both["reward_mpe2"] == pytest.approx(other["reward"]) and both["reward_mpe2"] > both["reward"]
