@@ -268,13 +268,15 @@ def beta_tables(results: dict) -> str:
     lines = [f"#### {results['title']}", "", results.get("note", ""), "",
              f"Command: `{results['command']} --results docs/results`; results file `docs/results/{results['experiment']}.json` "
              f"(code {results.get('code_commit') or '?'}, {results.get('created', '')}). Mean over the clean runs' seeds "
-             "[95 % CI] of each run's mean β over all steps of the evaluation episodes.", ""]
+             "[95 % CI] of each run's mean β over all steps of the evaluation episodes (and, for the reward β under "
+             "mean fusion, at the episodes' last step, where its running ρ has seen the whole episode).", ""]
     head = ["scenario", "attack", "liars", "flag β (geomed_su)", "reward β, mean fusion (calibration conditions)",
-            "reward β, geomed_su (as in the resilient learner)", "flag TPR", "flag FPR"]
+            "… at the last step", "reward β, geomed_su (as in the resilient learner)", "flag TPR", "flag FPR"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in results["rows"]:
         lines.append("| " + " | ".join([row["scenario"], row["attack"], str(row["liars"]),
                                         fmt_ci(*ci95(row["flags"]), nd=2), fmt_ci(*ci95(row["reward_mean_fusion"]), nd=2),
+                                        fmt_ci(*ci95(row["reward_mean_fusion_last"]), nd=2),
                                         fmt_ci(*ci95(row["reward_defended"]), nd=2), fmt_ci(*ci95(row["tpr"]), nd=2),
                                         fmt_ci(*ci95(row["fpr"]), nd=3)]) + " |")
     cost = results.get("cost_ms") or {}
