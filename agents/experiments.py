@@ -134,7 +134,7 @@ def _grid_ablation() -> tuple[Setting, ...]:
 
 
 SENSING_RADII = (0.8, 0.4)
-SENSING_ABLATION_RADIUS = 0.4
+SENSING_ABLATION_RADIUS = 0.8
 """The radius where the sweep's lines (clean, own-only, undefended, resilient) are joined by residual
 exclusion and the geometric median without the state update."""
 

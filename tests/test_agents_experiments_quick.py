@@ -74,15 +74,15 @@ def test_ablation_lines_with_the_reward_beta_calibrated_from_the_clean_run(tmp_p
 
 @pytest.mark.timeout(900)
 def test_partial_sensing_lines(tmp_path):
-    only = ("r=0.4: geometric median + state update",)
+    only = ("r=0.8: residual exclusion",)
     folder = run_experiment("sensing", quick=True, workers=2, out_dir=tmp_path, progress=False, only=only,
                             eval_episodes=16)
     labels = [s.label for s in EXPERIMENTS["sensing"].settings
-              if any(o in s.label for o in only) or s.label == "r=0.4: clean (MADDPG, no liars)"]
+              if any(o in s.label for o in only) or s.label == "r=0.8: clean (MADDPG, no liars)"]
     data = _check(folder, "sensing", labels)
     for s in data["settings"]:
-        assert s["config"]["sensing_radius"] == 0.4
-    assert "N=5, r=0.4" in data["references"]
+        assert s["config"]["sensing_radius"] == 0.8
+    assert "N=5, r=0.8" in data["references"]
 
 
 @pytest.mark.timeout(300)
