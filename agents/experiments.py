@@ -284,8 +284,16 @@ EXPERIMENTS: dict[str, Experiment] = {
 _NOT_RESULT_FIELDS = ("progress", "out_dir", "run_name", "tensorboard", "checkpoint_every", "log_every")
 
 
+#: TrainConfig fields added after runs of the grid were trained, with the value that reproduces what
+#: those runs computed: at that value a field is left out of the run name's hash (and of the reuse
+#: check), so a run trained before the field existed keeps its folder name and stays reusable.
+_LATER_FIELDS = {"dynamics": "mpe", "dynamics_params": {}, "actions": "discrete"}
+
+
 def _result_fields(cfg: TrainConfig) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
+    d = json.loads(json.dumps(cfg.to_dict(), default=str))
+    return {k: v for k, v in d.items()
+            if k not in _NOT_RESULT_FIELDS and not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
 
 
 def run_name(cfg: TrainConfig) -> str:
@@ -406,7 +414,8 @@ def _reusable(cfg: TrainConfig) -> bool:
     want = _result_fields(cfg)
     try:
         have = json.loads((run / "config.json").read_text())["train"]
-        have = {k: v for k, v in have.items() if k not in _NOT_RESULT_FIELDS}
+        # through TrainConfig: fields an older config.json lacks take their defaults
+        have = _result_fields(TrainConfig.from_dict(have))
     except (OSError, ValueError, KeyError, TypeError):
         have = None
     if have == want:
@@ -480,7 +489,7 @@ def evaluate_run(run: Path, cfg: TrainConfig, *, episodes: int = EVAL_EPISODES) 
             pass
     keep = ("reward", "reward_std", "collisions", "beta", "tpr", "fpr")
     mpe2 = cfg.scenario == "cooperative_navigation" and cfg.scenario_params.get("local_reward", "collisions") != "collisions"
-    res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False,
+    res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, references=(),
                    also_score={"mpe2": {"local_reward": "collisions"}} if mpe2 else None)
     data: dict[str, Any] = {"spec": spec, "eval": {k: res[k] for k in keep},
                             "eval_mpe2": {"reward": res["reward_mpe2"]} if mpe2 else None}
@@ -842,7 +851,7 @@ def attacks_eval_study(*, quick: bool = False, seeds: int | None = None, out_dir
             for _, seed, clean in jobs:
                 run = Path(clean.out_dir) / str(clean.run_name)
                 over = {"malicious": 2, **att, "defense": dname, "defense_params": dparams}
-                res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, random=False, overrides=over,
+                res = evaluate(run, episodes=episodes, seed=EVAL_SEED, n_envs=episodes, references=(), overrides=over,
                                also_score={"mpe2": {"local_reward": "collisions"}})
                 for k in ("reward", "reward_mpe2", "beta", "tpr", "fpr"):
                     vals[k].append(res[k])

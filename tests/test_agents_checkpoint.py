@@ -27,7 +27,8 @@ def test_checkpoint_round_trip(tmp_path):
     L = make_learner("maddpg", 3, 18, generator=torch.Generator().manual_seed(0))
     path = save_checkpoint(tmp_path / "p.pt", L, {"algo": "maddpg", "note": "x"})
     raw = torch.load(path, weights_only=True)  # readable without swarmguard code
-    assert raw["format"] == "swarmguard.policy" and raw["version"] == 1 and raw["arch"]["n_agents"] == 3
+    assert raw["format"] == "swarmguard.policy" and raw["version"] == 2 and raw["arch"]["n_agents"] == 3
+    assert raw["actions"] == {"kind": "discrete5"} and raw["dynamics"] == {"kind": "mpe"}
     assert raw["actor"]["weights.0"].shape == (3, 18, 64)
     pol = load_policy(path)
     obs = torch.randn(16, 3, 18, generator=torch.Generator().manual_seed(1))
@@ -267,8 +268,8 @@ def test_evaluate_also_scores_the_same_episodes_with_another_reward(tmp_path):
                progress=False, checkpoint_every=0, sensor_noise=0.05, scenario_params={"local_reward": "designated"},
                tensorboard=False)
     run = train(TrainConfig(**cfg, run_name="d"))
-    both = evaluate(run, episodes=16, n_envs=16, random=False, also_score={"mpe2": {"local_reward": "collisions"}})
-    own = evaluate(run, episodes=16, n_envs=16, random=False)
-    other = evaluate(run, episodes=16, n_envs=16, random=False, overrides={"scenario_params": {"local_reward": "collisions"}})
+    both = evaluate(run, episodes=16, n_envs=16, references=(), also_score={"mpe2": {"local_reward": "collisions"}})
+    own = evaluate(run, episodes=16, n_envs=16, references=())
+    other = evaluate(run, episodes=16, n_envs=16, references=(), overrides={"scenario_params": {"local_reward": "collisions"}})
     assert both["reward"] == pytest.approx(own["reward"])
     assert both["reward_mpe2"] == pytest.approx(other["reward"]) and both["reward_mpe2"] > both["reward"]

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
-from agents.experiments import EXPERIMENTS, REFERENCES, STUDIES, plan, run_experiment, run_name
+from agents.experiments import EXPERIMENTS, REFERENCES, STUDIES, _reusable, plan, run_experiment, run_name
+from agents.train import TrainConfig
 from agents.report import experiment_tables, report_all
 
 
@@ -29,8 +31,8 @@ def _check(folder, name, labels):
             for v in (r["train"]["reward_mean"], r["train"]["reward_last10pct"], r["eval"]["reward"]):
                 assert math.isfinite(v), s["label"]
         assert s["curve"]["seeds"] and len(s["curve"]["seeds"][0]) == len(s["curve"]["episode"])
-    refs = next(iter(data["references"].values()))
-    assert set(refs) == set(REFERENCES)
+    for refs in data["references"].values():  # partial sensing adds "coverage (<policy>)" rows
+        assert {k for k in refs if not k.startswith("coverage (")} == set(REFERENCES)
     table = (folder / "table.md").read_text()
     for label in labels:
         assert f"| {label} |" in table
@@ -109,9 +111,26 @@ def test_plans_are_valid_and_runs_shared():
     a = {c.run_name for _, _, c in plan("ablation", out_dir="x")[1] if c.attack == "none"}
     s = {c.run_name for _, _, c in plan("attacks", out_dir="x")[1] if c.attack == "none"}
     assert a == s and len(a) == EXPERIMENTS["ablation"].seeds  # the clean N=5 line is one set of runs
-    assert set(STUDIES) == {"beta", "detection"}
+    assert set(STUDIES) == {"attacks_eval", "beta", "detection"}
     with pytest.raises(ValueError, match="unknown experiment"):
         plan("nope")
+
+
+def test_runs_trained_before_later_fields_keep_their_name_and_are_reused(tmp_path):
+    # the committed results files name these runs; fields added to TrainConfig later (dynamics,
+    # actions, dynamics_params) at the values those runs computed with change neither name nor reuse
+    _, jobs = plan("ablation", out_dir=tmp_path)
+    clean = next(cfg for label, seed, cfg in jobs if seed == 0 and cfg.attack == "none")
+    assert clean.run_name == "cn5_maddpg_none_clean_e2000_d5df51d3d7__s0"
+    run = Path(clean.out_dir) / clean.run_name
+    run.mkdir(parents=True)
+    old = {k: v for k, v in clean.to_dict().items() if k not in ("dynamics", "actions", "dynamics_params")}
+    (run / "config.json").write_text(json.dumps({"train": old}, default=str))
+    (run / "summary.json").write_text("{}")
+    assert _reusable(clean)
+    other = TrainConfig.from_dict({**clean.to_dict(), "sensor_noise": 0.1})
+    assert _reusable(other) is False and not run.exists()  # a different config: kept aside, trained again
+    assert [p.name.split(".stale-")[0] for p in run.parent.iterdir()] == [clean.run_name]
 
 
 @pytest.mark.slow
