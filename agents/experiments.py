@@ -376,7 +376,7 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if name in STUDIES:
         return run_study(name, quick=quick, seeds=seeds, out_dir=out_dir, results_dir=results_dir, progress=progress,
-                         workers=workers)
+                         workers=workers, only=only)
     folder, jobs = plan(name, quick=quick, seeds=seeds, episodes=episodes, out_dir=out_dir, extra=extra, only=only)
     folder.mkdir(parents=True, exist_ok=True)
     seen: set[str] = set()
@@ -679,10 +679,16 @@ BETA_ATTACKS = {
 }
 
 
+BETA_SOURCES = (("cooperative_navigation", "ablation"), ("predator_prey", "fig4b"))
+"""The beta study's scenarios and the experiment whose clean line provides each one's policies."""
+
+
 def beta_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
-               episodes: int = EVAL_EPISODES, progress: bool = True, workers: int = 1) -> dict[str, Any]:
+               episodes: int = EVAL_EPISODES, progress: bool = True, workers: int = 1,
+               scenarios: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Both beta estimates with k = 0 .. floor(N/2) liars, on the policies of the clean lines of
     ``ablation`` (cooperative navigation, N=5) and ``fig4b`` (predator-prey), one run per seed.
+    ``scenarios``: only these of :data:`BETA_SOURCES` (default both; the results say which ran).
 
     Per clean run and liar count, ``episodes`` fresh episodes (seed :data:`EVAL_SEED`, actions sampled
     from the policy as in training): the flag beta of ``geomed_su`` (mean over steps) with its TPR/FPR,
@@ -700,8 +706,11 @@ def beta_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | 
     from agents.train import DefenseProbe, build_attack, build_env, penalties
 
     torch.set_num_threads(1)
+    sources = [(sc, e) for sc, e in BETA_SOURCES if scenarios is None or sc in scenarios]
+    if not sources:
+        raise ValueError(f"beta: scenarios {list(scenarios or ())} match none of {[sc for sc, _ in BETA_SOURCES]}")
     rows = []
-    for scenario, exp_name in (("cooperative_navigation", "ablation"), ("predator_prey", "fig4b")):
+    for scenario, exp_name in sources:
         _, jobs = plan(exp_name, quick=quick, seeds=seeds, out_dir=out_dir, only=("clean (MADDPG",))
         todo = [cfg for _, _, cfg in jobs if not _reusable(cfg)]
         if todo:
@@ -762,9 +771,11 @@ def beta_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | 
     cost = {"geometric median of the reports (the consensus itself)": t(lambda: geometric_median(rep.transpose(1, 2))),
             "flag beta: residual scoring + suspects": t(lambda: flags.observe(rep, med, valid)),
             "reward beta: update + pooled beta": t(lambda: (rew.update(rr, pp), rew.beta()))}
+    which = {"cooperative_navigation": "the ablation (cooperative navigation, N=5, noise 0.05, designated reward)",
+             "predator_prey": "fig4b (predator-prey, 3 predators)"}
     meta = _meta("beta", "The two β estimates: near 0 without liars, tracking the liars under attack",
-                 "Policies: the final policies of the clean lines (5 seeds) of the ablation (cooperative navigation, "
-                 "N=5, noise 0.05, designated reward) and of fig4b (predator-prey, 3 predators). The reward β is "
+                 f"Policies: the final policies of the clean lines ({len(jobs)} seeds) of "
+                 + " and of ".join(which[sc] for sc, _ in sources) + ". The reward β is "
                  "calibrated from each clean run (128 episodes of seed 20000 per liar count, the same attack, mean "
                  "fusion) and measured on 256 other episodes (seed 12345), pooled over them.")
     return {"kind": "beta", **meta, "rows": rows, "cost_ms": cost,
@@ -870,11 +881,16 @@ def attacks_eval_study(*, quick: bool = False, seeds: int | None = None, out_dir
 
 
 def run_study(name: str, *, quick: bool = False, seeds: int | None = None, out_dir: str | Path = "runs/experiments",
-              results_dir: str | Path | None = None, progress: bool = True, workers: int | None = None) -> Path:
-    """Run a study of :data:`STUDIES` and write its results (as :func:`run_experiment`)."""
+              results_dir: str | Path | None = None, progress: bool = True, workers: int | None = None,
+              only: tuple[str, ...] | None = None) -> Path:
+    """Run a study of :data:`STUDIES` and write its results (as :func:`run_experiment`). ``only``: for
+    ``beta``, the scenarios to study (``cooperative_navigation`` / ``predator_prey``); the others take none."""
+    if only and name != "beta":
+        raise ValueError(f"--only selects the beta study's scenarios; {name} takes none")
     n = 32 if quick else EVAL_EPISODES
     if name == "beta":
-        res = beta_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1, episodes=n)
+        res = beta_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1, episodes=n,
+                         scenarios=only)
     elif name == "attacks_eval":
         res = attacks_eval_study(quick=quick, seeds=seeds, out_dir=out_dir, progress=progress, workers=workers or 1,
                                  episodes=n)

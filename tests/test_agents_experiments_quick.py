@@ -114,6 +114,10 @@ def test_plans_are_valid_and_runs_shared():
     assert set(STUDIES) == {"attacks_eval", "beta", "detection"}
     with pytest.raises(ValueError, match="unknown experiment"):
         plan("nope")
+    with pytest.raises(ValueError, match="match none"):  # --only picks the beta study's scenarios
+        run_experiment("beta", out_dir="/nonexistent", only=("cooperative",), progress=False)
+    with pytest.raises(ValueError, match="takes none"):
+        run_experiment("detection", out_dir="/nonexistent", only=("x",), progress=False)
 
 
 def test_runs_trained_before_later_fields_keep_their_name_and_are_reused(tmp_path):
