@@ -580,7 +580,7 @@ def collect(name: str, jobs: list[tuple[str, int, TrainConfig]], *, eval_episode
     except (OSError, subprocess.SubprocessError):
         commit = ""
     return {"experiment": name, "title": exp.title, "note": exp.note, "paper_figure": exp.paper_figure,
-            "command": f"swarmguard experiment {name}", "code_commit": commit,
+            "command": f"swarmguard experiment {name}{' ' + args if args else ''}", "code_commit": commit,
             "created": time.strftime("%Y-%m-%d %H:%M"),
             "eval": {"episodes": eval_episodes, "seed": EVAL_SEED,
                      "what": "greedy final policy, the run's own attack and defense, the same episode starts for every line"},
@@ -660,7 +660,7 @@ STUDIES = {
 }
 
 
-def _meta(name: str, title: str, note: str) -> dict[str, Any]:
+def _meta(name: str, title: str, note: str, args: str = "") -> dict[str, Any]:
     import subprocess
 
     try:
@@ -669,7 +669,7 @@ def _meta(name: str, title: str, note: str) -> dict[str, Any]:
                                 timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
-    return {"experiment": name, "title": title, "note": note, "command": f"swarmguard experiment {name}",
+    return {"experiment": name, "title": title, "note": note, "command": f"swarmguard experiment {name}{' ' + args if args else ''}",
             "code_commit": commit, "created": time.strftime("%Y-%m-%d %H:%M")}
 
 
@@ -777,7 +777,8 @@ def beta_study(*, quick: bool = False, seeds: int | None = None, out_dir: str | 
                  f"Policies: the final policies of the clean lines ({len(jobs)} seeds) of "
                  + " and of ".join(which[sc] for sc, _ in sources) + ". The reward β is "
                  "calibrated from each clean run (128 episodes of seed 20000 per liar count, the same attack, mean "
-                 "fusion) and measured on 256 other episodes (seed 12345), pooled over them.")
+                 "fusion) and measured on 256 other episodes (seed 12345), pooled over them.",
+                 " ".join(f"--only {sc}" for sc in scenarios) if scenarios else "")
     return {"kind": "beta", **meta, "rows": rows, "cost_ms": cost,
             "eval": {"episodes": episodes, "seed": EVAL_SEED}}
 

@@ -411,6 +411,26 @@ def findings(all_results: dict[str, dict]) -> str:
                    f"residual exclusion − resilient {claim(A, 'excl', 'geomed_su')}; coordinate median − resilient "
                    f"{claim(A, 'coord_median', 'geomed_su')}; trimmed mean − resilient {claim(A, 'trimmed_mean', 'geomed_su')}; "
                    f"Krum − resilient {claim(A, 'krum', 'geomed_su')}.")
+        own_res = claim(A, "own", "geomed_su")
+        d = compare(A, find(A, "own")["label"], find(A, "geomed_su")["label"], "eval.reward") \
+            if find(A, "own") and find(A, "geomed_su") else None
+        if d and d["n"] >= 2 and d["low"] <= 0 <= d["high"]:
+            out.append(f"  With every entity in view, ignoring every report does as well as the defense (own-only − "
+                       f"resilient {own_res}): the reports carry nothing a member lacks, so full sensing cannot show "
+                       "what consensus is for; the partial-sensing sweep can.")
+        fr, rw = find(A, "geomed_su"), find(A, "geomed_su_reward")
+        if fr and rw:
+            k = (fr.get("config") or {}).get("malicious", "the")
+            out.append(f"  β with {k} liars (greedy evaluation, mean over steps): flag β {level(A, 'geomed_su', path='eval.beta', nd=2)}, "
+                       f"paper's reward β {level(A, 'geomed_su_reward', path='eval.beta', nd=2)} (in training "
+                       f"{level(A, 'geomed_su_reward', path='train.beta', nd=2)}): under the defense the team's reward "
+                       "hardly drops, so a β read from the reward cannot see the liars the defense removes.")
+        tm, cm = find(A, "trimmed_mean"), find(A, "coord_median")
+        if tm and cm and all(values(tm, p) == values(cm, p) for p in ("eval.reward", "train.reward_mean")):
+            n = (tm.get("config") or {}).get("agents", "N")
+            out.append(f"  The trimmed mean and the coordinate median are identical run for run: with the default trim "
+                       f"f = ⌊(n − 1)/2⌋ per side, the trimmed mean of the {n} reports is their coordinate median "
+                       "(a distinct trimmed-mean line needs a smaller f, which 2 liars on one side would defeat).")
     if S:
         for g in dict.fromkeys(s["group"] for s in S["settings"]):
             out.append(f"- **{g}:** clean {level(S, 'clean', g)}, undefended {level(S, 'mean', g)}, own-only "
@@ -429,6 +449,26 @@ def findings(all_results: dict[str, dict]) -> str:
                        f"{level(T, 'clean')}); resilient − undefended {claim(T, 'geomed_su', 'mean', group=g)}; resilient − "
                        f"clean {claim(T, 'geomed_su', 'clean', group=g, group_b='')}; flag TPR "
                        f"{level(T, 'geomed_su', g, 'eval.tpr', 2)}, FPR {level(T, 'geomed_su', g, 'eval.fpr', 3)}{ex}.")
+    BT = all_results.get("beta")
+    if BT:
+        by_att: dict[tuple[str, str], list[dict]] = {}
+        for r in BT["rows"]:
+            by_att.setdefault((r["scenario"], r["attack"]), []).append(r)
+        for (sc, att), rows in by_att.items():
+            rows = sorted(rows, key=lambda r: r["liars"])
+            seq = lambda key: ", ".join(fmt_ci(*ci95(r[key]), nd=2) for r in rows)  # noqa: E731
+            notes = []
+            if all(len(set(r["flags"])) == 1 for r in rows):
+                notes.append("the flag β is the same for every seed's policy: residuals against the median do not depend "
+                             "on where the entities are, and the evaluation episodes' noise and liars are fixed")
+            if len(rows) > 1 and all(r["reward_mean_fusion"] == rows[0]["reward_mean_fusion"] for r in rows):
+                notes.append("the reward β is identical for every liar count, seed by seed: this attack moves the team's "
+                             "reward less than the calibration separates the liar counts, so the reward β reads the "
+                             "episodes, not the liars")
+            out.append(f"- **β, {sc.replace('_', ' ')}, {att}, {', '.join(str(r['liars']) for r in rows)} liars:** flag β "
+                       f"{seq('flags')}; the paper's reward β under mean fusion (its calibration's conditions) "
+                       f"{seq('reward_mean_fusion')}, under the defense (what the resilient learner sees) {seq('reward_defended')}"
+                       + ("" if not notes else "; " + "; ".join(notes)) + ".")
     AE = all_results.get("attacks_eval")
     if AE:
         by: dict[str, dict[str, dict]] = {}

@@ -50,6 +50,27 @@ def test_claims_and_headline_are_computed_from_the_runs():
     assert "| undefended (mean) | -57.7 [" in head
 
 
+def test_findings_say_when_lines_coincide_or_an_estimate_is_blind():
+    same = [-28.0, -29.0, -28.5]
+    res = _res({"clean": [-28, -29, -28.4], "geomed_su": [-28.1, -29.2, -28.3], "own": [-28.2, -29.0, -28.6],
+                "coord_median": same, "trimmed_mean": same})
+    for s in res["settings"]:
+        for r in s["runs"]:
+            r["train"] = {"reward_mean": r["eval"]["reward"] - 8}
+    text = findings({"ablation": res})
+    assert "identical run for run" in text and "ignoring every report does as well" in text
+    res["settings"][-1]["runs"][0]["eval"]["reward"] = -27.0  # no longer the same line
+    assert "identical run for run" not in findings({"ablation": res})
+    rows = [{"scenario": "cooperative_navigation", "attack": "a", "liars": k, "flags": [float(k)] * 3,
+             "reward_mean_fusion": [0.5, 0.1, 0.9], "reward_defended": [0.5, 0.1, 0.9], "tpr": [1.0] * 3, "fpr": [0.0] * 3}
+            for k in range(3)]
+    text = findings({"beta": {"rows": rows}})
+    assert "flag β 0.00 [0.00, 0.00], 1.00 [1.00, 1.00], 2.00" in text
+    assert "reads the episodes, not the liars" in text and "same for every seed's policy" in text
+    rows[1]["reward_mean_fusion"] = [1.0, 1.2, 0.8]
+    assert "reads the episodes" not in findings({"beta": {"rows": rows}})
+
+
 def test_splice_replaces_only_named_blocks():
     text = "a\n<!-- BEGIN generated:x -->\nold x\n<!-- END generated:x -->\nb\n<!-- BEGIN generated:y -->\nold y\n<!-- END generated:y -->\n"
     new, done = splice(text, {"x": "new x\n"})
