@@ -580,7 +580,7 @@ def collect(name: str, jobs: list[tuple[str, int, TrainConfig]], *, eval_episode
     except (OSError, subprocess.SubprocessError):
         commit = ""
     return {"experiment": name, "title": exp.title, "note": exp.note, "paper_figure": exp.paper_figure,
-            "command": f"swarmguard experiment {name}{' ' + args if args else ''}", "code_commit": commit,
+            "command": f"swarmguard experiment {name}", "code_commit": commit,
             "created": time.strftime("%Y-%m-%d %H:%M"),
             "eval": {"episodes": eval_episodes, "seed": EVAL_SEED,
                      "what": "greedy final policy, the run's own attack and defense, the same episode starts for every line"},
