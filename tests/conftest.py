@@ -12,3 +12,29 @@ torch.set_num_threads(1)
 settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=100, deadline=None)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+
+# ---- optional CPU accounting: SWARMGUARD_TEST_CPU_LOG=FILE writes one JSON line per test ------------------------
+# (wall s, this process's CPU s, its children's CPU s): the suite's cost on an idle machine is the CPU column, which a
+# loaded machine does not inflate the way it inflates wall time. Summarise with `python bench/suite_cost.py FILE`.
+_CPU_LOG = os.environ.get("SWARMGUARD_TEST_CPU_LOG")
+
+if _CPU_LOG:
+    import json as _json
+    import resource as _resource
+    import time as _time
+
+    import pytest as _pytest
+
+    def _cpu() -> tuple[float, float]:
+        s, c = _resource.getrusage(_resource.RUSAGE_SELF), _resource.getrusage(_resource.RUSAGE_CHILDREN)
+        return s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime
+
+    @_pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        w0, (s0, c0) = _time.perf_counter(), _cpu()
+        yield
+        w1, (s1, c1) = _time.perf_counter(), _cpu()
+        with open(_CPU_LOG, "a") as f:
+            f.write(_json.dumps({"test": item.nodeid, "wall_s": round(w1 - w0, 3), "cpu_s": round(s1 - s0, 3),
+                                 "children_cpu_s": round(c1 - c0, 3)}) + "\n")
