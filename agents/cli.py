@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from sim.interrupt import interruptible
+
 
 def _kv(items: list[str] | None, flag: str) -> dict[str, str]:
     out: dict[str, str] = {}
@@ -43,6 +45,7 @@ def register(app: typer.Typer) -> None:
     """Add the learning commands to the ``swarmguard`` app."""
 
     @app.command("train")
+    @interruptible
     def train_cmd(
         scenario: str = typer.Option("cooperative_navigation", help="cooperative_navigation | predator_prey"),
         algo: str = typer.Option("maddpg", help="a2c | ddpg | maddpg | resilient"),
@@ -144,6 +147,7 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps(res))
 
     @app.command("experiment")
+    @interruptible
     def experiment_cmd(
         name: str = typer.Argument(..., help="fig4a | fig4b | fig5 | fig6 | fig7 | fig7_in_arena | list"),
         quick: bool = typer.Option(False, help="CI size (few episodes, 2 seeds)"),

@@ -215,11 +215,26 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
     folder.mkdir(parents=True, exist_ok=True)
     todo = [cfg for _, _, cfg in jobs if not (skip_existing and _reusable(cfg))]
     if todo:
-        if backend == "ray":
-            _run_ray(todo, progress, EXPERIMENTS[name].title)
-        else:
-            _run_local(todo, workers or os.cpu_count() or 1, progress, EXPERIMENTS[name].title)
+        try:
+            if backend == "ray":
+                _run_ray(todo, progress, EXPERIMENTS[name].title)
+            else:
+                _run_local(todo, workers or os.cpu_count() or 1, progress, EXPERIMENTS[name].title)
+        except KeyboardInterrupt:  # Ctrl-C / SIGTERM: finished runs stay (reused next time), no report from a partial grid
+            from sim.interrupt import Interrupted
+
+            done = sum(1 for _, _, cfg in jobs if _finished(cfg))
+            raise Interrupted(kept=[f"{folder}: {done} of {len(jobs)} runs finished (the same command trains the rest)"],
+                              result=folder) from None
     return report(name, folder, jobs)
+
+
+def _finished(cfg: TrainConfig) -> bool:
+    """A run folder with a summary not marked interrupted (read only; :func:`_reusable` also checks the config)."""
+    try:
+        return not json.loads((Path(cfg.out_dir) / str(cfg.run_name) / "summary.json").read_text()).get("interrupted")
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 #: TrainConfig fields that do not change what a run computes
@@ -234,6 +249,11 @@ def _reusable(cfg: TrainConfig) -> bool:
     ``<name>.stale-<time>`` (never deleted) and the run is trained again."""
     run = Path(cfg.out_dir) / str(cfg.run_name)
     if not (run / "summary.json").exists():
+        return False
+    try:
+        if json.loads((run / "summary.json").read_text()).get("interrupted"):
+            return False  # stopped by Ctrl-C / SIGTERM: trained again (over it)
+    except (OSError, ValueError, AttributeError):
         return False
     want = {k: v for k, v in json.loads(json.dumps(cfg.to_dict(), default=str)).items() if k not in _NOT_RESULT_FIELDS}
     try:

@@ -367,6 +367,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     progress = _progress(cfg.progress)
     meta = _ckpt_meta(cfg, env, learner)
     ck_kw = {"actions": learner.actions, "dynamics": cfg.multirotor()}
+    interrupted = False
     try:
         with progress:
             task = progress.add_task(f"{cfg.algo} {cfg.scenario} N={N}", total=n_batches * B, reward=float("nan"), sps=0.0)
@@ -422,6 +423,8 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     while next_ckpt <= episodes_done:
                         next_ckpt += cfg.checkpoint_every
                 progress.update(task, completed=episodes_done, reward=row["reward"], sps=env_steps / max(wall, 1e-9))
+    except KeyboardInterrupt:  # Ctrl-C / SIGTERM (sim.interrupt): keep the finished episode batches
+        interrupted = True
     finally:
         metrics_f.close()
         if tb is not None:
@@ -429,11 +432,18 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     save_checkpoint(run / "checkpoints" / "policy.pt", learner, meta, **ck_kw)
     wall = time.perf_counter() - t0
     summary = summarize(rows)
-    summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / wall, 1),
+    summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / max(wall, 1e-9), 1),
                     "updates": learner.n_updates, "skipped_updates": learner.skipped_updates,
-                    "buffer_dropped": getattr(getattr(learner, "buffer", None), "dropped", 0)})
+                    "buffer_dropped": getattr(getattr(learner, "buffer", None), "dropped", 0),
+                    "episodes_planned": n_batches * B, "interrupted": interrupted})
     (run / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_curve(rows, run / "learning_curve.png", title=run.name)
+    if interrupted:
+        from sim.interrupt import Interrupted
+
+        done = rows[-1]["episode"] if rows else 0
+        raise Interrupted(kept=[f"{run} ({done} of {n_batches * B} episodes: checkpoints/policy.pt, metrics.csv, "
+                                f"summary.json marked interrupted)"], result=run)
     return run
 
 

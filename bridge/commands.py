@@ -16,6 +16,8 @@ from typing import Any, Optional
 
 import typer
 
+from sim.interrupt import Interrupted, interruptible, stop_signals
+
 __all__ = ["register", "parse_origin", "parse_params"]
 
 
@@ -26,6 +28,15 @@ def _one_thread() -> None:
     import torch
 
     torch.set_num_threads(1)
+
+
+def _exists(ref: str) -> bool:
+    """A checkpoint reference that can resolve (a path, a run folder or a shipped policy's name), checked before torch."""
+    from pathlib import Path
+
+    import agents
+
+    return Path(ref).exists() or (Path(agents.__file__).parent / "shipped" / f"{ref}.pt").is_file()
 
 
 def _fail(console: Any, msg: str) -> None:
@@ -163,6 +174,20 @@ def _identity_conflicts(edge: Any) -> int:
     return n or len(getattr(ident, "events", ()) or ())
 
 
+def describe_link(link: Any) -> str:
+    """One phrase per opened link: only server sockets say "listening" (a TCP client names where it connected)."""
+    ep = link.endpoint
+    if ep.kind == "udpin":
+        return f"listening on UDP {ep.host}:{link.local_port}"
+    if ep.kind == "tcpin":
+        return f"listening on TCP {ep.host}:{link.local_port}"
+    if ep.kind == "tcp":
+        return f"connected to TCP {ep.host}:{ep.port}"
+    if ep.kind == "udpout":
+        return f"sending to UDP {ep.host}:{ep.port} (local port {link.local_port})"
+    return f"reading {ep.path}"
+
+
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
               on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True, signing: Any = None) -> tuple[Any, dict[str, Any]]:
     """Run the Edge until Ctrl-C / SIGTERM, ``duration`` or the end of every .tlog link.
@@ -171,7 +196,6 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
     until acknowledged or its exit timeout; a second Ctrl-C stops at once). Returns ``(edge, state)``:
     ``state["signal"]`` = the signal name if interrupted, ``state["reason"]`` = why it stopped."""
     import asyncio
-    import signal
 
     from rich.live import Live
 
@@ -195,15 +219,14 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                 state["signal"], state["reason"] = name, f"interrupted ({name})"
             requested.set()
 
-        installed = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, on_signal, sig.name)
-                installed.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
-                pass
-        await edge.start()
-        console.print(f"listening on {', '.join(f'{link.endpoint.url} (port {link.local_port})' for link in edge.links)}; Ctrl-C to stop")
+        stops = stop_signals(loop, on_signal)
+        stops.__enter__()
+        try:
+            await edge.start()
+        except BaseException:
+            stops.__exit__(None, None, None)
+            raise
+        console.print("; ".join(describe_link(link) for link in edge.links) + "; Ctrl-C to stop")
 
         async def view() -> None:
             with Live(console=console, refresh_per_second=2) as lv:
@@ -212,7 +235,7 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                     await asyncio.sleep(0.5)
 
         run = asyncio.ensure_future(edge.run(halt))
-        task = asyncio.ensure_future(view()) if live else None
+        task = asyncio.ensure_future(view()) if live and console.is_terminal else None  # no frames into a pipe
         t_end = None if duration is None else loop.time() + duration
         try:
             while not run.done():
@@ -243,8 +266,7 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                     await task
                 except (asyncio.CancelledError, Exception):
                     pass
-            for sig in installed:
-                loop.remove_signal_handler(sig)
+            stops.__exit__(None, None, None)
 
     try:
         asyncio.run(main())
@@ -291,6 +313,7 @@ def register(app: typer.Typer) -> None:
     """Add ``gateway``, ``fly``, ``replay`` and ``demo`` to the CLI."""
 
     @app.command("gateway")
+    @interruptible
     def gateway(
         urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared), or .tlog files."),
         defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
@@ -352,10 +375,11 @@ def register(app: typer.Typer) -> None:
         _print_verdict(console, gw)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
         if state["signal"] is not None:
-            console.print(f"stopped: {state['reason']}")
-            raise typer.Exit(130)
+            raise Interrupted(kept=[tlog, csv_out, summary_json], signal_name=state["signal"])
+        console.print(f"stopped: {state['reason']}")
 
     @app.command("fly")
+    @interruptible
     def fly(
         urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://)."),
         checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint (agents.checkpoint); default: scripted go-to-landmark."),
@@ -429,19 +453,20 @@ def register(app: typer.Typer) -> None:
         console.print("controller: " + ", ".join(f"{k}={v}" for k, v in ctl.counters.items()))
         _print_verdict(console, gw)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
-        console.print(f"stopped: {state['reason']}")
         if ctl.preflight_error is not None:
             _fail(console, f"--checkpoint {checkpoint}: {ctl.preflight_error} (nobody was armed)")
         if state["signal"] is not None:
-            raise typer.Exit(130)
+            raise Interrupted(kept=[tlog, summary_json], signal_name=state["signal"])
+        console.print(f"stopped: {state['reason']}")
         if ctl.counters["vehicles_failed"]:
             console.print("[red]error:[/red] " + "; ".join(f"sysid {s}: {v.failure}" for s, v in sorted(ctl.vehicles.items()) if v.failure))
             raise typer.Exit(1)
 
     @app.command("replay")
+    @interruptible
     def replay_cmd(
         log: str = typer.Argument(..., help="A .tlog (e.g. a demo's traffic.tlog)."),
-        out: str = typer.Option("replay_out", "--out", help="Folder for replay.csv and replay.png."),
+        out: Optional[str] = typer.Option(None, "--out", help="Folder for replay.csv and replay.png (default: runs/replay__<log name>__<time>)."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense."),
         max_age: float = typer.Option(0.5, "--max-age", help="Reports older than this (s) are masked out."),
@@ -451,34 +476,41 @@ def register(app: typer.Typer) -> None:
         mission: Optional[str] = typer.Option(None, "--mission", help="Mission file: roster, landmark ids and origin."),
     ) -> None:
         """Replay a .tlog through the gateway: CSV + PNG of fused vs reported positions and suspects."""
-        _one_thread()
+        import time
         from pathlib import Path
 
         from rich.console import Console
+
+        console = Console(stderr=True)
+        if not Path(log).is_file():  # before any heavy import
+            _fail(console, f"{log}: no such file")
+        console.print(f"replaying {log} ...")
+        _one_thread()
         from rich.progress import Progress
 
         from bridge.replay import TlogError, iter_tlog, plot_cycles, replay, write_cycles_csv
 
-        console = Console(stderr=True)
+        o = Path(out) if out else Path("runs") / f"replay__{Path(log).stem}__{time.strftime('%Y%m%d-%H%M%S')}"
+        seen: list = []
         try:
-            if not Path(log).is_file():
-                raise ValueError(f"{log}: no such file")
             cfg = _gateway_cfg(defense, defense_params, max_age, sysids, origin, "mean", mission)
             n = sum(1 for _ in iter_tlog(log, strict=False))
             with Progress(console=console, transient=True) as prog:
                 task = prog.add_task("replay", total=max(1, n))
-                count = [0]
 
-                def tick(_c: Any) -> None:
-                    count[0] += 1
-                    if count[0] % 10 == 0:
+                def tick(c: Any) -> None:
+                    seen.append(c)
+                    if len(seen) % 10 == 0:
                         prog.update(task, advance=10)
 
                 res = replay(log, cfg, speed=speed, on_cycle=tick, strict=False)
         except (ValueError, TlogError) as exc:
             _fail(console, str(exc))
             return
-        o = Path(out)
+        except KeyboardInterrupt:  # Ctrl-C / SIGTERM: the cycles fused so far
+            write_cycles_csv(seen, o / "replay.csv")
+            plot_cycles(seen, o / "replay.png", title=f"{Path(log).name}: {defense} (interrupted)")
+            raise Interrupted(kept=[f"{o / 'replay.csv'} and {o / 'replay.png'} ({len(seen)} cycles)"]) from None
         write_cycles_csv(res.cycles, o / "replay.csv")
         plot_cycles(res.cycles, o / "replay.png", title=f"{Path(log).name}: {defense}")
         last = res.gateway.last
@@ -487,6 +519,7 @@ def register(app: typer.Typer) -> None:
         console.print(f"wrote {o / 'replay.csv'} and {o / 'replay.png'}")
 
     @app.command("demo")
+    @interruptible
     def demo(
         vehicles: int = typer.Option(5, "--vehicles", "-n", help="Vehicles (and landmarks)."),
         byzantine: str = typer.Option("", "--byzantine", help="Liar sysids, e.g. 2,4 (default: --malicious of them at random)."),
@@ -506,14 +539,17 @@ def register(app: typer.Typer) -> None:
         summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Also write the gateway summary here (always in the run folder as gateway_summary.json)."),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console()
+        if checkpoint and not _exists(checkpoint):
+            _fail(console, f"--checkpoint {checkpoint}: no such file, run folder or shipped policy")
+        console.print(f"swarmguard demo: starting {vehicles} vehicles for {duration:g} s ...", highlight=False)
+        _one_thread()
         from agents.checkpoint import CheckpointError
         from bridge.demo import DemoConfig, run_demo
         from sim.sitl.cli import parse_attack, parse_ids
 
-        console = Console()
         try:
             byz = parse_ids(byzantine) if byzantine else None
             d = parse_attack(attack)

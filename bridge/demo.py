@@ -216,12 +216,13 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
                                                  "policy": "checkpoint" if cfg.checkpoint else "scripted"}, indent=2))
-    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console))
-    cycles, ctl, counters, gw_summary = cycles
+    stopped: list[str] = []  # the signal that stopped the flight (Ctrl-C / SIGTERM), if one did
+    cycles, ctl, counters, gw_summary = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, stopped))
     header, t_s, pos = read_truth(out / "truth.jsonl")
     rows = consensus_errors(cycles, header, t_s, pos)
     _write_csv(rows, out / "consensus.csv")
     summary = _summary(cfg, rows, cycles, liars, lms, pos, counters, ctl)
+    summary["interrupted"] = bool(stopped)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     gw_summary["demo"] = summary
     text = json.dumps(gw_summary, indent=2)
@@ -231,10 +232,17 @@ def run_demo(cfg: DemoConfig, console: Any = None) -> DemoResult:
         Path(cfg.summary_json).write_text(text)
     _plot(out / "demo.png", rows, pos, lms, liars, cfg)
     _print_summary(console, summary, out)
-    return DemoResult(out, summary, cycles)
+    result = DemoResult(out, summary, cycles)
+    if stopped:
+        from sim.interrupt import Interrupted
+
+        raise Interrupted(kept=[f"{out} (traffic.tlog, truth.jsonl, consensus.csv, demo.png, summary.json; {len(cycles)} cycles)"],
+                          result=result, signal_name=stopped[0])
+    return result
 
 
-async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any):
+async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any,
+               stopped: list[str] | None = None):
     from sim.attacks import attack_from_dict
     from sim.sitl import SitlConfig, SitlThread
 
@@ -263,8 +271,18 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
                           landmarks_ned_m=lms, takeoff_alt_m=fly_cfg.takeoff_alt_m, truth_log=str(out / "truth.jsonl"))
         with SitlThread(scfg, signing=SigningPolicy(key)) as sitl:  # its own policy: the SITL verifies on its own
             view = asyncio.ensure_future(_live(cfg, edge, ctl, sitl, liars, lms, console))
+            stop = asyncio.Event()
+
+            def on_signal(name: str) -> None:
+                if stopped is not None and not stopped:
+                    stopped.append(name)
+                stop.set()
+
+            from sim.interrupt import stop_signals
+
             try:
-                await edge.run(duration_s=cfg.duration_s)
+                with stop_signals(asyncio.get_running_loop(), on_signal):
+                    await edge.run(stop, duration_s=cfg.duration_s)
             finally:
                 view.cancel()
                 try:
@@ -321,7 +339,7 @@ async def _live(cfg: DemoConfig, edge: Edge, ctl: FlightController, sitl: Any, l
             return None
 
     loop = asyncio.get_running_loop()
-    if not cfg.live:
+    if not cfg.live or not getattr(console, "is_terminal", True):  # no live frames into a pipe
         while True:
             await asyncio.sleep(3600)
     with Live(console=console, refresh_per_second=4, transient=False) as live:

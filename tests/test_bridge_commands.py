@@ -130,4 +130,4 @@ def test_fly_process_interrupted_leaves_the_vehicles_safe(tmp_path, sig, land):
     ex = s["fly"]["exit"]
     assert ex["reason"].startswith("interrupted") and set(ex["vehicles"]) == {"1", "2", "3"}
     assert all("acknowledged" in d and ("LAND" in d) == land for d in ex["vehicles"].values()), ex
-    assert "exit, sysid 1:" in out and "stopped: interrupted" in out
+    assert "exit, sysid 1:" in out and out.count("interrupted: kept") == 1 and str(summ) in out

@@ -347,7 +347,7 @@ def test_qgc_style_gcs_on_the_one_port_recipe():
     assert sorted(addrs) == [1, 2, 3] and acked == {1, 2, 3} and counts_asked == {1, 2, 3}
     assert {m_.get_type() for m_ in got} >= {"HEARTBEAT", "GLOBAL_POSITION_INT", "SYS_STATUS", "VFR_HUD", "GPS_RAW_INT", "AUTOPILOT_VERSION"}
     assert len(set(addrs.values())) == 3  # one UDP endpoint per vehicle, as PX4 SITL instances
-    assert proc.returncode == 0 and "stopped; counters" in out
+    assert proc.returncode == 130 and "counters:" in out and "interrupted: kept" in out  # SIGINT: exit 130 (issue 15)
     assert "vehicle_rx_unhandled" not in out  # GCS heartbeats are handled
 
 

@@ -240,8 +240,8 @@ def test_cli_prints_endpoints_and_stops_cleanly_on_signal(tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
-    assert proc.returncode == 0, out
-    assert "stopped; counters" in out
+    assert proc.returncode == 130, out  # issue 15: every long command exits 130 on SIGINT / SIGTERM
+    assert "counters:" in out and out.count("interrupted: kept") == 1 and f"interrupted: kept truth log {truth}" in out
     recs = truth.read_text().splitlines()
     assert len(recs) >= 2 and '"malicious_sysids":[2]' in recs[0]
 
@@ -358,4 +358,4 @@ def test_cli_ctrl_c_during_startup_is_clean(tmp_path):
     out = r.stdout + r.stderr
     assert r.returncode == 130, out
     assert "Traceback" not in out and "KeyboardInterrupt" not in out
-    assert "interrupted during startup" in out
+    assert out.count("interrupted: kept nothing") == 1

@@ -8,6 +8,8 @@ from typing import Any, Optional
 
 import typer
 
+from sim.interrupt import Interrupted, interruptible
+
 __all__ = ["register", "mission_liars", "parse_attack", "parse_ids"]
 
 
@@ -121,6 +123,7 @@ def register(app: typer.Typer) -> None:
     register_dialect(app)
 
     @app.command("sitl")
+    @interruptible
     def sitl(
         vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N) [default: the .toml mission's n_agents, else 3]."),
         autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
@@ -211,17 +214,22 @@ def register(app: typer.Typer) -> None:
                     console.print(f"  MAVLink 2 signing: {signing.mode}")
                 console.print("Ctrl-C to stop.")
 
+            got: list[str] = []
             try:
-                counters = serve(cfg, duration_s=duration, on_ready=ready, signing=signing)
+                counters = serve(cfg, duration_s=duration, on_ready=ready, signing=signing, on_signal=got.append)
             except OSError as exc:
-                console.print(f"[red]error:[/red] cannot bind: {exc}")
-                raise typer.Exit(1) from None
+                console.print(f"[red]error:[/red] {exc.strerror if exc.strerror else exc} (--udp-local-base / --tcp-base pick other ports)")
+                raise typer.Exit(2) from None
             nz = {k: v for k, v in counters.items() if v}
-            console.print("stopped; counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+            console.print("counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+            if got:
+                raise Interrupted(kept=[f"truth log {truth_log}" if truth_log else ""], signal_name=got[0])
+            console.print("stopped" + (f": --duration {duration:g} s" if duration is not None else ""))
+        except Interrupted:
+            raise
         except KeyboardInterrupt:
             # Ctrl-C before serve() installed its handlers (config, mission, imports, binding): no traceback
-            console.print("interrupted during startup; stopped")
-            raise typer.Exit(130) from None
+            raise Interrupted(kept=[]) from None
 
 
 def register_dialect(app: typer.Typer) -> None:

@@ -286,9 +286,10 @@ class SitlServer:
                     port = srv.sockets[0].getsockname()[1]
                     link.endpoint = f"sysid {link.sysid}: tcp {cfg.host}:{port} (server)"
                 self.endpoints.append(link.endpoint)
-        except OSError:
+        except OSError as exc:
             await self.close()
-            raise
+            where = f"udp {cfg.host}:{cfg.udp_local_port(i)}" if cfg.autopilot == "px4" else f"tcp {cfg.host}:{cfg.tcp_port(i)}"
+            raise OSError(exc.errno, f"cannot bind {where} (sysid {i + 1}): {exc.strerror or exc}") from exc
         self._t0 = time.monotonic()
         self._started = True
         return self.endpoints
@@ -538,33 +539,33 @@ class _LinkFaults:
 
 
 
-def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = None, signing: SigningPolicy | None = None) -> dict[str, int]:
+def serve(cfg: SitlConfig, *, duration_s: float | None = None, on_ready: Any = None, signing: SigningPolicy | None = None,
+          on_signal: Any = None) -> dict[str, int]:
     """Run the SITL in this thread until Ctrl-C / SIGTERM (or ``duration_s``); returns the counters.
 
-    ``on_ready(endpoints)`` is called once every endpoint is bound.
+    ``on_ready(endpoints)`` is called once every endpoint is bound; ``on_signal(name)`` when SIGINT / SIGTERM
+    stopped it (:func:`sim.interrupt.stop_signals`).
     """
-    import signal
+    from sim.interrupt import stop_signals
 
     async def _main() -> dict[str, int]:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
-        installed = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
+
+        def stopped(name: str) -> None:
+            if not stop.is_set() and on_signal is not None:
+                on_signal(name)
+            stop.set()
+
+        with stop_signals(loop, stopped):
+            srv = SitlServer(cfg, signing=signing)
             try:
-                loop.add_signal_handler(sig, stop.set)
-                installed.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
-                pass
-        srv = SitlServer(cfg, signing=signing)
-        try:
-            eps = await srv.start()
-            if on_ready is not None:
-                on_ready(eps)
-            await srv.run(stop, duration_s=duration_s)
-        finally:
-            await srv.close()
-            for sig in installed:
-                loop.remove_signal_handler(sig)
+                eps = await srv.start()
+                if on_ready is not None:
+                    on_ready(eps)
+                await srv.run(stop, duration_s=duration_s)
+            finally:
+                await srv.close()
         return srv.all_counters()
 
     return asyncio.run(_main())
