@@ -188,6 +188,31 @@ def describe_link(link: Any) -> str:
     return f"reading {ep.path}"
 
 
+def unheard_warning(gw: Any, urls: list[str]) -> str:
+    """The warning when reporters mention vehicles this gateway does not hear, with the likely fix."""
+    heard = sorted(gw.vehicles)
+    return (f"[yellow]warning:[/yellow] peer reports mention sysids {gw.unheard()} that this gateway does not hear "
+            f"(it hears {heard} on {', '.join(urls)}); a PX4-flavour `swarmguard sitl` sends vehicle i to port 14540+i: "
+            "listen on every port (e.g. udpin://127.0.0.1:14540-14543) or start the SITL with --udp-remote-stride 0")
+
+
+def expand_urls(urls: list[str]) -> list[str]:
+    """``udpin://127.0.0.1:14540-14543`` -> one URL per port (at most 256); other URLs unchanged."""
+    import re
+
+    out: list[str] = []
+    for u in urls:
+        m = re.fullmatch(r"(\w+://[^/]*:)(\d+)-(\d+)", u)
+        if m is None:
+            out.append(u)
+            continue
+        lo, hi = int(m.group(2)), int(m.group(3))
+        if not (0 < lo <= hi <= 65535) or hi - lo >= 256:
+            raise ValueError(f"link {u!r}: a port range is LOW-HIGH with 1 <= LOW <= HIGH <= 65535, at most 256 ports")
+        out.extend(f"{m.group(1)}{p}" for p in range(lo, hi + 1))
+    return out
+
+
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
               on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True, signing: Any = None) -> tuple[Any, dict[str, Any]]:
     """Run the Edge until Ctrl-C / SIGTERM, ``duration`` or the end of every .tlog link.
@@ -237,12 +262,16 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
         run = asyncio.ensure_future(edge.run(halt))
         task = asyncio.ensure_future(view()) if live and console.is_terminal else None  # no frames into a pipe
         t_end = None if duration is None else loop.time() + duration
+        warned = False
         try:
             while not run.done():
                 try:
                     await asyncio.wait_for(requested.wait(), 0.1)
                 except asyncio.TimeoutError:
                     pass
+                if not warned and gw.unheard():
+                    warned = True
+                    console.print(unheard_warning(gw, urls))
                 if requested.is_set():
                     break
                 if t_end is not None and loop.time() >= t_end:
@@ -297,7 +326,9 @@ def write_summary(path: str | None, gw: Any, edge: Any, now: float | None, extra
     return summ
 
 
-def _print_verdict(console: Any, gw: Any) -> None:
+def _print_verdict(console: Any, gw: Any, urls: list[str] | None = None) -> None:
+    if gw.unheard():
+        console.print(unheard_warning(gw, urls or []))
     last = gw.last
     if last is None:
         console.print("no fused cycle")
@@ -315,7 +346,7 @@ def register(app: typer.Typer) -> None:
     @app.command("gateway")
     @interruptible
     def gateway(
-        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared), or .tlog files."),
+        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared; udpin://HOST:14540-14543 = one per port), or .tlog files."),
         defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense (e.g. beta=1)."),
         baseline: str = typer.Option("mean", "--baseline", help="Comparison fusion of the same reports ('none' = off)."),
@@ -343,6 +374,7 @@ def register(app: typer.Typer) -> None:
 
         console = Console(stderr=True)
         try:
+            urls = expand_urls(urls)
             for u in urls:
                 parse_url(u)
             if not (math.isfinite(tlog_speed) and tlog_speed >= 0):
@@ -372,7 +404,7 @@ def register(app: typer.Typer) -> None:
         write_summary(summary_json, gw, edge, _summary_now(urls))
         if summary_json:
             console.print(f"wrote the summary to {summary_json}")
-        _print_verdict(console, gw)
+        _print_verdict(console, gw, urls)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
         if state["signal"] is not None:
             raise Interrupted(kept=[tlog, csv_out, summary_json], signal_name=state["signal"])
@@ -381,7 +413,7 @@ def register(app: typer.Typer) -> None:
     @app.command("fly")
     @interruptible
     def fly(
-        urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://)."),
+        urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://; udpin://HOST:14540-14543 = one per port)."),
         checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint (agents.checkpoint); default: scripted go-to-landmark."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
         world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit."),
@@ -415,6 +447,7 @@ def register(app: typer.Typer) -> None:
 
         console = Console(stderr=True)
         try:
+            urls = expand_urls(urls)
             for u in urls:
                 if parse_url(u).kind == "tlog":
                     raise ValueError(f"{u}: fly needs live links (a .tlog is read-only; see 'swarmguard gateway' / 'replay')")
@@ -451,7 +484,7 @@ def register(app: typer.Typer) -> None:
         for s, did in ctl.exit_report().items():
             console.print(f"exit, sysid {s}: {did}")
         console.print("controller: " + ", ".join(f"{k}={v}" for k, v in ctl.counters.items()))
-        _print_verdict(console, gw)
+        _print_verdict(console, gw, urls)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
         if ctl.preflight_error is not None:
             _fail(console, f"--checkpoint {checkpoint}: {ctl.preflight_error} (nobody was armed)")

@@ -515,6 +515,8 @@ class Gateway:
         self.origin_source: str | None = "config" if c.origin is not None else None
         self._set_geo_ref()
         self.vehicles: dict[int, VehicleState] = {}
+        self.mentioned: set[int] = set()
+        """Vehicle sysids that reporters' peer reports mention but this gateway never heard itself (see :meth:`unheard`)."""
         self._vs: list[VehicleState | None] = [None] * 256
         self.counters = dict.fromkeys(GATEWAY_COUNTERS, 0)
         self.last: CycleResult | None = None
@@ -978,6 +980,8 @@ class Gateway:
             c["claims_unknown_entity"] += n_unk
             w = unknown & is_veh
             if w.any():
+                self.mentioned.update(int(i) for i in np.unique(ids[w]) if 0 <= i < 256 and self._vs[int(i)] is None
+                                      and (self.allowed is None or int(i) in self.allowed))
                 self._witness(sys_[w], ids[w], own[w] + rel[w])
             ok &= ~unknown
         rows = self._veh_col[sys_]
@@ -1009,6 +1013,11 @@ class Gateway:
                 self._relayout(self._veh, sorted(self._lms + cand), new_lm_t=now)
                 cols = self._lm_col[ids_c]
         return cols
+
+    def unheard(self) -> list[int]:
+        """Sysids that reporters mention in their peer reports but that this gateway has not heard (e.g. it listens
+        to one vehicle's port of a swarm that sends each vehicle to its own port)."""
+        return sorted(i for i in self.mentioned if self._vs[i] is None)
 
     def _witness(self, reporters: np.ndarray, ids: np.ndarray, claims: np.ndarray) -> None:
         """Admission without a roster: admitted ``reporters`` saw candidate vehicles ``ids`` at ``claims`` (NED m)."""

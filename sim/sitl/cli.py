@@ -128,9 +128,9 @@ def register(app: typer.Typer) -> None:
         vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N) [default: the .toml mission's n_agents, else 3]."),
         autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
         speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second."),
-        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/)."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/) [default: cooperative navigation's N landmarks drawn with --seed]."),
         byzantine: str = typer.Option("", "--byzantine", help="Sysids that falsify their peer reports, e.g. 2,4-5."),
-        attack: str = typer.Option("bias,mu=0.5,sigma=0.1", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x world-scale)."),
+        attack: str = typer.Option("bias", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x --world-scale); 'bias' alone = the paper's N(500, 1000), sim.attacks.BiasAttack's defaults, as in `swarmguard demo`."),
         host: str = typer.Option("127.0.0.1", "--host", help="Address to bind/send to."),
         udp_remote_base: int = typer.Option(14540, "--udp-remote-base", help="PX4: vehicle i sends to this port + i*stride."),
         udp_remote_stride: int = typer.Option(1, "--udp-remote-stride", help="PX4: port step (0: all vehicles to one port, e.g. QGC's 14550)."),
@@ -173,6 +173,11 @@ def register(app: typer.Typer) -> None:
                     if ms.home is not None:
                         kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
                 n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
+                if ms is None:  # cooperative navigation's landmarks (one per vehicle), as a .toml scenario draws them
+                    from sim.sitl.missions import scenario_landmarks
+
+                    if n_vehicles >= 1:
+                        kw["landmarks_ned_m"] = scenario_landmarks(n_vehicles, world_scale_m=world_scale, seed=seed, max_distance_m=max_distance)
                 byz = parse_ids(byzantine)
                 attack_cfg = None
                 if byz:
@@ -180,6 +185,7 @@ def register(app: typer.Typer) -> None:
 
                     d = parse_attack(attack)
                     attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
+                    attack = repr(attack_cfg.model)  # the resolved model, defaults filled in
                 elif ms is not None and ms.attack is not None:
                     attack_cfg = ms.attack
                     byz = mission_liars(ms.attack, n_vehicles, seed)
@@ -205,7 +211,8 @@ def register(app: typer.Typer) -> None:
                 raise typer.Exit(2) from None
 
             def ready(eps: list[str]) -> None:
-                console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks, speedup {cfg.speedup:g}")
+                where = mission or f"cooperative navigation's, drawn with --seed {seed}; --mission FILE for others"
+                console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks ({where}), speedup {cfg.speedup:g}")
                 for e in eps:
                     console.print(f"  {e}")
                 if byz:

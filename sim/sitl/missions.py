@@ -258,6 +258,19 @@ def _from_scenario(sc: Any, source: str, world_scale_m: float, landmark_alt_m: f
     return SitlMission(source, None, tuple(pts), n if isinstance(n, int) else None, getattr(sc, "attack", None))
 
 
+def scenario_landmarks(n_agents: int, *, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5, seed: int = 0,
+                       max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> tuple[tuple[float, float, float], ...]:
+    """Cooperative navigation's ``n_agents`` landmarks as its batched env draws them at ``reset(seed)`` (the same
+    draw as a ``.toml`` scenario without ``[world].landmarks``), NED metres: what ``swarmguard sitl`` flies to
+    without ``--mission``."""
+    import sim
+
+    env = sim.make_env("cooperative_navigation", n_envs=1, n_agents=n_agents)
+    env.reset(seed=seed)
+    return tuple(_near(f"landmark {k}", (y * world_scale_m, x * world_scale_m, -landmark_alt_m), max_distance_m)
+                 for k, (x, y) in enumerate(env.landmark_pos[0].tolist()))
+
+
 def load_mission(path: str | Path, *, default_home: tuple[float, float, float] | None = None, world_scale_m: float = 10.0, landmark_alt_m: float = 2.5,
                  seed: int | None = None, max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> SitlMission:
     """Load a ``.plan``, ``.waypoints`` or ``.toml`` mission file (see the module docstring).
