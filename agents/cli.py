@@ -37,8 +37,66 @@ def _num(v: str):
 
 
 def _fail(msg: str) -> None:
-    typer.echo(f"Error: {msg}", err=True)
+    typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
+
+
+def _need(ref: str | Path | None, flag: str, *, policy: bool = False) -> None:
+    """A file named on the command line exists (a policy reference may also be a shipped policy's name),
+    checked before torch is imported; exit 2 naming it."""
+    if ref is None:
+        return
+    p = Path(ref)
+    if p.exists() or (policy and (Path(__file__).resolve().parent / "shipped" / f"{ref}.pt").is_file()):
+        return
+    what = "no such file, run folder or shipped policy (`swarmguard policies`)" if policy else "no such file"
+    _fail(f"{flag}{' ' if flag else ''}{ref}: {what}")
+
+
+def _starting(what: str) -> None:
+    typer.echo(f"swarmguard {what}: starting ...", err=True)
+
+
+#: TrainConfig fields a scenario file sets (``train --mission``) and the flags they replace
+_MISSION_FLAGS = {"scenario": "--scenario", "agents": "--agents", "attack": "--attack", "malicious": "--malicious",
+                  "max_cycles": "--max-cycles", "sensor_noise": "--sensor-noise"}
+
+
+def mission_train_fields(path: str | Path) -> dict:
+    """A ``.toml`` scenario file (``sim.mission``) -> TrainConfig fields: scenario, agents (coop-nav's N,
+    predator-prey's predators), max_cycles, sensor_noise, seed, scenario_params (the file's scenario arguments,
+    fixed landmarks) and attack / attack_params / malicious (the file's liar indices or fraction become a count:
+    training draws the liars per episode). Raises ``ValueError`` naming ``--mission``."""
+    import dataclasses
+
+    from sim.attacks import n_liars
+    from sim.mission import MissionFileError, load_mission
+
+    try:
+        m = load_mission(path)
+    except (MissionFileError, ValueError, OSError) as exc:
+        raise ValueError(f"--mission: {exc}") from None
+    args = dict(m.scenario_args)
+    size = "n_agents" if m.scenario == "cooperative_navigation" else "num_adversaries"
+    agents = args.pop(size, m.n_agents if size == "n_agents" else None)
+    out: dict = {"scenario": m.scenario, "max_cycles": m.max_cycles, "sensor_noise": m.sensor_noise}
+    if agents is not None:
+        out["agents"] = int(agents)
+    if m.landmarks is not None:
+        args["landmarks"] = [list(p) for p in m.landmarks]
+    if args:
+        out["scenario_params"] = args
+    if m.seed is not None:
+        out["seed"] = m.seed
+    if m.attack is not None:
+        model = m.attack.model
+        out["attack"] = model.kind
+        out["attack_params"] = dataclasses.asdict(model)
+        team = out.get("agents", m.n_agents)
+        out["malicious"] = len(m.attack.malicious) if m.attack.malicious is not None else n_liars(m.attack.fraction, team)
+    else:
+        out["attack"], out["malicious"] = "none", 0
+    return out
 
 
 def register(app: typer.Typer) -> None:
@@ -47,6 +105,7 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     @interruptible
     def train_cmd(
+        ctx: typer.Context,
         scenario: str = typer.Option("cooperative_navigation", help="cooperative_navigation | predator_prey"),
         algo: str = typer.Option("maddpg", help="a2c | ddpg | maddpg | resilient"),
         defense: str = typer.Option("none", help="none (mean) | geomed | geomed_su | geomed_su_excl | coord_median | "
@@ -54,7 +113,7 @@ def register(app: typer.Typer) -> None:
         attack: str = typer.Option("none", help="none | bias | replacement | colluding | stealthy | on_off | self_position"),
         malicious: int = typer.Option(0, help="number of liars in the swarm"),
         agents: int = typer.Option(3, help="N (coop-nav agents; predator-prey predators)"),
-        episodes: int = typer.Option(5000, help="training episodes (summed over parallel envs)"),
+        episodes: int = typer.Option(5000, help="training episodes, rounded up to a multiple of --n-envs (they run in batches: 200 with 32 envs -> 224)"),
         n_envs: int = typer.Option(32, "--n-envs", help="environments stepped together"),
         seed: int = typer.Option(0),
         max_cycles: int = typer.Option(None, help="episode length in steps (default 25 mpe, 60 multirotor)"),
@@ -77,21 +136,39 @@ def register(app: typer.Typer) -> None:
                                                  help="multirotor parameter KEY=VALUE: tau_s, max_accel_m_s2, max_speed_m_s, "
                                                       "control_dt_s, world_scale_m"),
         actions: str = typer.Option("auto", help="auto | discrete | continuous (multirotor setpoints; ddpg/maddpg/resilient)"),
+        mission: Path = typer.Option(None, "--mission", help="a .toml scenario file (mission_files/): scenario, agents, "
+                                     "max cycles, sensor noise, seed, scenario arguments and the attack come from it "
+                                     "(its liars become a --malicious count, drawn per episode)"),
     ) -> None:
         """Train one learner; prints the run folder and its summary."""
+        _need(mission, "--mission")
+        _starting("train")
         import torch
 
         from agents.train import TrainConfig, train
 
         try:
+            fields = dict(scenario=scenario, attack=attack, malicious=malicious, agents=agents, max_cycles=max_cycles,
+                          sensor_noise=sensor_noise, seed=seed, attack_params=_kv(attack_param, "--attack-param"),
+                          scenario_params=_kv(scenario_param, "--scenario-param"))
+            if mission is not None:
+                def given(key: str) -> bool:  # set on the command line (not its default)
+                    return getattr(ctx.get_parameter_source(key), "name", "DEFAULT") != "DEFAULT"
+
+                from_file = mission_train_fields(mission)
+                clash = [flag for key, flag in _MISSION_FLAGS.items()
+                         if key in from_file and given(key)]
+                if clash:
+                    raise ValueError(f"--mission {mission} sets {', '.join(clash)}: leave {'it' if len(clash) == 1 else 'them'} out")
+                if given("seed"):
+                    from_file.pop("seed", None)  # an explicit --seed wins over the file's
+                fields.update({k: ({**v, **fields[k]} if isinstance(v, dict) else v) for k, v in from_file.items()})
             cfg = TrainConfig(
-                scenario=scenario, algo=algo, defense=defense, attack=attack, malicious=malicious, agents=agents,
-                episodes=episodes, n_envs=n_envs, seed=seed, max_cycles=max_cycles, sensor_noise=sensor_noise,
-                algo_params=_kv(hp, "--hp"), attack_params=_kv(attack_param, "--attack-param"),
-                defense_params=_kv(defense_param, "--defense-param"), scenario_params=_kv(scenario_param, "--scenario-param"),
+                algo=algo, defense=defense, episodes=episodes, n_envs=n_envs,
+                algo_params=_kv(hp, "--hp"), defense_params=_kv(defense_param, "--defense-param"),
                 out_dir=str(out), run_name=name,
                 checkpoint_every=checkpoint_every, device=device, tensorboard=tensorboard, progress=progress,
-                dynamics=dynamics, dynamics_params=_kv(dynamics_param, "--dynamics-param"), actions=actions,
+                dynamics=dynamics, dynamics_params=_kv(dynamics_param, "--dynamics-param"), actions=actions, **fields,
             )
             if threads < 1:
                 raise ValueError(f"--threads must be >= 1, got {threads}")
@@ -125,6 +202,9 @@ def register(app: typer.Typer) -> None:
         sensor_noise: float = typer.Option(None, help="evaluate with this perception noise instead of the run's"),
     ) -> None:
         """Evaluate a trained policy greedily beside reference policies; prints one JSON line."""
+        _need(run, "", policy=True)
+        _need(checkpoint, "--checkpoint")
+        _starting("eval")
         import torch
 
         from agents.checkpoint import CheckpointError
@@ -162,6 +242,8 @@ def register(app: typer.Typer) -> None:
             help="scenario argument KEY=VALUE for every run, e.g. local_reward=designated (use another --out)"),
     ) -> None:
         """Run one of the paper's experiments; writes curves.png, table.md, results.json."""
+        if name != "list":
+            _starting(f"experiment {name}")
         from agents.experiments import list_experiments, run_experiment
 
         if name == "list":
@@ -207,6 +289,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Write the policy's actor alone (TorchScript or ONNX) and a sidecar JSON of its observation layout,
         units, action bounds and provenance."""
+        _need(policy, "", policy=True)
         import torch
 
         from agents.checkpoint import CheckpointError

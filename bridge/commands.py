@@ -39,6 +39,26 @@ def _exists(ref: str) -> bool:
     return Path(ref).exists() or (Path(agents.__file__).parent / "shipped" / f"{ref}.pt").is_file()
 
 
+def _check_inputs(console: Any, urls: list[str] = (), **files: str | None) -> None:
+    """Files named on the command line exist (``.tlog`` links, ``flag=path``), checked before any heavy import
+    (torch, numba, pymavlink), so a typo is an error at once. Exits 2 naming the flag or link."""
+    from pathlib import Path
+
+    for u in urls:
+        path = u[len("file://"):] if u.startswith("file://") else (u if "://" not in u else None)
+        if path is not None and not Path(path).is_file():
+            _fail(console, f"{u}: no such file")
+    for flag, path in files.items():
+        if not path:
+            continue
+        name = "--" + flag.rstrip("_").replace("_", "-")
+        if flag == "checkpoint":
+            if not _exists(path):
+                _fail(console, f"{name} {path}: no such file, run folder or shipped policy")
+        elif not Path(path).is_file():
+            _fail(console, f"{name} {path}: no such file")
+
+
 def _fail(console: Any, msg: str) -> None:
     console.print(f"[red]error:[/red] {msg}")
     raise typer.Exit(2)
@@ -366,9 +386,12 @@ def register(app: typer.Typer) -> None:
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects and the majority verdict live."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console(stderr=True)
+        _check_inputs(console, urls, mission=mission, signing_key_file=signing_key_file)
+        console.print("swarmguard gateway: starting ...", highlight=False)
+        _one_thread()
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
@@ -437,9 +460,12 @@ def register(app: typer.Typer) -> None:
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
     ) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED), with fail-safes."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console(stderr=True)
+        _check_inputs(console, checkpoint=checkpoint, mission=mission, signing_key_file=signing_key_file)
+        console.print("swarmguard fly: starting ...", highlight=False)
+        _one_thread()
         from agents.checkpoint import CheckpointError
         from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
         from bridge.gateway import Gateway
@@ -575,8 +601,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         console = Console()
-        if checkpoint and not _exists(checkpoint):
-            _fail(console, f"--checkpoint {checkpoint}: no such file, run folder or shipped policy")
+        _check_inputs(console, checkpoint=checkpoint, signing_key_file=signing_key_file)
         console.print(f"swarmguard demo: starting {vehicles} vehicles for {duration:g} s ...", highlight=False)
         _one_thread()
         from agents.checkpoint import CheckpointError

@@ -157,6 +157,13 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         console = Console(stderr=True, soft_wrap=True, highlight=False)
+        from pathlib import Path
+
+        for flag, path in (("--mission", mission), ("--signing-key-file", signing_key_file)):
+            if path and not Path(path).is_file():  # before any heavy import
+                console.print(f"[red]error:[/red] {flag} {path}: no such file")
+                raise typer.Exit(2)
+        console.print("swarmguard sitl: starting ...")
         try:
             from sim.sitl.config import SitlConfig
             from sim.sitl.missions import MissionError, load_mission
