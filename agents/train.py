@@ -513,8 +513,12 @@ class _NoProgress:
 def _progress(enabled: bool):
     if not enabled:
         return _NoProgress()
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    console = Console(stderr=True)
+    if not console.is_terminal:  # no bar frames into a pipe or a log file: the summary at the end says it all
+        return _NoProgress()
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -522,6 +526,7 @@ def _progress(enabled: bool):
         TextColumn("episodes  reward {task.fields[reward]:8.2f}  {task.fields[sps]:7.0f} steps/s"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
+        console=console,
     )
 
 

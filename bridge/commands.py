@@ -388,14 +388,14 @@ def register(app: typer.Typer) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects and the majority verdict live."""
         from rich.console import Console
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         _check_inputs(console, urls, mission=mission, signing_key_file=signing_key_file)
         console.print("swarmguard gateway: starting ...", highlight=False)
         _one_thread()
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         try:
             urls = expand_urls(urls)
             for u in urls:
@@ -462,7 +462,7 @@ def register(app: typer.Typer) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED), with fail-safes."""
         from rich.console import Console
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         _check_inputs(console, checkpoint=checkpoint, mission=mission, signing_key_file=signing_key_file)
         console.print("swarmguard fly: starting ...", highlight=False)
         _one_thread()
@@ -471,7 +471,7 @@ def register(app: typer.Typer) -> None:
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         try:
             urls = expand_urls(urls)
             for u in urls:
@@ -540,7 +540,7 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         if not Path(log).is_file():  # before any heavy import
             _fail(console, f"{log}: no such file")
         console.print(f"replaying {log} ...")
@@ -600,7 +600,7 @@ def register(app: typer.Typer) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
         from rich.console import Console
 
-        console = Console()
+        console = Console(soft_wrap=True)
         _check_inputs(console, checkpoint=checkpoint, signing_key_file=signing_key_file)
         console.print(f"swarmguard demo: starting {vehicles} vehicles for {duration:g} s ...", highlight=False)
         _one_thread()

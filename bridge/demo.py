@@ -427,12 +427,24 @@ def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, l
     plt.close(fig)
 
 
+class _PlainTable:
+    """The summary as ``figure: value`` lines, for a stdout that is not a terminal (no box, no wrapping)."""
+
+    def __init__(self, title: str) -> None:
+        self.lines = [title]
+
+    def add_row(self, figure: str, value: str) -> None:
+        self.lines.append(f"  {figure}: {value}")
+
+
 def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
     from rich.table import Table
 
-    tab = Table(title="swarmguard demo summary")
-    tab.add_column("figure")
-    tab.add_column("value", justify="right")
+    tty = getattr(console, "is_terminal", True)
+    tab = Table(title="swarmguard demo summary") if tty else _PlainTable("swarmguard demo summary")
+    if tty:
+        tab.add_column("figure")
+        tab.add_column("value", justify="right")
     tab.add_row("vehicles / byzantine", f"{s['vehicles']} / {s['byzantine_sysids']}")
     tab.add_row("attack / defense", f"{s['attack']} {s['attack_params']} / {s['defense']}")
     tab.add_row("fused cycles", str(s["cycles"]))
@@ -448,5 +460,9 @@ def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
     tab.add_row("packets rx / tx / tlog records", f"{s['packets_rx']} / {s['packets_tx']} / {s['tlog_records']}")
     if s["dropped"]:
         tab.add_row("dropped", str(s["dropped"]))
-    console.print(tab)
-    console.print(f"run folder: {out}")
+    if tty:
+        console.print(tab)
+    else:
+        for line in tab.lines:
+            console.print(line, markup=False, highlight=False, soft_wrap=True)
+    console.print(f"run folder: {out}", soft_wrap=True)

@@ -105,7 +105,8 @@ def test_demo_interrupted_writes_its_run_folder(tmp_path):
         assert (out_dir / name).is_file(), name
     summ = json.loads((out_dir / "summary.json").read_text())
     assert summ["interrupted"] is True and summ["cycles"] >= 1
-    assert "run folder:" in out  # the plain summary is printed too
+    assert "run folder:" in out and "consensus error" in out  # the plain summary is printed too
+    assert not any(ch in out for ch in "┏┃━│")  # no table boxes or live frames into a pipe
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])

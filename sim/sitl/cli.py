@@ -183,8 +183,9 @@ def register(app: typer.Typer) -> None:
                 if ms is None:  # cooperative navigation's landmarks (one per vehicle), as a .toml scenario draws them
                     from sim.sitl.missions import scenario_landmarks
 
-                    if n_vehicles >= 1:
-                        kw["landmarks_ned_m"] = scenario_landmarks(n_vehicles, world_scale_m=world_scale, seed=seed, max_distance_m=max_distance)
+                    if n_vehicles >= 1:  # (the scenario needs 2 agents: one vehicle gets the first of 2 landmarks)
+                        kw["landmarks_ned_m"] = scenario_landmarks(max(2, n_vehicles), world_scale_m=world_scale, seed=seed,
+                                                                   max_distance_m=max_distance)[:n_vehicles]
                 byz = parse_ids(byzantine)
                 attack_cfg = None
                 if byz:
@@ -196,7 +197,7 @@ def register(app: typer.Typer) -> None:
                 elif ms is not None and ms.attack is not None:
                     attack_cfg = ms.attack
                     byz = mission_liars(ms.attack, n_vehicles, seed)
-                    attack = f"{type(ms.attack.model).__name__} from {mission}"
+                    attack = f"{ms.attack.model!r} (the file's [attack])"
                 from bridge.signing import SigningError, SigningPolicy
 
                 if require_signing and not signing_key_file:
