@@ -34,6 +34,46 @@ def _root(
     """Byzantine-resilient multi-UAV swarms: simulate, train, and fly over MAVLink."""
 
 
+def _plain_type_labels() -> None:
+    """typer 0.2x labels every option with its Python type (``<int>``, ``<str>``, ``<bool>``), noise beside the help
+    text: show click's labels instead (INTEGER, FLOAT, TEXT, PATH) and nothing for an on/off flag. Help rendering only;
+    a typer without the hook keeps its own labels."""
+    try:
+        from typer.core import TyperArgument, TyperOption
+    except ImportError:  # pragma: no cover
+        return
+    for cls in (TyperOption, TyperArgument):
+        _plain_labels(cls)
+
+
+def _plain_labels(cls: type) -> None:
+    orig = getattr(cls, "display_type_rich", None)
+    if orig is None or getattr(orig, "_swarmguard", False):
+        return
+    names = {"int": "INTEGER", "float": "FLOAT", "str": "TEXT", "bool": "", "Path": "PATH", "path": "PATH"}
+
+    def display_type_rich(self, ctx):  # type: ignore[no-untyped-def]
+        if self.metavar is not None:
+            return self.metavar
+        if getattr(self, "is_flag", False):
+            return ""
+        label = orig(self, ctx)
+        if not isinstance(label, str) or not label.startswith("<"):
+            return label
+        many = label.endswith("...")
+        core = label.rstrip(".")[1:-1]
+        if core.startswith("list[") and core.endswith("]"):
+            core, many = core[5:-1], True
+        out = names.get(core, core.upper())
+        return out + ("..." if many and out else "")
+
+    display_type_rich._swarmguard = True  # type: ignore[attr-defined]
+    cls.display_type_rich = display_type_rich  # type: ignore[attr-defined]
+
+
+_plain_type_labels()
+
+
 # --- sub-command registration (one line per subsystem) ---------------------
 # e.g. from agents.cli import register as _register_agents; _register_agents(app)
 from agents.cli import register as _register_agents; _register_agents(app)  # noqa: E402,E702

@@ -583,7 +583,7 @@ def register(app: typer.Typer) -> None:
         vehicles: int = typer.Option(5, "--vehicles", "-n", help="Vehicles (and landmarks)."),
         byzantine: str = typer.Option("", "--byzantine", help="Liar sysids, e.g. 2,4 (default: --malicious of them at random)."),
         malicious: Optional[int] = typer.Option(None, "--malicious", help="Number of liars when --byzantine is not given (default 40 %, rounded down)."),
-        attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...], e.g. bias,mu=500,sigma=1000 or replacement,low=-50,high=50 (scenario units)."),
+        attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...] (scenario units); 'bias' alone = the paper's N(500, 1000) (sim.attacks.BiasAttack's defaults, as sitl --attack), e.g. bias,mu=50,sigma=10 or replacement,low=-50,high=50."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion (geomed, geomed_su, geomed_su_excl, mean, krum, ...)."),
         duration: float = typer.Option(30.0, "--duration", help="Seconds to fly."),
         checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Policy checkpoint; default: scripted go-to-landmark."),
@@ -611,9 +611,7 @@ def register(app: typer.Typer) -> None:
         try:
             byz = parse_ids(byzantine) if byzantine else None
             d = parse_attack(attack)
-            model = d.pop("model", "bias")
-            if model == "bias":
-                d = {"mu": 500.0, "sigma": 1000.0, **d}
+            model = d.pop("model", "bias")  # 'bias' alone: BiasAttack's defaults, the paper's N(500, 1000) (as sitl --attack)
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
                              defense=defense, duration_s=duration, checkpoint=checkpoint, out_dir=out, speedup=speedup, seed=seed, live=live,
                              world_scale_m=world_scale, max_claim_distance_m=max_claim, summary_json=summary_json,

@@ -57,8 +57,9 @@ class DemoConfig:
     """Number of liars when ``byzantine`` is None; None = floor(0.4 N) (40 % of the swarm at N = 5)."""
     attack: str = "bias"
     """Attack model name (``sim.attacks``: bias, replacement, colluding, stealthy, on_off, self_position)."""
-    attack_params: dict = field(default_factory=lambda: {"mu": 500.0, "sigma": 1000.0})
-    """Fields of the attack model, in scenario units (x world_scale_m metres). Default: the paper's bias N(500, 1000)."""
+    attack_params: dict = field(default_factory=dict)
+    """Fields of the attack model, in scenario units (x world_scale_m metres); missing ones take the model's defaults
+    (``sim.attacks``: bias = the paper's N(500, 1000), the one place that defines it)."""
     defense: str = "geomed_su"
     """Gateway fusion (``agents.consensus.make_defense`` name)."""
     duration_s: float = 30.0
@@ -378,7 +379,7 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
     named = sorted(s for s, r in zip(cycles[-1].sysids, cycles[-1].suspects) if r) if cycles else []
     return {
         "vehicles": cfg.vehicles, "byzantine_sysids": list(liars), "attack": cfg.attack if liars else "none",
-        "attack_params": cfg.attack_params if liars else {},
+        "attack_params": _resolved_attack_params(cfg) if liars else {},
         "defense": cfg.defense, "duration_s": cfg.duration_s, "cycles": len(cycles),
         "consensus_err_defense_median_m": med("err_defense_m", half), "consensus_err_mean_median_m": med("err_mean_m", half),
         "suspects_named": named, "suspects_match_liars": named == sorted(liars),
@@ -390,6 +391,16 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
         "trustworthy_majority": None if not cycles else bool(cycles[-1].trusted),
         "tlog_records": counters.get("tlog_records", 0),
     }
+
+
+def _resolved_attack_params(cfg: DemoConfig) -> dict[str, Any]:
+    """The attack model's fields with its defaults filled in (what the liars flew)."""
+    import dataclasses
+
+    from sim.attacks import attack_from_dict
+
+    model = attack_from_dict({"model": cfg.attack, **cfg.attack_params, "malicious": (0,)}, where="--attack").model
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(model).items()}
 
 
 def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, liars: tuple[int, ...], cfg: DemoConfig) -> None:

@@ -125,10 +125,10 @@ def register(app: typer.Typer) -> None:
     @app.command("sitl")
     @interruptible
     def sitl(
-        vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N) [default: the .toml mission's n_agents, else 3]."),
+        vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N); default: the .toml mission's n_agents, else 3."),
         autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
         speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second."),
-        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/) [default: cooperative navigation's N landmarks drawn with --seed]."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/); default: cooperative navigation's N landmarks drawn with --seed."),
         byzantine: str = typer.Option("", "--byzantine", help="Sysids that falsify their peer reports, e.g. 2,4-5."),
         attack: str = typer.Option("bias", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x --world-scale); 'bias' alone = the paper's N(500, 1000), sim.attacks.BiasAttack's defaults, as in `swarmguard demo`."),
         host: str = typer.Option("127.0.0.1", "--host", help="Address to bind/send to."),
@@ -253,7 +253,7 @@ def register_dialect(app: typer.Typer) -> None:
     @app.command("dialect", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def dialect_cmd(
         ctx: typer.Context,
-        action: str = typer.Argument(..., help="path | export DIR | run TOOL [ARGS...]"),
+        action: str = typer.Argument(..., help="path | export DIR | run TOOL ARGS..."),
     ) -> None:
         """The swarmguard MAVLink dialect for pymavlink tools: `path` prints the generated module, `export DIR`
         writes swarmguard.py and the XML definitions into DIR (for MAVLINK_DIALECT / MDEF), `run TOOL ARGS`
