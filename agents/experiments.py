@@ -435,26 +435,38 @@ def _plot(path: Path, title: str, curves: dict, ref: dict[str, dict[str, float]]
         groups.setdefault(key, {})[rest if key else label] = c
     panels = list(groups.items()) if len(groups) > 1 else [("", curves)]
     colour: dict[str, Any] = {}  # one colour per line kind, in order of first appearance
+    style: dict[str, dict[str, Any]] = {}  # ... and its own dash + marker, so lines on top of each other stay visible
+    dashes = ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 1)), (0, (8, 2))]
+    marks = ["o", "s", "^", "D", "v", "P", "X", "*"]
     for _, group in panels:
         for kind in group:
-            colour.setdefault(kind, plt.get_cmap("tab10")(len(colour) % 10))
+            if kind not in colour:
+                i = len(colour)
+                colour[kind] = plt.get_cmap("tab10")(i % 10)
+                top = "resilient" in kind.lower()  # the paper's method is drawn over the others
+                style[kind] = {"ls": dashes[i % len(dashes)], "marker": marks[i % len(marks)], "markersize": 3.5,
+                               "lw": 2.0 if top else 1.3, "zorder": 4 if top else 2}
     cols = min(2, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 10, 4.2 if rows == 1 else 3.2 * rows), dpi=110,
                              squeeze=False, sharex=True)
     for ax, (key, group) in zip(axes.flat, panels):
         for label, (x, m, sd) in group.items():
-            ax.plot(x, m, lw=1.3, label=label, color=colour.get(label))
+            st = style.get(label, {})
+            ax.plot(x, m, label=label, color=colour.get(label), markevery=max(1, len(x) // 8), **st)
             ax.fill_between(x, [a - b for a, b in zip(m, sd)], [a + b for a, b in zip(m, sd)], alpha=0.15, color=colour.get(label))
         for kind, per_n in ref.items():
+            shown = False
             for k, v in per_n.items():
                 if key and k != key:
                     continue
-                ax.axhline(v, color="grey", ls="--" if kind == "random" else ":", lw=0.8)
+                ax.axhline(v, color="black" if kind == "random" else "grey", ls="--" if kind == "random" else ":", lw=0.9,
+                           label="_nolegend_" if shown else f"{kind} policy", zorder=1)
+                shown = True
                 ax.annotate(f"{kind} policy {k}", (0, v), fontsize=6, color="grey", va="bottom")
         ax.set_title(key or title, fontsize=9)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2 if len(group) > 5 else 1)
+        ax.legend(fontsize=7, ncol=2 if len(group) + len(ref) > 5 else 1)
         ax.set_ylabel("mean episode reward (per agent)", fontsize=8)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)

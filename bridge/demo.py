@@ -412,9 +412,13 @@ def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, l
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 5))
     lm = np.asarray(lms)
     ax.scatter(lm[:, 1], lm[:, 0], marker="x", s=80, c="k", label="landmarks")
-    for s in range(1, pos.shape[1] + 1 if pos.ndim == 3 else 1):
+    liar_dashes = ["--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2))]
+    for s in range(1, pos.shape[1] + 1 if pos.ndim == 3 else 1):  # every vehicle its own colour; liars dashed, each its own dash
         bad = s in liars
-        ax.plot(pos[:, s - 1, 1], pos[:, s - 1, 0], "--" if bad else "-", c="tab:red" if bad else None, label=f"sysid {s}" + (" (byzantine)" if bad else ""))
+        k = sorted(liars).index(s) if bad else 0
+        ax.plot(pos[:, s - 1, 1], pos[:, s - 1, 0], ls=liar_dashes[k % len(liar_dashes)] if bad else "-", c=f"C{(s - 1) % 10}",
+                marker="x" if bad else None, markevery=max(1, len(pos) // 6), lw=1.6 if bad else 1.2,
+                label=f"sysid {s}" + (" (byzantine)" if bad else ""))
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title("true trajectories (SITL truth log)")
