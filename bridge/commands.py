@@ -54,9 +54,9 @@ def _check_inputs(console: Any, urls: list[str] = (), **files: str | None) -> No
         name = "--" + flag.rstrip("_").replace("_", "-")
         if flag == "checkpoint":
             if not _exists(path):
-                _fail(console, f"{name} {path}: no such file, run folder or shipped policy")
+                _fail(console, f"{name} {path}: no checkpoint there (no such file, run folder or shipped policy)")
         elif not Path(path).is_file():
-            _fail(console, f"{name} {path}: no such file")
+            _fail(console, f"{name} {path}: cannot read it (no such file)")
 
 
 def _fail(console: Any, msg: str) -> None:
