@@ -114,13 +114,21 @@ def test_gateway_interrupted_writes_its_summary(tmp_path, sig):
     summ = tmp_path / "s.json"
     proc = _start(["gateway", "udpin://127.0.0.1:0", "--no-live", "--summary-json", str(summ), "--tlog", str(tmp_path / "g.tlog")], tmp_path)
     seen: list[str] = []
-    reader = threading.Thread(target=lambda: seen.append(proc.stderr.readline()), daemon=True)
+
+    def read() -> None:
+        for line in proc.stderr:
+            seen.append(line)
+
+    reader = threading.Thread(target=read, daemon=True)
     try:
         reader.start()
-        _wait_for(lambda: seen, 180, "the gateway's first line", proc)
-        assert "listening on UDP 127.0.0.1:" in seen[0] and "Ctrl-C to stop" in seen[0], seen
+        _wait_for(lambda: any("Ctrl-C to stop" in ln for ln in seen), 180, "the gateway's links line", proc)
+        assert seen[0].startswith("swarmguard gateway: starting")
+        assert any("listening on UDP 127.0.0.1:" in ln and "Ctrl-C to stop" in ln for ln in seen), seen
         proc.send_signal(sig)
-        out, err = proc.communicate(timeout=120)
+        proc.wait(timeout=120)
+        reader.join(30)  # the reader alone reads stderr, to its end
+        out, err = proc.stdout.read(), "".join(seen)
     finally:
         if proc.poll() is None:
             proc.kill()
