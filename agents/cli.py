@@ -49,7 +49,7 @@ def _need(ref: str | Path | None, flag: str, *, policy: bool = False) -> None:
     p = Path(ref)
     if p.exists() or (policy and (Path(__file__).resolve().parent / "shipped" / f"{ref}.pt").is_file()):
         return
-    what = "no such file, run folder or shipped policy (`swarmguard policies`)" if policy else "no such file"
+    what = "not a run folder, a checkpoint file or a shipped policy (`swarmguard policies`): no such file" if policy else "no such file"
     _fail(f"{flag}{' ' if flag else ''}{ref}: {what}")
 
 
