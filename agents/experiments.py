@@ -386,13 +386,20 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
             todo.append(cfg)
         seen.add(str(cfg.run_name))
     title = EXPERIMENTS[name].title
-    for phase in ([c for c in todo if not _depends(c)], [c for c in todo if _depends(c)]):
-        if not phase:
-            continue
-        if backend == "ray":
-            _run_ray(phase, progress, title)
-        else:
-            _run_local(phase, workers or os.cpu_count() or 1, progress, title)
+    try:
+        for phase in ([c for c in todo if not _depends(c)], [c for c in todo if _depends(c)]):
+            if not phase:
+                continue
+            if backend == "ray":
+                _run_ray(phase, progress, title)
+            else:
+                _run_local(phase, workers or os.cpu_count() or 1, progress, title)
+    except KeyboardInterrupt:  # Ctrl-C / SIGTERM: finished runs stay (reused next time), no report from a partial grid
+        from sim.interrupt import Interrupted
+
+        done = sum(1 for _, _, cfg in jobs if _finished(cfg))
+        raise Interrupted(kept=[f"{folder}: {done} of {len(jobs)} runs finished (the same command trains the rest)"],
+                          result=folder) from None
     n_eval = eval_episodes or (32 if quick else EVAL_EPISODES)
     results = collect(name, jobs, eval_episodes=n_eval, progress=progress)
     results["quick"] = quick
@@ -406,10 +413,23 @@ def run_experiment(name: str, *, quick: bool = False, seeds: int | None = None, 
     return folder
 
 
+def _finished(cfg: TrainConfig) -> bool:
+    """A run folder with a summary not marked interrupted (read only; :func:`_reusable` also checks the config)."""
+    try:
+        return not json.loads((Path(cfg.out_dir) / str(cfg.run_name) / "summary.json").read_text()).get("interrupted")
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def _reusable(cfg: TrainConfig) -> bool:
     """Whether the run folder of ``cfg`` already holds a finished run *of this config* (module doc)."""
     run = Path(cfg.out_dir) / str(cfg.run_name)
     if not (run / "summary.json").exists():
+        return False
+    try:
+        if json.loads((run / "summary.json").read_text()).get("interrupted"):
+            return False  # stopped by Ctrl-C / SIGTERM: trained again (over it)
+    except (OSError, ValueError, AttributeError):
         return False
     want = _result_fields(cfg)
     try:

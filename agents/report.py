@@ -201,8 +201,14 @@ KIND_COLOURS = {"clean": "black", "mean": "tab:red", "own": "tab:orange", "mean_
                 "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "a2c": "gold", "ddpg": "peru"}
 
 
+_DASHES = ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 1)), (0, (8, 2))]
+_MARKS = ["o", "s", "^", "D", "v", "P", "X", "*"]
+
+
 def plot_experiment(results: dict, path: Path) -> None:
-    """Learning curves: mean over seeds with its 95 % band, one panel per group."""
+    """Learning curves: mean over seeds with its 95 % band, one panel per group. Every line kind has its own
+    colour, dash and marker (lines on top of each other stay visible), the resilient / defended line is drawn over
+    the others, and the scripted references (attack-free, the panel's team size) are horizontal lines in the legend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -216,11 +222,26 @@ def plot_experiment(results: dict, path: Path) -> None:
         for g in groups.values():
             g[:0] = [c for c in common if c["label"] not in {x["label"] for x in g}]
     panels = list(groups.items())
+    refs = {k: {kind: v for kind, v in per.items() if not kind.startswith("coverage")}
+            for k, per in (results.get("references") or {}).items()}
+    rname = "reward"  # the training reward (the curves' own)
     cols = min(2, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 11, 4.4 if rows == 1 else 3.6 * rows), dpi=100,
                              squeeze=False)
     from scipy.stats import t as student
+
+    style: dict[str, dict] = {}  # one style per line label across panels, in order of first appearance
+
+    def style_of(s: dict, label: str) -> dict:
+        key = s.get("kind") or label
+        if key not in style:
+            i = len(style)
+            top = "resilient" in s["label"].lower() or s.get("kind") == "geomed_su"
+            style[key] = {"color": KIND_COLOURS.get(s.get("kind", "")) or plt.get_cmap("tab10")(i % 10),
+                          "ls": _DASHES[i % len(_DASHES)], "marker": _MARKS[i % len(_MARKS)], "markersize": 3.5,
+                          "lw": 2.0 if top else 1.2, "zorder": 4 if top else 2}
+        return style[key]
 
     for ax, (gname, lines) in zip(axes.flat, panels):
         for s in lines:
@@ -235,10 +256,17 @@ def plot_experiment(results: dict, path: Path) -> None:
                 h = [q * math.sqrt(sum((v - mu) ** 2 for v in c) / (n - 1)) for c, mu in zip(zip(*seeds), m)]
             else:
                 h = [0.0] * len(m)
-            colour = KIND_COLOURS.get(s.get("kind", ""), None)
             label = s["label"].split(": ", 1)[-1] if gname else s["label"]
-            ax.plot(x, m, lw=1.2, label=label, color=colour)
-            ax.fill_between(x, [a - b for a, b in zip(m, h)], [a + b for a, b in zip(m, h)], alpha=0.15, color=colour)
+            st = style_of(s, label)
+            ax.plot(x, m, label=label, markevery=max(1, len(x) // 8), **st)
+            ax.fill_between(x, [a - b for a, b in zip(m, h)], [a + b for a, b in zip(m, h)], alpha=0.15, color=st["color"])
+        keys = [k for k in refs if gname and (gname.startswith(k) or k in gname)] or (list(refs)[:1] if len(refs) == 1 else [])
+        for j, kind in enumerate(k for k in REF_ORDER if any(k in refs[key] for key in keys)):
+            for key in keys[:1]:
+                v = refs[key].get(kind, {}).get(rname)
+                if v is not None and math.isfinite(v):
+                    ax.axhline(v, color="black" if kind == "random" else "grey", lw=0.9, zorder=1,
+                               ls=[":", "--", "-.", (0, (3, 3)), (0, (1, 3))][j % 5], label=f"{REF_NAMES.get(kind, kind)} (reference)")
         ax.set_title(gname or results["title"], fontsize=8)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, ncol=2 if len(lines) > 6 else 1)

@@ -414,6 +414,7 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     meta = _ckpt_meta(cfg, env, learner)
     probe = DefenseProbe(defense, team)
     ck_kw = {"actions": learner.actions, "dynamics": cfg.multirotor()}
+    interrupted = False
     try:
         with progress:
             task = progress.add_task(f"{cfg.algo} {cfg.scenario} N={N}", total=n_batches * B, reward=float("nan"), sps=0.0)
@@ -471,6 +472,8 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
                     while next_ckpt <= episodes_done:
                         next_ckpt += cfg.checkpoint_every
                 progress.update(task, completed=episodes_done, reward=row["reward"], sps=env_steps / max(wall, 1e-9))
+    except KeyboardInterrupt:  # Ctrl-C / SIGTERM (sim.interrupt): keep the finished episode batches
+        interrupted = True
     finally:
         metrics_f.close()
         if tb is not None:
@@ -478,11 +481,18 @@ def train(cfg: TrainConfig | dict, *, env=None) -> Path:
     save_checkpoint(run / "checkpoints" / "policy.pt", learner, meta, **ck_kw)
     wall = time.perf_counter() - t0
     summary = summarize(rows)
-    summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / wall, 1),
+    summary.update({"wall_s": round(wall, 2), "env_steps": env_steps, "env_steps_per_s": round(env_steps / max(wall, 1e-9), 1),
                     "updates": learner.n_updates, "skipped_updates": learner.skipped_updates,
-                    "buffer_dropped": getattr(getattr(learner, "buffer", None), "dropped", 0)})
+                    "buffer_dropped": getattr(getattr(learner, "buffer", None), "dropped", 0),
+                    "episodes_planned": n_batches * B, "interrupted": interrupted})
     (run / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_curve(rows, run / "learning_curve.png", title=run.name)
+    if interrupted:
+        from sim.interrupt import Interrupted
+
+        done = rows[-1]["episode"] if rows else 0
+        raise Interrupted(kept=[f"{run} ({done} of {n_batches * B} episodes: checkpoints/policy.pt, metrics.csv, "
+                                f"summary.json marked interrupted)"], result=run)
     return run
 
 
@@ -603,8 +613,12 @@ class _NoProgress:
 def _progress(enabled: bool):
     if not enabled:
         return _NoProgress()
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    console = Console(stderr=True)
+    if not console.is_terminal:  # no bar frames into a pipe or a log file: the summary at the end says it all
+        return _NoProgress()
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -612,6 +626,7 @@ def _progress(enabled: bool):
         TextColumn("episodes  reward {task.fields[reward]:8.2f}  {task.fields[sps]:7.0f} steps/s"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
+        console=console,
     )
 
 

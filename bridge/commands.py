@@ -16,6 +16,8 @@ from typing import Any, Optional
 
 import typer
 
+from sim.interrupt import Interrupted, interruptible, stop_signals
+
 __all__ = ["register", "parse_origin", "parse_params"]
 
 
@@ -26,6 +28,35 @@ def _one_thread() -> None:
     import torch
 
     torch.set_num_threads(1)
+
+
+def _exists(ref: str) -> bool:
+    """A checkpoint reference that can resolve (a path, a run folder or a shipped policy's name), checked before torch."""
+    from pathlib import Path
+
+    import agents
+
+    return Path(ref).exists() or (Path(agents.__file__).parent / "shipped" / f"{ref}.pt").is_file()
+
+
+def _check_inputs(console: Any, urls: list[str] = (), **files: str | None) -> None:
+    """Files named on the command line exist (``.tlog`` links, ``flag=path``), checked before any heavy import
+    (torch, numba, pymavlink), so a typo is an error at once. Exits 2 naming the flag or link."""
+    from pathlib import Path
+
+    for u in urls:
+        path = u[len("file://"):] if u.startswith("file://") else (u if "://" not in u else None)
+        if path is not None and not Path(path).is_file():
+            _fail(console, f"{u}: no such file")
+    for flag, path in files.items():
+        if not path:
+            continue
+        name = "--" + flag.rstrip("_").replace("_", "-")
+        if flag == "checkpoint":
+            if not _exists(path):
+                _fail(console, f"{name} {path}: no checkpoint there (no such file, run folder or shipped policy)")
+        elif not Path(path).is_file():
+            _fail(console, f"{name} {path}: cannot read it (no such file)")
 
 
 def _fail(console: Any, msg: str) -> None:
@@ -195,6 +226,45 @@ def _identity_conflicts(edge: Any) -> int:
     return n or len(getattr(ident, "events", ()) or ())
 
 
+def describe_link(link: Any) -> str:
+    """One phrase per opened link: only server sockets say "listening" (a TCP client names where it connected)."""
+    ep = link.endpoint
+    if ep.kind == "udpin":
+        return f"listening on UDP {ep.host}:{link.local_port}"
+    if ep.kind == "tcpin":
+        return f"listening on TCP {ep.host}:{link.local_port}"
+    if ep.kind == "tcp":
+        return f"connected to TCP {ep.host}:{ep.port}"
+    if ep.kind == "udpout":
+        return f"sending to UDP {ep.host}:{ep.port} (local port {link.local_port})"
+    return f"reading {ep.path}"
+
+
+def unheard_warning(gw: Any, urls: list[str]) -> str:
+    """The warning when reporters mention vehicles this gateway does not hear, with the likely fix."""
+    heard = sorted(gw.vehicles)
+    return (f"[yellow]warning:[/yellow] peer reports mention sysids {gw.unheard()} that this gateway does not hear "
+            f"(it hears {heard} on {', '.join(urls)}); a PX4-flavour `swarmguard sitl` sends vehicle i to port 14540+i: "
+            "listen on every port (e.g. udpin://127.0.0.1:14540-14543) or start the SITL with --udp-remote-stride 0")
+
+
+def expand_urls(urls: list[str]) -> list[str]:
+    """``udpin://127.0.0.1:14540-14543`` -> one URL per port (at most 256); other URLs unchanged."""
+    import re
+
+    out: list[str] = []
+    for u in urls:
+        m = re.fullmatch(r"(\w+://[^/]*:)(\d+)-(\d+)", u)
+        if m is None:
+            out.append(u)
+            continue
+        lo, hi = int(m.group(2)), int(m.group(3))
+        if not (0 < lo <= hi <= 65535) or hi - lo >= 256:
+            raise ValueError(f"link {u!r}: a port range is LOW-HIGH with 1 <= LOW <= HIGH <= 65535, at most 256 ports")
+        out.extend(f"{m.group(1)}{p}" for p in range(lo, hi + 1))
+    return out
+
+
 def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, duration: float | None, title: str, console: Any,
               on_cycle: Any = None, tlog_speed: float = 1.0, fly: Any = None, live: bool = True, signing: Any = None,
               web: Any = None) -> tuple[Any, dict[str, Any]]:
@@ -204,7 +274,6 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
     until acknowledged or its exit timeout; a second Ctrl-C stops at once). Returns ``(edge, state)``:
     ``state["signal"]`` = the signal name if interrupted, ``state["reason"]`` = why it stopped."""
     import asyncio
-    import signal
 
     from rich.live import Live
 
@@ -230,15 +299,14 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                 state["signal"], state["reason"] = name, f"interrupted ({name})"
             requested.set()
 
-        installed = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, on_signal, sig.name)
-                installed.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
-                pass
-        await edge.start()
-        console.print(f"listening on {', '.join(f'{link.endpoint.url} (port {link.local_port})' for link in edge.links)}; Ctrl-C to stop")
+        stops = stop_signals(loop, on_signal)
+        stops.__enter__()
+        try:
+            await edge.start()
+        except BaseException:
+            stops.__exit__(None, None, None)
+            raise
+        console.print("; ".join(describe_link(link) for link in edge.links) + "; Ctrl-C to stop")
 
         async def view() -> None:
             with Live(console=console, refresh_per_second=2) as lv:
@@ -247,14 +315,18 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                     await asyncio.sleep(0.5)
 
         run = asyncio.ensure_future(edge.run(halt))
-        task = asyncio.ensure_future(view()) if live else None
+        task = asyncio.ensure_future(view()) if live and console.is_terminal else None  # no frames into a pipe
         t_end = None if duration is None else loop.time() + duration
+        warned = False
         try:
             while not run.done():
                 try:
                     await asyncio.wait_for(requested.wait(), 0.1)
                 except asyncio.TimeoutError:
                     pass
+                if not warned and gw.unheard():
+                    warned = True
+                    console.print(unheard_warning(gw, urls))
                 if requested.is_set():
                     break
                 if t_end is not None and loop.time() >= t_end:
@@ -278,8 +350,7 @@ def _run_edge(urls: list[str], gw: Any, controllers: list, tlog: str | None, dur
                     await task
                 except (asyncio.CancelledError, Exception):
                     pass
-            for sig in installed:
-                loop.remove_signal_handler(sig)
+            stops.__exit__(None, None, None)
 
     try:
         asyncio.run(main())
@@ -310,7 +381,9 @@ def write_summary(path: str | None, gw: Any, edge: Any, now: float | None, extra
     return summ
 
 
-def _print_verdict(console: Any, gw: Any) -> None:
+def _print_verdict(console: Any, gw: Any, urls: list[str] | None = None) -> None:
+    if gw.unheard():
+        console.print(unheard_warning(gw, urls or []))
     last = gw.last
     if last is None:
         console.print("no fused cycle")
@@ -370,8 +443,9 @@ def register(app: typer.Typer) -> None:
     """Add ``gateway``, ``fly``, ``replay`` and ``demo`` to the CLI."""
 
     @app.command("gateway")
+    @interruptible
     def gateway(
-        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared), or .tlog files."),
+        urls: list[str] = typer.Argument(..., help="Links: udpin://HOST:PORT, udpout://, tcp://, tcpin:// (one per vehicle or one shared; udpin://HOST:14540-14543 = one per port), or .tlog files."),
         defense: str = typer.Option("geomed_su", "--defense", help="Fusion (agents.consensus.make_defense name: geomed, geomed_su, geomed_su_excl, mean, krum...)."),
         defense_params: str = typer.Option("", "--defense-params", help="key=value,... for the defense (e.g. beta=1)."),
         baseline: str = typer.Option("mean", "--baseline", help="Comparison fusion of the same reports ('none' = off)."),
@@ -394,14 +468,18 @@ def register(app: typer.Typer) -> None:
         web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Fuse the swarm's SWARM_PEER_REPORTs with a Byzantine-resilient consensus; show suspects and the majority verdict live."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console(stderr=True, soft_wrap=True)
+        _check_inputs(console, urls, mission=mission, signing_key_file=signing_key_file)
+        console.print("swarmguard gateway: starting ...", highlight=False)
+        _one_thread()
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         try:
+            urls = expand_urls(urls)
             for u in urls:
                 parse_url(u)
             if not (math.isfinite(tlog_speed) and tlog_speed >= 0):
@@ -435,18 +513,19 @@ def register(app: typer.Typer) -> None:
         write_summary(summary_json, gw, edge, _summary_now(urls))
         if summary_json:
             console.print(f"wrote the summary to {summary_json}")
-        _print_verdict(console, gw)
+        _print_verdict(console, gw, urls)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
         if state["signal"] is not None:
-            console.print(f"stopped: {state['reason']}")
-            raise typer.Exit(130)
+            raise Interrupted(kept=[tlog, csv_out, summary_json], signal_name=state["signal"])
+        console.print(f"stopped: {state['reason']}")
 
     _POLICY_HELP = ("auto = the shipped defended policy for the swarm's size (coop_nav_n3/n5/n9; `swarmguard policies`), "
                     "scripted = the scripted go-to-landmark reference, or a checkpoint file / run folder / shipped name.")
 
     @app.command("fly")
+    @interruptible
     def fly(
-        urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://)."),
+        urls: list[str] = typer.Argument(..., help="Links to the vehicles (udpin://, udpout://, tcp://, tcpin://; udpin://HOST:14540-14543 = one per port)."),
         policy: str = typer.Option("auto", "--policy", help=_POLICY_HELP),
         checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="A checkpoint file, run folder or shipped name (= --policy PATH)."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion."),
@@ -474,16 +553,20 @@ def register(app: typer.Typer) -> None:
         web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Arm, take off and fly the swarm with a policy on the gateway's fused estimates (PX4 offboard / ArduPilot GUIDED), with fail-safes."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console(stderr=True, soft_wrap=True)
+        _check_inputs(console, checkpoint=checkpoint, mission=mission, signing_key_file=signing_key_file)
+        console.print("swarmguard fly: starting ...", highlight=False)
+        _one_thread()
         from agents.checkpoint import CheckpointError
         from bridge.fly import FlightController, FlyConfig, policy_for_swarm
         from bridge.gateway import Gateway
         from bridge.links import LinkError, parse_url
 
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)
         try:
+            urls = expand_urls(urls)
             for u in urls:
                 if parse_url(u).kind == "tlog":
                     raise ValueError(f"{u}: fly needs live links (a .tlog is read-only; see 'swarmguard gateway' / 'replay')")
@@ -528,18 +611,19 @@ def register(app: typer.Typer) -> None:
         for s, did in ctl.exit_report().items():
             console.print(f"exit, sysid {s}: {did}")
         console.print("controller: " + ", ".join(f"{k}={v}" for k, v in ctl.counters.items()))
-        _print_verdict(console, gw)
+        _print_verdict(console, gw, urls)
         console.print("counters: " + ", ".join(f"{k}={v}" for k, v in edge.counters().items() if v))
-        console.print(f"stopped: {state['reason']}")
         if ctl.preflight_error is not None:
             _fail(console, f"--policy {checkpoint}: {ctl.preflight_error} (nobody was armed)")
         if state["signal"] is not None:
-            raise typer.Exit(130)
+            raise Interrupted(kept=[tlog, summary_json], signal_name=state["signal"])
+        console.print(f"stopped: {state['reason']}")
         if ctl.counters["vehicles_failed"]:
             console.print("[red]error:[/red] " + "; ".join(f"sysid {s}: {v.failure}" for s, v in sorted(ctl.vehicles.items()) if v.failure))
             raise typer.Exit(1)
 
     @app.command("replay")
+    @interruptible
     def replay_cmd(
         logs: list[str] = typer.Argument(..., help="Flight logs: .tlog of any writer (several are merged on their clock), ArduPilot DataFlash .bin, PX4 .ulg."),
         report: Optional[str] = typer.Option(None, "--report", "--out", help="Folder for the report (default runs/replay__<log>__<time>/)."),
@@ -575,6 +659,12 @@ def register(app: typer.Typer) -> None:
         from pathlib import Path
 
         from rich.console import Console
+
+        console = Console(stderr=True, soft_wrap=True)
+        if not Path(log).is_file():  # before any heavy import
+            _fail(console, f"{log}: no such file")
+        console.print(f"replaying {log} ...")
+        _one_thread()
         from rich.progress import Progress
 
         from bridge.logs import LogError
@@ -614,26 +704,44 @@ def register(app: typer.Typer) -> None:
                 _fail(console, str(exc))
                 return
             except KeyboardInterrupt:
-                console.print("stopped")
-                raise typer.Exit(130)
+                raise Interrupted(kept=["nothing (a re-broadcast writes no files)"]) from None
             console.print(f"re-broadcast to {target}: {c['sent']} of {c['records']} records sent ({c['skipped_gcs']} ground-station packets left out, "
                           f"{c['errors']} errors), {c['log_s']:.1f} s of log in {c['wall_s']:.1f} s")
             if c["errors"] and not c["sent"]:
                 raise typer.Exit(1)
             if report is None and not synthesize:
                 return
+        seen: list[Any] = []
+
+        def on_cycle(c: Any) -> None:
+            seen.append(c)
+            if feed is not None:
+                feed.on_cycle(c)
+
         try:
             with Progress(console=console, transient=True) as prog:
                 task = prog.add_task("reading", total=None)
                 res = forensic_report(logs, report, cfg, link_bits=bits, signing=signing, gap_s=gap, truth_rows=truth_rows,
                                       landmarks_ned_m=landmarks, synthesize=synth_cfg, errors_fn=_consensus_errors() if synth_cfg else None,
                                       on_record=lambda n: prog.update(task, completed=n, description=f"{n} records"),
-                                      on_cycle=feed.on_cycle if feed is not None else None)
+                                      on_cycle=on_cycle)
         except (ValueError, LogError, TlogError) as exc:  # incl. --byzantine outside the log's vehicles
             if srv is not None:
                 srv.close()
             _fail(console, str(exc))
             return
+        except KeyboardInterrupt:  # Ctrl-C / SIGTERM: the cycles fused so far (no report from a partial read)
+            if srv is not None:
+                srv.close()
+            from bridge.replay import plot_cycles, run_folder, write_cycles_csv
+            from sim.interrupt import Interrupted
+
+            o = Path(report) if report else run_folder(logs)
+            o.mkdir(parents=True, exist_ok=True)
+            write_cycles_csv(seen, o / "consensus.csv")
+            png = plot_cycles(seen, o / "consensus.png", title=f"{Path(logs[0]).name}: {defense} (interrupted)")
+            kept = f"{o / 'consensus.csv'}" + (f" and {png}" if png else "") + f" ({len(seen)} cycles)"
+            raise Interrupted(kept=[kept]) from None
         for i in res.report["inputs"]:
             for prob in i["problems"]:
                 console.print(f"[yellow]{Path(i['path']).name}:[/yellow] {prob}")
@@ -669,11 +777,12 @@ def register(app: typer.Typer) -> None:
             serve_until_interrupted(srv)
 
     @app.command("demo")
+    @interruptible
     def demo(
         vehicles: int = typer.Option(5, "--vehicles", "-n", help="Vehicles (and landmarks)."),
         byzantine: str = typer.Option("", "--byzantine", help="Liar sysids, e.g. 2,4 (default: --malicious of them at random)."),
         malicious: Optional[int] = typer.Option(None, "--malicious", help="Number of liars when --byzantine is not given (default 40 %, rounded down)."),
-        attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...], e.g. bias,mu=500,sigma=1000 or replacement,low=-50,high=50 (scenario units)."),
+        attack: str = typer.Option("bias", "--attack", help="Attack: model[,key=value...] (scenario units); 'bias' alone = the paper's N(500, 1000) (sim.attacks.BiasAttack's defaults, as sitl --attack), e.g. bias,mu=50,sigma=10 or replacement,low=-50,high=50."),
         defense: str = typer.Option("geomed_su", "--defense", help="Gateway fusion (geomed, geomed_su, geomed_su_excl, mean, krum, ...)."),
         duration: float = typer.Option(30.0, "--duration", help="Seconds to fly."),
         policy: str = typer.Option("auto", "--policy", help=_POLICY_HELP),
@@ -692,20 +801,20 @@ def register(app: typer.Typer) -> None:
         web_allow_remote: bool = typer.Option(False, "--web-allow-remote", help=_WEB_REMOTE_HELP),
     ) -> None:
         """Fly the embedded SITL swarm with Byzantine liars through the consensus gateway; write a run folder."""
-        _one_thread()
         from rich.console import Console
 
+        console = Console(soft_wrap=True)
+        _check_inputs(console, checkpoint=checkpoint, signing_key_file=signing_key_file)
+        console.print(f"swarmguard demo: starting {vehicles} vehicles for {duration:g} s ...", highlight=False)
+        _one_thread()
         from agents.checkpoint import CheckpointError
         from bridge.demo import DemoConfig, run_demo
         from sim.sitl.cli import parse_attack, parse_ids
 
-        console = Console()
         try:
             byz = parse_ids(byzantine) if byzantine else None
             d = parse_attack(attack)
-            model = d.pop("model", "bias")
-            if model == "bias":
-                d = {"mu": 500.0, "sigma": 1000.0, **d}
+            model = d.pop("model", "bias")  # 'bias' alone: BiasAttack's defaults, the paper's N(500, 1000) (as sitl --attack)
             cfg = DemoConfig(vehicles=vehicles, byzantine=byz, malicious=0 if byz is not None else malicious, attack=model, attack_params=d,
                              defense=defense, duration_s=duration, policy=checkpoint or policy, out_dir=out, speedup=speedup, seed=seed, live=live,
                              world_scale_m=world_scale, max_claim_distance_m=max_claim, summary_json=summary_json,

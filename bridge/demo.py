@@ -57,8 +57,9 @@ class DemoConfig:
     """Number of liars when ``byzantine`` is None; None = floor(0.4 N) (40 % of the swarm at N = 5)."""
     attack: str = "bias"
     """Attack model name (``sim.attacks``: bias, replacement, colluding, stealthy, on_off, self_position)."""
-    attack_params: dict = field(default_factory=lambda: {"mu": 500.0, "sigma": 1000.0})
-    """Fields of the attack model, in scenario units (x world_scale_m metres). Default: the paper's bias N(500, 1000)."""
+    attack_params: dict = field(default_factory=dict)
+    """Fields of the attack model, in scenario units (x world_scale_m metres); missing ones take the model's defaults
+    (``sim.attacks``: bias = the paper's N(500, 1000), the one place that defines it)."""
     defense: str = "geomed_su"
     """Gateway fusion (``agents.consensus.make_defense`` name)."""
     duration_s: float = 30.0
@@ -221,14 +222,14 @@ def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResul
     lms = _landmarks(cfg, fly_cfg.takeoff_alt_m)
     (out / "config.json").write_text(json.dumps({"demo": asdict(cfg), "byzantine_sysids": list(liars), "landmarks_ned_m": lms,
                                                  "policy": checkpoint or "scripted", "policy_why": which}, indent=2))
-    interrupted: list[str] = []
-    cycles = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, web, interrupted))
-    cycles, ctl, counters, gw_summary = cycles
+    stopped: list[str] = []  # the signal that stopped the flight (Ctrl-C / SIGTERM), if one did
+    cycles, ctl, counters, gw_summary = asyncio.run(_run(cfg, out, policy, fly_cfg, liars, lms, console, web, stopped))
     header, t_s, pos = read_truth(out / "truth.jsonl")
     rows = consensus_errors(cycles, header, t_s, pos)
     _write_csv(rows, out / "consensus.csv")
     summary = _summary(cfg, rows, cycles, liars, lms, pos, counters, ctl)
-    summary["interrupted"] = interrupted[0] if interrupted else None
+    summary["interrupted"] = bool(stopped)
+    summary["signal"] = stopped[0] if stopped else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     gw_summary["demo"] = summary
     text = json.dumps(gw_summary, indent=2)
@@ -238,35 +239,17 @@ def run_demo(cfg: DemoConfig, console: Any = None, web: Any = None) -> DemoResul
         Path(cfg.summary_json).write_text(text)
     _plot(out / "demo.png", rows, pos, lms, liars, cfg)
     _print_summary(console, summary, out)
-    return DemoResult(out, summary, cycles)
+    result = DemoResult(out, summary, cycles)
+    if stopped:
+        from sim.interrupt import Interrupted
 
-
-def _stop_on_signals(interrupted: list[str]) -> tuple[asyncio.Event, list]:
-    """Ctrl-C / SIGTERM end the flight early and keep what was done (the run folder is written as after
-    ``duration_s``); the signal's name is appended to ``interrupted``. Off the main thread: no handlers."""
-    import signal
-
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-
-    def on_signal(name: str) -> None:
-        if not interrupted:
-            interrupted.append(name)
-        stop.set()
-
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, on_signal, sig.name)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError, ValueError):
-            pass
-    return stop, installed
+        raise Interrupted(kept=[f"{out} (traffic.tlog, truth.jsonl, consensus.csv, demo.png, summary.json; {len(cycles)} cycles)"],
+                          result=result, signal_name=stopped[0])
+    return result
 
 
 async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liars: tuple[int, ...], lms: tuple, console: Any, web: Any = None,
-               interrupted: list[str] | None = None):
-    interrupted = [] if interrupted is None else interrupted
+               stopped: list[str] | None = None):
     from sim.attacks import attack_from_dict
     from sim.sitl import SitlConfig, SitlThread
 
@@ -299,12 +282,19 @@ async def _run(cfg: DemoConfig, out: Path, policy: Any, fly_cfg: FlyConfig, liar
                           multirotor=getattr(getattr(policy, "policy", None), "multirotor", None))  # the policy's velocity loop
         with SitlThread(scfg, signing=SigningPolicy(key)) as sitl:  # its own policy: the SITL verifies on its own
             view = asyncio.ensure_future(_live(cfg, edge, ctl, sitl, liars, lms, console))
-            stop, installed = _stop_on_signals(interrupted)
+            stop = asyncio.Event()
+
+            def on_signal(name: str) -> None:
+                if stopped is not None and not stopped:
+                    stopped.append(name)
+                stop.set()
+
+            from sim.interrupt import stop_signals
+
             try:
-                await edge.run(stop, duration_s=cfg.duration_s)
+                with stop_signals(asyncio.get_running_loop(), on_signal):
+                    await edge.run(stop, duration_s=cfg.duration_s)
             finally:
-                for sig in installed:
-                    asyncio.get_running_loop().remove_signal_handler(sig)
                 view.cancel()
                 try:
                     await view
@@ -360,7 +350,7 @@ async def _live(cfg: DemoConfig, edge: Edge, ctl: FlightController, sitl: Any, l
             return None
 
     loop = asyncio.get_running_loop()
-    if not cfg.live:
+    if not cfg.live or not getattr(console, "is_terminal", True):  # no live frames into a pipe
         while True:
             await asyncio.sleep(3600)
     with Live(console=console, refresh_per_second=4, transient=False) as live:
@@ -399,7 +389,7 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
     named = sorted(s for s, r in zip(cycles[-1].sysids, cycles[-1].suspects) if r) if cycles else []
     return {
         "vehicles": cfg.vehicles, "byzantine_sysids": list(liars), "attack": cfg.attack if liars else "none",
-        "attack_params": cfg.attack_params if liars else {},
+        "attack_params": _resolved_attack_params(cfg) if liars else {},
         "defense": cfg.defense, "duration_s": cfg.duration_s, "cycles": len(cycles),
         "consensus_err_defense_median_m": med("err_defense_m", half), "consensus_err_mean_median_m": med("err_mean_m", half),
         "suspects_named": named, "suspects_match_liars": named == sorted(liars),
@@ -413,6 +403,16 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
     }
 
 
+def _resolved_attack_params(cfg: DemoConfig) -> dict[str, Any]:
+    """The attack model's fields with its defaults filled in (what the liars flew)."""
+    import dataclasses
+
+    from sim.attacks import attack_from_dict
+
+    model = attack_from_dict({"model": cfg.attack, **cfg.attack_params, "malicious": (0,)}, where="--attack").model
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(model).items()}
+
+
 def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, liars: tuple[int, ...], cfg: DemoConfig) -> None:
     import matplotlib
 
@@ -422,9 +422,13 @@ def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, l
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 5))
     lm = np.asarray(lms)
     ax.scatter(lm[:, 1], lm[:, 0], marker="x", s=80, c="k", label="landmarks")
-    for s in range(1, pos.shape[1] + 1 if pos.ndim == 3 else 1):
+    liar_dashes = ["--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2))]
+    for s in range(1, pos.shape[1] + 1 if pos.ndim == 3 else 1):  # every vehicle its own colour; liars dashed, each its own dash
         bad = s in liars
-        ax.plot(pos[:, s - 1, 1], pos[:, s - 1, 0], "--" if bad else "-", c="tab:red" if bad else None, label=f"sysid {s}" + (" (byzantine)" if bad else ""))
+        k = sorted(liars).index(s) if bad else 0
+        ax.plot(pos[:, s - 1, 1], pos[:, s - 1, 0], ls=liar_dashes[k % len(liar_dashes)] if bad else "-", c=f"C{(s - 1) % 10}",
+                marker="x" if bad else None, markevery=max(1, len(pos) // 6), lw=1.6 if bad else 1.2,
+                label=f"sysid {s}" + (" (byzantine)" if bad else ""))
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title("true trajectories (SITL truth log)")
@@ -448,12 +452,24 @@ def _plot(path: Path, rows: list[dict[str, Any]], pos: np.ndarray, lms: tuple, l
     plt.close(fig)
 
 
+class _PlainTable:
+    """The summary as ``figure: value`` lines, for a stdout that is not a terminal (no box, no wrapping)."""
+
+    def __init__(self, title: str) -> None:
+        self.lines = [title]
+
+    def add_row(self, figure: str, value: str) -> None:
+        self.lines.append(f"  {figure}: {value}")
+
+
 def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
     from rich.table import Table
 
-    tab = Table(title="swarmguard demo summary")
-    tab.add_column("figure")
-    tab.add_column("value", justify="right")
+    tty = getattr(console, "is_terminal", True)
+    tab = Table(title="swarmguard demo summary") if tty else _PlainTable("swarmguard demo summary")
+    if tty:
+        tab.add_column("figure")
+        tab.add_column("value", justify="right")
     tab.add_row("vehicles / byzantine", f"{s['vehicles']} / {s['byzantine_sysids']}")
     tab.add_row("attack / defense", f"{s['attack']} {s['attack_params']} / {s['defense']}")
     tab.add_row("fused cycles", str(s["cycles"]))
@@ -469,5 +485,9 @@ def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
     tab.add_row("packets rx / tx / tlog records", f"{s['packets_rx']} / {s['packets_tx']} / {s['tlog_records']}")
     if s["dropped"]:
         tab.add_row("dropped", str(s["dropped"]))
-    console.print(tab)
-    console.print(f"run folder: {out}")
+    if tty:
+        console.print(tab)
+    else:
+        for line in tab.lines:
+            console.print(line, markup=False, highlight=False, soft_wrap=True)
+    console.print(f"run folder: {out}", soft_wrap=True)

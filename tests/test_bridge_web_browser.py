@@ -166,9 +166,9 @@ def test_demo_map_in_headless_chromium(tmp_path, browser):
         _until(browser, f"S.frame.seq > {seq0}", what="the first page to keep updating")
     finally:
         rc, out = _stop(proc, log, signal.SIGINT)
-    assert rc == 0, out
+    assert rc == 130, out  # the documented exit code of an interrupted command (sim.interrupt)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["interrupted"] == "SIGINT" and summary["cycles"] > 0  # Ctrl-C kept what was done
+    assert summary["interrupted"] is True and summary["signal"] == "SIGINT" and summary["cycles"] > 0  # Ctrl-C kept what was done
 
 
 def _record(path, n=4, liars=(3,), ticks=120):

@@ -8,6 +8,8 @@ from typing import Any, Optional
 
 import typer
 
+from sim.interrupt import Interrupted, interruptible
+
 __all__ = ["register", "mission_liars", "parse_attack", "parse_ids"]
 
 
@@ -121,13 +123,14 @@ def register(app: typer.Typer) -> None:
     register_dialect(app)
 
     @app.command("sitl")
+    @interruptible
     def sitl(
-        vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N) [default: the .toml mission's n_agents, else 3]."),
+        vehicles: Optional[int] = typer.Option(None, "--vehicles", "-n", help="Number of vehicles (sysid 1..N); default: the .toml mission's n_agents, else 3."),
         autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP 14540+i) or ardupilot (TCP 5760+10i)."),
         speedup: float = typer.Option(1.0, "--speedup", help="Simulated seconds per wall second."),
-        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/)."),
+        mission: Optional[str] = typer.Option(None, "--mission", help="Landmarks from a .plan, .waypoints or .toml file (mission_files/); default: cooperative navigation's N landmarks drawn with --seed."),
         byzantine: str = typer.Option("", "--byzantine", help="Sysids that falsify their peer reports, e.g. 2,4-5."),
-        attack: str = typer.Option("bias,mu=0.5,sigma=0.1", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x world-scale)."),
+        attack: str = typer.Option("bias", "--attack", help="Attack of the Byzantine vehicles: model[,key=value...] (sim.attacks models; scenario units x --world-scale); 'bias' alone = the paper's N(500, 1000), sim.attacks.BiasAttack's defaults, as in `swarmguard demo`."),
         host: str = typer.Option("127.0.0.1", "--host", help="Address to bind/send to."),
         udp_remote_base: int = typer.Option(14540, "--udp-remote-base", help="PX4: vehicle i sends to this port + i*stride."),
         udp_remote_stride: int = typer.Option(1, "--udp-remote-stride", help="PX4: port step (0: all vehicles to one port, e.g. QGC's 14550)."),
@@ -154,6 +157,13 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         console = Console(stderr=True, soft_wrap=True, highlight=False)
+        from pathlib import Path
+
+        for flag, path in (("--mission", mission), ("--signing-key-file", signing_key_file)):
+            if path and not Path(path).is_file():  # before any heavy import
+                console.print(f"[red]error:[/red] {flag} {path}: no such file")
+                raise typer.Exit(2)
+        console.print("swarmguard sitl: starting ...")
         try:
             from sim.sitl.config import SitlConfig
             from sim.sitl.missions import MissionError, load_mission
@@ -170,6 +180,12 @@ def register(app: typer.Typer) -> None:
                     if ms.home is not None:
                         kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = ms.home
                 n_vehicles = vehicles if vehicles is not None else (ms.n_agents if ms is not None and ms.n_agents else 3)
+                if ms is None:  # cooperative navigation's landmarks (one per vehicle), as a .toml scenario draws them
+                    from sim.sitl.missions import scenario_landmarks
+
+                    if n_vehicles >= 1:  # (the scenario needs 2 agents: one vehicle gets the first of 2 landmarks)
+                        kw["landmarks_ned_m"] = scenario_landmarks(max(2, n_vehicles), world_scale_m=world_scale, seed=seed,
+                                                                   max_distance_m=max_distance)[:n_vehicles]
                 byz = parse_ids(byzantine)
                 attack_cfg = None
                 if byz:
@@ -177,10 +193,11 @@ def register(app: typer.Typer) -> None:
 
                     d = parse_attack(attack)
                     attack_cfg = attack_from_dict({**d, "malicious": tuple(b - 1 for b in byz)}, where="--attack")
+                    attack = repr(attack_cfg.model)  # the resolved model, defaults filled in
                 elif ms is not None and ms.attack is not None:
                     attack_cfg = ms.attack
                     byz = mission_liars(ms.attack, n_vehicles, seed)
-                    attack = f"{type(ms.attack.model).__name__} from {mission}"
+                    attack = f"{ms.attack.model!r} (the file's [attack])"
                 from bridge.signing import SigningError, SigningPolicy
 
                 if require_signing and not signing_key_file:
@@ -202,7 +219,8 @@ def register(app: typer.Typer) -> None:
                 raise typer.Exit(2) from None
 
             def ready(eps: list[str]) -> None:
-                console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks, speedup {cfg.speedup:g}")
+                where = mission or f"cooperative navigation's, drawn with --seed {seed}; --mission FILE for others"
+                console.print(f"[bold]swarmguard sitl[/bold]: {cfg.n_vehicles} {cfg.autopilot} vehicles, {len(cfg.landmarks_ned_m)} landmarks ({where}), speedup {cfg.speedup:g}")
                 for e in eps:
                     console.print(f"  {e}")
                 if byz:
@@ -211,17 +229,22 @@ def register(app: typer.Typer) -> None:
                     console.print(f"  MAVLink 2 signing: {signing.mode}")
                 console.print("Ctrl-C to stop.")
 
+            got: list[str] = []
             try:
-                counters = serve(cfg, duration_s=duration, on_ready=ready, signing=signing)
+                counters = serve(cfg, duration_s=duration, on_ready=ready, signing=signing, on_signal=got.append)
             except OSError as exc:
-                console.print(f"[red]error:[/red] cannot bind: {exc}")
-                raise typer.Exit(1) from None
+                console.print(f"[red]error:[/red] {exc.strerror if exc.strerror else exc} (--udp-local-base / --tcp-base pick other ports)")
+                raise typer.Exit(2) from None
             nz = {k: v for k, v in counters.items() if v}
-            console.print("stopped; counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+            console.print("counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+            if got:
+                raise Interrupted(kept=[f"truth log {truth_log}" if truth_log else ""], signal_name=got[0])
+            console.print("stopped" + (f": --duration {duration:g} s" if duration is not None else ""))
+        except Interrupted:
+            raise
         except KeyboardInterrupt:
             # Ctrl-C before serve() installed its handlers (config, mission, imports, binding): no traceback
-            console.print("interrupted during startup; stopped")
-            raise typer.Exit(130) from None
+            raise Interrupted(kept=[]) from None
 
 
 def register_dialect(app: typer.Typer) -> None:
@@ -230,7 +253,7 @@ def register_dialect(app: typer.Typer) -> None:
     @app.command("dialect", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def dialect_cmd(
         ctx: typer.Context,
-        action: str = typer.Argument(..., help="path | export DIR | run TOOL [ARGS...]"),
+        action: str = typer.Argument(..., help="path | export DIR | run TOOL ARGS..."),
     ) -> None:
         """The swarmguard MAVLink dialect for pymavlink tools: `path` prints the generated module, `export DIR`
         writes swarmguard.py and the XML definitions into DIR (for MAVLINK_DIALECT / MDEF), `run TOOL ARGS`
