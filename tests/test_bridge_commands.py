@@ -62,8 +62,8 @@ def test_gateway_summary_json_on_a_tlog(tmp_path):
 
 
 @pytest.mark.parametrize("extra,word", [
-    (["--sysids", "1-3"], "trained for 2 agents, the roster has 3"),
-    (["--mission", "mission_files/coop_nav_n3.toml"], "trained for 2 agents, the roster has 3"),
+    (["--sysids", "1-3"], "trained for 2 agents, the swarm has 3"),
+    (["--mission", "mission_files/coop_nav_n3.toml"], "trained for 2 agents, the swarm has 3"),
     (["--telemetry-timeout", "0"], "--telemetry-timeout"),
     (["--sysids", "0"], "sysids"),
     (["--max-claim-distance", "-1"], "--max-claim-distance"),
