@@ -655,27 +655,23 @@ def register(app: typer.Typer) -> None:
         world_scale: float = typer.Option(10.0, "--world-scale", help="With --synthesize-reports: metres per scenario unit of the attack's parameters."),
     ) -> None:
         """Forensic report of any flight log (vehicles, modes, armed, GPS, home, tracks, link gaps, consensus); --to re-broadcasts it."""
-        _one_thread()
         from pathlib import Path
 
         from rich.console import Console
 
         console = Console(stderr=True, soft_wrap=True)
-        if not Path(log).is_file():  # before any heavy import
-            _fail(console, f"{log}: no such file")
-        console.print(f"replaying {log} ...")
+        for log in logs:
+            if not Path(log).is_file():  # before any heavy import
+                _fail(console, f"{log}: no such file")
+        console.print(f"replaying {', '.join(logs)} ...")
         _one_thread()
         from rich.progress import Progress
 
         from bridge.logs import LogError
         from bridge.replay import TlogError, forensic_report, parse_target, rebroadcast
 
-        console = Console(stderr=True)
         srv = None
         try:
-            for log in logs:
-                if not Path(log).is_file():
-                    raise ValueError(f"{log}: no such file")
             if link_bits not in ("auto", "on", "off"):
                 raise ValueError(f"--link-bits must be auto, on or off, got {link_bits!r}")
             bits = None if link_bits == "auto" else link_bits == "on"

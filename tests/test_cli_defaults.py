@@ -51,5 +51,5 @@ def test_replay_writes_into_a_run_folder_by_default(tmp_path, monkeypatch):
     res = runner.invoke(app, ["replay", str(tl)])
     assert res.exit_code == 0, res.output
     (folder,) = (tmp_path / "runs").glob("replay__in__*")
-    assert (folder / "replay.csv").is_file() and (folder / "replay.png").is_file()
+    assert (folder / "consensus.csv").is_file() and (folder / "report.json").is_file()
     assert not (tmp_path / "replay_out").exists()
