@@ -75,8 +75,10 @@ than a minute old), unknown sysid (not on the roster), unbound (a sysid no HEART
 identity conflict (a bound sysid from another source)."""
 
 FAST_MESSAGES = ("SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT", "HOME_POSITION",
-                 "GPS_RAW_INT", "COMMAND_ACK", "STATUSTEXT", "ATTITUDE", "SYS_STATUS")
-"""MAVLink 2 messages the fast path decodes (the rest go through pymavlink)."""
+                 "GPS_RAW_INT", "COMMAND_ACK", "STATUSTEXT", "ATTITUDE", "SYS_STATUS",
+                 "VFR_HUD", "EXTENDED_SYS_STATE", "BATTERY_STATUS", "SYSTEM_TIME", "MISSION_CURRENT")
+"""MAVLink 2 messages the fast path decodes (the rest go through pymavlink): the gateway's per-cycle kinds
+and every telemetry stream an autopilot (and ``sim.sitl``) sends by default (``sim.sitl.streams``)."""
 
 try:
     from fastcrc.crc16 import mcrf4xx as _crc16
