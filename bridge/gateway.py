@@ -86,6 +86,17 @@ _GPS = _m.MAVLINK_MSG_ID_GPS_RAW_INT
 _VEH = _m.SWARM_ENTITY_VEHICLE
 _LM = _m.SWARM_ENTITY_LANDMARK
 _PER_CHUNK = 16
+_PEER_WIRE = np.dtype([("time_boot_ms", "<u4"), ("north_m", "<f4", (_PER_CHUNK,)), ("east_m", "<f4", (_PER_CHUNK,)),
+                       ("down_m", "<f4", (_PER_CHUNK,)), ("ids", "<u2", (_PER_CHUNK,)), ("entity_kind", "u1"), ("chunk", "u1"),
+                       ("n_chunks", "u1"), ("count", "u1")])
+"""SWARM_PEER_REPORT's MAVLink 2 payload in wire order (MAVLink 2 drops trailing zero bytes: pad to ``itemsize``)."""
+
+
+def _peer_fields(payload: bytearray) -> tuple:
+    """``(count, ids, north_m, east_m, down_m)`` (lists, as the message's fields) of a decoded SWARM_PEER_REPORT's
+    ``_payload`` (pymavlink's: compid and the 3 msgid bytes, then the payload as sent)."""
+    a = np.frombuffer(bytes(payload[4:]) + bytes(_PEER_WIRE.itemsize + 4 - len(payload)), dtype=_PEER_WIRE)[0]
+    return int(a["count"]), a["ids"].tolist(), a["north_m"].tolist(), a["east_m"].tolist(), a["down_m"].tolist()
 _EARTH_RADIUS_M = 6378137.0
 _NAN3 = (math.nan, math.nan, math.nan)
 _ZERO3 = (0.0, 0.0, 0.0)
@@ -923,7 +934,12 @@ class Gateway:
         if slot.got & bit:
             c["chunks_duplicate"] += 1
             return None
-        slot.chunks[chunk] = (count, msg.ids, msg.north_m, msg.east_m, msg.down_m)  # (converted per tick)
+        pl = getattr(msg, "_payload", None)
+        # converted per tick (:meth:`_entries`): a decoded message's wire payload (its fields are exactly that payload's
+        # unpack; pymavlink's decode and the decoder's fast path keep it as a bytearray that starts with the header's
+        # last 4 bytes, compid and msgid), else its fields as given
+        slot.chunks[chunk] = pl if type(pl) is bytearray and 4 <= len(pl) <= _PEER_WIRE.itemsize + 4 else (
+            count, msg.ids, msg.north_m, msg.east_m, msg.down_m)
         slot.got |= bit
         if slot.got != (1 << n) - 1:
             return None
@@ -1034,6 +1050,19 @@ class Gateway:
             per.append(len(chs))
         if not chunks:
             return None
+        size = _PEER_WIRE.itemsize
+        if all(type(ch) is bytearray for ch in chunks):  # decoded from the wire: one view of the tick's payloads
+            zeros = bytes(size + 4)
+            a = np.frombuffer(b"".join(ch[4:] if len(ch) == size + 4 else ch[4:] + zeros[len(ch):] for ch in chunks),
+                              dtype=_PEER_WIRE)
+            cnt = a["count"].astype(np.int64)
+            sel = self._lanes[None, :] < cnt[:, None]  # (nc, 16) the entries in use
+            if not sel.any():
+                return None
+            rep = np.repeat(self._arange(len(per)), per)  # (nc,) report of each chunk
+            rel = np.stack([a["north_m"][sel], a["east_m"][sel], a["down_m"][sel]], 1).astype(np.float64)
+            return a["ids"][sel].astype(np.int64), rel, np.broadcast_to(rep[:, None], sel.shape)[sel]
+        chunks = [_peer_fields(ch) if type(ch) is bytearray else ch for ch in chunks]
         try:  # the common case, full-length arrays of numbers: one conversion per field for the whole tick
             cnt = np.array([ch[0] for ch in chunks], dtype=np.int64)
             ids = np.array([ch[1] for ch in chunks], dtype=np.int64)

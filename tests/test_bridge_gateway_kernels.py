@@ -125,3 +125,37 @@ def test_other_defenses_on_the_kernel_path_use_its_median():
     cfg = _cfg(7, (2,), 5, bias=(50.0, 10.0))
     ca, cb, _, _ = _both(cfg, _wire(cfg, 6, 5), defense="krum")
     _same(ca, cb)
+
+
+def test_claims_from_the_wire_payload_equal_claims_from_the_fields():
+    """The gateway reads a decoded SWARM_PEER_REPORT's claims from its wire payload (one view per tick); a message
+    without a decoded payload (built or packed here) is read from its fields: the same cycles, number for number,
+    with NaN / absurd claims and lost messages; and an empty chunk (count 0: MAVLink 2 truncates the payload)."""
+    import copy
+
+    from bridge.gateway import _peer_fields
+
+    cfg = _cfg(9, (2, 5), 6, bias=(8.0, 3.0))
+    msgs = _wire(cfg, 8, 6, poison=0.05, drop=0.03)
+    as_fields = []
+    for t, msg in msgs:
+        if msg.get_type() == "SWARM_PEER_REPORT":
+            assert type(msg._payload) is bytearray
+            msg = copy.copy(msg)
+            msg._payload = bytes(msg._payload)  # not a decoded payload: the fields path
+        as_fields.append((t, msg))
+    base = dict(origin=(cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m), sysids=tuple(range(1, 10)))
+    a, b = Gateway(GatewayConfig(**base)), Gateway(GatewayConfig(**base))
+    ca = [c for t, msg in msgs for c in a.handle(msg, t)]
+    cb = [c for t, msg in as_fields for c in b.handle(msg, t)]
+    assert len(ca) == len(cb) >= 6 and a.counters == b.counters and a.counters["claims_nan"] > 0
+    for x, y in zip(ca, cb):
+        np.testing.assert_array_equal(x.reports, y.reports)
+        np.testing.assert_array_equal(x.fused, y.fused)
+        np.testing.assert_array_equal(x.scores, y.scores)
+    z = [0.0] * 16
+    empty = m.MAVLink_swarm_peer_report_message(300, 1, 0, 1, 0, [0] * 16, z, z, z)
+    dec = Decoder()
+    (got,) = dec.feed(bytes(empty.pack(m.MAVLink(None, srcSystem=3, srcComponent=1))), datagram=True)
+    assert len(got._payload) < 4 + 232  # truncated on the wire
+    assert _peer_fields(got._payload) == (got.count, got.ids, got.north_m, got.east_m, got.down_m)
