@@ -113,6 +113,160 @@ UNITS = {"cycles_per_s": "cycles/s", "fuse_ms_p50": "ms", "fuse_ms_p99": "ms", "
 HIGHER_IS_BETTER = {"cycles_per_s": True, "fuse_ms_p50": False, "fuse_ms_p99": False, "cpu_share": False}
 
 
+# ---- latency: a report's arrival -> the fused estimate that includes it (recorded arrival times) -------------------
+
+_SITL_PROC = r"""
+import json, sys, time
+from sim.attacks import AttackConfig, BiasAttack
+from sim.sitl import SitlConfig, SitlThread
+kw = json.loads(sys.argv[1])
+liars = tuple(kw.pop("liars"))
+cfg = SitlConfig(**kw, byzantine=liars, attack=AttackConfig(BiasAttack(), malicious=tuple(s - 1 for s in liars)))
+with SitlThread(cfg):
+    sys.stdin.readline()  # run until the parent has its recording
+"""
+
+
+def _live_config(n: int, rate_hz: float, port: int) -> dict:
+    g = torch.Generator().manual_seed(0)
+    lms = [[float(v) for v in row] for row in torch.cat([(torch.rand(n, 2, generator=g) * 2 - 1) * 10.0, torch.full((n, 1), -2.5)], 1)]
+    k = int(0.4 * n + 0.5)
+    return {"n_vehicles": n, "landmarks_ned_m": lms, "liars": list(range(2, 2 + k)), "seed": 0, "peer_report_rate_hz": rate_hz,
+            "telemetry_rate_hz": rate_hz, "tick_rate_hz": rate_hz, "udp_remote_base": port, "udp_remote_stride": 0,
+            "udp_local_base": 0}
+
+
+def record_live(n: int, rate_hz: float, seconds: float) -> tuple[list[tuple[float, bytes]], tuple[float, float, float]]:
+    """Record ``seconds`` of the project's SITL (N vehicles, peer reports and telemetry at ``rate_hz``, PX4 flavour, UDP)
+    as a ground station on loopback receives it: ``(arrival s since the first datagram, datagram)``, and the home. The
+    SITL runs in another process (its own interpreter and GIL), the receiver here does nothing but ``recv``."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sim.sitl import SitlConfig
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.5)
+    kw = _live_config(n, rate_hz, s.getsockname()[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", _SITL_PROC, json.dumps(kw)], stdin=subprocess.PIPE, env=env)
+    out: list[tuple[float, bytes]] = []
+    try:
+        deadline = time.monotonic() + seconds + 60.0  # bounded: start-up (imports) + the recording
+        t_first = None
+        while time.monotonic() < deadline:
+            try:
+                data = s.recv(65536)
+            except socket.timeout:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the SITL process exited ({proc.returncode})") from None
+                continue
+            t = time.perf_counter()
+            if t_first is None:
+                t_first = t
+            out.append((t - t_first, data))
+            if t - t_first >= seconds:
+                break
+    finally:
+        try:
+            proc.communicate(b"\n", timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        s.close()
+    kw.pop("liars")
+    cfg = SitlConfig(**{k: tuple(map(tuple, v)) if k == "landmarks_ned_m" else v for k, v in kw.items()})
+    return out, (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
+
+
+def run_latency(pkts: list[tuple[float, bytes]], origin, n: int, kernels: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Drive a fresh decoder + gateway with the recorded datagrams, each at its recorded arrival time on the gateway
+    clock; returns (reports,) seconds from each fused report's arrival to the estimate that includes it: the recorded
+    time between its arrival and the arrival of the datagram whose processing fused its cycle (waiting for the tick's
+    other reports), plus the wall time from that datagram's arrival at the decoder to the fused cycle returned.
+    -> (latency s, of which the recorded wait s), both (reports,)."""
+    from bridge.gateway import Gateway, GatewayConfig
+    from bridge.links import Decoder
+
+    dec = Decoder()
+    gw = Gateway(GatewayConfig(origin=origin, sysids=tuple(range(1, n + 1)), kernels=kernels))
+    lat: list[np.ndarray] = []
+    wait: list[np.ndarray] = []
+    clock = time.perf_counter
+    for t, data in pkts:
+        w0 = clock()
+        for msg in dec.feed(data, datagram=True):
+            for cyc in gw.handle(msg, t):
+                w = clock() - w0
+                if cyc.report_t is not None:
+                    wt = t - cyc.report_t[cyc.mask]
+                    wait.append(wt)
+                    lat.append(wt + w)
+    return (np.concatenate(lat), np.concatenate(wait)) if lat else (np.zeros(0), np.zeros(0))
+
+
+def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
+    """9 vehicles x 50 Hz: p50 / p99 of arrival -> fused estimate (ms), ours vs kernels=False, interleaved rounds over
+    one recording of the live SITL."""
+    seconds = 4.0 if quick else 12.0
+    pkts, origin = record_live(n, rate_hz, seconds)
+    skip = next((k for k, (t, _) in enumerate(pkts) if t >= 1.0), 0)  # the first second: admission, the first cycles
+    run_latency(pkts[:skip], origin, n, True)  # warm-up (the compiled kernels)
+    runs: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    wait = np.zeros(0)
+    for r in range(3 if quick else 5):
+        for kern in ((True, False) if r % 2 == 0 else (False, True)):
+            lat, wait = run_latency(pkts, origin, n, kern)
+            runs[kern].append(lat)
+    row: dict = {"vehicles": n, "rate_hz": rate_hz, "recorded_s": seconds, "datagrams": len(pkts),
+                 "reports_per_round": int(len(runs[True][0])),
+                 "arrival_spread_note": "arrival times as a UDP receiver here saw the SITL (another process)"}
+    for q in (50, 99):
+        o = [1e3 * float(np.percentile(x, q)) for x in runs[True]]
+        b = [1e3 * float(np.percentile(x, q)) for x in runs[False]]
+        mo, mb = statistics.median(o), statistics.median(b)
+        row[f"latency_ms_p{q}"] = {"unit": "ms", "ours": round(mo, 3), "ours_range": [round(min(o), 3), round(max(o), 3)],
+                                   "baseline": round(mb, 3), "baseline_range": [round(min(b), 3), round(max(b), 3)],
+                                   "ratio": round(mb / mo, 3)}
+    # the recorded part (the same in every round and for both): waiting for the tick's other reports to arrive
+    row["recorded_wait_ms"] = {"unit": "ms", "p50": round(1e3 * float(np.percentile(wait, 50)), 3),
+                               "p99": round(1e3 * float(np.percentile(wait, 99)), 3)}
+    row["target_p99_ms"] = 1.0
+    return row
+
+
+def profile_section(n: int, cycles: int, top: int = 25) -> str:
+    """cProfile of one pass of the N-vehicle stream through Decoder + Gateway (default config): the top functions by
+    internal time, and the shares of decode / message handling / fusion in the whole pass."""
+    import cProfile
+    import io
+    import pstats
+
+    pkts, origin = make_bytes(n, cycles)
+    run_gateway(pkts[: len(pkts) // 4], origin, n, True)  # warm-up
+    pr = cProfile.Profile()
+    pr.enable()
+    run_gateway(pkts, origin, n, True)
+    pr.disable()
+    buf = io.StringIO()
+    st = pstats.Stats(pr, stream=buf)
+    total = st.total_tt
+    cum = {f"{k[0].rsplit('/', 1)[-1]}:{k[2]}": v[3] for k, v in st.stats.items()}
+    parts = {"decode (Decoder.feed)": "decode.py:feed", "message handling (Gateway.handle, incl. fusion)": "gateway.py:handle",
+             "fusion (Gateway._fuse, incl. claims flush)": "gateway.py:_fuse", "compiled fusion (layout_fuse)": "kernels.py:layout_fuse",
+             "compiled scoring (layout_score)": "kernels.py:layout_score"}
+    lines = [f"profile: N={n}, {len(pkts)} packets, {total:.3f} s under cProfile (cumulative shares of the whole pass)"]
+    for name, key in parts.items():
+        lines.append(f"  {name:52s} {100 * cum.get(key, 0.0) / total:5.1f} %")
+    st.sort_stats("tottime").print_stats(top)
+    return "\n".join(lines) + "\n" + buf.getvalue()
+
+
 # ---- --web: the live map's cost (bridge/web.py) -------------------------------------------------------------------
 
 _SSE_CLIENT = r"""
@@ -207,8 +361,15 @@ def main() -> None:
     ap.add_argument("--sizes", default="9,32,100", help="comma-separated N")
     ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3, --quick 2)")
     ap.add_argument("--cycles", type=int, default=None, help="report cycles per stream (default 60, --quick 20)")
+    ap.add_argument("--profile", type=int, default=None, metavar="N", help="only a cProfile of the N-vehicle stream (to stderr)")
+    ap.add_argument("--no-latency", action="store_true", help="skip the latency row (it records 4 s / 12 s of a live SITL)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.profile is not None:
+        import sys
+
+        print(profile_section(args.profile, args.cycles or 20), file=sys.stderr)
+        return
     if args.web:
         print(json.dumps({"bench": "gateway_rate.web", "quick": args.quick, "torch_threads": torch.get_num_threads(),
                           "results": web_section(args.quick)}))
@@ -251,6 +412,8 @@ def main() -> None:
                                  "baseline": round(mb, 4), "baseline_range": [round(min(base), 4), round(max(base), 4)],
                                  "ratio": round(mo / mb if HIGHER_IS_BETTER[name] else mb / mo, 3)}
                 results[f"N{n}"] = row
+        if not args.no_latency:
+            results["latency_9x50Hz"] = latency_section(args.quick)
     except KeyboardInterrupt:
         pass  # Ctrl-C: report the sizes done
     print(json.dumps({"bench": "gateway_rate", "quick": args.quick, "rounds": rounds, "rate_hz": RATE_HZ,
