@@ -599,10 +599,11 @@ class Gateway:
 
         if not kernels.available():
             return None
-        if not kernels.compiled() and kernels.needs_compile():
+        only = kernels.GATEWAY_KERNELS
+        if not kernels.compiled(only) and kernels.needs_compile(only):
             print("swarmguard: compiling fusion kernels... (numba; once after an install or an update, then cached)",
                   file=sys.stderr, flush=True)
-        kernels.compile_kernels()
+        kernels.compile_kernels(only)
         return kernels
 
     def _arange(self, n: int) -> np.ndarray:

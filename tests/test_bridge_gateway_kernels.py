@@ -159,3 +159,17 @@ def test_claims_from_the_wire_payload_equal_claims_from_the_fields():
     (got,) = dec.feed(bytes(empty.pack(m.MAVLink(None, srcSystem=3, srcComponent=1))), datagram=True)
     assert len(got._payload) < 4 + 232  # truncated on the wire
     assert _peer_fields(got._payload) == (got.count, got.ids, got.north_m, got.east_m, got.down_m)
+
+
+def test_a_gateway_warms_only_the_kernels_it_calls(monkeypatch):
+    """Gateway start-up compiles (or loads) the layout kernels only -- the cold compile on a fresh checkout is theirs,
+    not every kernel's; compile_kernels names what it warms, and refuses names it does not know."""
+    monkeypatch.setattr(K, "_WARMED", set())
+    assert not K.compiled(K.GATEWAY_KERNELS)
+    Gateway(GatewayConfig(origin=(47.0, 8.0, 400.0), sysids=(1, 2, 3)))
+    assert K._WARMED == set(K.GATEWAY_KERNELS) and K.compiled(K.GATEWAY_KERNELS) and not K.compiled()
+    assert K.compile_kernels(K.GATEWAY_KERNELS) == 0.0  # already warm in this process
+    with pytest.raises(ValueError, match="unknown kernel"):
+        K.compile_kernels(("layout_fuse", "nope"))
+    Gateway(GatewayConfig(origin=(47.0, 8.0, 400.0), sysids=(1, 2, 3), kernels=False))  # the torch cycle warms nothing
+    assert K._WARMED == set(K.GATEWAY_KERNELS)

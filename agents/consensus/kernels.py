@@ -66,6 +66,8 @@ __all__ = [
     "agree_components",
     "needs_compile",
     "compiled",
+    "WARMABLE",
+    "GATEWAY_KERNELS",
     "KIND_INTERIOR",
     "KIND_DATAPOINT",
     "KIND_UNCONVERGED",
@@ -1281,10 +1283,26 @@ def _compile() -> None:
         _COMPILED = True
 
 
-def needs_compile() -> bool:
-    """Best guess (before :func:`compile_kernels`) whether the kernels must be compiled (slow: a
-    fresh checkout or a changed kernels.py) rather than loaded from numba's cache: True unless
-    every entry point has a cache index at least as new as this file."""
+#: what :func:`compile_kernels` can warm up, by public name -> its compiled entry point
+WARMABLE = {"geometric_median_np": "_k_geomed_batch", "fuse_cycle": "_k_fuse_cycle", "state_update_np": "_k_state_update",
+            "residual_suspects_np": "_k_residual_suspects", "layout_fuse": "_k_layout_fuse",
+            "layout_score": "_k_layout_score", "agree_components": "_k_agree_components"}
+#: the kernels :class:`bridge.gateway.Gateway` calls (all it compiles at start-up)
+GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components")
+
+
+def _names(only) -> tuple[str, ...]:
+    names = tuple(WARMABLE) if only is None else tuple(only)
+    bad = [n for n in names if n not in WARMABLE]
+    if bad:
+        raise ValueError(f"compile_kernels: unknown kernel(s) {bad}; known: {sorted(WARMABLE)}")
+    return names
+
+
+def needs_compile(only=None) -> bool:
+    """Best guess (before :func:`compile_kernels`) whether the kernels ``only`` (names of :data:`WARMABLE`; None =
+    all) must be compiled (slow: a fresh checkout or a changed kernels.py) rather than loaded from numba's cache:
+    True unless each one's entry point has a cache index at least as new as this file."""
     import glob
 
     if not available():
@@ -1300,7 +1318,7 @@ def needs_compile() -> bool:
         dirs.append(os.environ["NUMBA_CACHE_DIR"])
     dirs.append(os.path.join(os.path.expanduser("~"), ".cache", "numba"))
     stem = os.path.splitext(os.path.basename(src))[0]
-    for name in _ENTRY_POINTS:
+    for name in (WARMABLE[n] for n in _names(only)):
         found = False
         for d in dirs:
             for f in glob.glob(os.path.join(d, "**", f"{stem}.{name}-*.nbi"), recursive=True):
@@ -1317,50 +1335,64 @@ def needs_compile() -> bool:
     return False
 
 
-_WARMED = False
+_WARMED: set[str] = set()
 
 
-def compiled() -> bool:
-    """True once :func:`compile_kernels` has run in this process."""
-    return _WARMED
+def compiled(only=None) -> bool:
+    """True once :func:`compile_kernels` has warmed the kernels ``only`` (None = all) in this process."""
+    return all(n in _WARMED for n in _names(only))
 
 
-def compile_kernels() -> float:
-    """Compile (or load from the cache) every kernel for the signatures the API uses, now;
-    returns the seconds it took (0 when this process already did). Call it at start-up so
-    the first real call is fast."""
-    import time
-
-    global _WARMED
-    if _WARMED:
-        return 0.0
-    t = time.perf_counter()
+def _warm(name: str) -> None:
+    """One call of kernel ``name`` on tiny inputs of the dtypes and layouts its callers pass (C-contiguous float64,
+    bool masks, int64 indices): numba compiles (or loads) that one specialisation."""
     pts = np.zeros((2, 3, 3))
     pts[:, 1] = 1.0
-    for dd in (2, 3):
-        geometric_median_np(pts[..., :dd].copy(), np.ones((2, 3), bool), init=np.zeros((2, dd)))
-    st = ResidualState.zeros(3, 2, 3)
-    fuse_cycle(pts.transpose(1, 0, 2).copy(), state=st)
-    state_update_np(pts.transpose(1, 0, 2).copy(), pts[0, :2], 1.0, np.ones(2))
-    residual_suspects_np(st, _default_cfg())
-    # the gateway's layout kernels, on the dtypes it passes (C-contiguous arrays)
     V, Ef = 3, 4
     cl = np.zeros((V, Ef, 3))
     cl[1] = 1.0
-    va = np.ones((V, Ef), np.bool_)
     rows = np.arange(V, dtype=np.int64)
-    cols = np.arange(Ef, dtype=np.int64)
     sy = np.arange(1, V + 1, dtype=np.int64)
-    llr, llre = np.zeros(256, np.float32), np.zeros((256, Ef), np.float32)
-    for base in (True, False):
-        lc = layout_fuse(cl, va.copy(), np.zeros((V, Ef), np.bool_), rows, np.ones(V, np.bool_), cols, np.full((Ef, 3), np.nan),
-                         use_warm=base, beta=1.0, state_update=base, baseline=base, threshold=1.0, alarm=6.9, llr=llr,
+    if name == "geometric_median_np":
+        for dd in (2, 3):
+            geometric_median_np(pts[..., :dd].copy(), np.ones((2, 3), bool), init=np.zeros((2, dd)))
+    elif name == "fuse_cycle":
+        fuse_cycle(pts.transpose(1, 0, 2).copy(), state=ResidualState.zeros(3, 2, 3))
+    elif name == "state_update_np":
+        state_update_np(pts.transpose(1, 0, 2).copy(), pts[0, :2], 1.0, np.ones(2))
+    elif name == "residual_suspects_np":
+        residual_suspects_np(ResidualState.zeros(3, 2, 3), _default_cfg())
+    elif name in ("layout_fuse", "layout_score"):  # the gateway's layout kernels, on the dtypes it passes
+        va = np.ones((V, Ef), np.bool_)
+        cols = np.arange(Ef, dtype=np.int64)
+        llr, llre = np.zeros(256, np.float32), np.zeros((256, Ef), np.float32)
+        lc = layout_fuse(cl, va, np.zeros((V, Ef), np.bool_), rows, np.ones(V, np.bool_), cols, np.full((Ef, 3), np.nan),
+                         use_warm=True, beta=1.0, state_update=True, baseline=True, threshold=1.0, alarm=6.9, llr=llr,
                          llr_entity=llre, sysids=sy)
-    layout_score(cl, rows, cols, lc.scored, lc.median, lc.n, np.ones(V, np.bool_), sy, llr=llr, llr_entity=llre,
-                 flags=np.zeros(256, np.int64), checks=np.zeros(256, np.int64), rsum=np.zeros((256, Ef, 3)),
-                 rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
-    agree_components(lc.claims, lc.valid, rows, 1.0)
-    _WARMED = True
+        if name == "layout_score":
+            layout_score(cl, rows, cols, lc.scored, lc.median, lc.n, np.ones(V, np.bool_), sy, llr=llr, llr_entity=llre,
+                         flags=np.zeros(256, np.int64), checks=np.zeros(256, np.int64), rsum=np.zeros((256, Ef, 3)),
+                         rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
+    elif name == "agree_components":
+        agree_components(cl, np.ones((V, Ef), np.bool_), rows, 1.0)
+
+
+def compile_kernels(only=None) -> float:
+    """Compile (or load from the cache) the kernels ``only`` (names of :data:`WARMABLE`, e.g.
+    :data:`GATEWAY_KERNELS`; None = every one) for the signatures the API uses, now; returns the seconds it took
+    (0 when this process already did). Call it at start-up so the first real call is fast. Each kernel is compiled
+    on its own (numba compiles per function): what is not named is compiled on its first call, if ever."""
+    import time
+
+    names = [n for n in _names(only) if n not in _WARMED]
+    if not names:
+        return 0.0
+    t = time.perf_counter()
+    with _LOCK:
+        for n in names:
+            if n not in _WARMED:
+                _warm(n)
+                _WARMED.add(n)
     return time.perf_counter() - t
 
 
