@@ -23,8 +23,15 @@ Figures per N (median over rounds, range [min, max]):
   simulated duration (cycles / 10 Hz): the share of one core the gateway needs to keep up
   with N vehicles x 10 Hz (1.0 = a full core).
 
+And ``latency_9x50Hz``: 9 vehicles x 50 Hz of the live SITL (another process, UDP) recorded by a
+plain receiver, replayed at the recorded arrival times through both configs: p50 / p99 ms from
+a report's arrival to the fused estimate that includes it (the recorded wait for the tick's other
+reports + the wall time of the processing), issue 11's target p99 <= 1 ms.
+
     python bench/gateway_rate.py --quick      # ~2-4 min on a loaded 2-core machine
     python bench/gateway_rate.py --web --quick  # the live map's cost: cycles/s with and without a connected page
+    python bench/gateway_rate.py --profile 100  # cProfile of the N = 100 stream: where the time goes
+    python bench/gateway_rate.py --cold-compile --quick  # numba's first compile (empty cache): all kernels vs the gateway's
 """
 
 from __future__ import annotations
@@ -267,6 +274,47 @@ def profile_section(n: int, cycles: int, top: int = 25) -> str:
     return "\n".join(lines) + "\n" + buf.getvalue()
 
 
+# ---- --cold-compile: numba's first compile of the kernels (a fresh checkout) --------------------------------------
+
+_COLD = r"""
+import json, sys, time
+w0, c0 = time.perf_counter(), time.process_time()
+from agents.consensus import kernels as K
+only = None if sys.argv[1] == "all" else K.GATEWAY_KERNELS
+K.compile_kernels(only)
+print(json.dumps({"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0}))
+"""
+
+
+def cold_compile_section(rounds: int) -> dict:
+    """CPU and wall seconds a fresh process takes to import and compile the kernels into an empty numba cache
+    (``NUMBA_CACHE_DIR`` a new temporary folder each time): every kernel (``compile_kernels()``, what a gateway warmed
+    before) vs the gateway's own (``compile_kernels(GATEWAY_KERNELS)``, what it warms now); interleaved rounds."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    got: dict[str, list[dict]] = {"all": [], "gateway": []}
+    for r in range(rounds):
+        for what in (("all", "gateway") if r % 2 == 0 else ("gateway", "all")):
+            with tempfile.TemporaryDirectory(prefix="swarmguard-numba-cold-") as d:
+                env = dict(os.environ, NUMBA_CACHE_DIR=d, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+                out = subprocess.run([sys.executable, "-c", _COLD, what], env=env, capture_output=True, text=True, timeout=1800,
+                                     check=True)
+                got[what].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    row: dict = {"unit": "s", "note": "import + compile into an empty cache; CPU s is the figure for an idle core"}
+    for k in ("cpu_s", "wall_s"):
+        o = [x[k] for x in got["gateway"]]
+        b = [x[k] for x in got["all"]]
+        row[k] = {"ours": round(statistics.median(o), 1), "ours_range": [round(min(o), 1), round(max(o), 1)],
+                  "baseline": round(statistics.median(b), 1), "baseline_range": [round(min(b), 1), round(max(b), 1)],
+                  "ratio": round(statistics.median(b) / statistics.median(o), 3)}
+    return row
+
+
 # ---- --web: the live map's cost (bridge/web.py) -------------------------------------------------------------------
 
 _SSE_CLIENT = r"""
@@ -362,9 +410,16 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3, --quick 2)")
     ap.add_argument("--cycles", type=int, default=None, help="report cycles per stream (default 60, --quick 20)")
     ap.add_argument("--profile", type=int, default=None, metavar="N", help="only a cProfile of the N-vehicle stream (to stderr)")
+    ap.add_argument("--cold-compile", action="store_true", help="only numba's first compile of the kernels, all vs the gateway's")
     ap.add_argument("--no-latency", action="store_true", help="skip the latency row (it records 4 s / 12 s of a live SITL)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.cold_compile:
+        print(json.dumps({"bench": "gateway_rate.cold_compile", "quick": args.quick,
+                          "ours": "compile_kernels(GATEWAY_KERNELS): what a Gateway warms at start-up",
+                          "baseline": "compile_kernels(): every kernel (what a Gateway warmed before)",
+                          "ratio": "baseline / ours (ours better when > 1)", "results": cold_compile_section(1 if args.quick else 2)}))
+        return
     if args.profile is not None:
         import sys
 
