@@ -280,9 +280,17 @@ _COLD = r"""
 import json, sys, time
 w0, c0 = time.perf_counter(), time.process_time()
 from agents.consensus import kernels as K
-only = None if sys.argv[1] == "all" else K.GATEWAY_KERNELS
-K.compile_kernels(only)
-print(json.dumps({"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0}))
+out = {}
+if sys.argv[1] == "each":  # one after the other into one cache: each kernel's own share (shared helpers go to the first)
+    for name in K.WARMABLE:
+        c = time.process_time()
+        K.compile_kernels((name,))
+        out[name] = round(time.process_time() - c, 2)
+else:
+    K.compile_kernels(None if sys.argv[1] == "all" else K.GATEWAY_KERNELS)
+out.update(wall_s=time.perf_counter() - w0, cpu_s=time.process_time() - c0,
+           specialisations={n: len(getattr(K, n).signatures) for n in K._SOURCES if hasattr(getattr(K, n), "signatures")})
+print(json.dumps(out))
 """
 
 
@@ -305,7 +313,13 @@ def cold_compile_section(rounds: int) -> dict:
                 out = subprocess.run([sys.executable, "-c", _COLD, what], env=env, capture_output=True, text=True, timeout=1800,
                                      check=True)
                 got[what].append(json.loads(out.stdout.strip().splitlines()[-1]))
-    row: dict = {"unit": "s", "note": "import + compile into an empty cache; CPU s is the figure for an idle core"}
+    with tempfile.TemporaryDirectory(prefix="swarmguard-numba-cold-") as d:  # each kernel's share, in WARMABLE's order
+        env = dict(os.environ, NUMBA_CACHE_DIR=d, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+        each = json.loads(subprocess.run([sys.executable, "-c", _COLD, "each"], env=env, capture_output=True, text=True,
+                                         timeout=1800, check=True).stdout.strip().splitlines()[-1])
+    row: dict = {"unit": "s", "note": "import + compile into an empty cache; CPU s is the figure for an idle core",
+                 "per_kernel_cpu_s": {k: each[k] for k in each if k not in ("wall_s", "cpu_s", "specialisations")},
+                 "max_specialisations_per_kernel": max(each["specialisations"].values())}
     for k in ("cpu_s", "wall_s"):
         o = [x[k] for x in got["gateway"]]
         b = [x[k] for x in got["all"]]
