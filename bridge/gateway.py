@@ -92,6 +92,28 @@ _PEER_WIRE = np.dtype([("time_boot_ms", "<u4"), ("north_m", "<f4", (_PER_CHUNK,)
 """SWARM_PEER_REPORT's MAVLink 2 payload in wire order (MAVLink 2 drops trailing zero bytes: pad to ``itemsize``)."""
 
 
+_PEER_UNPACK = _m.MAVLink_swarm_peer_report_message.unpacker.unpack
+_PEER_PAD = bytes(_PEER_WIRE.itemsize)
+
+
+def _wire_payload(msg: Any, count: int) -> Any:
+    """What :meth:`Gateway._on_peer` keeps of one SWARM_PEER_REPORT chunk: its wire payload (pymavlink's decode and
+    the decoder's fast path keep it in ``_payload``, a bytearray that starts with the header's compid and msgid) when
+    the message's count, ids and offsets are still exactly that payload's unpack (NaN never compares equal: such a
+    chunk is read from its fields), else ``(count, ids, north_m, east_m, down_m)`` as the fields give them."""
+    pl = getattr(msg, "_payload", None)
+    ids, n, e, d = msg.ids, msg.north_m, msg.east_m, msg.down_m
+    if type(pl) is bytearray and 4 <= len(pl) <= _PEER_WIRE.itemsize + 4:
+        try:
+            t = _PEER_UNPACK(bytes(pl[4:]) + _PEER_PAD[len(pl) - 4:])
+            if (t[68] == count and t[1:17] == tuple(n) and t[17:33] == tuple(e) and t[33:49] == tuple(d)
+                    and t[49:65] == tuple(ids)):
+                return pl
+        except TypeError:  # fields that are not sequences: as given (the tick's conversion decides)
+            pass
+    return (count, ids, n, e, d)
+
+
 def _peer_fields(payload: bytearray) -> tuple:
     """``(count, ids, north_m, east_m, down_m)`` (lists, as the message's fields) of a decoded SWARM_PEER_REPORT's
     ``_payload`` (pymavlink's: compid and the 3 msgid bytes, then the payload as sent)."""
@@ -935,12 +957,9 @@ class Gateway:
         if slot.got & bit:
             c["chunks_duplicate"] += 1
             return None
-        pl = getattr(msg, "_payload", None)
-        # converted per tick (:meth:`_entries`): a decoded message's wire payload (its fields are exactly that payload's
-        # unpack; pymavlink's decode and the decoder's fast path keep it as a bytearray that starts with the header's
-        # last 4 bytes, compid and msgid), else its fields as given
-        slot.chunks[chunk] = pl if type(pl) is bytearray and 4 <= len(pl) <= _PEER_WIRE.itemsize + 4 else (
-            count, msg.ids, msg.north_m, msg.east_m, msg.down_m)
+        # converted per tick (:meth:`_entries`): a decoded message's wire payload when its fields are still exactly that
+        # payload's unpack (checked: a message edited after decoding is read from its fields), else its fields as given
+        slot.chunks[chunk] = _wire_payload(msg, count)
         slot.got |= bit
         if slot.got != (1 << n) - 1:
             return None

@@ -153,6 +153,12 @@ def test_claims_from_the_wire_payload_equal_claims_from_the_fields():
         np.testing.assert_array_equal(x.reports, y.reports)
         np.testing.assert_array_equal(x.fused, y.fused)
         np.testing.assert_array_equal(x.scores, y.scores)
+    from bridge.gateway import _wire_payload
+
+    plain = next(msg for _, msg in _wire(cfg, 2, 6) if msg.get_type() == "SWARM_PEER_REPORT")
+    assert _wire_payload(plain, plain.count) is plain._payload  # decoded, unedited: the wire bytes
+    plain.north_m = [1e4] * 16  # edited after decoding: its fields, not the stale payload
+    assert _wire_payload(plain, plain.count) == (plain.count, plain.ids, plain.north_m, plain.east_m, plain.down_m)
     z = [0.0] * 16
     empty = m.MAVLink_swarm_peer_report_message(300, 1, 0, 1, 0, [0] * 16, z, z, z)
     dec = Decoder()
