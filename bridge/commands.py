@@ -790,7 +790,7 @@ def register(app: typer.Typer) -> None:
         live: bool = typer.Option(True, "--live/--no-live", help="Rich live view."),
         signing_key_file: Optional[str] = typer.Option(None, "--signing-key-file", help="MAVLink 2 signing key file: the SITL and the gateway both sign, and require signed input (docs/bridge.md)."),
         allow_unsigned: bool = typer.Option(False, "--allow-unsigned", help=_UNSIGNED_HELP),
-        max_claim: float = typer.Option(3000.0, "--max-claim-distance", help="The gateway's claim bound (m); the paper's 5 km bias mostly exceeds the default."),
+        max_claim: float = typer.Option(1e6, "--max-claim-distance", help="The gateway's claim bound (m). The demo lets the paper's 5-10 km lies through so that the median meets them (the gateway's own default, 3000, drops them first)."),
         summary_json: Optional[str] = typer.Option(None, "--summary-json", help="Also write the gateway summary here (always in the run folder as gateway_summary.json)."),
         web: bool = typer.Option(False, "--web", help=_WEB_HELP),
         web_addr: str = typer.Option("127.0.0.1:8765", "--web-addr", help=_WEB_ADDR_HELP),

@@ -81,9 +81,11 @@ class DemoConfig:
     """MAVLink 2 signing key file (``bridge.signing.load_key``): the SITL and the gateway sign and require signatures."""
     allow_unsigned: bool = False
     """With a key: the gateway accepts unsigned packets too (counted)."""
-    max_claim_distance_m: float = 3000.0
-    """The gateway's claim bound: offsets farther than this from the reporter are dropped and counted (the paper's
-    bias N(500, 1000) x 10 m mostly exceeds it; raise it to let the attack reach the fusions)."""
+    max_claim_distance_m: float = 1e6
+    """The gateway's claim bound: offsets farther than this from the reporter are dropped and counted. The demo
+    lets the paper's lies through (bias N(500, 1000) x 10 m: mostly 5-10 km, beyond the gateway's own default of
+    3000 m, which would drop them before any fusion and leave the plain mean nothing to get wrong), so that what it
+    shows is the geometric median against the plain mean on the same reports; 3000 shows the bound at work."""
     summary_json: str | None = None
     """Also write the gateway summary to this path (it is always in the run folder as ``gateway_summary.json``)."""
 
