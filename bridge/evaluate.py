@@ -24,6 +24,7 @@ scripted reference; ``swarmguard eval POLICY --sitl`` prints it (docs/bridge.md)
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import math
 from collections.abc import Callable
 from typing import Any
@@ -35,6 +36,7 @@ from bridge.decode import Decoder
 from bridge.fly import CheckpointPolicy, FlightController, FlyConfig, ScriptedPolicy
 from bridge.gateway import Gateway, GatewayConfig
 from bridge.links import dialect
+from sim.sitl.linkfault import FAULT_COUNTER_NAMES, FaultChannel, check_faults, fault_for
 
 __all__ = ["LockStepLoop", "closed_loop_table", "episode", "format_table"]
 
@@ -46,23 +48,65 @@ class LockStepLoop:
 
     ``step(dt_s)`` advances the swarm to ``t + dt_s``, delivers each vehicle's messages (packed by its own
     pymavlink encoder, decoded by :class:`bridge.decode.Decoder`) to the gateway and the controllers, ticks the
-    controllers and delivers what they send (packed as the GCS) to the addressed vehicles."""
+    controllers and delivers what they send (packed as the GCS) to the addressed vehicles.
 
-    def __init__(self, swarm: Any, gateway: Gateway, controllers: list[Any]) -> None:
+    Link faults: the swarm's ``SitlConfig.link_faults`` (or ``faults``) act on these byte streams as at the SITL's
+    network edge (:mod:`sim.sitl.net`): the same seeded :class:`sim.sitl.linkfault.FaultChannel` per vehicle and
+    direction decides, per packet (tx, vehicle -> gateway) or per message (rx, gateway -> vehicle), whether it is
+    lost and with which delays its copies arrive; delayed ones are delivered at the first step at or after their
+    simulated arrival time, in order. ``fault_counters()`` sums the channels' ``fault_*`` counters."""
+
+    def __init__(self, swarm: Any, gateway: Gateway, controllers: list[Any], faults: tuple[Any, ...] | None = None) -> None:
         self.sw, self.gw, self.ctls = swarm, gateway, controllers
         self.encs = [_m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(swarm.n)]
         self.gcs = _m.MAVLink(None, srcSystem=255, srcComponent=190)
         self.dec, self.vdec = Decoder(), Decoder(own_sysid=0)
         self.t = 0.0
         self.cycles = 0
+        faults = tuple(swarm.cfg.link_faults if faults is None else faults)
+        check_faults(faults, swarm.n)
+        self.faults: dict[tuple[int, str], FaultChannel] = {}
+        for i in range(swarm.n):
+            for d in ("tx", "rx"):
+                f = fault_for(faults, i + 1, d)
+                if f is not None:
+                    self.faults[(i, d)] = FaultChannel(f, i + 1, d)
+        self._later: list[tuple[float, int, Callable[[], None]]] = []  # (arrival t, order, delivery)
+        self._order = 0
+
+    def _through(self, i: int, direction: str, deliver: Callable[[], None]) -> None:
+        ch = self.faults.get((i, direction))
+        if ch is None:
+            deliver()
+            return
+        for d in ch.delays(self.t):
+            if d <= 0:
+                deliver()
+            else:
+                self._order += 1
+                heapq.heappush(self._later, (self.t + d, self._order, deliver))
+
+    def fault_counters(self) -> dict[str, int]:
+        tot = dict.fromkeys(FAULT_COUNTER_NAMES, 0)
+        for ch in self.faults.values():
+            for k, v in ch.counters.items():
+                tot[k] += v
+        return tot
 
     def _to_gateway(self, i: int, msg: Any) -> None:
         data = bytes(msg.pack(self.encs[i]))
         self.encs[i].seq = (self.encs[i].seq + 1) % 256
+        self._through(i, "tx", lambda: self._gateway_bytes(data))
+
+    def _gateway_bytes(self, data: bytes) -> None:
         for d in self.dec.feed(data, datagram=True):
             self.cycles += len(self.gw.handle(d, self.t))
             for c in self.ctls:
                 self._send(c.handle(d, self.t))
+
+    def _vehicle_msg(self, i: int, d: Any) -> None:
+        for r in self.sw.handle(i, d, self.t):
+            self._to_gateway(i, r)
 
     def _send(self, out: list[tuple[int, Any]] | None) -> None:
         for sysid, msg in out or ():
@@ -72,11 +116,12 @@ class LockStepLoop:
             for d in self.vdec.feed(data, datagram=True):
                 for i in targets:
                     if 0 <= i < self.sw.n:
-                        for r in self.sw.handle(i, d, self.t):
-                            self._to_gateway(i, r)
+                        self._through(i, "rx", lambda i=i, d=d: self._vehicle_msg(i, d))
 
     def step(self, dt_s: float = 0.025) -> None:
         self.t = round(self.t + dt_s, 9)
+        while self._later and self._later[0][0] <= self.t + 1e-9:
+            heapq.heappop(self._later)[2]()
         for i, msg in self.sw.tick(self.t):
             self._to_gateway(i, msg)
         for c in self.ctls:
