@@ -3,6 +3,7 @@ bounded buffers, the read-only HTTP surface (methods, paths, Host, loopback bind
 pages connecting and disconnecting (abruptly, slowly, too many) while frames keep coming."""
 
 import json
+import math
 import socket
 import threading
 import time
@@ -361,3 +362,72 @@ def test_gateway_web_serves_the_live_state_of_its_links(tmp_path):
         logf.seek(0)
         out = logf.read().decode(errors="replace")
     assert rc == 130 and "interrupted (SIGINT)" in out, out  # the gateway's exit status after Ctrl-C
+
+
+def test_fly_web_serves_the_flight_it_commands(tmp_path):
+    """``swarmguard fly ... --web``: the fly process (a real child process) flies the project's SITL (ArduPilot flavour,
+    two vehicles on real loopback TCP, in this test's process) with the scripted policy and serves /state.json from its
+    own gateway while it flies: the page's title is fly's, both vehicles are there with positions from their own
+    telemetry, and those positions climb to the takeoff altitude and move (fly commands them). Every wait is bounded by
+    an outcome (generous: a loaded machine only makes it slower); stopped by Ctrl-C, which fly answers with its exit
+    sequence (brake and hold) and status 130."""
+    import re
+    import signal
+
+    from sim.sitl import SitlThread
+
+    scfg = SitlConfig(n_vehicles=2, autopilot="ardupilot", tcp_base=0, landmarks_ned_m=((6.0, 2.0, -2.5), (-5.0, 4.0, -2.5)))
+    with SitlThread(scfg) as sitl:
+        urls = [f"tcp://127.0.0.1:{p}" for p in sitl.ports]
+        proc, logf = _cli_process(["fly", *urls, "--policy", "scripted", "--sysids", "1-2", "--no-live",
+                                   "--web", "--web-addr", "127.0.0.1:0"], tmp_path, "fly")
+        try:
+            url = None
+
+            def started():
+                nonlocal url
+                logf.seek(0)
+                m = re.search(rb"live map: (http://127\.0\.0\.1:\d+/)", logf.read())
+                url = m.group(1).decode() if m else None
+                return url is not None or proc.poll() is not None
+
+            _wait(started, 120, "the live map's URL")
+            assert url, "no live map URL"
+            frames = []
+
+            def flying():
+                st, _, body = _get(url + "state.json")
+                if st != 200:
+                    return proc.poll() is not None
+                doc = json.loads(body)
+                fr = doc["frame"]
+                if fr and all(v["pos_ned_m"] is not None for v in fr["vehicles"]) and len(fr["vehicles"]) == 2:
+                    frames.append((doc["meta"], fr))
+                    up = [-v["pos_ned_m"][2] for v in fr["vehicles"]]
+                    first = {v["sysid"]: v["pos_ned_m"] for v in frames[0][1]["vehicles"]}
+                    moved = [math.dist(v["pos_ned_m"][:2], first[v["sysid"]][:2]) for v in fr["vehicles"]]
+                    if min(up) > 1.5 and min(moved) > 0.5:
+                        return True
+                return proc.poll() is not None
+
+            _wait(flying, 240, "both vehicles airborne and moving on /state.json")
+            assert frames and proc.poll() is None, "fly ended before /state.json showed the swarm flying"
+            meta, fr = frames[-1]
+            assert meta["mode"] == "live" and meta["title"] == "swarmguard fly", meta
+            assert {v["sysid"] for v in fr["vehicles"]} == {1, 2} and fr["mode"] == "live"
+            assert min(-v["pos_ned_m"][2] for v in fr["vehicles"]) > 1.5, fr["vehicles"]
+            assert len(fr["links"]) == 2 and all(lk["rx_ok"] > 0 and lk["tx_packets"] > 0 for lk in fr["links"]), fr["links"]
+            o = fr["origin"]  # no --origin given: fly's gateway took a vehicle's home (never 0,0)
+            assert o is not None and abs(o["lat_deg"] - scfg.home_lat_deg) < 1e-3 and abs(o["lon_deg"] - scfg.home_lon_deg) < 1e-3, o
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+            try:
+                rc = proc.wait(90)
+            except Exception:
+                proc.kill()
+                rc = proc.wait(10)
+            logf.seek(0)
+            out = logf.read().decode(errors="replace")
+    assert rc == 130 and "interrupted (SIGINT)" in out, out
+    assert "exit, sysid 1:" in out and "exit, sysid 2:" in out, out  # fly's exit sequence ran
