@@ -211,3 +211,48 @@ def test_realism_origin_is_the_valid_home_and_fly_waits_for_the_fix(autopilot, r
     assert t_fly > real.gps_fix_delay_s + max(real.home_delay_s, real.arming_delay_s), t_fly  # armed once the autopilot lets it
     assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3 and ctl.counters["vehicles_failed"] == 0, ctl.events
     assert _coverage(sw.pos.numpy(), LMS[:3]) < 1.5, sw.pos
+
+
+@pytest.mark.slow
+def test_thirty_percent_loss_over_real_sockets_the_swarm_still_reaches_its_landmarks():
+    """The same 30 % loss both ways, this time applied by the SITL's own network edge (``sim.sitl.net``) on real loopback
+    TCP to an :class:`bridge.gateway.Edge` with the controller: the swarm takes off and covers the landmarks. Outcomes
+    only: the run stops as soon as they are reached, and the bound (600 s wall) only stops a run that never gets there."""
+    import asyncio
+
+    from bridge.gateway import Edge
+    from sim.sitl import SitlThread
+
+    lms = LMS[:3]
+
+    async def main():
+        gw = Gateway(GatewayConfig(origin=ORIGIN, sysids=(1, 2, 3)))
+        fcfg = FlyConfig(world_scale_m=10.0)
+        ctl = FlightController(gw, ScriptedPolicy(fcfg), fcfg)
+        scfg = SitlConfig(n_vehicles=3, autopilot="ardupilot", tcp_base=0, landmarks_ned_m=lms,
+                          link_faults=(LinkFault(loss_pct=30.0, direction="both", seed=3),))
+        with SitlThread(scfg) as sitl:
+            edge = Edge([f"tcp://127.0.0.1:{p}" for p in sitl.ports], gw, controllers=[StreamRequester(sysids=(1, 2, 3)), ctl])
+            await edge.start()
+            p0 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
+            stop = asyncio.Event()
+
+            async def watch():
+                while not stop.is_set():
+                    p = sitl.call(lambda s: s.swarm.pos.numpy().copy())
+                    if len(ctl.flying()) == 3 and _coverage(p, lms) < 1.5:
+                        stop.set()
+                    await asyncio.sleep(0.5)
+
+            w = asyncio.ensure_future(watch())
+            await edge.run(stop, duration_s=600.0)
+            stop.set()
+            await w
+            p1 = sitl.call(lambda s: s.swarm.pos.numpy().copy())
+            counters = sitl.call(lambda s: s.all_counters())
+        return ctl, p0, p1, counters
+
+    ctl, p0, p1, counters = asyncio.run(main())
+    assert counters["fault_dropped"] > 0, counters
+    assert [ctl.phase(s) for s in (1, 2, 3)] == ["fly"] * 3, (ctl.counters, list(ctl.events)[-6:])
+    assert _coverage(p1, lms) < 1.5, (_coverage(p0, lms), _coverage(p1, lms))
