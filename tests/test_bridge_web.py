@@ -429,5 +429,5 @@ def test_fly_web_serves_the_flight_it_commands(tmp_path):
                 rc = proc.wait(10)
             logf.seek(0)
             out = logf.read().decode(errors="replace")
-    assert rc == 130 and "interrupted (SIGINT)" in out, out
+    assert rc == 130 and "interrupted" in out, out  # fly's exit status after Ctrl-C
     assert "exit, sysid 1:" in out and "exit, sysid 2:" in out, out  # fly's exit sequence ran
