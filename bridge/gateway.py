@@ -1856,8 +1856,9 @@ class StreamRequester:
 
     ArduPilot sends GLOBAL_POSITION_INT only when asked; on a vehicle's first HEARTBEAT
     this sends MAV_CMD_SET_MESSAGE_INTERVAL for GLOBAL_POSITION_INT (``position_hz``)
-    and HOME_POSITION (``home_hz``), re-sent every ``retry_s`` until a COMMAND_ACK
-    accepts it, at most ``tries`` times (PX4 and the project's SITL accept it too).
+    and HOME_POSITION (``home_hz``), re-sent every ``retry_s`` (after an accepting COMMAND_ACK: once the stream had
+    2.5 intervals to start) until the message itself arrives, at most ``tries`` times (PX4 and the project's SITL
+    accept it too).
     """
 
     def __init__(self, position_hz: float = 20.0, home_hz: float = 0.5, retry_s: float = 1.0, tries: int = 3,
@@ -1868,9 +1869,9 @@ class StreamRequester:
         self.wanted = ((_GPI, 1e6 / position_hz), (_HOME, 1e6 / home_hz))
         self.retry_s, self.tries = retry_s, int(tries)
         self.sysids = None if sysids is None else frozenset(sysids)
-        self.pending: dict[tuple[int, int], list] = {}  # (sysid, msg id) -> [next_send_t, sends]
+        self.pending: dict[tuple[int, int], list] = {}  # (sysid, msg id) -> [next_send_t, sends, acked]
         self.seen: set[int] = set()
-        self.counters = {"requests_sent": 0, "requests_acked": 0}
+        self.counters = {"requests_sent": 0, "requests_acked": 0, "streams_started": 0}
 
     def handle(self, msg: Any, now: float) -> list:
         sysid = msg.get_srcSystem()
@@ -1880,14 +1881,21 @@ class StreamRequester:
         if mid == _HB and sysid not in self.seen and msg.get_srcComponent() == 1 and msg.type != _m.MAV_TYPE_GCS:
             self.seen.add(sysid)
             for wid, _ in self.wanted:
-                self.pending[(sysid, wid)] = [now, 0]
+                self.pending[(sysid, wid)] = [now, 0, False]
         elif mid == _m.MAVLINK_MSG_ID_COMMAND_ACK and msg.command == _m.MAV_CMD_SET_MESSAGE_INTERVAL:
+            # The ACK does not say which stream it answers, and another controller of this process (``fly`` asks for
+            # GPS_RAW_INT) shares the GCS identity: an ACK only counts, and delays the next try of the oldest request
+            # *sent* to this vehicle until the stream has had time to start; a request is done when its message arrives.
             if msg.result == _m.MAV_RESULT_ACCEPTED:
-                for key in [k for k in self.pending if k[0] == sysid]:
-                    # the ACK does not say which stream: accept the oldest pending one
-                    self.pending.pop(key)
-                    self.counters["requests_acked"] += 1
-                    break
+                for (s_, wid), st in self.pending.items():
+                    if s_ == sysid and st[1] > 0 and not st[2]:
+                        st[2] = True
+                        st[0] = max(st[0], now + max(self.retry_s, 2.5 * dict(self.wanted)[wid] / 1e6))
+                        self.counters["requests_acked"] += 1
+                        break
+        elif (sysid, mid) in self.pending:  # the stream flows: nothing more to ask
+            self.pending.pop((sysid, mid))
+            self.counters["streams_started"] += 1
         return []
 
     def tick(self, now: float) -> list:
@@ -1898,7 +1906,7 @@ class StreamRequester:
             if st[1] >= self.tries:
                 self.pending.pop((sysid, wid))
                 continue
-            st[0], st[1] = now + self.retry_s, st[1] + 1
+            st[0], st[1], st[2] = now + self.retry_s, st[1] + 1, False
             us = dict(self.wanted)[wid]
             out.append((sysid, _m.MAVLink_command_long_message(sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, st[1] - 1,
                                                                float(wid), float(us), 0, 0, 0, 0, 0)))

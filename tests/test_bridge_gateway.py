@@ -164,24 +164,30 @@ def test_config_errors_name_the_field():
         Gateway(GatewayConfig(defense="geomed_su", defense_params={"beta": -1}))
 
 
-def test_stream_requester_asks_each_vehicle_once_until_acked():
+def test_stream_requester_asks_each_vehicle_until_its_streams_flow():
     from bridge.gateway import StreamRequester
 
     cfg = SitlConfig(n_vehicles=2, autopilot="ardupilot")
     sw = Swarm(cfg)
-    req = StreamRequester(position_hz=5.0, retry_s=1.0, tries=3)
+    req = StreamRequester(position_hz=5.0, home_hz=0.5, retry_s=1.0, tries=3)
     enc = [m.MAVLink(None, srcSystem=i + 1, srcComponent=1) for i in range(2)]
+    sent: list[tuple[float, int, int]] = []  # (t, sysid, requested message id)
 
     def deliver(i, msg, t):
         data = bytes(msg.pack(enc[i]))
         for d in Decoder().feed(data, datagram=True):
             req.handle(d, t)
 
+    def tick(t):
+        out = req.tick(t)
+        sent.extend((t, s, int(o.param1)) for s, o in out)
+        return out
+
     for i in range(2):
         deliver(i, sw.vehicles[i].heartbeat(), 0.0)
-    out = req.tick(0.0)
+    out = tick(0.0)
     assert len(out) == 4 and {o[1].command for o in out} == {m.MAV_CMD_SET_MESSAGE_INTERVAL}
-    assert not req.tick(0.5)  # waits retry_s
+    assert not tick(0.5)  # waits retry_s
     # vehicle 1 answers (the SITL's own state machine), vehicle 2 stays silent
     gcs = m.MAVLink(None, srcSystem=255, srcComponent=190)
     for sysid, msg in out:
@@ -191,8 +197,16 @@ def test_stream_requester_asks_each_vehicle_once_until_acked():
                 deliver(0, reply, 0.1)
     assert sw.vehicles[0].interval(m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT) == pytest.approx(0.2)
     assert req.counters["requests_acked"] == 2
-    again = req.tick(1.1)
-    assert {s for s, _ in again} == {2} and len(again) == 2
-    req.tick(2.2)
-    req.tick(3.3)
-    assert not req.pending and req.counters["requests_sent"] == 4 + 2 + 2  # 3 tries for the silent vehicle
+    # vehicle 1's streams start: its requests are done (an ACK alone is not: the stream must flow)
+    deliver(0, m.MAVLink_global_position_int_message(300, 473977420, 85455940, 490000, 2000, 0, 0, 0, 0), 0.3)
+    deliver(0, m.MAVLink_home_position_message(473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0), 0.3)
+    assert req.counters["streams_started"] == 2 and {k[0] for k in req.pending} == {2}
+    # an ACK from vehicle 2 (e.g. of fly's own GPS_RAW_INT request) never cancels a request: counted, asked until it flows
+    deliver(1, m.MAVLink_command_ack_message(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAV_RESULT_ACCEPTED), 0.4)
+    assert req.counters["requests_acked"] == 3 and len(req.pending) == 2
+    for k in range(1, 80):
+        tick(0.1 * k)
+    assert not req.pending
+    assert [(s, w) for _, s, w in sent if s == 1] == [(1, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT), (1, m.MAVLINK_MSG_ID_HOME_POSITION)]
+    per = {w: [t for t, s, w_ in sent if s == 2 and w_ == w] for w in (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, m.MAVLINK_MSG_ID_HOME_POSITION)}
+    assert all(len(ts) == 3 for ts in per.values()), per  # 3 tries for the silent vehicle's every stream

@@ -180,11 +180,7 @@ def _realism_run(autopilot, requester_last=False):
 
 
 @pytest.mark.parametrize("autopilot,requester_last", [
-    pytest.param("ardupilot", False, marks=pytest.mark.xfail(strict=True, reason=(
-        "bridge bug: StreamRequester.handle pops its oldest pending SET_MESSAGE_INTERVAL request on ANY accepted "
-        "SET_MESSAGE_INTERVAL ACK of the vehicle, so the ACK of fly's own GPS_RAW_INT request (sent at the first "
-        "HEARTBEAT, answered before the requester's next tick) cancels the GLOBAL_POSITION_INT request before it is "
-        "ever sent; with streams_on_request (real ArduCopter's SRn_* = 0) no position ever comes and arming times out"))),
+    ("ardupilot", False),  # as the fly command orders its controllers (an ACK of fly's own request once cancelled the position stream's)
     ("ardupilot", True),
     ("px4", False),
 ])

@@ -361,7 +361,7 @@ def test_gateway_web_serves_the_live_state_of_its_links(tmp_path):
             rc = proc.wait(10)
         logf.seek(0)
         out = logf.read().decode(errors="replace")
-    assert rc == 130 and "interrupted (SIGINT)" in out, out  # the gateway's exit status after Ctrl-C
+    assert rc == 130 and "interrupted: kept" in out, out  # the gateway's exit status after Ctrl-C
 
 
 def test_fly_web_serves_the_flight_it_commands(tmp_path):
