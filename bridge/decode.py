@@ -59,6 +59,7 @@ COUNTER_NAMES = (
     "drop_unknown_sysid",
     "drop_unbound",
     "drop_identity_conflict",
+    "drop_companion_message",
     "tx_packets",
     "tx_bytes",
     "tx_signed",
@@ -72,7 +73,8 @@ order checked: malformed (bad prefix / incompat flags / undecodable), bad CRC, t
 partial frame at a datagram's end), unknown message id, own echo (our sysid), unsigned, bad
 signature, replayed (timestamp not newer than its stream's), stale stream (a new stream more
 than a minute old), unknown sysid (not on the roster), unbound (a sysid no HEARTBEAT has bound to a source yet),
-identity conflict (a bound sysid from another source)."""
+identity conflict (a bound sysid from another source), companion message (a companion link's companion component
+sent something other than HEARTBEAT / SWARM_PEER_REPORT; bridge/identity.py)."""
 
 FAST_MESSAGES = ("SWARM_PEER_REPORT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT", "HOME_POSITION",
                  "GPS_RAW_INT", "COMMAND_ACK", "STATUSTEXT", "ATTITUDE", "SYS_STATUS")
@@ -85,7 +87,8 @@ except ImportError:  # pragma: no cover - pymavlink's own fallback then is pure 
 
 _SIG_REASON = {"unsigned": "drop_unsigned", "bad_signature": "drop_bad_signature", "replayed": "drop_replayed",
                "stale_stream": "drop_stale_stream"}
-_ID_REASON = {"not_in_roster": "drop_unknown_sysid", "unbound": "drop_unbound", "identity_conflict": "drop_identity_conflict"}
+_ID_REASON = {"not_in_roster": "drop_unknown_sysid", "unbound": "drop_unbound", "identity_conflict": "drop_identity_conflict",
+              "companion_message": "drop_companion_message"}
 
 
 def dialect() -> Any:

@@ -15,6 +15,12 @@ URLs (MAVSDK-style; one link can carry one vehicle or a whole swarm):
 
 Port 0 in ``udpin``/``tcpin`` binds an ephemeral port (:attr:`Link.local_port`).
 
+``?companion`` after a live URL (``udpin://127.0.0.1:14600?companion``) declares a *companion link*: the
+vehicles' companion computers (``swarmguard companion``) send their peer reports there while the autopilots are
+on other links; the identity registry lets a companion compid on it speak for a vehicle bound elsewhere
+(:meth:`bridge.identity.IdentityRegistry.allow_companions`; docs/reliability.md). Commands are never routed to
+a vehicle through a companion link.
+
 :class:`~bridge.decode.Decoder` (re-exported here) is the robust parser every link uses;
 malformed, unsigned / forged / replayed (per the ``signing`` policy), off-roster and
 identity-conflicting packets are dropped and counted per reason in :attr:`Link.counters`
@@ -51,7 +57,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from bridge.decode import COUNTER_NAMES, GCS_COMPID, GCS_SYSID, Decoder, dialect
-from bridge.identity import IdentityRegistry
+from bridge.identity import COMPANION_COMPIDS, IdentityRegistry
 from bridge.signing import SigningPolicy
 from bridge.tlog import LINK_BITS, iter_tlog
 
@@ -109,10 +115,17 @@ def parse_url(url: str) -> Endpoint:
             return Endpoint("tlog", path=url)
         raise LinkError(f"link {url!r}: expected udpin://HOST:PORT, udpout://, tcp://, tcpin:// or a .tlog file")
     parts = urlsplit(url)
+    companion = False
+    if parts.query or url.endswith("?"):
+        if parts.query != "companion":
+            raise LinkError(f"link {url!r}: unknown option {parts.query!r} (the one option is ?companion)")
+        companion = True
     kind = parts.scheme.lower()
     if kind == "udp":
         kind = "udpin"
     if kind == "file":
+        if companion:
+            raise LinkError(f"link {url!r}: ?companion needs a live link, not a log file")
         return Endpoint("tlog", path=parts.path)
     if kind not in _KINDS:
         raise LinkError(f"link {url!r}: unknown scheme {parts.scheme!r}; use one of {', '.join(_KINDS)} or a .tlog path")
@@ -129,7 +142,7 @@ def parse_url(url: str) -> Endpoint:
         raise LinkError(f"link {url!r}: missing :PORT")
     if port == 0 and kind in ("udpout", "tcp"):
         raise LinkError(f"link {url!r}: {kind} needs a non-zero port to reach")
-    return Endpoint(kind, host, port)
+    return Endpoint(kind, host, port, companion=companion)
 
 
 def now_us() -> int:
@@ -202,9 +215,12 @@ class Link:
     # ---- receive -----------------------------------------------------------------
     def _deliver(self, dec: Decoder, data: bytes, datagram: bool, peer: Any, route: Any = None) -> None:
         t_us = self._stamp()
+        companion = self.endpoint.companion
         for msg in dec.feed(data, datagram=datagram, source=(self.name, peer), now_s=t_us / 1e6):
             sysid = msg._header.srcSystem
-            if route is None:
+            if companion and msg._header.srcComponent in COMPANION_COMPIDS:
+                pass  # a companion speaking for its vehicle: never a route for commands to that vehicle
+            elif route is None:
                 self.routes[sysid] = peer
             else:
                 self._route_writer[sysid] = route
@@ -262,6 +278,8 @@ class Link:
             raise LinkError(f"cannot open {ep.url}: {type(exc).__name__}: {exc}") from None
         if ep.kind in ("udpin", "tcpin") and ep.port == 0:  # the bound port names the link (two port-0 links differ)
             self.name = f"{ep.kind}://{ep.host}:{self.local_port}"
+        if ep.companion:
+            self.identity.allow_companions(self.name)
         return self
 
     async def _play(self, records: Any) -> None:

@@ -132,6 +132,8 @@ def register(app: typer.Typer) -> None:
         udp_remote_base: int = typer.Option(14540, "--udp-remote-base", help="PX4: vehicle i sends to this port + i*stride."),
         udp_remote_stride: int = typer.Option(1, "--udp-remote-stride", help="PX4: port step (0: all vehicles to one port, e.g. QGC's 14550)."),
         udp_local_base: int = typer.Option(14580, "--udp-local-base", help="PX4: vehicle i binds this port + i (0: ephemeral)."),
+        gcs_link_base: Optional[int] = typer.Option(None, "--gcs-link-base", help="PX4: a second link per vehicle like PX4 SITL's GCS link: vehicle i binds this port + i (PX4: 18570; 0: ephemeral) and sends to --gcs-link-port."),
+        gcs_link_port: int = typer.Option(14550, "--gcs-link-port", help="PX4: where every vehicle's GCS link sends (PX4: 14550)."),
         tcp_base: int = typer.Option(5760, "--tcp-base", help="ArduPilot: vehicle i listens on this port + 10*i (0: ephemeral)."),
         telemetry_rate: float = typer.Option(20.0, "--telemetry-rate", help="Hz of GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE."),
         tick_rate: float = typer.Option(50.0, "--tick-rate", help="Hz of the simulator loop."),
@@ -193,6 +195,7 @@ def register(app: typer.Typer) -> None:
                 cfg = SitlConfig(
                     n_vehicles=n_vehicles, autopilot=autopilot, speedup=speedup, host=host,  # type: ignore[arg-type]
                     udp_remote_base=udp_remote_base, udp_remote_stride=udp_remote_stride, udp_local_base=udp_local_base,
+                    udp_gcs_local_base=gcs_link_base, udp_gcs_remote_port=gcs_link_port,
                     tcp_base=tcp_base, telemetry_rate_hz=None if autopilot_rates else telemetry_rate, tick_rate_hz=tick_rate, peer_report_rate_hz=peer_rate,
                     peer_noise_std_m=peer_noise, sensing_range_m=sensing_range, world_scale_m=world_scale, byzantine=byz,
                     attack=attack_cfg, truth_log=truth_log, seed=seed, max_distance_m=max_distance, **kw,

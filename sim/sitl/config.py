@@ -55,6 +55,12 @@ class SitlConfig:
     """PX4: port step between vehicles' remote ports (0 = all vehicles send to one port, e.g. a GCS on 14550)."""
     udp_local_base: int = 14580
     """PX4: vehicle i binds ``host:udp_local_base + i`` (PX4 SITL's own port); 0 = ephemeral ports."""
+    udp_gcs_local_base: int | None = None
+    """PX4: a second MAVLink link per vehicle, as PX4 SITL's GCS link (vehicle i binds ``host:udp_gcs_local_base + i``,
+    PX4: 18570, and sends to ``host:udp_gcs_remote_port``); None = off, 0 = ephemeral ports. A companion computer
+    (``swarmguard companion``) reads the vehicles' telemetry there while ``fly`` holds the offboard link."""
+    udp_gcs_remote_port: int = 14550
+    """PX4: where every vehicle's GCS link sends (PX4 SITL: 14550, all instances to one port) until a peer talks to it."""
     tcp_base: int = 5760
     """ArduPilot: vehicle i listens on TCP ``host:tcp_base + tcp_stride * i``; 0 = ephemeral ports."""
     tcp_stride: int = 10
@@ -153,6 +159,11 @@ class SitlConfig:
         _int("udp_local_base", self.udp_local_base, low=0, high=_PORT_MAX)
         if self.udp_local_base and self.udp_local_base + n - 1 > _PORT_MAX:
             raise ValueError("SitlConfig.udp_local_base: the last vehicle's port exceeds 65535")
+        if self.udp_gcs_local_base is not None:
+            _int("udp_gcs_local_base", self.udp_gcs_local_base, low=0, high=_PORT_MAX)
+            if self.udp_gcs_local_base and self.udp_gcs_local_base + n - 1 > _PORT_MAX:
+                raise ValueError("SitlConfig.udp_gcs_local_base: the last vehicle's port exceeds 65535")
+        _int("udp_gcs_remote_port", self.udp_gcs_remote_port, low=1, high=_PORT_MAX)
         _int("tcp_base", self.tcp_base, low=0, high=_PORT_MAX)
         _int("tcp_stride", self.tcp_stride, low=1, high=1000)
         if self.tcp_base and self.tcp_base + self.tcp_stride * (n - 1) > _PORT_MAX:
@@ -250,6 +261,11 @@ class SitlConfig:
     def udp_local_port(self, i: int) -> int:
         """PX4 local (bound) port of vehicle index i; 0 = ephemeral."""
         return self.udp_local_base + i if self.udp_local_base else 0
+
+    def udp_gcs_local_port(self, i: int) -> int | None:
+        """PX4 GCS-link (bound) port of vehicle index i; 0 = ephemeral; None = no GCS link."""
+        b = self.udp_gcs_local_base
+        return None if b is None else (b + i if b else 0)
 
     def tcp_port(self, i: int) -> int:
         """ArduPilot TCP port of vehicle index i; 0 = ephemeral."""

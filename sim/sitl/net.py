@@ -3,7 +3,9 @@
 - PX4 flavour: vehicle i (0-based) binds UDP ``host:udp_local_base + i`` and
   sends to ``host:udp_remote_base + i * udp_remote_stride`` (PX4 SITL's
   offboard link, 14580+i -> 14540+i); once anything arrives it answers where
-  the traffic came from (as PX4 does).
+  the traffic came from (as PX4 does). With ``udp_gcs_local_base`` set, each vehicle has a
+  second link like PX4 SITL's GCS link (binds ``udp_gcs_local_base + i``, sends to
+  ``udp_gcs_remote_port``): the same stream, its own encoder, partner latch and parser.
 - ArduPilot flavour: vehicle i is a TCP server on ``host:tcp_base + 10 i``
   (any number of clients; every client gets the vehicle's stream).
 
@@ -246,6 +248,9 @@ class SitlServer:
         self.swarm = swarm if swarm is not None else Swarm(cfg, truth_log=truth_log)
         self.counters = dict.fromkeys(EDGE_COUNTER_NAMES, 0)
         self.links = [_Link(self, i) for i in range(cfg.n_vehicles)]
+        self.gcs_links: list[_Link] = [_Link(self, i) for i in range(cfg.n_vehicles)] \
+            if cfg.autopilot == "px4" and cfg.udp_gcs_local_base is not None else []
+        """PX4: the vehicles' second (GCS) links, when ``udp_gcs_local_base`` is set."""
         self.endpoints: list[str] = []
         self._t0: float | None = None
         self._started = False
@@ -280,6 +285,14 @@ class SitlServer:
                     link.remote = (cfg.host, cfg.udp_remote_port(i))
                     lp = tr.get_extra_info("sockname")[1]
                     link.endpoint = f"sysid {link.sysid}: udp {cfg.host}:{lp} -> {cfg.host}:{cfg.udp_remote_port(i)}"
+                    if self.gcs_links:
+                        g = self.gcs_links[i]
+                        tr, _ = await loop.create_datagram_endpoint(lambda lk=g: _UdpProtocol(lk), local_addr=(cfg.host, cfg.udp_gcs_local_port(i)))
+                        g.udp = tr  # type: ignore[assignment]
+                        g.remote = (cfg.host, cfg.udp_gcs_remote_port)
+                        gp = tr.get_extra_info("sockname")[1]
+                        g.endpoint = f"sysid {g.sysid}: udp {cfg.host}:{gp} -> {cfg.host}:{cfg.udp_gcs_remote_port} (GCS link)"
+                        link.endpoint += f"; GCS link udp {cfg.host}:{gp} -> {cfg.host}:{cfg.udp_gcs_remote_port}"
                 else:
                     srv = await asyncio.start_server(lambda r, w, lk=link: self._client(lk, r, w), cfg.host, cfg.tcp_port(i))
                     link.tcp_server = srv
@@ -303,6 +316,10 @@ class SitlServer:
                 out.append(link.tcp_server.sockets[0].getsockname()[1])
         return out
 
+    def gcs_ports(self) -> list[int]:
+        """PX4: bound port of every vehicle's GCS link ([] without them)."""
+        return [g.udp.get_extra_info("sockname")[1] for g in self.gcs_links if g.udp is not None]
+
     async def _client(self, link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         link.clients.add(writer)
         parser = _new_parser(self)
@@ -323,9 +340,14 @@ class SitlServer:
         t = time.perf_counter()
         out = self.swarm.tick(self.sim_now())
         links = self.links
+        gcs = self.gcs_links
         for i, msg in out:
             links[i].queue(msg)
+            if gcs:
+                gcs[i].queue(msg)
         for link in links:
+            link.flush()
+        for link in gcs:
             link.flush()
         self.counters["ticks"] += 1
         self.busy_s += time.perf_counter() - t
@@ -371,7 +393,7 @@ class SitlServer:
 
     async def close(self) -> None:
         """Close every socket and the truth log. Idempotent."""
-        for link in self.links:
+        for link in (*self.links, *self.gcs_links):
             if link.udp is not None:
                 link.udp.close()
                 link.udp = None
