@@ -39,6 +39,7 @@ def _root(
 from agents.cli import register as _register_agents; _register_agents(app)  # noqa: E402,E702
 from sim.sitl.cli import register as _register_sitl; _register_sitl(app)  # noqa: E402,E702
 from bridge.commands import register as _register_bridge; _register_bridge(app)  # noqa: E402,E702
+from bridge.companion_cli import register as _register_companion; _register_companion(app)  # noqa: E402,E702
 
 
 def main() -> None:

@@ -92,6 +92,8 @@ class Endpoint:
     """Port (0 = ephemeral for the listening kinds)."""
     path: str = ""
     """File path for ``tlog``."""
+    companion: bool = False
+    """``?companion``: a companion link (see the module docstring)."""
 
     @property
     def url(self) -> str:
