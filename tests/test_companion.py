@@ -18,7 +18,6 @@ import pytest
 
 from bridge.companion import Companion, CompanionConfig, CompanionEdge
 from bridge.decode import Decoder, dialect
-from bridge.demo import read_truth
 from bridge.fly import FlightController, FlyConfig, ScriptedPolicy
 from bridge.gateway import Edge, Gateway, GatewayConfig, StreamRequester
 from bridge.identity import COMPANION_MSGIDS, IdentityRegistry
@@ -173,7 +172,7 @@ def _fly(flavour: str, tmp_path) -> dict:
         comp = Companion(CompanionConfig(landmarks_ned_m=LANDMARKS, origin=ORIGIN, byzantine=(LIAR,), attack=ATTACK, seed=2,
                                          sysids=tuple(range(1, N + 1)), max_age_s=2.0))
         kw = dict(n_vehicles=N, autopilot=flavour, speedup=SPEEDUP, peer_report_rate_hz=0.0, landmarks_ned_m=LANDMARKS,
-                  truth_log=str(tmp_path / "truth.jsonl"), seed=3, tcp_base=0)
+                  seed=3, tcp_base=0)
         done = asyncio.Event()
         box = {}
 
@@ -204,11 +203,12 @@ def _fly(flavour: str, tmp_path) -> dict:
             await asyncio.wait_for(edge.run(done, duration_s=WALL_LIMIT_S), WALL_LIMIT_S + 20)
             stop_c.set()
             await asyncio.wait_for(crun, 10)
-            sitl_counters = sitl.server.all_counters()
-        return edge, ctl, comp, cedge, sitl_counters
+            sitl_counters = {**sitl.server.all_counters(), "report_cycles": sitl.server.swarm.report_cycles}
+            # truth: the SITL's own state (its truth log records state only on its peer-report ticks, off here)
+            pos = np.asarray([sitl.server.swarm.spawn.tolist(), sitl.call(lambda srv: srv.swarm.pos.tolist())])
+        return edge, ctl, comp, cedge, sitl_counters, pos
 
-    edge, ctl, comp, cedge, sc = asyncio.run(main())
-    header, t_s, pos = read_truth(tmp_path / "truth.jsonl")
+    edge, ctl, comp, cedge, sc, pos = asyncio.run(main())
     return {"edge": edge, "ctl": ctl, "comp": comp, "cedge": cedge, "sitl": sc, "pos": pos}
 
 
@@ -219,6 +219,7 @@ def test_companion_and_fly_on_the_sitl_without_its_peer_reports(flavour, tmp_pat
     cycles = edge.cycles
     assert len(cycles) >= MIN_CYCLES and cycles[-1].time_boot_ms >= 1000 * SIM_HORIZON_S, (len(cycles), edge.counters())
     # the SITL sent no peer reports: every report fused came from the companion (compid 191) on the companion link
+    assert r["sitl"]["tx_packets"] > 1000 and r["sitl"]["report_cycles"] == 0
     idc = edge.identity.counters
     assert idc["companions_bound"] == N and idc["companion_admitted"] > 100 and idc["conflicts"] == 0, idc
     assert comp.counters["reports_sent"] > 100 and comp.counters["positions"] > 100
