@@ -177,3 +177,158 @@ def test_real_px4_forwards_known_messages_but_not_message_54000(tmp_path):
     nvf, hb, spr = _report(f"PX4 (offboard link -> GCS link, {sent} packets sent)", seen, sysid)
     assert nvf > 0  # PX4's mavlink forwarding (-f) passes a companion's known messages to the GCS link
     assert spr == 0  # ... but not message 54000, which its parser does not know
+
+
+# ---- companion + fly on real autopilots ------------------------------------------------------------------------------
+import asyncio  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import os  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from tests.real_sitl import home_shifted  # noqa: E402
+
+REAL_N = 3
+REAL_ATTACK = {"model": "bias", "mu": 3.0, "sigma": 0.5}  # scenario units x 10 m: a ~30 m lie
+REAL_LANDMARKS = ((12.0, -2.0, -2.5), (12.0, 10.0, -2.5), (-8.0, 4.0, -2.5))
+"""NED metres from the origin (the first vehicle's home); the vehicles start 4 m apart eastwards."""
+FLY_CYCLES = 200
+"""Fused cycles (~20 s at 10 Hz) after every vehicle reached the fly phase: then the flight ends."""
+
+
+def _wait_tcp(port: int, deadline: float) -> None:
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.3)
+
+
+def _real_loop(flavour: str, autopilot_urls: list[str], companion_urls: list[str], sysids: tuple[int, ...], origin, wall_limit_s: float) -> dict:
+    """fly (scripted policy) + gateway on ``autopilot_urls`` and a companion link; the companion on ``companion_urls``."""
+    from bridge.companion import Companion, CompanionConfig, CompanionEdge
+    from bridge.fly import FlightController, FlyConfig, ScriptedPolicy
+    from bridge.gateway import Edge, Gateway, GatewayConfig, StreamRequester
+
+    liar = sysids[1]
+    t_launch = time.monotonic()
+    out: dict = {"flavour": flavour, "sysids": list(sysids), "liar": liar}
+
+    async def main():
+        gw = Gateway(GatewayConfig(defense="geomed_su", origin=origin, sysids=sysids, landmark_ids=tuple(range(len(REAL_LANDMARKS)))))
+        fcfg = FlyConfig(telemetry_timeout_s=2.0, fusion_timeout_s=2.0)
+        ctl = FlightController(gw, ScriptedPolicy(fcfg), fcfg)
+        comp = Companion(CompanionConfig(landmarks_ned_m=REAL_LANDMARKS, origin=origin, byzantine=(liar,), attack=REAL_ATTACK, seed=1,
+                                         sysids=sysids, max_age_s=1.0))
+        done = asyncio.Event()
+        st = {"fly_t": None, "fly_k": None, "start": {}, "armed_t": {}}
+        box = {}
+
+        def on_cycle(cy):
+            edge = box["edge"]
+            now = time.monotonic()
+            for s in sysids:
+                ph = ctl.phase(s)
+                if ph in ("takeoff", "climb", "prestream", "offboard", "fly") and s not in st["armed_t"]:
+                    st["armed_t"][s] = now - t_launch
+                if ph == "fly" and s not in st["start"] and comp.tracks.get(s) is not None and comp.tracks[s].pos_ned_m is not None:
+                    st["start"][s] = comp.tracks[s].pos_ned_m
+            if st["fly_k"] is None and all(ctl.phase(s) == "fly" for s in sysids):
+                st["fly_k"], st["fly_t"] = len(edge.cycles), now - t_launch
+            if st["fly_k"] is not None and len(edge.cycles) - st["fly_k"] >= FLY_CYCLES:
+                done.set()
+
+        edge = box["edge"] = Edge(autopilot_urls + ["udpin://127.0.0.1:0?companion"], gw, controllers=[StreamRequester(sysids=sysids), ctl],
+                                  on_cycle=on_cycle)
+        edge.keep_cycles = True
+        await edge.start()
+        cedge = CompanionEdge(companion_urls, comp, to=[f"udpout://127.0.0.1:{edge.links[-1].local_port}"])
+        await cedge.start()
+        stop_c = asyncio.Event()
+        crun = asyncio.ensure_future(cedge.run(stop_c))
+        await asyncio.wait_for(edge.run(done, duration_s=wall_limit_s), wall_limit_s + 30)
+        stop_c.set()
+        await asyncio.wait_for(crun, 10)
+        return edge, ctl, comp, cedge, st
+
+    edge, ctl, comp, cedge, st = asyncio.run(main())
+    cycles = edge.cycles
+    k0 = st["fly_k"] if st["fly_k"] is not None else len(cycles)
+    flying = cycles[k0:]
+    named = {s: (sum(bool(c.suspects[c.sysids.index(s)]) for c in flying if s in c.sysids) / len(flying) if flying else None) for s in sysids}
+    lm = np.asarray(REAL_LANDMARKS)
+    approach = {}
+    for s in sysids:
+        a = ctl.policy.assigned.get(s) if hasattr(ctl.policy, "assigned") else None
+        p0, p1 = st["start"].get(s), comp.tracks[s].pos_ned_m if s in comp.tracks else None
+        if a is None or p0 is None or p1 is None:
+            continue
+        approach[s] = {"landmark": int(a), "start_m": round(float(np.linalg.norm(lm[a, :2] - np.asarray(p0[:2]))), 2),
+                       "end_m": round(float(np.linalg.norm(lm[a, :2] - np.asarray(p1[:2]))), 2)}
+    out.update({
+        "wall_s": round(time.monotonic() - t_launch, 1), "armed_after_launch_s": {s: round(v, 1) for s, v in st["armed_t"].items()},
+        "all_flying_after_launch_s": None if st["fly_t"] is None else round(st["fly_t"], 1), "cycles": len(cycles),
+        "cycles_flying": len(flying), "suspect_fraction_flying": named, "distance_to_landmark": approach,
+        "companion": {k: v for k, v in cedge.counters().items() if v},
+        "identity": {k: v for k, v in edge.identity.counters.items() if v},
+        "phases": {s: ctl.phase(s) for s in sysids}, "controller": {k: v for k, v in ctl.counters.items() if v},
+    })
+    print("COMPANION-REAL " + json.dumps(out, default=str))
+    fig = os.environ.get("SWARMGUARD_FIGURES")
+    if fig:
+        with open(fig, "a", encoding="utf-8") as f:
+            f.write(json.dumps(out, default=str) + "\n")
+    return out
+
+
+def _check_real(r: dict) -> None:
+    assert r["all_flying_after_launch_s"] is not None and r["cycles_flying"] >= FLY_CYCLES, r
+    assert r["identity"].get("companions_bound", 0) == REAL_N and r["identity"].get("conflicts", 0) == 0, r
+    named = r["suspect_fraction_flying"]
+    assert named[r["liar"]] > 0.8 and max(v for s, v in named.items() if s != r["liar"]) < 0.2, r
+    for s, d in r["distance_to_landmark"].items():
+        if s != r["liar"]:
+            assert d["end_m"] < 0.5 * d["start_m"] or d["end_m"] < 1.0, (s, d, r)
+    assert len([s for s in r["distance_to_landmark"] if s != r["liar"]]) == REAL_N - 1, r
+
+
+@pytest.mark.slow
+@needs_ardupilot
+def test_real_ardupilot_companion_and_fly(tmp_path):
+    """3 real ArduCopters: fly on SERIAL0 (5760+10i), the companion on SERIAL1 (5762+10i), reports to the gateway."""
+    ins = instances(ap_ports, REAL_N, AP_KINDS, first=30)
+    homes = [home_shifted(AP_HOME, 0.0, 4.0 * k) for k in range(REAL_N)]
+    procs = [start_ardupilot(i, k + 1, tmp_path / f"ap{k}", homes[k], log=tmp_path / f"ap{k}.log") for k, i in enumerate(ins)]
+    try:
+        deadline = time.monotonic() + 30.0
+        for i in ins:
+            _wait_tcp(5760 + 10 * i, deadline)
+            _wait_tcp(5762 + 10 * i, deadline)
+        r = _real_loop("ardupilot", [f"tcp://127.0.0.1:{5760 + 10 * i}" for i in ins], [f"tcp://127.0.0.1:{5762 + 10 * i}" for i in ins],
+                       tuple(range(1, REAL_N + 1)), homes[0], wall_limit_s=240.0)
+    finally:
+        stop(procs)
+    _check_real(r)
+
+
+@pytest.mark.slow
+@needs_px4
+def test_real_px4_companion_and_fly(tmp_path):
+    """3 real PX4 (SIH): fly on the offboard links (udpin 14540+i), the companion on the GCS link (udpin 14550)."""
+    if not free(14550, UDP):
+        pytest.skip("UDP 14550 (PX4's GCS link target) is in use")
+    ins = instances(px4_ports, REAL_N, PX4_KINDS, first=1, last=9)
+    homes = [home_shifted(PX4_HOME, 0.0, 4.0 * k) for k in range(REAL_N)]
+    procs = []
+    try:
+        procs = [start_px4(i, tmp_path / f"px4-{k}", homes[k], log=tmp_path / f"px4-{k}.log") for k, i in enumerate(ins)]
+        r = _real_loop("px4", [f"udpin://127.0.0.1:{14540 + i}" for i in ins], ["udpin://127.0.0.1:14550"],
+                       tuple(i + 1 for i in ins), homes[0], wall_limit_s=180.0)
+    finally:
+        stop(procs)
+    _check_real(r)
