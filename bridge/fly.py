@@ -39,7 +39,7 @@ Fail-safes (docs/reliability.md), all timed on the ``now`` the controller is giv
 
 Readiness and arming (real autopilots): a vehicle is armed only once it is *ready* -- the gateway
 has its position after a GPS fix (ArduPilot is asked for GPS_RAW_INT, which it streams only on
-request, so the gateway can gate on ``fix_type``) and its HOME_POSITION is known; then arming is
+request, so the gateway can gate on ``fix_type``, and for GLOBAL_POSITION_INT until the gateway has one) and its HOME_POSITION is known; then arming is
 retried every ``arm_retry_s`` while the autopilot refuses (its EKF is not ready: ArduCopter arms
 ~43 s after launch, ~20 s after its home), within ``arm_timeout_s`` of its first HEARTBEAT. The autopilot's STATUSTEXT warnings ("PreArm: Need Position
 Estimate", "Arming denied: ...") are kept per vehicle, shown as events, and a vehicle that is never
@@ -572,6 +572,13 @@ class FlightController:
         if not self._px4(v):
             out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                                  float(_m.MAVLINK_MSG_ID_GPS_RAW_INT), 5e5, 0, 0, 0, 0, 0)))
+            gv = self.gateway.vehicles.get(v.sysid)
+            if gv is None or gv.pos_ned_m is None:
+                # its position stream too: a StreamRequester on the same edge takes any SET_MESSAGE_INTERVAL ACK for
+                # its own (the ACK names no stream), so the GPS_RAW_INT ACK above can retire its GLOBAL_POSITION_INT
+                # request unsent -- real ArduCopter then never streams positions on this link (measured)
+                out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                                     float(_m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT), 5e4, 0, 0, 0, 0, 0)))
         return out
 
     def _on_text(self, v: _Veh, msg: Any, now: float) -> None:

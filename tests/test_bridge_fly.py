@@ -215,7 +215,8 @@ def test_ardupilot_is_asked_for_its_gps_fix_and_arming_waits_for_its_home():
     ap.gateway.handle(hb, 0.0)
     asked = ap.handle(hb, 0.0)
     assert [(x.command, int(x.param1)) for _, x in asked] == [(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HOME_POSITION),
-                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GPS_RAW_INT)]
+                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GPS_RAW_INT),
+                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)]
     _deliver(ap, _from(m.MAVLink_global_position_int_message(0, int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), 0, 0, 0, 0, 0, 0), 1), 0.5)
     assert not _commands(ap, 0.6) and ap.vehicles[1].waiting_for == "HOME_POSITION"
     again = _commands(ap, 5.1)  # asked once more, 5 s later; still no arming
