@@ -22,8 +22,10 @@ swarm of autopilots:
 A vehicle whose own position is older than ``max_age_s`` (or never came, or came without a GPS fix) sends no
 reports and is in nobody's reports: the companion never reports from data nobody vouches for
 (``reports_withheld_stale`` counts the vehicle-ticks). Each report carries the ``time_boot_ms`` of the reporter's
-own GLOBAL_POSITION_INT it was computed from (the autopilot's clock, so the gateway's extrapolation is exact); a
-vehicle with no new position since its last report waits (``reports_withheld_no_new_position``).
+own GLOBAL_POSITION_INT it was computed from (the autopilot's clock, so the gateway's extrapolation is exact);
+vehicles on one clock (the SITL's: their positions carry identical stamps) are sensed at the latest instant they
+all have, so a report tick is one stamp and one snapshot; a vehicle with no new position since its last report
+waits (``reports_withheld_no_new_position``).
 
 :class:`Companion` is a plain class (``handle(msg, now)``, ``tick(now) -> [(dest, sysid, msg)]``) driven by
 :class:`CompanionEdge` on live links, or by a test's clock.
@@ -164,6 +166,14 @@ class _Track:
     reported_tb_ms: int = -1
     home_t: float = -math.inf
     asked_t: float = -math.inf
+    hist: dict[int, tuple[tuple[float, float, float], float]] = field(default_factory=dict)
+    """time_boot_ms -> (position NED m, arrival s) of its last ``_HIST`` positions (clock groups, snapshots)."""
+
+
+_HIST = 32
+"""Positions kept per vehicle for the clock-group snapshot."""
+_SAME_CLOCK = 3
+"""Vehicles whose recent positions share this many identical time_boot_ms values share one clock (the SITL)."""
 
 
 class Companion:
@@ -264,7 +274,11 @@ class Companion:
             c["positions_absurd"] += 1
             return
         c["positions"] += 1
-        t.pos_ned_m, t.pos_t, t.pos_tb_ms = ned, now, int(msg.time_boot_ms)
+        tb = int(msg.time_boot_ms)
+        t.pos_ned_m, t.pos_t, t.pos_tb_ms = ned, now, tb
+        t.hist[tb] = (ned, now)
+        if len(t.hist) > _HIST:
+            del t.hist[next(iter(t.hist))]
 
     # ---- sensing -----------------------------------------------------------------
     def _swarm(self, sysids: tuple[int, ...]) -> Any:
@@ -285,12 +299,49 @@ class Companion:
             self._swarms[sysids] = sw
         return sw
 
+    def _snapshot(self, fresh: list[_Track], now: float) -> list[tuple[tuple[float, float, float], int]]:
+        """Per fresh vehicle: the position to sense from and its time_boot_ms.
+
+        Vehicles on one clock (their positions share time_boot_ms values: the SITL's vehicles) are taken at the latest
+        instant they all have, so one report tick carries one stamp and one consistent snapshot; any other vehicle
+        (a real autopilot, its own clock) at its latest position."""
+        out: list[tuple[tuple[float, float, float], int]] = [(t.pos_ned_m, t.pos_tb_ms) for t in fresh]  # type: ignore[misc]
+        n = len(fresh)
+        parent = list(range(n))
+
+        def root(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        keys = [set(t.hist) for t in fresh]
+        for a in range(n):
+            for b in range(a + 1, n):
+                if root(a) != root(b) and len(keys[a] & keys[b]) >= _SAME_CLOCK:
+                    parent[root(b)] = root(a)
+        groups: dict[int, list[int]] = {}
+        for a in range(n):
+            groups.setdefault(root(a), []).append(a)
+        for members in groups.values():
+            if len(members) < 2:
+                continue
+            common = set.intersection(*(keys[a] for a in members))
+            if not common:
+                continue
+            tb = max(common)
+            if any(now - fresh[a].hist[tb][1] > self.cfg.max_age_s for a in members):
+                continue
+            for a in members:
+                out[a] = (fresh[a].hist[tb][0], tb)
+        return out
+
     def sense(self, now: float) -> list[tuple[int, Any]]:
         """One report tick: ``[(sysid, SWARM_PEER_REPORT)]`` of the vehicles with a fresh own position.
 
         The SITL's :meth:`~sim.sitl.vehicle.Swarm.peer_reports` at the vehicles' real positions; its vehicle
         indices become the sysids (reporters and vehicle entity ids), each report's ``time_boot_ms`` the reporter's
-        own position's."""
+        own position's (:meth:`_snapshot`)."""
         import torch
 
         cfg, c = self.cfg, self.counters
@@ -305,28 +356,26 @@ class Companion:
         self.last_reporters = ()
         if not fresh:
             return []
+        snap = self._snapshot(fresh, now)
         sysids = tuple(t.sysid for t in fresh)
         sw = self._swarm(sysids)
-        sw.pos = torch.tensor([t.pos_ned_m for t in fresh], dtype=sw.dtype, device=sw.device)
+        sw.pos = torch.tensor([p for p, _ in snap], dtype=sw.dtype, device=sw.device)
         sw.sim_time = now - (self._t0 if self._t0 is not None else now)
         sw.report_cycles = self._cycles
         out = sw.peer_reports(sw.sim_time)
         self._cycles = sw.report_cycles
-        new = {k for k, t in enumerate(fresh) if t.pos_tb_ms != t.reported_tb_ms}
-        for k, t in enumerate(fresh):
-            if k not in new:
-                c["reports_withheld_no_new_position"] += 1
+        new = {k for k, t in enumerate(fresh) if snap[k][1] != t.reported_tb_ms}
+        c["reports_withheld_no_new_position"] += len(fresh) - len(new)
         res: list[tuple[int, Any]] = []
         for k, msg in out:
             if k not in new:
                 continue
-            t = fresh[k]
-            msg.time_boot_ms = t.pos_tb_ms & 0xFFFFFFFF
+            msg.time_boot_ms = snap[k][1] & 0xFFFFFFFF
             if msg.entity_kind == m.SWARM_ENTITY_VEHICLE:
                 msg.ids = [sysids[e - 1] if j < msg.count else 0 for j, e in enumerate(msg.ids)]
-            res.append((t.sysid, msg))
+            res.append((fresh[k].sysid, msg))
         for k in new:
-            fresh[k].reported_tb_ms = fresh[k].pos_tb_ms
+            fresh[k].reported_tb_ms = snap[k][1]
         self.last_reporters = tuple(sorted(fresh[k].sysid for k in new))
         return res
 

@@ -146,6 +146,27 @@ def test_reports_are_the_sitl_sensing_at_the_real_positions_with_sysids_and_stal
     assert all(g.count == 2 for _, g in got if g.entity_kind == m.SWARM_ENTITY_VEHICLE)
 
 
+def test_vehicles_on_one_clock_are_sensed_at_one_instant_with_one_stamp():
+    comp = Companion(CompanionConfig(origin=ORIGIN, landmarks_ned_m=LANDMARKS))
+    for s in (1, 2, 3):
+        comp.handle(_hb(s), 0.0)
+    for k, tb in enumerate((100, 150, 200)):  # the SITL: every vehicle's position of one tick carries one stamp
+        for s in (1, 2, 3):
+            comp.handle(_gpi(s, (float(k), float(s), -2.5), tb), 0.1 * k)
+    comp.handle(_gpi(1, (9.0, 1.0, -2.5), 250), 0.25)  # sysid 1's next position is already in, the others' not yet
+    comp.handle(_gpi(7, (5.0, 5.0, -2.5), 4321), 0.25)  # (not heard: ignored)
+    got = comp.sense(0.26)
+    assert {g.time_boot_ms for _, g in got} == {200}  # one tick, one stamp: the latest instant all three have
+    veh = {s: g for s, g in got if g.entity_kind == m.SWARM_ENTITY_VEHICLE}
+    assert np.allclose(veh[2].north_m[:3], [0.0, 0.0, 0.0], atol=0.05)  # all at k = 2: nobody is 7 m ahead
+    comp.handle(_hb(4, mav_type=m.MAV_TYPE_QUADROTOR), 0.3)
+    comp.handle(_gpi(4, (0.0, 4.0, -2.5), 77_777), 0.3)  # another autopilot, its own clock
+    for s in (2, 3):
+        comp.handle(_gpi(s, (3.0, float(s), -2.5), 250), 0.3)
+    got = comp.sense(0.31)
+    assert {s: g.time_boot_ms for s, g in got} == {1: 250, 2: 250, 3: 250, 4: 77_777}
+
+
 def test_config_errors_name_the_field():
     for kw, word in (({"report_rate_hz": 0}, "report_rate_hz"), ({"max_age_s": math.nan}, "max_age_s"), ({"byzantine": (0,)}, "byzantine"),
                      ({"sysids": (1, 2), "byzantine": (3,)}, "byzantine"), ({"origin": (99.0, 0.0, 0.0)}, "origin"),
