@@ -23,8 +23,9 @@ A vehicle whose own position is older than ``max_age_s`` (or never came, or came
 reports and is in nobody's reports: the companion never reports from data nobody vouches for
 (``reports_withheld_stale`` counts the vehicle-ticks). Each report carries the ``time_boot_ms`` of the reporter's
 own GLOBAL_POSITION_INT it was computed from (the autopilot's clock, so the gateway's extrapolation is exact);
-vehicles on one clock (the SITL's: their positions carry identical stamps) are sensed at the latest instant they
-all have, so a report tick is one stamp and one snapshot; a vehicle with no new position since its last report
+vehicles on one clock (the SITL's: their positions carry identical stamps) are all stamped with the group's latest
+stamp, positions moved there with their velocities, so a report tick is one stamp (as the SITL's own reports); a
+vehicle with no new position since its last report
 waits (``reports_withheld_no_new_position``).
 
 :class:`Companion` is a plain class (``handle(msg, now)``, ``tick(now) -> [(dest, sysid, msg)]``) driven by
@@ -163,6 +164,7 @@ class _Track:
     pos_ned_m: tuple[float, float, float] | None = None
     pos_t: float = -math.inf
     pos_tb_ms: int = -1
+    vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     reported_tb_ms: int = -1
     home_t: float = -math.inf
     asked_t: float = -math.inf
@@ -276,6 +278,7 @@ class Companion:
         c["positions"] += 1
         tb = int(msg.time_boot_ms)
         t.pos_ned_m, t.pos_t, t.pos_tb_ms = ned, now, tb
+        t.vel_ned_m_s = (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01)
         t.hist[tb] = (ned, now)
         if len(t.hist) > _HIST:
             del t.hist[next(iter(t.hist))]
@@ -300,11 +303,13 @@ class Companion:
         return sw
 
     def _snapshot(self, fresh: list[_Track], now: float) -> list[tuple[tuple[float, float, float], int]]:
-        """Per fresh vehicle: the position to sense from and its time_boot_ms.
+        """Per fresh vehicle: the position to sense from and the time_boot_ms to stamp its report with.
 
-        Vehicles on one clock (their positions share time_boot_ms values: the SITL's vehicles) are taken at the latest
-        instant they all have, so one report tick carries one stamp and one consistent snapshot; any other vehicle
-        (a real autopilot, its own clock) at its latest position."""
+        Vehicles on one clock (their recent positions share ``_SAME_CLOCK`` time_boot_ms values: the SITL's vehicles,
+        whose streams need not be in phase) are all taken at the group's latest stamp, each position moved there
+        with its own velocity (at most ``max_age_s``): one report tick carries one stamp, as the SITL's own reports
+        do, and the gateway places it in one cycle. Any other vehicle (a real autopilot, its own clock): its latest
+        position and stamp."""
         out: list[tuple[tuple[float, float, float], int]] = [(t.pos_ned_m, t.pos_tb_ms) for t in fresh]  # type: ignore[misc]
         n = len(fresh)
         parent = list(range(n))
@@ -326,14 +331,14 @@ class Companion:
         for members in groups.values():
             if len(members) < 2:
                 continue
-            common = set.intersection(*(keys[a] for a in members))
-            if not common:
-                continue
-            tb = max(common)
-            if any(now - fresh[a].hist[tb][1] > self.cfg.max_age_s for a in members):
+            tb = max(fresh[a].pos_tb_ms for a in members)
+            if any((tb - fresh[a].pos_tb_ms) * 1e-3 > self.cfg.max_age_s for a in members):
                 continue
             for a in members:
-                out[a] = (fresh[a].hist[tb][0], tb)
+                t = fresh[a]
+                dt = (tb - t.pos_tb_ms) * 1e-3
+                p, v = t.pos_ned_m, t.vel_ned_m_s
+                out[a] = ((p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), tb)  # type: ignore[index]
         return out
 
     def sense(self, now: float) -> list[tuple[int, Any]]:

@@ -146,25 +146,32 @@ def test_reports_are_the_sitl_sensing_at_the_real_positions_with_sysids_and_stal
     assert all(g.count == 2 for _, g in got if g.entity_kind == m.SWARM_ENTITY_VEHICLE)
 
 
-def test_vehicles_on_one_clock_are_sensed_at_one_instant_with_one_stamp():
+def _gpi_v(sysid, ned, tb, vel):
+    msg = _gpi(sysid, ned, tb)
+    msg.vx, msg.vy, msg.vz = (int(round(v * 100)) for v in vel)
+    return msg
+
+
+def test_vehicles_on_one_clock_get_one_stamp_per_tick_their_positions_moved_there():
     comp = Companion(CompanionConfig(origin=ORIGIN, landmarks_ned_m=LANDMARKS))
     for s in (1, 2, 3):
         comp.handle(_hb(s), 0.0)
     for k, tb in enumerate((100, 150, 200)):  # the SITL: every vehicle's position of one tick carries one stamp
         for s in (1, 2, 3):
-            comp.handle(_gpi(s, (float(k), float(s), -2.5), tb), 0.1 * k)
-    comp.handle(_gpi(1, (9.0, 1.0, -2.5), 250), 0.25)  # sysid 1's next position is already in, the others' not yet
-    comp.handle(_gpi(7, (5.0, 5.0, -2.5), 4321), 0.25)  # (not heard: ignored)
+            comp.handle(_gpi_v(s, (float(k), float(s), -2.5), tb, (0.0, 0.0, 0.0)), 0.1 * k)
+    comp.handle(_gpi_v(1, (9.0, 1.0, -2.5), 260, (0.0, 0.0, 0.0)), 0.25)  # sysid 1's next position is in, the others' not yet
+    comp.handle(_gpi_v(2, (2.0, 2.0, -2.5), 220, (10.0, 0.0, 0.0)), 0.25)  # sysid 2 out of phase, moving north at 10 m/s
     got = comp.sense(0.26)
-    assert {g.time_boot_ms for _, g in got} == {200}  # one tick, one stamp: the latest instant all three have
+    assert {g.time_boot_ms for _, g in got} == {260}  # one tick, one stamp: the group's latest
     veh = {s: g for s, g in got if g.entity_kind == m.SWARM_ENTITY_VEHICLE}
-    assert np.allclose(veh[2].north_m[:3], [0.0, 0.0, 0.0], atol=0.05)  # all at k = 2: nobody is 7 m ahead
-    comp.handle(_hb(4, mav_type=m.MAV_TYPE_QUADROTOR), 0.3)
-    comp.handle(_gpi(4, (0.0, 4.0, -2.5), 77_777), 0.3)  # another autopilot, its own clock
-    for s in (2, 3):
-        comp.handle(_gpi(s, (3.0, float(s), -2.5), 250), 0.3)
+    # sysid 2 moved to 260 ms: 2 + 10 * 0.04 = 2.4 m north; sysid 1 is 9 - 2.4 = 6.6 m north of it
+    assert veh[2].north_m[0] == pytest.approx(6.6, abs=0.05) and veh[2].north_m[2] == pytest.approx(-0.4, abs=0.05)
+    comp.handle(_hb(4), 0.3)
+    comp.handle(_gpi_v(4, (0.0, 4.0, -2.5), 77_777, (0.0, 0.0, 0.0)), 0.3)  # another autopilot, its own clock
+    for s in (1, 2, 3):
+        comp.handle(_gpi_v(s, (3.0, float(s), -2.5), 300, (0.0, 0.0, 0.0)), 0.3)
     got = comp.sense(0.31)
-    assert {s: g.time_boot_ms for s, g in got} == {1: 250, 2: 250, 3: 250, 4: 77_777}
+    assert {s: g.time_boot_ms for s, g in got} == {1: 300, 2: 300, 3: 300, 4: 77_777}
 
 
 def test_config_errors_name_the_field():
@@ -182,6 +189,32 @@ def test_cli_bad_flags_and_urls_exit_2():
         r = subprocess.run([sys.executable, "-m", "bridge.cli", "companion", *args], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         assert "error:" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+
+
+def test_cli_ctrl_c_prints_one_interrupted_line_and_exits_130():
+    import os
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "companion", "udpin://127.0.0.1:0", "--duration", "300"], stderr=subprocess.PIPE,
+                         stdout=subprocess.DEVNULL, text=True, env=dict(os.environ, COLUMNS="200"))
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            lines.append(line)
+            if "Ctrl-C to stop" in line or not line:
+                break
+        assert "Ctrl-C to stop" in lines[-1], lines
+        p.send_signal(signal.SIGINT)
+        rest = p.stderr.read()
+        rc = p.wait(60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert rc == 130, rest
+    assert rest.count("interrupted") == 1 and "Traceback" not in rest, rest
 
 
 # ---- the whole loop on the project's SITL ---------------------------------------------------------------------------
