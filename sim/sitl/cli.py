@@ -137,7 +137,7 @@ def register(app: typer.Typer) -> None:
         tcp_base: int = typer.Option(5760, "--tcp-base", help="ArduPilot: vehicle i listens on this port + 10*i (0: ephemeral)."),
         telemetry_rate: float = typer.Option(20.0, "--telemetry-rate", help="Hz of GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE."),
         tick_rate: float = typer.Option(50.0, "--tick-rate", help="Hz of the simulator loop."),
-        peer_rate: float = typer.Option(10.0, "--peer-rate", help="Hz of SWARM_PEER_REPORT cycles (0: off)."),
+        peer_rate: float = typer.Option(10.0, "--peer-rate", help="Hz of SWARM_PEER_REPORT cycles (0: off, as a real autopilot; `swarmguard companion` then sends them)."),
         peer_noise: float = typer.Option(0.0, "--peer-noise", help="Std-dev (m) of the noise on sensed relative positions."),
         sensing_range: float = typer.Option(math.inf, "--sensing-range", help="Metres; farther entities are not reported."),
         world_scale: float = typer.Option(10.0, "--world-scale", help="Metres per scenario unit (.toml scenarios, attack parameters)."),
