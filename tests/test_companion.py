@@ -183,12 +183,17 @@ def test_config_errors_name_the_field():
 
 
 def test_cli_bad_flags_and_urls_exit_2():
+    from typer.testing import CliRunner
+
+    from bridge.cli import app
+
     for args in (["bogus://x"], ["tcp://127.0.0.1:5760", "--report-rate", "0"], ["tcp://127.0.0.1:5760", "--byzantine", "2", "--attack", "nope"],
                  ["tcp://127.0.0.1:5760", "--to", "x.tlog"], ["tcp://127.0.0.1:5760", "--mission", "/nonexistent.plan"],
-                 ["udpin://127.0.0.1:0?what"]):
-        r = subprocess.run([sys.executable, "-m", "bridge.cli", "companion", *args], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 2, (args, r.stdout, r.stderr)
-        assert "error:" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+                 ["udpin://127.0.0.1:0?what"], ["tcp://127.0.0.1:5760", "--byzantine", "2-x"], ["tcp://127.0.0.1:5760", "--origin", "1,2"]):
+        r = CliRunner().invoke(app, ["companion", *args])
+        out = r.output + (r.stderr if r.stderr_bytes is not None else "")
+        assert r.exit_code == 2, (args, out, r.exception)
+        assert "error:" in out and "Traceback" not in out, (args, out)
 
 
 def test_cli_ctrl_c_prints_one_interrupted_line_and_exits_130():
