@@ -174,6 +174,47 @@ def test_vehicles_on_one_clock_get_one_stamp_per_tick_their_positions_moved_ther
     assert {s: g.time_boot_ms for s, g in got} == {1: 300, 2: 300, 3: 300, 4: 77_777}
 
 
+def test_with_a_key_every_packet_is_signed(tmp_path):
+    import socket
+
+    from bridge.signing import SigningPolicy, passphrase_to_key
+
+    keyfile = tmp_path / "swarm.key"
+    keyfile.write_text("companion-test\n")
+    keyfile.chmod(0o600)
+    policy = SigningPolicy.from_key_file(keyfile)
+    comp = Companion(CompanionConfig(origin=ORIGIN, landmarks_ned_m=LANDMARKS, byzantine=(2,), attack=ATTACK))
+    for s in (1, 2):
+        comp.handle(_hb(s), 0.0)
+        comp.handle(_gpi(s, (float(s), 0.0, -2.5), 500 + s), 0.1)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+
+    async def main():
+        cedge = CompanionEdge(["udpin://127.0.0.1:0"], comp, to=[f"udpout://127.0.0.1:{rx.getsockname()[1]}"], signing=policy)
+        await cedge.start()
+        try:
+            return sum(cedge.send(dest, sysid, msg) for dest, sysid, msg in comp.tick(0.2) if dest == "to")
+        finally:
+            cedge.close()
+
+    sent = asyncio.run(main())
+    data = []
+    try:
+        for _ in range(sent):
+            data.append(rx.recvfrom(65536)[0])
+    finally:
+        rx.close()
+    assert sent == len(data) == 6  # 2 heartbeats + 2 reporters x (vehicles, landmarks)
+    good = Decoder(signing=SigningPolicy(passphrase_to_key("companion-test")))
+    got = [msg for d in data for msg in good.feed(d, datagram=True)]
+    assert len(got) == 6 and good.counters["rx_signed"] == 6
+    assert {(x.get_srcSystem(), x.get_srcComponent()) for x in got} == {(1, 191), (2, 191)}
+    bad = Decoder(signing=SigningPolicy(passphrase_to_key("another key")))
+    assert [msg for d in data for msg in bad.feed(d, datagram=True)] == [] and bad.counters["drop_bad_signature"] == 6
+
+
 def test_config_errors_name_the_field():
     for kw, word in (({"report_rate_hz": 0}, "report_rate_hz"), ({"max_age_s": math.nan}, "max_age_s"), ({"byzantine": (0,)}, "byzantine"),
                      ({"sysids": (1, 2), "byzantine": (3,)}, "byzantine"), ({"origin": (99.0, 0.0, 0.0)}, "origin"),
