@@ -13,8 +13,9 @@ swarm of autopilots:
   the first valid home heard);
 - at ``report_rate_hz`` runs **the SITL's own sensing and attack code** on those positions --
   :meth:`sim.sitl.vehicle.Swarm.peer_reports` (batched relative positions, ``peer_noise_std_m``,
-  ``sensing_range_m``, ``sim.attacks.apply_attack`` on the liars' perceptions, SWARM_PEER_REPORT chunking), with the
-  swarm's state set to the vehicles' real positions, as :func:`bridge.replay._sense` does for recorded flights;
+  ``sensing_range_m``, ``sim.attacks.apply_attack`` on the liars' perceptions, SWARM_PEER_REPORT chunking) through
+  :meth:`~sim.sitl.vehicle.Swarm.peer_reports_at`, the swarm's state set to the vehicles' real positions (as
+  :func:`bridge.replay._sense` does for recorded flights);
 - and sends, on each vehicle's behalf (its sysid, ``compid``), its reports and a HEARTBEAT (MAV_TYPE_ONBOARD_
   CONTROLLER) to the ``to`` links (the gateway's companion link, ``udpin://...?companion``), or, with no ``to``
   link, back on the vehicle's autopilot link.
@@ -364,10 +365,8 @@ class Companion:
         snap = self._snapshot(fresh, now)
         sysids = tuple(t.sysid for t in fresh)
         sw = self._swarm(sysids)
-        sw.pos = torch.tensor([p for p, _ in snap], dtype=sw.dtype, device=sw.device)
-        sw.sim_time = now - (self._t0 if self._t0 is not None else now)
-        sw.report_cycles = self._cycles
-        out = sw.peer_reports(sw.sim_time)
+        sw.report_cycles = self._cycles  # one attack schedule across the cached per-set swarms
+        out = sw.peer_reports_at(torch.tensor([p for p, _ in snap], dtype=sw.dtype), now - (self._t0 if self._t0 is not None else now))
         self._cycles = sw.report_cycles
         new = {k for k, t in enumerate(fresh) if snap[k][1] != t.reported_tb_ms}
         c["reports_withheld_no_new_position"] += len(fresh) - len(new)

@@ -1889,6 +1889,13 @@ class Swarm:
                     out.extend(self._report_chunks(kind, id_off, tb, sent_np[i:i + 1, idx], idx, (i,)))
         return out
 
+    def peer_reports_at(self, pos_ned_m: Any, t_s: float) -> list[tuple[int, Any]]:
+        """:meth:`peer_reports` with the state set to given positions ``(N, 3)`` NED m and simulated time ``t_s``:
+        the sensing of vehicles whose positions come from elsewhere (recorded flights, real autopilots' telemetry)."""
+        self.pos = torch.as_tensor(pos_ned_m, dtype=self.dtype, device=self.device).clone()
+        self.sim_time = float(t_s)
+        return self.peer_reports(t_s)
+
     @staticmethod
     def _report_chunks(kind: int, id_off: int, tb: int, rel: np.ndarray, ents: np.ndarray, reporters) -> list[tuple[int, Any]]:
         """SWARM_PEER_REPORTs of ``reporters`` (R of them) about entities ``ents`` (K), ``rel`` (R, K, 3) NED offsets:
