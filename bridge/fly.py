@@ -39,7 +39,8 @@ Fail-safes (docs/reliability.md), all timed on the ``now`` the controller is giv
 
 Readiness and arming (real autopilots): a vehicle is armed only once it is *ready* -- the gateway
 has its position after a GPS fix (ArduPilot is asked for GPS_RAW_INT, which it streams only on
-request, so the gateway can gate on ``fix_type``, and for GLOBAL_POSITION_INT until the gateway has one) and its HOME_POSITION is known; then arming is
+request, so the gateway can gate on ``fix_type``, and, when none has come by the second request 5 s later, for
+GLOBAL_POSITION_INT) and its HOME_POSITION is known; then arming is
 retried every ``arm_retry_s`` while the autopilot refuses (its EKF is not ready: ArduCopter arms
 ~43 s after launch, ~20 s after its home), within ``arm_timeout_s`` of its first HEARTBEAT. The autopilot's STATUSTEXT warnings ("PreArm: Need Position
 Estimate", "Arming denied: ...") are kept per vehicle, shown as events, and a vehicle that is never
@@ -562,9 +563,9 @@ class FlightController:
         it streams only when asked."""
         v.requested_t = now
         self._pending_requests.append((now + 5.0 / self.cfg.time_scale, v.sysid))
-        return self._readiness_requests(v)
+        return self._readiness_requests(v, first=True)
 
-    def _readiness_requests(self, v: _Veh) -> list[tuple[int, Any]]:
+    def _readiness_requests(self, v: _Veh, first: bool = False) -> list[tuple[int, Any]]:
         out = []
         if v.home_alt_amsl_m is None:
             out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_REQUEST_MESSAGE, 0,
@@ -573,10 +574,11 @@ class FlightController:
             out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                                  float(_m.MAVLINK_MSG_ID_GPS_RAW_INT), 5e5, 0, 0, 0, 0, 0)))
             gv = self.gateway.vehicles.get(v.sysid)
-            if gv is None or gv.pos_ned_m is None:
-                # its position stream too: a StreamRequester on the same edge takes any SET_MESSAGE_INTERVAL ACK for
-                # its own (the ACK names no stream), so the GPS_RAW_INT ACK above can retire its GLOBAL_POSITION_INT
-                # request unsent -- real ArduCopter then never streams positions on this link (measured)
+            if not first and (gv is None or gv.gpi_t == -math.inf):
+                # still no GLOBAL_POSITION_INT at the second request: ask for that stream too. A StreamRequester on the
+                # same edge takes any SET_MESSAGE_INTERVAL ACK for its own (the ACK names no stream), so the
+                # GPS_RAW_INT ACK above can retire its GLOBAL_POSITION_INT request unsent -- real ArduCopter then never
+                # streams positions on this link (measured: docs/bridge.md, "With real autopilots")
                 out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                                      float(_m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT), 5e4, 0, 0, 0, 0, 0)))
         return out

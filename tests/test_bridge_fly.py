@@ -215,14 +215,24 @@ def test_ardupilot_is_asked_for_its_gps_fix_and_arming_waits_for_its_home():
     ap.gateway.handle(hb, 0.0)
     asked = ap.handle(hb, 0.0)
     assert [(x.command, int(x.param1)) for _, x in asked] == [(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HOME_POSITION),
-                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GPS_RAW_INT),
-                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)]
+                                                               (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GPS_RAW_INT)]
     _deliver(ap, _from(m.MAVLink_global_position_int_message(0, int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), 0, 0, 0, 0, 0, 0), 1), 0.5)
     assert not _commands(ap, 0.6) and ap.vehicles[1].waiting_for == "HOME_POSITION"
     again = _commands(ap, 5.1)  # asked once more, 5 s later; still no arming
     assert [x.command for x in again] == [m.MAV_CMD_REQUEST_MESSAGE, m.MAV_CMD_SET_MESSAGE_INTERVAL]
     _ready(ap, 1, 6.0)
     assert _commands(ap, 6.1)[-1].command == m.MAV_CMD_DO_SET_MODE
+
+
+def test_ardupilot_without_positions_by_the_second_request_is_asked_for_them():
+    """A StreamRequester may take fly's GPS_RAW_INT ACK for its GLOBAL_POSITION_INT request (the ACK names no stream):
+    real ArduCopter then streams no positions. No position by the second readiness request -> fly asks itself."""
+    ap = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)))
+    hb = _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 1)
+    ap.gateway.handle(hb, 0.0)
+    assert all(int(x.param1) != m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT for _, x in ap.handle(hb, 0.0))
+    again = _commands(ap, 5.1)
+    assert [(x.command, int(x.param1), x.param2) for x in again][-1] == (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5e4)
 
 
 def test_lost_offboard_mode_is_reengaged():
