@@ -224,6 +224,17 @@ def test_ardupilot_is_asked_for_its_gps_fix_and_arming_waits_for_its_home():
     assert _commands(ap, 6.1)[-1].command == m.MAV_CMD_DO_SET_MODE
 
 
+def test_ardupilot_without_positions_by_the_second_request_is_asked_for_them():
+    """A StreamRequester may take fly's GPS_RAW_INT ACK for its GLOBAL_POSITION_INT request (the ACK names no stream):
+    real ArduCopter then streams no positions. No position by the second readiness request -> fly asks itself."""
+    ap = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)))
+    hb = _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 1)
+    ap.gateway.handle(hb, 0.0)
+    assert all(int(x.param1) != m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT for _, x in ap.handle(hb, 0.0))
+    again = _commands(ap, 5.1)
+    assert [(x.command, int(x.param1), x.param2) for x in again][-1] == (m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5e4)
+
+
 def test_lost_offboard_mode_is_reengaged():
     ctl = FlightController(Gateway(GatewayConfig(sysids=(1,))), cfg=FlyConfig(mode_grace_s=1.0))
     px4_off = (6 << 16)
