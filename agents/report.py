@@ -27,6 +27,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+MIN_SEEDS = 5
+"""Seeds per line a result needs (issue 13); lines with fewer are marked preliminary."""
 RESULTS_DIR = Path("docs/results")
 FIGURES_DIR = Path("docs/learning")
 DOCS = (Path("docs/learning.md"), Path("docs/consensus.md"), Path("README.md"))
@@ -343,7 +345,12 @@ def headline_table(all_results: dict[str, dict]) -> str:
             row.append(fmt_ci(*line_ci(hit[0], "eval.reward")) if hit else "–")
         lines.append("| " + " | ".join(row) + " |")
     src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing") if n in all_results)
-    return "\n".join(lines) + f"\n\nMean over 5 seeds [95 % CI]; from {src} (`swarmguard report`).\n"
+    counts = []
+    for title, res, g in cols:
+        n = sorted({len(s["runs"]) for s in res["settings"] if (s.get("group") or "") == g})
+        txt = "–".join(str(k) for k in (n[:1] + n[-1:] if len(n) > 1 else n))
+        counts.append(f"{title}: {txt} seed{'s' if n != [1] else ''}" + (f" (below {MIN_SEEDS}: preliminary)" if n and n[0] < MIN_SEEDS else ""))
+    return "\n".join(lines) + f"\n\nMean over seeds [95 % CI] ({'; '.join(counts)}); from {src} (`swarmguard report`).\n"
 
 
 def grid_table(all_results: dict[str, dict]) -> str:
@@ -433,7 +440,9 @@ def findings(all_results: dict[str, dict]) -> str:
                        "(a distinct trimmed-mean line needs a smaller f, which 2 liars on one side would defeat).")
     if S:
         for g in dict.fromkeys(s["group"] for s in S["settings"]):
-            out.append(f"- **{g}:** clean {level(S, 'clean', g)}, undefended {level(S, 'mean', g)}, own-only "
+            ns = sorted({len(s["runs"]) for s in S["settings"] if s["group"] == g})
+            seeds = f" ({ns[0]} seed{'s' if ns[0] != 1 else ''}" + (f", below {MIN_SEEDS}: preliminary)" if ns[0] < MIN_SEEDS else ")")
+            out.append(f"- **{g}{seeds}:** clean {level(S, 'clean', g)}, undefended {level(S, 'mean', g)}, own-only "
                        f"{level(S, 'own', g)}, resilient {level(S, 'geomed_su', g)}, residual exclusion {level(S, 'excl', g)}. "
                        f"Resilient − own-only {claim(S, 'geomed_su', 'own', group=g)}; resilient − undefended "
                        f"{claim(S, 'geomed_su', 'mean', group=g)}; clean − resilient {claim(S, 'clean', 'geomed_su', group=g)}; "

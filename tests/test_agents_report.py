@@ -48,6 +48,7 @@ def test_claims_and_headline_are_computed_from_the_runs():
     assert "resilient − undefended +27." in text and "[" in text
     head = headline_table({"ablation": res})
     assert "| undefended (mean) | -57.7 [" in head
+    assert "full sensing: 3 seeds (below 5: preliminary)" in head  # the caption counts, never assumes
 
 
 def test_findings_say_when_lines_coincide_or_an_estimate_is_blind():
