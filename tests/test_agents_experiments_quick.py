@@ -40,6 +40,7 @@ def _check(folder, name, labels):
     return data
 
 
+@pytest.mark.slow  # ~45 s of CPU (3 lines x 2 seeds of training); the reward beta itself: tests/test_consensus_beta.py
 @pytest.mark.timeout(900)
 def test_ablation_lines_with_the_reward_beta_calibrated_from_the_clean_run(tmp_path):
     name = "ablation"

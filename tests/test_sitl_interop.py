@@ -156,11 +156,13 @@ def test_mavproxy_ardupilot_params_guided_takeoff_rtl(tmp_path):
             mp.cmd("rtl", r"Mode RTL")
             _poll(lambda: _state(sitl), lambda st: not st[1], 60, "RTL landing and disarming")
             assert _state(sitl)[0] == "RTL"  # ArduCopter stays in RTL after landing
+            # the autopilot's own texts, as MAVProxy shows them (read until they are in: MAVProxy may print them late)
+            mp.expect(r"AP: Arming motors", 30, since_mark=False)
+            mp.expect(r"AP: Disarming motors", 30, since_mark=False)
             out = mp.out
         finally:
             mp.close()
     assert "fence breach" not in out and "Arming checks disabled" not in out
-    assert "AP: Arming motors" in out and "AP: Disarming motors" in out
 
 
 def _square_waypoints(path, rtl_frame: int = 3) -> None:
