@@ -361,6 +361,13 @@ SCRIPTED = "scripted"
 """``--policy scripted``: the scripted go-to-landmark reference."""
 
 
+AUTO_FLIES = frozenset({"coop_nav_n3"})
+"""Shipped policies ``--policy auto`` flies: those that reach their landmarks in the closed-loop table
+(docs/bridge.md: coop_nav_n3 5.8 -> 1.5 m). coop_nav_n5 barely moves towards them (1.66 -> 1.5 m, and in the
+demo honest vehicles end farther than they started) and coop_nav_n9 hovers: they ship for study and fly only
+when named (``--policy coop_nav_n5``) until retrained."""
+
+
 def resolve_policy(spec: str | None, n_vehicles: int | None) -> tuple[str | None, str]:
     """``(checkpoint or None for the scripted policy, why)`` for a ``--policy`` value: ``auto`` (or None) = the shipped
     ``coop_nav_n<N>`` for ``n_vehicles`` (the scripted reference when the size is unknown or nothing ships for it, said
@@ -371,8 +378,11 @@ def resolve_policy(spec: str | None, n_vehicles: int | None) -> tuple[str | None
         if n_vehicles is None:
             return None, "scripted: the swarm's size is unknown (give --sysids or --mission to fly the shipped policy)"
         name = f"coop_nav_n{n_vehicles}"
-        if name in shipped_names():
+        if name in shipped_names() and name in AUTO_FLIES:
             return name, f"shipped {name} (defended, the swarm's size {n_vehicles})"
+        if name in shipped_names():
+            return None, (f"scripted: the shipped {name} does not reach its landmarks yet (docs/bridge.md, closed loop), "
+                          f"so auto flies the scripted reference; --policy {name} flies it anyway")
         return None, f"scripted: no shipped policy for {n_vehicles} vehicles (shipped: {', '.join(shipped_names())})"
     if spec == SCRIPTED:
         return None, "scripted (--policy scripted)"
