@@ -147,7 +147,8 @@ def test_policy_loop_moves_honest_vehicles_to_their_landmarks(flight):
     ctl, pos = flight["ctl"], flight["pos"]
     assert all(ctl.phase(s) == "fly" for s in range(1, N + 1)), ({s: ctl.phase(s) for s in range(1, N + 1)}, list(ctl.events)[-6:])
     assert ctl.counters["setpoints_sent"] > 50 and ctl.counters["vehicles_failed"] == 0 and ctl.counters["reengaged"] == 0
-    assert flight["req"].counters["requests_acked"] == 2 * N and not flight["req"].pending  # streams asked for and granted
+    # every vehicle's position and home streams flow (the PX4 flavour streams them unasked: done at the first message)
+    assert flight["req"].counters["streams_started"] == 2 * N and not flight["req"].pending
     lm = np.asarray(LANDMARKS)
     assigned = ctl.policy.assigned  # sysid -> landmark id (= its index in LANDMARKS) of the last evaluation
     for s in range(1, N + 1):
