@@ -32,32 +32,38 @@ REFERENCES = ("random", "hover", "scripted_greedy", "scripted_index")
 
 #: what every shipped run shares: multirotor dynamics, the designated local reward (the learners
 #: do not learn mpe2's shared reward at N >= 5, docs/learning.md), perception noise 0.05 units
-#: (0.5 m), the paper's bias attack N(500, 1000) on floor(0.4 N) liars (the demo's default)
+#: (0.5 m)
 COMMON = ["--scenario", "cooperative_navigation", "--dynamics", "multirotor", "--scenario-param", "local_reward=designated",
-          "--sensor-noise", "0.05", "--attack", "bias", "--attack-param", "mu=500", "--attack-param", "sigma=1000",
-          "--seed", "0", "--checkpoint-every", "0", "--no-tensorboard", "--no-progress"]
+          "--sensor-noise", "0.05", "--seed", "0", "--no-tensorboard", "--no-progress"]
+#: the defended runs train under the paper's bias attack N(500, 1000) on floor(0.4 N) liars (the demo's default)
+ATTACK = ["--attack", "bias", "--attack-param", "mu=500", "--attack-param", "sigma=1000"]
 HP = ["--hp", "gamma=0.98", "--hp", "update_every=8"]
 
 RECIPES: dict[str, dict] = {
     "coop_nav_n3": {
         "description": "defended (resilient: geometric median + state update), N=3, 1 liar, multirotor",
-        "args": ["--algo", "resilient", "--agents", "3", "--malicious", "1", "--episodes", "2048", *HP],
+        "args": ["--algo", "resilient", "--agents", "3", "--malicious", "1", *ATTACK, "--episodes", "2048", *HP, "--checkpoint-every", "0"],
     },
     "coop_nav_n5": {
         "description": "defended (resilient: geometric median + state update), N=5, 2 liars, multirotor",
-        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", "--episodes", "2048", *HP],
+        # 2048 episodes ended at 1.9 m final coverage, still improving (docs/learning.md); 3072, with a checkpoint
+        # every 1024 episodes whose greedy evaluations are the sidecar's learning curve
+        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", *ATTACK, "--episodes", "3072", *HP,
+                 "--checkpoint-every", "1024"],
     },
     "coop_nav_n9": {
         "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
-        # 768 episodes ended at the hover level (docs/learning.md); 6144, with a checkpoint every 1024
-        # episodes whose greedy evaluations are the sidecar's learning curve
-        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", "--episodes", "6144", *HP,
-                 "--checkpoint-every", "1024"],
+        # 768 episodes ended at the hover level (docs/learning.md); 2048 (what one core gives in about an hour),
+        # with a checkpoint every 512 episodes whose greedy evaluations are the sidecar's learning curve
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", *ATTACK, "--episodes", "2048", *HP,
+                 "--checkpoint-every", "512"],
     },
     "coop_nav_n5_maddpg_undefended": {
-        "description": "undefended MADDPG (mean fusion), N=5, trained under the same attack (2 liars), for comparison",
-        # 768 episodes (the defended N=5 had 2048; same machine-load reason as N=9)
-        "args": ["--algo", "maddpg", "--agents", "5", "--malicious", "2", "--episodes", "768", *HP],
+        "description": "undefended MADDPG (mean fusion), N=5, trained without liars, for comparison under attack",
+        # trained clean: it navigates without liars, so what the attack costs it is a measured difference (trained
+        # under the attack, 768 episodes, it did not navigate even without liars: docs/learning.md)
+        "args": ["--algo", "maddpg", "--agents", "5", "--attack", "none", "--malicious", "0", "--episodes", "2048", *HP,
+                 "--checkpoint-every", "1024"],
     },
 }
 
@@ -67,12 +73,16 @@ SETTINGS: dict[str, dict] = {
     "clean": {"attack": "none", "malicious": 0},
 }
 EXTRA_SETTINGS: dict[str, dict[str, dict]] = {
-    # the defended policies flown with mean fusion (no defense), and the undefended one with the defense
+    # the defended policies flown with mean fusion (no defense), and the undefended one under the defended
+    # runs' attack with its own mean fusion and with the defense
     "coop_nav_n3": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
     "coop_nav_n5": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
     "coop_nav_n9": {"attack_mean_fusion": {"algo": "maddpg", "defense": "none"}},
     "coop_nav_n5_maddpg_undefended": {"attack_geomed_su": {"defense": "geomed_su"}},
 }
+PAPER_BIAS = {"attack": "bias", "attack_params": {"mu": 500, "sigma": 1000}}
+CLEAN_TRAINED: dict[str, dict] = {"coop_nav_n5_maddpg_undefended": {**PAPER_BIAS, "malicious": 2}}
+"""Recipes trained without liars, and the attack their ``attack`` settings add (the defended runs' attack)."""
 
 
 def _git_commit() -> str:
@@ -93,7 +103,12 @@ def evaluate_run(name: str, run: Path) -> dict:
     from agents.train import evaluate
 
     out = {"episodes": EVAL_EPISODES, "seed": EVAL_SEED, "references": list(REFERENCES), "settings": {}}
-    for label, over in {**SETTINGS, **EXTRA_SETTINGS.get(name, {})}.items():
+    if name in CLEAN_TRAINED:  # its own setting is the clean one; "attack" adds the defended runs' attack
+        atk = CLEAN_TRAINED[name]
+        settings = {"attack": atk, "clean": {}, **{k: {**atk, **v} for k, v in EXTRA_SETTINGS.get(name, {}).items()}}
+    else:
+        settings = {**SETTINGS, **EXTRA_SETTINGS.get(name, {})}
+    for label, over in settings.items():
         res = evaluate(run, episodes=EVAL_EPISODES, seed=EVAL_SEED, overrides=over or None, references=REFERENCES)
         out["settings"][label] = {"overrides": over, **{k: v for k, v in res.items() if k not in ("run",)}}
         print(f"{name} {label}: reward {res['reward']:.1f} (scripted_greedy {res['scripted_greedy_reward']:.1f}, "
