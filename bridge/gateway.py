@@ -92,6 +92,8 @@ _PEER_WIRE = np.dtype([("time_boot_ms", "<u4"), ("north_m", "<f4", (_PER_CHUNK,)
 """SWARM_PEER_REPORT's MAVLink 2 payload in wire order (MAVLink 2 drops trailing zero bytes: pad to ``itemsize``)."""
 
 
+_PEER_WIRE_PREFIXED = np.dtype([("head", "V4"), *[(n, _PEER_WIRE.fields[n][0]) for n in _PEER_WIRE.names]])
+"""A decoded chunk's ``_payload`` as kept (compid and the 3 msgid bytes, then the wire payload, padded)."""
 _PEER_UNPACK = _m.MAVLink_swarm_peer_report_message.unpacker.unpack
 _PEER_PAD = bytes(_PEER_WIRE.itemsize)
 
@@ -608,6 +610,7 @@ class Gateway:
         self._dispatch = {_HB: self._on_heartbeat, _GPI: self._on_gpi, _LPN: self._on_lpn, _HOME: self._on_home,
                           _GPS: self._on_gps, _PEER: self._on_peer}
         self._lanes = np.arange(_PER_CHUNK)
+        self._flush_counts = np.zeros(3, dtype=np.int64)
         self._kern = self._start_kernels()
         from agents.consensus import AggregatorDefense
 
@@ -1019,6 +1022,8 @@ class Gateway:
             return
         c = self.counters
         cyc.reports, reports = [], cyc.reports
+        if self._kern is not None and self._flush_compiled(reports):
+            return
         got = self._entries(reports)
         if got is None:
             return
@@ -1063,6 +1068,44 @@ class Gateway:
         # too-far claims never reach a fusion, but count as evidence against their reporter
         self._valid[r, cc] = ~far[ok]
         self._far[r, cc] = far[ok]
+
+    def _flush_compiled(self, reports: list) -> bool:
+        """:meth:`_flush_claims` in one compiled call (``kernels.layout_claims``) for a tick whose chunks are all wire
+        payloads and whose entries all name entities with a column; False (nothing written) otherwise: the general
+        path then counts the unknown entities, adds landmarks and handles chunks given as fields."""
+        chunks = []
+        per = []
+        for _, _, _, chs in reports:
+            for ch in chs:
+                if type(ch) is not bytearray:
+                    return False
+            chunks.extend(chs)
+            per.append(len(chs))
+        if not chunks:
+            return True
+        size = _PEER_WIRE.itemsize + 4
+        # (a bytearray: a writable buffer, the array type the kernel was compiled for)
+        a = np.frombuffer(bytearray().join(ch if len(ch) == size else ch + _PEER_PAD[: size - len(ch)] for ch in chunks),
+                          dtype=_PEER_WIRE_PREFIXED)
+        n_rep = len(reports)
+        rep_sys = np.fromiter((r[0] for r in reports), dtype=np.int64, count=n_rep)
+        rep_kind = np.fromiter((r[1] for r in reports), dtype=np.int64, count=n_rep)
+        rep_own = np.array([r[2] for r in reports], dtype=np.float64)
+        chunk_rep = np.repeat(self._arange(n_rep), per)
+        counts = self._flush_counts
+        counts[:] = 0
+        if not self._kern.layout_claims(a["ids"], a["north_m"], a["east_m"], a["down_m"], a["count"], chunk_rep, rep_sys,
+                                        rep_kind, rep_own, self._veh_col, self._lm_col, self._max_claim2, self._claims,
+                                        self._valid, self._far, counts):
+            return False
+        k, bad, nfar = counts.tolist()
+        c = self.counters
+        c["claims"] += k
+        if bad:
+            c["claims_nan"] += bad
+        if nfar:
+            c["claims_too_far"] += nfar
+        return True
 
     def _entries(self, reports: list) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """Every entry of the reports' chunks -> ``(ids (k,) int64, offsets (k, 3) float64, report index (k,))``,

@@ -64,6 +64,7 @@ __all__ = [
     "layout_fuse",
     "layout_score",
     "agree_components",
+    "layout_claims",
     "needs_compile",
     "compiled",
     "WARMABLE",
@@ -1208,15 +1209,76 @@ def _k_agree_components(X, M, oi, radius, labels):
         nl += 1
     return nl
 
+def _k_layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind, rep_own, veh_col, lm_col, max_claim2,
+                     claims, valid, far, out):
+    """A gateway tick's peer-report entries written into its layout (bridge.gateway ``_flush_claims``):
+    chunk c (of report ``chunk_rep[c]``: reporter sysid ``rep_sys``, entity kind ``rep_kind`` (0
+    vehicles, 1 landmarks), own position ``rep_own`` (n_rep, 3)) holds ``count[c]`` entries of ids
+    (nc, L) and float32 offsets north / east / down (nc, L) m. An entry is ok when its squared
+    offset (float64) is finite, far when that exceeds ``max_claim2``; its column is
+    ``veh_col[id]`` (ids >= 256: none) or ``lm_col[id]``, its row ``veh_col[sysid]``. Returns 1,
+    writing nothing, when an ok entry has no column (unknown entity: the caller's general path
+    counts it and may add a landmark); else writes claims[row, col] = own + offset, valid = not
+    far, far (later entries win), out[0..2] += entries, not-ok entries, far entries, and returns 0."""
+    nc = ids.shape[0]
+    for c in range(nc):
+        kind = rep_kind[chunk_rep[c]]
+        for j in range(count[c]):
+            x = np.float64(north[c, j])
+            y = np.float64(east[c, j])
+            z = np.float64(down[c, j])
+            d2 = x * x + y * y + z * z
+            if not math.isfinite(d2):
+                continue
+            i = ids[c, j]
+            if kind == 0:
+                col = veh_col[i] if i < 256 else -1
+            else:
+                col = lm_col[i]
+            if col < 0:
+                return 1
+    k = 0
+    bad = 0
+    nfar = 0
+    for c in range(nc):
+        r = chunk_rep[c]
+        kind = rep_kind[r]
+        row = veh_col[rep_sys[r]]
+        for j in range(count[c]):
+            k += 1
+            x = np.float64(north[c, j])
+            y = np.float64(east[c, j])
+            z = np.float64(down[c, j])
+            d2 = x * x + y * y + z * z
+            if not math.isfinite(d2):
+                bad += 1
+                continue
+            is_far = d2 > max_claim2
+            if is_far:
+                nfar += 1
+            if row < 0:
+                continue
+            i = ids[c, j]
+            col = veh_col[i] if kind == 0 else lm_col[i]
+            claims[row, col, 0] = rep_own[r, 0] + x
+            claims[row, col, 1] = rep_own[r, 1] + y
+            claims[row, col, 2] = rep_own[r, 2] + z
+            valid[row, col] = not is_far
+            far[row, col] = is_far
+    out[0] += k
+    out[1] += bad
+    out[2] += nfar
+    return 0
+
 _SOURCES = (
     "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_select", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
     "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
     "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle", "_k_layout_fuse", "_k_layout_score",
-    "_k_agree_components",
+    "_k_agree_components", "_k_layout_claims",
 )
 #: the kernels called from Python (the rest are helpers called only from compiled code)
 _ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
-                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components")
+                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components", "_k_layout_claims")
 #: the plain Python sources (slow, but the same code: tests may run them uncompiled)
 PY_SOURCES = {name: globals()[name] for name in _SOURCES}
 
@@ -1286,9 +1348,10 @@ def _compile() -> None:
 #: what :func:`compile_kernels` can warm up, by public name -> its compiled entry point
 WARMABLE = {"geometric_median_np": "_k_geomed_batch", "fuse_cycle": "_k_fuse_cycle", "state_update_np": "_k_state_update",
             "residual_suspects_np": "_k_residual_suspects", "layout_fuse": "_k_layout_fuse",
-            "layout_score": "_k_layout_score", "agree_components": "_k_agree_components"}
+            "layout_score": "_k_layout_score", "agree_components": "_k_agree_components",
+            "layout_claims": "_k_layout_claims"}
 #: the kernels :class:`bridge.gateway.Gateway` calls (all it compiles at start-up)
-GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components")
+GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components", "layout_claims")
 
 
 def _names(only) -> tuple[str, ...]:
@@ -1375,6 +1438,16 @@ def _warm(name: str) -> None:
                          rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
     elif name == "agree_components":
         agree_components(cl, np.ones((V, Ef), np.bool_), rows, 1.0)
+    elif name == "layout_claims":  # on the field views of the gateway's structured payload array (strided)
+        wire = np.dtype([("t", "<u4"), ("north_m", "<f4", (16,)), ("east_m", "<f4", (16,)), ("down_m", "<f4", (16,)),
+                         ("ids", "<u2", (16,)), ("k", "u1"), ("c", "u1"), ("n", "u1"), ("count", "u1")])
+        a = np.zeros(2, dtype=wire)
+        a["count"] = 1
+        vc, lc = np.full(256, -1, np.int64), np.full(65536, -1, np.int64)
+        vc[:3], lc[:1] = np.arange(3), 3
+        layout_claims(a["ids"], a["north_m"], a["east_m"], a["down_m"], a["count"], np.zeros(2, np.int64), sy[:1].copy(),
+                      np.zeros(1, np.int64), np.zeros((1, 3)), vc, lc, 1e12, cl, np.ones((V, Ef), np.bool_),
+                      np.zeros((V, Ef), np.bool_), np.zeros(3, np.int64))
 
 
 def compile_kernels(only=None) -> float:
@@ -1882,6 +1955,20 @@ def layout_score(claims, rows, cols, scored, median, n, rmask, sysids, *, llr, l
     _k_layout_score(claims, rows, cols, scored, median, n, rmask, sysids, thr, a, b_, drift, alarm, sigma, zq, min_steps,
                     llr, llr_entity, flags, checks, rsum, rcnt, steps, flag, sus)
     return flag, sus
+
+
+def layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind, rep_own, veh_col, lm_col, max_claim2: float,
+                  claims, valid, far, counts) -> bool:
+    """A gateway tick's peer-report entries into its layout arrays, compiled (see ``_k_layout_claims``):
+    ``ids`` (nc, L) uint16, ``north`` / ``east`` / ``down`` (nc, L) float32, ``count`` (nc,) uint8
+    (the structured payload array's field views), ``chunk_rep`` (nc,) int64, ``rep_sys`` /
+    ``rep_kind`` (n_rep,) int64, ``rep_own`` (n_rep, 3) float64, ``veh_col`` (256,) / ``lm_col``
+    (65536,) int64, layout ``claims`` / ``valid`` / ``far`` (updated), ``counts`` (3,) int64 += entries,
+    not-finite, too far. -> False, writing nothing, when an entry names an entity without a column
+    (the caller's general path handles the tick). Unchecked, like :func:`layout_fuse`."""
+    _compile()
+    return _k_layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind, rep_own, veh_col, lm_col,
+                            float(max_claim2), claims, valid, far, counts) == 0
 
 
 def agree_components(claims, valid, members, radius: float) -> np.ndarray:
