@@ -197,6 +197,18 @@ def _unique(X):
     return s[-1] > 1e-3 * max(s[0], 1e-12)
 
 
+@pytest.mark.parametrize("v", [2.2250738585e-311, 5e-324, 1e-310, 1e300])
+@pytest.mark.usefixtures("solver")
+def test_subnormal_and_huge_coordinates(v):
+    """Found by hypothesis: three equal subnormal points gave NaN in the kernel (its 2^-k scale factor overflowed to
+    inf); both solvers scale with ldexp per coordinate and return the point itself."""
+    X = np.full((3, 2), v)
+    np.testing.assert_array_equal(np.asarray(geometric_median(X)), X[0])
+    Y = np.array([[v, 0.0], [0.0, v], [-v, -v], [v, v]])
+    y = np.asarray(geometric_median(Y))
+    assert np.isfinite(y).all() and np.abs(y).max() <= v
+
+
 @settings(max_examples=40, deadline=None)
 @given(point_sets(3, 9), st.randoms(use_true_random=False))
 @pytest.mark.usefixtures("solver")

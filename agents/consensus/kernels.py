@@ -672,7 +672,8 @@ def _k_new_work(N, d):
 
 
 def _k_rescale(amax, lim):
-    """Power-of-two exponent k so that coordinates / 2^k keep squared distances in range (0: none)."""
+    """Power-of-two exponent k so that coordinates / 2^k keep squared distances in range (0: none). Callers scale
+    with ``ldexp(v, -k)`` (exact, and finite where ``2^-k`` itself is not: subnormal inputs), as geomedian does."""
     if amax > lim or (0.0 < amax < 1.0 / lim):
         return int(math.floor(math.log2(amax)))
     return 0
@@ -697,8 +698,6 @@ def _k_geomed_batch(X, W, init, use_init, prm, iprm, steps, out, iters, kinds):
     if bad:
         return bad
     k = _k_rescale(amax, prm[_P_LIM])
-    fac = math.ldexp(1.0, -k)
-    back = math.ldexp(1.0, k)
     (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R, G, H, L, z, cand) = _k_new_work(N, d)
     xs = np.empty((N, d))
     ws = np.empty(N)
@@ -708,7 +707,7 @@ def _k_geomed_batch(X, W, init, use_init, prm, iprm, steps, out, iters, kinds):
         for i in range(N):
             if W[q, i] > 0.0:
                 for j in range(d):
-                    xs[m, j] = X[q, i, j] * fac if k != 0 else X[q, i, j]
+                    xs[m, j] = math.ldexp(X[q, i, j], -k) if k != 0 else X[q, i, j]
                 ws[m] = W[q, i]
                 m += 1
         if m == 0:
@@ -719,12 +718,12 @@ def _k_geomed_batch(X, W, init, use_init, prm, iprm, steps, out, iters, kinds):
             continue
         if use_init:
             for j in range(d):
-                irow[j] = init[q, j] * fac if k != 0 else init[q, j]
+                irow[j] = math.ldexp(init[q, j], -k) if k != 0 else init[q, j]
         it, kind = _k_solve_one(xs, ws, m, d, irow, use_init, prm, iprm, steps, out[q], Z, D, Dn, dist, dn, dc, F,
                                 tmp, order, inv, c, y, p, vz, R, G, H, L, z, cand)
         if k != 0:
             for j in range(d):
-                out[q, j] = out[q, j] * back
+                out[q, j] = math.ldexp(out[q, j], k)
         iters[q] = it
         kinds[q] = kind
     return 0
@@ -861,8 +860,6 @@ def _k_fuse_cycle(claims, mask, use_mask, init, use_init, prm, iprm, steps, beta
                 for j in range(d):
                     amax = max(amax, abs(claims[r, e, j]))
     k = _k_rescale(amax, prm[_P_LIM])
-    fac = math.ldexp(1.0, -k)
-    back = math.ldexp(1.0, k)
     (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand) = _k_new_work(R, d)
     xs = np.empty((R, d))
     ws = np.ones(R)
@@ -875,7 +872,7 @@ def _k_fuse_cycle(claims, mask, use_mask, init, use_init, prm, iprm, steps, beta
         for r in range(R):
             if valid[r, e]:
                 for j in range(d):
-                    xs[m, j] = claims[r, e, j] * fac if k != 0 else claims[r, e, j]
+                    xs[m, j] = math.ldexp(claims[r, e, j], -k) if k != 0 else claims[r, e, j]
                     sm[j] += claims[r, e, j]
                 m += 1
         n[e] = m
@@ -890,12 +887,12 @@ def _k_fuse_cycle(claims, mask, use_mask, init, use_init, prm, iprm, steps, beta
             mean[e, j] = sm[j] / m
         if use_init:
             for j in range(d):
-                irow[j] = init[e, j] * fac if k != 0 else init[e, j]
+                irow[j] = math.ldexp(init[e, j], -k) if k != 0 else init[e, j]
         it, kind = _k_solve_one(xs, ws, m, d, irow, use_init, prm, iprm, steps, med[e], Z, D, Dn, dist, dn, dc, F,
                                 tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand)
         if k != 0:
             for j in range(d):
-                med[e, j] = med[e, j] * back
+                med[e, j] = math.ldexp(med[e, j], k)
         iters[e] = it
         kinds[e] = kind
     # residuals against the median (0 where an entity has no claim: nothing is valid there)
@@ -976,8 +973,6 @@ def _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, i
                 for j in range(d):
                     out_claims[r, e, j] = np.nan
     k = _k_rescale(amax, prm[_P_LIM])
-    fac = math.ldexp(1.0, -k)
-    back = math.ldexp(1.0, k)
     (Z, D, Dn, dist, dn, dc, F, tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand) = _k_new_work(max(R, 1), d)
     xs = np.empty((max(R, 1), d))
     ws = np.ones(max(R, 1))
@@ -991,7 +986,7 @@ def _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, i
             if out_valid[r, e]:
                 for j in range(d):
                     x = out_claims[r, e, j]
-                    xs[m, j] = x * fac if k != 0 else x
+                    xs[m, j] = math.ldexp(x, -k) if k != 0 else x
                     sm[j] += x
                 m += 1
         n[e] = m
@@ -1007,12 +1002,12 @@ def _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, i
                 irow[j] = np.nan
             if use_warm:
                 for j in range(d):
-                    irow[j] = warm[cols[e], j] * fac if k != 0 else warm[cols[e], j]
+                    irow[j] = math.ldexp(warm[cols[e], j], -k) if k != 0 else warm[cols[e], j]
             it, kind = _k_solve_one(xs, ws, m, d, irow, use_warm, prm, iprm, steps, ref[e], Z, D, Dn, dist, dn, dc, F,
                                     tmp, order, inv, c, y, p, vz, R_, G, H, L, z, cand)
             if k != 0:
                 for j in range(d):
-                    ref[e, j] = ref[e, j] * back
+                    ref[e, j] = math.ldexp(ref[e, j], k)
             iters[e] = it
             kinds[e] = kind
             for j in range(d):
