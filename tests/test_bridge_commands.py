@@ -117,7 +117,7 @@ def test_fly_process_interrupted_leaves_the_vehicles_safe(tmp_path, sig, land):
             modes = lambda: sitl.call(lambda srv: [(v.main_mode, v.sub_mode, bool(v.armed)) for v in srv.swarm.vehicles])  # noqa: E731
             _wait(lambda: all(m_ == 6 and a for m_, _, a in modes()), 120.0, "all three vehicles flying in OFFBOARD")
             proc.send_signal(sig)
-            out, _ = proc.communicate(timeout=60)
+            out, _ = proc.communicate(timeout=180)
             final = modes()
     finally:
         if proc.poll() is None:

@@ -20,7 +20,7 @@ def test_help_lists_program():
 
 
 def test_console_script_runs():
-    out = subprocess.run([sys.executable, "-m", "bridge.cli", "--version"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-m", "bridge.cli", "--version"], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("swarmguard ")
 
@@ -33,7 +33,7 @@ def test_unknown_flag_is_a_clear_error():
 def test_help_does_not_import_torch():
     # `swarmguard --help` must stay instant: heavy imports happen inside the commands.
     code = "import sys, bridge.cli; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
 

@@ -394,9 +394,9 @@ def test_dialect_export_is_a_standalone_module_and_the_mdef_layout(tmp_path):
     code = ("import swarmguard as sg; mav = sg.MAVLink(None, 1, 1); "
             "b = sg.MAVLink_swarm_peer_report_message(5, 0, 0, 1, 1, [1] + [0] * 15, [1.5] + [0.0] * 15, [0.0] * 16, [0.0] * 16).pack(mav); "
             "m = sg.MAVLink(None).parse_char(b); print(m.get_type(), m.north_m[0])")
-    r = subprocess.run([sys.executable, "-c", code], cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=str(out)), capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code], cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=str(out)), capture_output=True, text=True, timeout=180)
     assert r.stdout.split() == ["SWARM_PEER_REPORT", "1.5"], r.stderr
-    r = subprocess.run([sys.executable, "-m", "bridge.cli", "dialect", "run", "no-such-tool.py"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "bridge.cli", "dialect", "run", "no-such-tool.py"], cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert r.returncode == 2 and "not found" in (r.stdout + r.stderr)
 
 

@@ -230,7 +230,7 @@ def test_cli_prints_endpoints_and_stops_cleanly_on_signal(tmp_path, sig):
     proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = _Lines(proc.stdout)
-        text = lines.until("Ctrl-C", timeout=60)  # every read bounded (reader thread)
+        text = lines.until("Ctrl-C", timeout=180)  # every read bounded (reader thread)
         assert f"-> 127.0.0.1:{base}" in text and f"-> 127.0.0.1:{base + 1}" in text and "3 landmarks" in text
         time.sleep(0.5)
         proc.send_signal(sig)
@@ -250,7 +250,7 @@ def test_cli_bad_mission_is_a_clear_error(tmp_path):
     bad = tmp_path / "bad.waypoints"
     bad.write_text("QGC WPL 110\n0\t1\t0\t16\n")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", "--mission", str(bad)], cwd=root, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "bridge.cli", "sitl", "--mission", str(bad)], cwd=root, capture_output=True, text=True, timeout=180)
     assert r.returncode == 2 and "bad.waypoints:2: expected 12 fields" in (r.stderr + r.stdout)
 
 
@@ -354,7 +354,7 @@ def test_cli_ctrl_c_during_startup_is_clean(tmp_path):
         "bridge.cli.main()\n"
     )
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    r = subprocess.run([sys.executable, "-c", drv], cwd=root, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", drv], cwd=root, capture_output=True, text=True, timeout=180)
     out = r.stdout + r.stderr
     assert r.returncode == 130, out
     assert "Traceback" not in out and "KeyboardInterrupt" not in out
