@@ -9,8 +9,9 @@ random policy's on the same episodes by ``MARGIN`` (3 reward units, ~1/4 of
 the gap to the heuristic); seeds are fixed.  Measured margins at these
 settings (after the time-limit bootstrapping fix, dd0b01b): a2c 5.7, ddpg 7.7,
 maddpg 6.9, resilient 6.9 (same as MADDPG: with no liars and exact perception
-the median is the truth); under attack (960 episodes, N=3) the resilient policy
-scored -19.4 against the undefended MADDPG's -27.3 (random -25.9).  The attack test uses N=3 with one
+the median is the truth); under attack (320 episodes, N=3, seed 3) the resilient
+policy scored -20.5 against the undefended MADDPG's -54.6 (random -25.9; seed 4:
+-20.5 / -60.8; at 192 episodes neither has learned yet, -31.1 / -33.7).  The attack test uses N=3 with one
 liar (bias N(500, 1000)), where the geometric median still has an honest majority.
 """
 
@@ -48,7 +49,7 @@ def test_learner_beats_random(tmp_path, algo):
 
 
 def test_resilient_beats_undefended_under_attack(tmp_path):
-    common = dict(scenario="cooperative_navigation", agents=3, attack="bias", malicious=1, episodes=960, n_envs=16,
+    common = dict(scenario="cooperative_navigation", agents=3, attack="bias", malicious=1, episodes=320, n_envs=16,
                   seed=3, out_dir=str(tmp_path), progress=False, checkpoint_every=0, algo_params=FAST_OFFPOLICY)
     res_run = train(TrainConfig(algo="resilient", run_name="resilient", **common))
     und_run = train(TrainConfig(algo="maddpg", run_name="maddpg", **common))
@@ -57,3 +58,5 @@ def test_resilient_beats_undefended_under_attack(tmp_path):
     assert res["setting"]["defense"] == "geomed_su" and und["setting"]["defense"] == "none"
     # same attack, same evaluation episodes: the defended policy is clearly better
     assert res["reward"] > und["reward"] + MARGIN, (res, und)
+    # and it has learned under the attack (the undefended one does worse than random)
+    assert res["reward"] > res["random_reward"] + MARGIN, res
