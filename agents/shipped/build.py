@@ -46,17 +46,17 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n5": {
         "description": "defended (resilient: geometric median + state update), N=5, 2 liars, multirotor",
-        # 2048 episodes ended at 1.9 m final coverage, still improving (docs/learning.md); 3072, with a checkpoint
-        # every 1024 episodes whose greedy evaluations are the sidecar's learning curve
-        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", *ATTACK, "--episodes", "3072", *HP,
+        # 2048 episodes ended at 1.9 m final coverage, 3072 at 1.6 m, still improving (docs/learning.md); 6144, with
+        # a checkpoint every 1024 episodes whose greedy evaluations are the sidecar's learning curve
+        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", *ATTACK, "--episodes", "6144", *HP,
                  "--checkpoint-every", "1024"],
     },
     "coop_nav_n9": {
         "description": "defended (resilient: geometric median + state update), N=9, 3 liars, multirotor",
-        # 768 episodes ended at the hover level (docs/learning.md); 2048 (what one core gives in about an hour),
-        # with a checkpoint every 512 episodes whose greedy evaluations are the sidecar's learning curve
-        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", *ATTACK, "--episodes", "2048", *HP,
-                 "--checkpoint-every", "512"],
+        # 768 and 2048 episodes ended at the hover level's final coverage (3.8 m; the reward, still improving,
+        # above hover's); 6144, with a checkpoint every 1024 episodes whose greedy evaluations are the learning curve
+        "args": ["--algo", "resilient", "--agents", "9", "--malicious", "3", *ATTACK, "--episodes", "6144", *HP,
+                 "--checkpoint-every", "1024"],
     },
     "coop_nav_n5_maddpg_undefended": {
         "description": "undefended MADDPG (mean fusion), N=5, trained without liars, for comparison under attack",
@@ -88,8 +88,10 @@ CLEAN_TRAINED: dict[str, dict] = {"coop_nav_n5_maddpg_undefended": {**PAPER_BIAS
 def _git_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=SHIPPED_DIR, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=SHIPPED_DIR, capture_output=True,
-                               text=True, check=True).stdout.strip()
+        # the shipped artifacts themselves (written by an earlier build in this tree) do not make the code dirty
+        dirty = [ln for ln in subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=SHIPPED_DIR,
+                                             capture_output=True, text=True, check=True).stdout.splitlines()
+                 if not (ln[3:].startswith("agents/shipped/") and ln.endswith((".pt", ".json")))]
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("-dirty" if dirty else "")
