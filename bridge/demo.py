@@ -384,10 +384,13 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
     lm = np.asarray(lms)
     final = {}
     start = {}
+    cov = {}
     if pos.shape[0]:
         for s in range(1, cfg.vehicles + 1):
             final[s] = float(np.linalg.norm(lm[:, :2] - pos[-1, s - 1, None, :2], axis=-1).min())
             start[s] = float(np.linalg.norm(lm[:, :2] - pos[0, s - 1, None, :2], axis=-1).min())
+        for when, k in (("start", 0), ("final", -1)):  # each landmark's nearest vehicle (what the policies are scored by)
+            cov[when] = float(np.linalg.norm(lm[:, None, :2] - pos[k, None, :, :2], axis=-1).min(1).mean())
     named = sorted(s for s, r in zip(cycles[-1].sysids, cycles[-1].suspects) if r) if cycles else []
     return {
         "vehicles": cfg.vehicles, "byzantine_sysids": list(liars), "attack": cfg.attack if liars else "none",
@@ -396,6 +399,7 @@ def _summary(cfg: DemoConfig, rows: list[dict[str, Any]], cycles: list[CycleResu
         "consensus_err_defense_median_m": med("err_defense_m", half), "consensus_err_mean_median_m": med("err_mean_m", half),
         "suspects_named": named, "suspects_match_liars": named == sorted(liars),
         "start_dist_to_nearest_landmark_m": start, "final_dist_to_nearest_landmark_m": final,
+        "start_coverage_m": cov.get("start"), "final_coverage_m": cov.get("final"),
         "phases": {s: ctl.phase(s) for s in range(1, cfg.vehicles + 1)},
         "packets_rx": counters.get("rx_ok", 0), "packets_tx": counters.get("tx_packets", 0),
         "dropped": {k: v for k, v in counters.items() if k.startswith("drop_") and v},
@@ -484,6 +488,8 @@ def _print_summary(console: Any, s: dict[str, Any], out: Path) -> None:
         byz = set(s["byzantine_sysids"])
         tab.add_row("dist to nearest landmark, start -> end (m)",
                     ", ".join(f"{k}{' (byz)' if k in byz else ''}: {st[k]:.1f}->{fin[k]:.2f}" for k in fin))
+        tab.add_row("landmark coverage (mean dist to nearest vehicle), start -> end",
+                    f"{s['start_coverage_m']:.2f} -> {s['final_coverage_m']:.2f} m")
     tab.add_row("packets rx / tx / tlog records", f"{s['packets_rx']} / {s['packets_tx']} / {s['tlog_records']}")
     if s["dropped"]:
         tab.add_row("dropped", str(s["dropped"]))

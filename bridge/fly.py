@@ -192,13 +192,27 @@ class FlyPolicy(Protocol):
         ...
 
 
+def flown_estimates(cycle: CycleResult) -> np.ndarray:
+    """``(R, E, 3)`` the estimates the policies fly on: each receiver's fused estimate, except a suspect's row, which is
+    the consensus (the median, where there is one). A suspect's own claims are what it lies with: the state update would
+    blend its lies into its own view and fly it away (in training a liar perceives the truth and lies only to others),
+    and the honest vehicles would then see a swarm they were never trained for."""
+    sus = np.asarray(cycle.suspects, dtype=bool)
+    if not sus.any():
+        return cycle.fused
+    est = cycle.fused.copy()
+    ref = cycle.reference
+    est[sus] = np.where(np.isfinite(ref)[None], ref[None], est[sus])
+    return est
+
+
 def _entity_views(cycle: CycleResult, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each receiver's view: vehicles ``(R, R, 3)`` (own row = telemetry) and landmarks ``(R, L, 3)``."""
     ei = cycle.entity_index()
     R = len(cycle.sysids)
     vcols = [ei.get((0, s), -1) for s in cycle.sysids]
     lcols = [i for i, e in enumerate(cycle.entities) if e[0] == 1]
-    fused = cycle.fused
+    fused = flown_estimates(cycle)
     veh = np.full((R, R, 3), np.nan)
     ok = [k for k, c in enumerate(vcols) if c >= 0]
     if ok:
@@ -313,7 +327,8 @@ class CheckpointPolicy:
 
     def estimates(self, cycle: CycleResult) -> tuple[list[int], np.ndarray] | None:
         """``(rows, est_ned_m (N, 2N, 3))``: the cycle's rows of the N vehicles in sysid order and each one's fused
-        estimate of every vehicle (sysid order) then every landmark (id order); None if the swarm does not match."""
+        estimate of every vehicle (sysid order) then every landmark (id order) (:func:`flown_estimates`: a suspect's
+        row is the consensus); None if the swarm does not match."""
         n = self.n_agents
         if len(cycle.sysids) != n:
             return None
@@ -325,7 +340,7 @@ class CheckpointPolicy:
         if min(vcols) < 0 or len(lms) != n:
             return None
         cols = vcols + [i for _, i in lms]
-        return order, cycle.fused[order][:, cols]
+        return order, flown_estimates(cycle)[order][:, cols]
 
     def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
         """``(1, N, obs_dim)`` float32 observations (agents in sysid order), or None if the swarm does not match."""
@@ -361,11 +376,23 @@ SCRIPTED = "scripted"
 """``--policy scripted``: the scripted go-to-landmark reference."""
 
 
-AUTO_FLIES = frozenset({"coop_nav_n3"})
-"""Shipped policies ``--policy auto`` flies: those that reach their landmarks in the closed-loop table
-(docs/bridge.md: coop_nav_n3 5.8 -> 1.5 m). coop_nav_n5 barely moves towards them (1.66 -> 1.5 m, and in the
-demo honest vehicles end farther than they started) and coop_nav_n9 hovers: they ship for study and fly only
-when named (``--policy coop_nav_n5``) until retrained."""
+NAVIGATES_COVERAGE_RATIO = 0.5
+"""A shipped policy navigates when its sidecar's evaluation under its training attack ends with a final coverage (mean
+distance from each landmark to its nearest agent) at most this share of the hover reference's on the same episodes."""
+
+
+def navigates(name: str) -> tuple[bool, str]:
+    """Whether the shipped policy ``name`` reaches its landmarks by its own recorded evaluation (``agents/shipped/NAME.json``,
+    :data:`NAVIGATES_COVERAGE_RATIO`), and the figures that say so."""
+    from agents.checkpoint import shipped_policies
+
+    side = next((p["sidecar"] for p in shipped_policies() if p["name"] == name), None)
+    ev = (side or {}).get("evaluation", {}).get("settings", {}).get("attack", {})
+    cov, hover = ev.get("final_coverage_m"), ev.get("hover_final_coverage_m")
+    if not isinstance(cov, (int, float)) or not isinstance(hover, (int, float)) or not hover > 0:
+        return False, "its sidecar has no evaluation"
+    ok = cov <= NAVIGATES_COVERAGE_RATIO * hover
+    return ok, f"final coverage {cov:.2f} m vs hover's {hover:.2f} m in its evaluation"
 
 
 def resolve_policy(spec: str | None, n_vehicles: int | None) -> tuple[str | None, str]:
@@ -378,11 +405,12 @@ def resolve_policy(spec: str | None, n_vehicles: int | None) -> tuple[str | None
         if n_vehicles is None:
             return None, "scripted: the swarm's size is unknown (give --sysids or --mission to fly the shipped policy)"
         name = f"coop_nav_n{n_vehicles}"
-        if name in shipped_names() and name in AUTO_FLIES:
-            return name, f"shipped {name} (defended, the swarm's size {n_vehicles})"
         if name in shipped_names():
-            return None, (f"scripted: the shipped {name} does not reach its landmarks yet (docs/bridge.md, closed loop), "
-                          f"so auto flies the scripted reference; --policy {name} flies it anyway")
+            ok, figures = navigates(name)
+            if ok:
+                return name, f"shipped {name} (defended, the swarm's size {n_vehicles})"
+            return None, (f"scripted: the shipped {name} does not reach its landmarks yet ({figures}), so auto flies the "
+                          f"scripted reference; --policy {name} flies it anyway")
         return None, f"scripted: no shipped policy for {n_vehicles} vehicles (shipped: {', '.join(shipped_names())})"
     if spec == SCRIPTED:
         return None, "scripted (--policy scripted)"

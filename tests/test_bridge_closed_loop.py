@@ -35,11 +35,17 @@ def test_with_a_liar_the_defended_policy_still_flies_the_sitl_as_the_sim():
 
 
 def test_policy_auto_picks_the_shipped_policy_for_the_swarm_size():
-    assert resolve_policy("auto", 3)[0] == "coop_nav_n3"
-    for n in (5, 9):  # shipped, but they do not reach their landmarks yet: auto flies the scripted reference, says why
-        ck, why = resolve_policy(None if n == 5 else "auto", n)
-        assert ck is None and f"coop_nav_n{n} does not reach its landmarks" in why and f"--policy coop_nav_n{n}" in why
-    assert resolve_policy("coop_nav_n5", 5)[0] == "coop_nav_n5"
+    from bridge.fly import navigates
+
+    for n in (3, 5, 9):  # auto flies a shipped policy where its own evaluation shows it navigates, else says why not
+        ok, figures = navigates(f"coop_nav_n{n}")
+        ck, why = resolve_policy("auto" if n != 5 else None, n)
+        if ok:
+            assert ck == f"coop_nav_n{n}", why
+        else:
+            assert ck is None and f"coop_nav_n{n} does not reach its landmarks" in why and figures in why, why
+    assert navigates("coop_nav_n3")[0] and navigates("coop_nav_n5")[0]
+    assert resolve_policy("coop_nav_n9", 9)[0] == "coop_nav_n9"  # named: flown whatever its evaluation says
     ck, why = resolve_policy("auto", 4)
     assert ck is None and "no shipped policy for 4" in why
     ck, why = resolve_policy("auto", None)

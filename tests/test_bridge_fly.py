@@ -47,6 +47,35 @@ def _cycle_from_state(agent_pos, agent_vel, landmark_pos, alt=2.5):
     return cyc, pos, vel
 
 
+def test_a_suspect_flies_on_the_consensus_not_on_its_own_lies():
+    """A suspect's fused row blends its own (lying) claims into its view: the policies fly it on the cycle's median
+    instead (flown_estimates), so it does not fly off after its lies and the honest vehicles see the swarm they
+    were trained with. Honest rows are flown on their own fused estimates, unchanged."""
+    from bridge.fly import flown_estimates
+
+    agent_pos = np.array([[-0.6, 0.2], [0.7, -0.4], [0.1, 0.1]])
+    lm = np.array([[0.1, 0.9], [-0.5, -0.8], [0.6, 0.6]])
+    cyc, pos, vel = _cycle_from_state(agent_pos, np.zeros((3, 2)), lm)
+    truth = cyc.fused.copy()
+    cyc.fused[2] += 5000.0  # sysid 3 lies; its state update blended its lies into its own view
+    cyc.suspects[:] = [False, False, True]
+    est = flown_estimates(cyc)
+    np.testing.assert_array_equal(est[:2], cyc.fused[:2])
+    np.testing.assert_array_equal(est[2], cyc.reference)  # = the truth here
+    np.testing.assert_array_equal(est[2], truth[2])
+    cyc.reference[0] = np.nan  # no median for an entity: its fused estimate stays
+    np.testing.assert_array_equal(flown_estimates(cyc)[2, 0], cyc.fused[2, 0])
+    cyc.reference[0] = truth[0, 0]
+    # both policies: the suspect's setpoint is the one it gets from the truth
+    for pol in (ScriptedPolicy(FlyConfig(world_scale_m=SCALE)), CheckpointPolicy("coop_nav_n3", FlyConfig())):
+        got = pol.velocities(cyc, pos, vel)
+        clean, _, _ = _cycle_from_state(agent_pos, np.zeros((3, 2)), lm)
+        np.testing.assert_allclose(got, pol.velocities(clean, pos, vel), atol=1e-9)
+    cyc.suspects[:] = False  # not (yet) named: it flies on its own view, lies blended in
+    assert not np.allclose(ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(cyc, pos, vel)[2],
+                           ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(clean, pos, vel)[2])
+
+
 def test_mpe_checkpoint_observation_and_velocity_match_the_batched_env(checkpoint):
     pol = CheckpointPolicy(str(checkpoint), FlyConfig(world_scale_m=SCALE, max_speed_m_s=1e6))
     g = torch.Generator().manual_seed(5)
