@@ -9,6 +9,7 @@ from hypothesis import settings  # noqa: E402
 
 torch.set_num_threads(1)
 
+# CI (.ci/run sets CI=1): derandomized, so a run is reproducible; elsewhere hypothesis explores
 settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=100, deadline=None)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
@@ -38,3 +39,24 @@ if _CPU_LOG:
         with open(_CPU_LOG, "a") as f:
             f.write(_json.dumps({"test": item.nodeid, "wall_s": round(w1 - w0, 3), "cpu_s": round(s1 - s0, 3),
                                  "children_cpu_s": round(c1 - c0, 3)}) + "\n")
+
+
+def pytest_configure(config):
+    """With xdist workers (the default ``-n auto``): compile numba's kernels and generate the MAVLink dialect once, in
+    the controller, before the workers start -- on a fresh checkout each worker would otherwise compile the same kernels
+    (~45 CPU-s each) at the same time."""
+    if hasattr(config, "workerinput") or config.getoption("dist", "no") == "no" or not config.getoption("numprocesses", None):
+        return
+    import sys
+    import time
+
+    from sim.sitl import dialect
+
+    dialect.load()
+    from agents.consensus import kernels
+
+    if kernels.available() and kernels.needs_compile():
+        t = time.perf_counter()
+        print("conftest: compiling the numba kernels once for every worker ...", file=sys.stderr, flush=True)
+        kernels.compile_kernels()
+        print(f"conftest: compiled in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
