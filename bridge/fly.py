@@ -613,10 +613,9 @@ class FlightController:
                                                                  float(_m.MAVLINK_MSG_ID_GPS_RAW_INT), 5e5, 0, 0, 0, 0, 0)))
             gv = self.gateway.vehicles.get(v.sysid)
             if not first and (gv is None or gv.gpi_t == -math.inf):
-                # still no GLOBAL_POSITION_INT at the second request: ask for that stream too. A StreamRequester on the
-                # same edge takes any SET_MESSAGE_INTERVAL ACK for its own (the ACK names no stream), so the
-                # GPS_RAW_INT ACK above can retire its GLOBAL_POSITION_INT request unsent -- real ArduCopter then never
-                # streams positions on this link (measured: docs/bridge.md, "With real autopilots")
+                # still no GLOBAL_POSITION_INT at the second request: ask for that stream too. The commands pair fly with
+                # a StreamRequester, which asks until the stream flows; a FlightController on its own (the API) has
+                # only this request, and real ArduCopter (SRn_* = 0) streams no positions unasked
                 out.append((v.sysid, _m.MAVLink_command_long_message(v.sysid, 1, _m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                                      float(_m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT), 5e4, 0, 0, 0, 0, 0)))
         return out

@@ -254,8 +254,8 @@ def test_ardupilot_is_asked_for_its_gps_fix_and_arming_waits_for_its_home():
 
 
 def test_ardupilot_without_positions_by_the_second_request_is_asked_for_them():
-    """A StreamRequester may take fly's GPS_RAW_INT ACK for its GLOBAL_POSITION_INT request (the ACK names no stream):
-    real ArduCopter then streams no positions. No position by the second readiness request -> fly asks itself."""
+    """A FlightController without a StreamRequester beside it (the API; the commands pair them) still gets positions
+    from an ArduCopter that streams none unasked: no position by the second readiness request -> fly asks itself."""
     ap = FlightController(Gateway(GatewayConfig(sysids=(1,), origin=ORIGIN)))
     hb = _from(_hb(m.MAV_AUTOPILOT_ARDUPILOTMEGA), 1)
     ap.gateway.handle(hb, 0.0)
