@@ -226,7 +226,6 @@ def plot_experiment(results: dict, path: Path) -> None:
     panels = list(groups.items())
     refs = {k: {kind: v for kind, v in per.items() if not kind.startswith("coverage")}
             for k, per in (results.get("references") or {}).items()}
-    rname = "reward"  # the training reward (the curves' own)
     cols = min(2, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(7.5 if cols == 1 else 11, 4.4 if rows == 1 else 3.6 * rows), dpi=100,
@@ -265,7 +264,7 @@ def plot_experiment(results: dict, path: Path) -> None:
         keys = [k for k in refs if gname and (gname.startswith(k) or k in gname)] or (list(refs)[:1] if len(refs) == 1 else [])
         for j, kind in enumerate(k for k in REF_ORDER if any(k in refs[key] for key in keys)):
             for key in keys[:1]:
-                v = refs[key].get(kind, {}).get(rname)
+                v = refs[key].get(kind, {}).get("reward")  # the training reward (the curves' own)
                 if v is not None and math.isfinite(v):
                     ax.axhline(v, color="black" if kind == "random" else "grey", lw=0.9, zorder=1,
                                ls=[":", "--", "-.", (0, (3, 3)), (0, (1, 3))][j % 5], label=f"{REF_NAMES.get(kind, kind)} (reference)")

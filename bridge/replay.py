@@ -421,13 +421,9 @@ def _sensing_swarm(n: int, landmarks: np.ndarray, liars: tuple[int, ...], scfg: 
 def _sense(swarm: Any, pos_ned_m: np.ndarray, t_s: float) -> list[tuple[int, Any]]:
     """One report tick of the SITL's sensing at the recorded positions ``(N, 3)`` NED m: ``[(vehicle index, msg)]``.
 
-    The one place that calls the SITL's sensing: its state is set to the recorded positions and time, then its
-    own ``peer_reports`` runs (the same code the simulated vehicles and the companion emulator use)."""
-    import torch
-
-    swarm.pos = torch.as_tensor(pos_ned_m, dtype=swarm.dtype, device=swarm.device).clone()
-    swarm.sim_time = float(t_s)
-    return swarm.peer_reports(t_s)
+    The SITL's own sensing at the recorded positions and time (``Swarm.peer_reports_at``: the same code the simulated
+    vehicles and the companion emulator use)."""
+    return swarm.peer_reports_at(pos_ned_m, t_s)
 
 
 def synthesize_reports(flight: FlightLog, scfg: SynthConfig, gw_cfg: GatewayConfig | None = None, *,
