@@ -71,13 +71,13 @@ def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
         assert "Ctrl-C" in start, start
         assert f" {n} landmarks" in start, start  # the scenario's landmarks without --mission
         # the gateway line as written hears every vehicle and names the liars
-        rc, out = _run(_ports(gateway, base) + ["--duration", "15", "--no-live"], tmp_path)
+        rc, out = _run(_ports(gateway, base) + ["--duration", "10", "--no-live"], tmp_path)
         assert rc == 0, out
         flat = " ".join(out.split())
         assert f"suspects {liars}" in flat, out
         assert "does not hear" not in flat, out
         # fly as written: arms, takes off and flies on the fused estimates until --duration
-        rc, out = _run(_ports(fly, base) + ["--duration", "30", "--no-live"], tmp_path)
+        rc, out = _run(_ports(fly, base) + ["--duration", "20", "--no-live"], tmp_path)
         assert rc == 0, out
         assert "phases:" in out and "vehicles_failed=0" in out, out
     finally:

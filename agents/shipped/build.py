@@ -46,9 +46,10 @@ RECIPES: dict[str, dict] = {
     },
     "coop_nav_n5": {
         "description": "defended (resilient: geometric median + state update), N=5, 2 liars, multirotor",
-        # 2048 episodes ended at 1.9 m final coverage, 3072 at 1.6 m, still improving (docs/learning.md); 6144, with
-        # a checkpoint every 1024 episodes whose greedy evaluations are the sidecar's learning curve
-        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", *ATTACK, "--episodes", "6144", *HP,
+        # 2048 episodes ended at 1.9 m final coverage, 3072 at 1.6 m; a 6144-episode run of the same seed (its first
+        # 3072 episodes identical) peaked at 3072-4096 (greedy -69.6 / -69.5) and fell to -73.7 (1.8 m) by 6144:
+        # 3072, with a checkpoint every 1024 episodes whose greedy evaluations are the sidecar's learning curve
+        "args": ["--algo", "resilient", "--agents", "5", "--malicious", "2", *ATTACK, "--episodes", "3072", *HP,
                  "--checkpoint-every", "1024"],
     },
     "coop_nav_n9": {
