@@ -224,7 +224,8 @@ def _entity_views(cycle: CycleResult, pos: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 class ScriptedPolicy:
-    """Go to the assigned landmark (greedy assignment on each vehicle's fused view)."""
+    """Go to the assigned landmark (greedy assignment on each vehicle's view, :func:`flown_estimates`; the honest
+    vehicles do not count on a named suspect to cover a landmark)."""
 
     def __init__(self, cfg: FlyConfig | None = None) -> None:
         self.cfg = cfg or FlyConfig()
@@ -240,6 +241,10 @@ class ScriptedPolicy:
         if L == 0:
             return out
         d = np.linalg.norm(veh[:, :, None, :2] - lms[:, None, :, :2], axis=-1)  # (R, R, L)
+        sus = np.asarray(cycle.suspects, dtype=bool)
+        if sus.any():  # nobody counts on a named suspect to cover a landmark (it does, on its own view, for itself)
+            off = sus[None, :] & ~np.eye(R, dtype=bool)
+            d[off] = np.inf
         assign = greedy_assignment(torch.as_tensor(d)).numpy()  # (R, R)
         mine = assign[np.arange(R), np.arange(R)]  # (R,)
         lm_ids = [e[1] for e in cycle.entities if e[0] == 1]

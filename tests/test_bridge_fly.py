@@ -66,11 +66,21 @@ def test_a_suspect_flies_on_the_consensus_not_on_its_own_lies():
     cyc.reference[0] = np.nan  # no median for an entity: its fused estimate stays
     np.testing.assert_array_equal(flown_estimates(cyc)[2, 0], cyc.fused[2, 0])
     cyc.reference[0] = truth[0, 0]
-    # both policies: the suspect's setpoint is the one it gets from the truth
-    for pol in (ScriptedPolicy(FlyConfig(world_scale_m=SCALE)), CheckpointPolicy("coop_nav_n3", FlyConfig())):
-        got = pol.velocities(cyc, pos, vel)
-        clean, _, _ = _cycle_from_state(agent_pos, np.zeros((3, 2)), lm)
-        np.testing.assert_allclose(got, pol.velocities(clean, pos, vel), atol=1e-9)
+    # both policies: the suspect's setpoint is the one it gets from the truth; the trained policy's honest rows too
+    clean, _, _ = _cycle_from_state(agent_pos, np.zeros((3, 2)), lm)
+    pol = CheckpointPolicy("coop_nav_n3", FlyConfig())
+    np.testing.assert_allclose(pol.velocities(cyc, pos, vel), pol.velocities(clean, pos, vel), atol=1e-9)
+    sp = ScriptedPolicy(FlyConfig(world_scale_m=SCALE))
+    np.testing.assert_allclose(sp.velocities(cyc, pos, vel)[2], sp.velocities(clean, pos, vel)[2], atol=1e-9)
+    # the scripted honest vehicles do not count on the suspect: with 4 vehicles for 3 landmarks, sysid 4 named, the
+    # three honest ones take the three landmarks (unnamed, the one nearest to a landmark would take it)
+    a4 = np.array([[-0.6, 0.2], [0.7, -0.4], [0.1, 0.1], [0.1, 0.85]])
+    c4, p4, v4 = _cycle_from_state(a4, np.zeros((4, 2)), lm)
+    sp.velocities(c4, p4, v4)
+    assert 4 in sp.assigned and sorted(sp.assigned[s] for s in (1, 2, 3) if s in sp.assigned) != [0, 1, 2]
+    c4.suspects[:] = [False, False, False, True]
+    sp.velocities(c4, p4, v4)
+    assert sorted(sp.assigned[s] for s in (1, 2, 3)) == [0, 1, 2], sp.assigned
     cyc.suspects[:] = False  # not (yet) named: it flies on its own view, lies blended in
     assert not np.allclose(ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(cyc, pos, vel)[2],
                            ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(clean, pos, vel)[2])

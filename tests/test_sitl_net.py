@@ -354,8 +354,18 @@ def test_cli_ctrl_c_during_startup_is_clean(tmp_path):
         "bridge.cli.main()\n"
     )
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    r = subprocess.run([sys.executable, "-c", drv], cwd=root, capture_output=True, text=True, timeout=180)
-    out = r.stdout + r.stderr
+    here = signal.getsignal(signal.SIGINT)
+    # the child gets SIGINT's default disposition: an ignored SIGINT (inherited through exec from whatever started
+    # this process) would make Python install no KeyboardInterrupt handler, and the driver's signal would do nothing
+    proc = subprocess.Popen([sys.executable, "-c", drv], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        out, _ = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=30)
+        pytest.fail(f"the CLI did not stop on its SIGINT (this process's SIGINT handler: {here!r}); its output:\n{out}")
+    r = subprocess.CompletedProcess(proc.args, proc.returncode)
     assert r.returncode == 130, out
     assert "Traceback" not in out and "KeyboardInterrupt" not in out
     assert out.count("interrupted: kept nothing") == 1
