@@ -143,6 +143,8 @@ def _setting(policy_name: str, liars: bool):
     cfg = load_run_config(policy_name)
     if not liars:
         cfg = TrainConfig.from_dict({**cfg.to_dict(), "attack": "none", "malicious": 0})
+    elif cfg.attack == "none":  # trained without liars: "with liars" is the demo's (the paper's bias on 40 % of the team)
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "attack": "bias", "attack_params": {}, "malicious": int(0.4 * cfg.agents)})
     return cfg, load_policy(policy_name)
 
 
@@ -183,7 +185,8 @@ def episode(policy_name: str, seed: int, *, liars: bool, scripted: bool = False,
     out: dict[str, Any] = {"seed": seed, "liars": [i + 1 for i in liar_idx], "sim": _score(env.scenario, np.stack(traj), lms, scale)}
 
     # ---- the same episode through SITL + gateway + fly ----
-    fcfg = FlyConfig()
+    undefended = cfg.defense == "none"  # the comparison flies without any of the defense: mean fusion, no claim bound,
+    fcfg = FlyConfig(suspects_on_consensus=not undefended)  # suspects on their own views
     ctl_pol = ScriptedPolicy(fcfg) if scripted else CheckpointPolicy(policy_name, fcfg)
     alt = fcfg.takeoff_alt_m
     attack = None
@@ -197,6 +200,7 @@ def episode(policy_name: str, seed: int, *, liars: bool, scripted: bool = False,
                       takeoff_alt_m=alt)
     origin = (scfg.home_lat_deg, scfg.home_lon_deg, scfg.home_alt_m)
     gw = Gateway(GatewayConfig(defense=cfg.defense if cfg.defense != "none" else "mean", origin=origin,  # undefended: mean
+                               max_claim_distance_m=1e9 if undefended else GatewayConfig.max_claim_distance_m,
                                sysids=tuple(range(1, n + 1)), landmark_ids=tuple(range(len(lms))),
                                residual_noise_m=scfg.peer_noise_std_m))  # honest sensing noise: not a liar's residual
     ctl = FlightController(gw, ctl_pol, fcfg)

@@ -119,6 +119,9 @@ class FlyConfig:
     """Vertical velocity = gain x altitude error."""
     scripted_gain_1_s: float = 1.0
     """ScriptedPolicy: velocity = gain x distance to the target (then speed-limited)."""
+    suspects_on_consensus: bool = True
+    """Fly a named suspect on the cycle's median instead of its own state update (:func:`flown_estimates`), and do not
+    count on it to cover a landmark; False flies every vehicle on its own fused view (an undefended comparison)."""
     command_timeout_s: float = 0.5
     """Resend a COMMAND_LONG when no COMMAND_ACK came within this (wall s)."""
     command_retries: int = 40
@@ -170,7 +173,7 @@ class FlyConfig:
         check_number("FlyConfig.arm_retry_s", self.arm_retry_s, 0.0)
         check_number("FlyConfig.prestream_s", self.prestream_s, 0.0)
         check_number("FlyConfig.exit_brake_s", self.exit_brake_s, 0.0)
-        for name in ("land_on_exit", "policy_on_cycle", "wait_ready"):
+        for name in ("land_on_exit", "policy_on_cycle", "wait_ready", "suspects_on_consensus"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"FlyConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or self.command_retries < 1:
@@ -192,13 +195,13 @@ class FlyPolicy(Protocol):
         ...
 
 
-def flown_estimates(cycle: CycleResult) -> np.ndarray:
+def flown_estimates(cycle: CycleResult, suspects_on_consensus: bool = True) -> np.ndarray:
     """``(R, E, 3)`` the estimates the policies fly on: each receiver's fused estimate, except a suspect's row, which is
     the consensus (the median, where there is one). A suspect's own claims are what it lies with: the state update would
     blend its lies into its own view and fly it away (in training a liar perceives the truth and lies only to others),
     and the honest vehicles would then see a swarm they were never trained for."""
     sus = np.asarray(cycle.suspects, dtype=bool)
-    if not sus.any():
+    if not suspects_on_consensus or not sus.any():
         return cycle.fused
     est = cycle.fused.copy()
     ref = cycle.reference
@@ -206,13 +209,13 @@ def flown_estimates(cycle: CycleResult) -> np.ndarray:
     return est
 
 
-def _entity_views(cycle: CycleResult, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _entity_views(cycle: CycleResult, pos: np.ndarray, suspects_on_consensus: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Each receiver's view: vehicles ``(R, R, 3)`` (own row = telemetry) and landmarks ``(R, L, 3)``."""
     ei = cycle.entity_index()
     R = len(cycle.sysids)
     vcols = [ei.get((0, s), -1) for s in cycle.sysids]
     lcols = [i for i, e in enumerate(cycle.entities) if e[0] == 1]
-    fused = flown_estimates(cycle)
+    fused = flown_estimates(cycle, suspects_on_consensus)
     veh = np.full((R, R, 3), np.nan)
     ok = [k for k, c in enumerate(vcols) if c >= 0]
     if ok:
@@ -235,13 +238,13 @@ class ScriptedPolicy:
     def velocities(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         from agents.policies import greedy_assignment
 
-        veh, lms = _entity_views(cycle, pos)  # (R, R, 3), (R, L, 3)
+        veh, lms = _entity_views(cycle, pos, self.cfg.suspects_on_consensus)  # (R, R, 3), (R, L, 3)
         R, L = veh.shape[0], lms.shape[1]
         out = np.full((R, 2), np.nan)
         if L == 0:
             return out
         d = np.linalg.norm(veh[:, :, None, :2] - lms[:, None, :, :2], axis=-1)  # (R, R, L)
-        sus = np.asarray(cycle.suspects, dtype=bool)
+        sus = np.asarray(cycle.suspects, dtype=bool) & self.cfg.suspects_on_consensus
         if sus.any():  # nobody counts on a named suspect to cover a landmark (it does, on its own view, for itself)
             off = sus[None, :] & ~np.eye(R, dtype=bool)
             d[off] = np.inf
@@ -345,7 +348,7 @@ class CheckpointPolicy:
         if min(vcols) < 0 or len(lms) != n:
             return None
         cols = vcols + [i for _, i in lms]
-        return order, flown_estimates(cycle)[order][:, cols]
+        return order, flown_estimates(cycle, self.cfg.suspects_on_consensus)[order][:, cols]
 
     def observation(self, cycle: CycleResult, pos: np.ndarray, vel: np.ndarray) -> torch.Tensor | None:
         """``(1, N, obs_dim)`` float32 observations (agents in sysid order), or None if the swarm does not match."""
