@@ -271,7 +271,7 @@ def greedy_assignment(dist: Tensor) -> Tensor:
     Repeatedly takes the closest unassigned (agent, landmark) pair; NaN distances never match.
     """
     B, N, L = dist.shape
-    d = torch.nan_to_num(dist.clone(), nan=math.inf)
+    d = torch.nan_to_num(dist.clone(), nan=math.inf, posinf=math.inf)  # (nan_to_num's default turns inf finite)
     out = torch.full((B, N), -1, dtype=torch.int64, device=dist.device)
     ar = torch.arange(B, device=dist.device)
     for _ in range(min(N, L)):  # a loop over assignments, batched over B

@@ -228,7 +228,7 @@ def _entity_views(cycle: CycleResult, pos: np.ndarray, suspects_on_consensus: bo
 
 class ScriptedPolicy:
     """Go to the assigned landmark (greedy assignment on each vehicle's view, :func:`flown_estimates`; the honest
-    vehicles do not count on a named suspect to cover a landmark)."""
+    vehicles first, not counting on a named suspect to cover a landmark, then the suspects on the landmarks left)."""
 
     def __init__(self, cfg: FlyConfig | None = None) -> None:
         self.cfg = cfg or FlyConfig()
@@ -245,10 +245,21 @@ class ScriptedPolicy:
             return out
         d = np.linalg.norm(veh[:, :, None, :2] - lms[:, None, :, :2], axis=-1)  # (R, R, L)
         sus = np.asarray(cycle.suspects, dtype=bool) & self.cfg.suspects_on_consensus
-        if sus.any():  # nobody counts on a named suspect to cover a landmark (it does, on its own view, for itself)
-            off = sus[None, :] & ~np.eye(R, dtype=bool)
-            d[off] = np.inf
-        assign = greedy_assignment(torch.as_tensor(d)).numpy()  # (R, R)
+        if sus.any():
+            # the honest vehicles are assigned first, without counting on a named suspect; the suspects then take the
+            # landmarks left (the same two stages in every view, so the views agree)
+            d1 = d.copy()
+            d1[:, sus] = np.inf
+            assign = greedy_assignment(torch.as_tensor(d1)).numpy()  # (R, R): the honest ones'
+            d2 = d.copy()
+            d2[:, ~sus] = np.inf
+            for r in range(R):
+                taken = assign[r][assign[r] >= 0]
+                d2[r][:, taken] = np.inf
+            a2 = greedy_assignment(torch.as_tensor(d2)).numpy()
+            assign[:, sus] = a2[:, sus]
+        else:
+            assign = greedy_assignment(torch.as_tensor(d)).numpy()  # (R, R)
         mine = assign[np.arange(R), np.arange(R)]  # (R,)
         lm_ids = [e[1] for e in cycle.entities if e[0] == 1]
         has = mine >= 0

@@ -70,8 +70,11 @@ def test_a_suspect_flies_on_the_consensus_not_on_its_own_lies():
     clean, _, _ = _cycle_from_state(agent_pos, np.zeros((3, 2)), lm)
     pol = CheckpointPolicy("coop_nav_n3", FlyConfig())
     np.testing.assert_allclose(pol.velocities(cyc, pos, vel), pol.velocities(clean, pos, vel), atol=1e-9)
-    sp = ScriptedPolicy(FlyConfig(world_scale_m=SCALE))
-    np.testing.assert_allclose(sp.velocities(cyc, pos, vel)[2], sp.velocities(clean, pos, vel)[2], atol=1e-9)
+    sp = ScriptedPolicy(FlyConfig(world_scale_m=SCALE, max_speed_m_s=100.0))
+    v = sp.velocities(cyc, pos, vel)
+    left = ({0, 1, 2} - {sp.assigned[1], sp.assigned[2]}).pop()  # the scripted suspect takes the landmark left over,
+    assert sp.assigned[3] == left  # and heads for where it truly is
+    np.testing.assert_allclose(v[2], (truth[2, 3 + left, :2] - pos[2, :2]) * sp.cfg.scripted_gain_1_s, atol=1e-9)
     # the scripted honest vehicles do not count on the suspect: with 4 vehicles for 3 landmarks, sysid 4 named, the
     # three honest ones take the three landmarks (unnamed, the one nearest to a landmark would take it)
     a4 = np.array([[-0.6, 0.2], [0.7, -0.4], [0.1, 0.1], [0.1, 0.85]])
@@ -80,7 +83,14 @@ def test_a_suspect_flies_on_the_consensus_not_on_its_own_lies():
     assert 4 in sp.assigned and sorted(sp.assigned[s] for s in (1, 2, 3) if s in sp.assigned) != [0, 1, 2]
     c4.suspects[:] = [False, False, False, True]
     sp.velocities(c4, p4, v4)
-    assert sorted(sp.assigned[s] for s in (1, 2, 3)) == [0, 1, 2], sp.assigned
+    assert sorted(sp.assigned[s] for s in (1, 2, 3)) == [0, 1, 2] and 4 not in sp.assigned, sp.assigned
+    # with a landmark left over, the suspect takes it (the honest ones first)
+    lm4 = np.concatenate([lm, [[-0.9, 0.9]]])
+    c5, p5, v5 = _cycle_from_state(a4, np.zeros((4, 2)), lm4)
+    c5.suspects[:] = [False, False, False, True]
+    sp.velocities(c5, p5, v5)
+    honest = {sp.assigned[s] for s in (1, 2, 3)}
+    assert len(honest) == 3 and {sp.assigned[4]} == {0, 1, 2, 3} - honest, sp.assigned
     cyc.suspects[:] = False  # not (yet) named: it flies on its own view, lies blended in
     assert not np.allclose(ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(cyc, pos, vel)[2],
                            ScriptedPolicy(FlyConfig(world_scale_m=SCALE)).velocities(clean, pos, vel)[2])
@@ -148,6 +158,8 @@ def test_greedy_assignment_batched():
     a = greedy_assignment(d)
     assert a.tolist() == [[1, 0, 2], [1, 2, 0]]
     assert greedy_assignment(torch.ones(1, 3, 2)).ne(-1).sum() == 2  # more agents than landmarks
+    inf = float("inf")  # NaN and inf never match (nan_to_num alone would turn inf into the largest float)
+    assert greedy_assignment(torch.tensor([[[inf, inf], [0.5, inf], [float("nan"), inf]]])).tolist() == [[-1, 0, -1]]
 
 
 def test_scripted_policy_heads_for_the_assigned_landmark():
