@@ -56,7 +56,20 @@ def pytest_configure(config):
     from agents.consensus import kernels
 
     if kernels.available() and kernels.needs_compile():
+        import subprocess
+
         t = time.perf_counter()
         print("conftest: compiling the numba kernels once for every worker ...", file=sys.stderr, flush=True)
-        kernels.compile_kernels()
+        # two processes, one per core (numba compiles single-threaded; each kernel has its own cache entry)
+        groups = (("geometric_median_np", "fuse_cycle"), tuple(n for n in kernels.WARMABLE if n not in ("geometric_median_np", "fuse_cycle")))
+        code = "import sys; from agents.consensus import kernels; kernels.compile_kernels(sys.argv[1].split(','))"
+        procs = [subprocess.Popen([sys.executable, "-c", code, ",".join(g)]) for g in groups]
+        for p in procs:
+            p.wait()
         print(f"conftest: compiled in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker more than the machine has cores (at most 4). The suite waits on sockets, subprocesses and
+    simulated flights a fifth of its time (summed test wall 680 s for 523 CPU-s); the extra worker fills those waits."""
+    return min(4, (os.cpu_count() or 1) + 1)

@@ -78,7 +78,7 @@ def test_ablation_lines_with_the_reward_beta_calibrated_from_the_clean_run(tmp_p
 @pytest.mark.timeout(900)
 def test_partial_sensing_lines(tmp_path):
     only = ("r=0.8: residual exclusion",)
-    folder = run_experiment("sensing", quick=True, workers=2, out_dir=tmp_path, progress=False, only=only,
+    folder = run_experiment("sensing", quick=True, workers=1, out_dir=tmp_path, progress=False, only=only,  # no pool: the suite fills the cores
                             eval_episodes=16)
     labels = [s.label for s in EXPERIMENTS["sensing"].settings
               if any(o in s.label for o in only) or s.label == "r=0.8: clean (MADDPG, no liars)"]

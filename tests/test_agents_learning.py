@@ -7,7 +7,7 @@ episode, a hand-written go-to-your-landmark policy ≈ -10).  A learner passes
 when its greedy policy's mean return over 128 evaluation episodes exceeds the
 random policy's on the same episodes by ``MARGIN`` (3 reward units, ~1/4 of
 the gap to the heuristic); seeds are fixed.  Measured margins at these
-settings (after the time-limit bootstrapping fix, dd0b01b): a2c 5.7, ddpg 7.7,
+settings (after the time-limit bootstrapping fix, dd0b01b): a2c 5.7, ddpg 6.5 (384 episodes; 7.4 at 480),
 maddpg 6.9, resilient 6.9 (same as MADDPG: with no liars and exact perception
 the median is the truth); under attack (320 episodes, N=3, seed 3) the resilient
 policy scored -20.5 against the undefended MADDPG's -54.6 (random -25.9; seed 4:
@@ -26,7 +26,7 @@ MARGIN = 3.0
 FAST_OFFPOLICY = {"batch_size": 128, "update_every": 8, "learning_starts": 400}
 CASES = {
     "a2c": ({"algo": "a2c", "episodes": 768, "n_envs": 16}, {}),
-    "ddpg": ({"algo": "ddpg", "episodes": 640, "n_envs": 16}, FAST_OFFPOLICY),  # independent critics learn slower
+    "ddpg": ({"algo": "ddpg", "episodes": 384, "n_envs": 16}, FAST_OFFPOLICY),  # independent critics learn slower
     "maddpg": ({"algo": "maddpg", "episodes": 320, "n_envs": 16}, FAST_OFFPOLICY),
     # the resilient learner with its default defense (geomed_su + beta estimate), no liars
     "resilient": ({"algo": "resilient", "episodes": 320, "n_envs": 16}, FAST_OFFPOLICY),
