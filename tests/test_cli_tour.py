@@ -71,7 +71,7 @@ def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
         assert "Ctrl-C" in start, start
         assert f" {n} landmarks" in start, start  # the scenario's landmarks without --mission
         # the gateway line as written hears every vehicle and names the liars
-        rc, out = _run(_ports(gateway, base) + ["--duration", "10", "--no-live"], tmp_path)
+        rc, out = _run(_ports(gateway, base) + ["--duration", "15", "--no-live"], tmp_path)  # admission without a roster: 10 s was too short beside two CPU hogs
         assert rc == 0, out
         flat = " ".join(out.split())
         assert f"suspects {liars}" in flat, out
