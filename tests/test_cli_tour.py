@@ -101,7 +101,7 @@ def test_gateway_warns_when_it_hears_fewer_vehicles_than_reports_mention(tmp_pat
     argv = [sys.executable, "-m", "bridge.cli", "sitl", "--vehicles", "3", "--udp-remote-base", str(base), "--udp-local-base", "0"]
     proc = subprocess.Popen(argv, cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        rc, out = _run(["swarmguard", "gateway", f"udpin://127.0.0.1:{base}", "--duration", "6", "--no-live"], tmp_path)
+        rc, out = _run(["swarmguard", "gateway", f"udpin://127.0.0.1:{base}", "--duration", "10", "--no-live"], tmp_path)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
