@@ -4,6 +4,7 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 from hypothesis import settings  # noqa: E402
 
@@ -69,7 +70,59 @@ def pytest_configure(config):
         print(f"conftest: compiled in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
 
 
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: unknown (and ignored) when xdist is not loaded
 def pytest_xdist_auto_num_workers(config):
     """``-n auto``: one worker more than the machine has cores (at most 4). The suite waits on sockets, subprocesses and
     simulated flights a fifth of its time (summed test wall 680 s for 523 CPU-s); the extra worker fills those waits."""
     return min(4, (os.cpu_count() or 1) + 1)
+
+
+#: The longest tests by wall time (bench/suite_cost.py on a CPU log), longest first: under xdist each worker's share
+#: of the collection starts with some of them, so that none begins near the end and holds the run's last minute.
+#: A scheduling hint only: a name that no longer matches is ignored.
+LONG_FIRST = (
+    "tests/test_cli_tour.py::test_tour_sitl_gateway_fly_replay_as_written",
+    "tests/test_agents_learning.py::test_resilient_beats_undefended_under_attack",
+    "tests/test_bridge_web_browser.py::test_demo_map_in_headless_chromium",
+    "tests/test_agents_experiments_quick.py::test_partial_sensing_lines",
+    "tests/test_bridge_web_browser.py::test_replay_map_plays_pauses_and_seeks",
+    "tests/test_agents_learning.py::test_learner_beats_random",
+    "tests/test_cli_tour.py::test_gateway_warns_when_it_hears_fewer_vehicles_than_reports_mention",
+    "tests/test_sitl_interop.py::test_mavproxy_ardupilot_params_guided_takeoff_rtl",
+    "tests/test_bridge_commands.py::test_fly_process_interrupted_leaves_the_vehicles_safe",
+    "tests/test_cli_interrupt.py::",
+    "tests/test_bridge_web.py::test_fly_web_serves_the_flight_it_commands",
+    "tests/test_sitl_autopilot.py::test_ardupilot_rtl_climbs_to_rtl_alt_loiters_lands_stays_in_rtl_and_disarms",
+)
+
+
+@pytest.hookimpl(trylast=True)  # after -m / -k deselected: the shares are cut from what runs
+def pytest_collection_modifyitems(config, items):
+    """Under xdist (``PYTEST_XDIST_WORKER_COUNT``, the same order in every worker): cut the collection the way the
+    work-stealing scheduler first hands it out (``len // workers`` to the first, then the rest evenly) and start each
+    share with its round-robin part of the :data:`LONG_FIRST` tests."""
+    w = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if w < 2:
+        return
+    rank = {}
+    for it in items:
+        for k, prefix in enumerate(LONG_FIRST):
+            if it.nodeid.startswith(prefix):
+                rank[it.nodeid] = k
+                break
+    if not rank:
+        return
+    long_items = sorted((it for it in items if it.nodeid in rank), key=lambda it: rank[it.nodeid])
+    rest = [it for it in items if it.nodeid not in rank]
+    heads: list[list] = [[] for _ in range(w)]
+    for k, it in enumerate(long_items):
+        heads[k % w].append(it)
+    out, left, pos = [], len(items), 0
+    for i in range(w):
+        share = left // (w - i)
+        take = max(0, share - len(heads[i]))
+        out += heads[i] + rest[pos:pos + take]
+        pos += take
+        left -= len(heads[i]) + take
+    out += rest[pos:]
+    items[:] = out
