@@ -83,6 +83,26 @@ def truth_at(truth: dict[int, np.ndarray], tb: int) -> np.ndarray:
     return truth[int(keys[np.abs(keys - tb).argmin()])]
 
 
+def record_tlog(path: Any, n: int = 4, liars: tuple[int, ...] = (3,), ticks: int = 40) -> Any:
+    """A .tlog of the SITL swarm's real bytes (socket-free; 2 landmarks, the liars' bias N(5, 1)), time-stamped as the
+    links would. Returns ``path``."""
+    from bridge.tlog import TlogWriter
+    from sim.attacks import AttackConfig, BiasAttack
+
+    cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=((6.0, 1.0, -2.5), (-5.0, 4.0, -2.5)), byzantine=liars,
+                     attack=AttackConfig(BiasAttack(5.0, 1.0), malicious=tuple(s - 1 for s in liars)))
+    sw = Swarm(cfg)
+    encs = [encoder(i + 1) for i in range(n)]
+    t0 = 1_700_000_000_000_000
+    with TlogWriter(path) as w:
+        for k in range(2 * ticks):
+            t = k * 0.05 + 1e-9
+            for i, msg in sw.tick(t):
+                w.write(t0 + int(t * 1e6), bytes(msg.pack(encs[i])))
+                encs[i].seq = (encs[i].seq + 1) % 256
+    return path
+
+
 class LockStep:
     """Gateway + controllers and the SITL swarm in one loop on simulated time (real MAVLink bytes both ways).
 

@@ -18,29 +18,15 @@ from agents.checkpoint import save_checkpoint
 from agents.networks import AgentMLP
 from bridge.cli import app
 from bridge.gateway import GatewayConfig
-from bridge.replay import TlogWriter, replay
-from bridge_harness import ORIGIN, encoder
-from sim.attacks import AttackConfig, BiasAttack
-from sim.sitl import SitlConfig, SitlThread, Swarm
+from bridge.replay import replay
+from bridge_harness import ORIGIN, encoder, record_tlog
+from sim.sitl import SitlConfig, SitlThread
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _record_tlog(path, n=4, liars=(3,), ticks=40):
-    """A .tlog of the SITL swarm's real bytes (socket-free), time-stamped as the links would."""
-    cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=((6.0, 1.0, -2.5), (-5.0, 4.0, -2.5)), byzantine=liars,
-                     attack=AttackConfig(BiasAttack(5.0, 1.0), malicious=tuple(s - 1 for s in liars)))
-    sw = Swarm(cfg)
-    encs = [encoder(i + 1) for i in range(n)]
-    t0 = 1_700_000_000_000_000
-    with TlogWriter(path) as w:
-        for k in range(2 * ticks):
-            t = k * 0.05 + 1e-9
-            for i, msg in sw.tick(t):
-                w.write(t0 + int(t * 1e6), bytes(msg.pack(encs[i])))
-                encs[i].seq = (encs[i].seq + 1) % 256
-    return path
+_record_tlog = record_tlog  # (the name the CLI tests import from here)
 
 
 def test_gateway_summary_json_on_a_tlog(tmp_path):

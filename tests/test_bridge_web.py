@@ -4,6 +4,7 @@ pages connecting and disconnecting (abruptly, slowly, too many) while frames kee
 
 import json
 import math
+import re
 import socket
 import threading
 import time
@@ -298,6 +299,22 @@ def test_web_flags_refuse_a_remote_or_bad_address_before_anything_starts(tmp_pat
         assert r.exit_code == 2 and "--web-addr" in r.output, r.output
 
 
+def _map_url(proc, logf) -> str:
+    """The live map's URL as the CLI process prints it (waits up to 120 s; fails if the process exits first)."""
+    url = None
+
+    def started():
+        nonlocal url
+        logf.seek(0)
+        m = re.search(rb"live map: (http://127\.0\.0\.1:\d+/)", logf.read())
+        url = m.group(1).decode() if m else None
+        return url is not None or proc.poll() is not None
+
+    _wait(started, 120, "the live map's URL")
+    assert url, "no live map URL"
+    return url
+
+
 def _cli_process(args, tmp_path, name):
     import os
     import subprocess
@@ -315,7 +332,6 @@ def _cli_process(args, tmp_path, name):
 def test_gateway_web_serves_the_live_state_of_its_links(tmp_path):
     """``swarmguard gateway LOG --web``: the gateway's own process serves /state.json with its links' vehicles, the named
     liar and link health, while the .tlog link plays (slowed 20 x, so the run outlasts the checks; stopped by Ctrl-C)."""
-    import re
     import signal
 
     log = tmp_path / "s.tlog"
@@ -325,17 +341,7 @@ def test_gateway_web_serves_the_live_state_of_its_links(tmp_path):
     proc, logf = _cli_process(["gateway", str(log), "--tlog-speed", "0.05", "--no-live", "--sysids", "1-4",
                                "--origin", "47.397742,8.545594,488", "--web", "--web-addr", "127.0.0.1:0"], tmp_path, "gateway")
     try:
-        url = None
-
-        def started():
-            nonlocal url
-            logf.seek(0)
-            m = re.search(rb"live map: (http://127\.0\.0\.1:\d+/)", logf.read())
-            url = m.group(1).decode() if m else None
-            return url is not None or proc.poll() is not None
-
-        _wait(started, 120, "the live map's URL")
-        assert url, "no live map URL"
+        url = _map_url(proc, logf)
         got = {}
 
         def named():
@@ -371,7 +377,6 @@ def test_fly_web_serves_the_flight_it_commands(tmp_path):
     telemetry, and those positions climb to the takeoff altitude and move (fly commands them). Every wait is bounded by
     an outcome (generous: a loaded machine only makes it slower); stopped by Ctrl-C, which fly answers with its exit
     sequence (brake and hold) and status 130."""
-    import re
     import signal
 
     from sim.sitl import SitlThread
@@ -382,17 +387,7 @@ def test_fly_web_serves_the_flight_it_commands(tmp_path):
         proc, logf = _cli_process(["fly", *urls, "--policy", "scripted", "--sysids", "1-2", "--no-live",
                                    "--web", "--web-addr", "127.0.0.1:0"], tmp_path, "fly")
         try:
-            url = None
-
-            def started():
-                nonlocal url
-                logf.seek(0)
-                m = re.search(rb"live map: (http://127\.0\.0\.1:\d+/)", logf.read())
-                url = m.group(1).decode() if m else None
-                return url is not None or proc.poll() is not None
-
-            _wait(started, 120, "the live map's URL")
-            assert url, "no live map URL"
+            url = _map_url(proc, logf)
             frames = []
 
             def flying():

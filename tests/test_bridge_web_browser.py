@@ -173,22 +173,9 @@ def test_demo_map_in_headless_chromium(tmp_path, browser):
 
 def _record(path, n=4, liars=(3,), ticks=120):
     sys.path.insert(0, str(ROOT / "tests"))
-    from bridge.replay import TlogWriter
-    from bridge_harness import encoder
-    from sim.attacks import AttackConfig, BiasAttack
-    from sim.sitl import SitlConfig, Swarm
+    from bridge_harness import record_tlog
 
-    cfg = SitlConfig(n_vehicles=n, landmarks_ned_m=((6.0, 1.0, -2.5), (-5.0, 4.0, -2.5)), byzantine=liars,
-                     attack=AttackConfig(BiasAttack(5.0, 1.0), malicious=tuple(s - 1 for s in liars)))
-    sw = Swarm(cfg)
-    encs = [encoder(i + 1) for i in range(n)]
-    t0 = 1_700_000_000_000_000
-    with TlogWriter(path) as w:
-        for k in range(2 * ticks):
-            t = k * 0.05 + 1e-9
-            for i, msg in sw.tick(t):
-                w.write(t0 + int(t * 1e6), bytes(msg.pack(encs[i])))
-                encs[i].seq = (encs[i].seq + 1) % 256
+    record_tlog(path, n=n, liars=liars, ticks=ticks)
 
 
 def test_replay_map_plays_pauses_and_seeks(tmp_path, browser):
