@@ -98,7 +98,7 @@ def main() -> None:
         ap.error("--hogs must be >= 0 and --max-s > 0")
     res = run_suite(a.hogs, a.quick, a.max_s) if a.run else summarise(a.log, a.top)
     print(json.dumps({"bench": "suite_cost", **res}))
-    if a.run and res["rc"] not in (0,):
+    if a.run and res["rc"] != 0:
         raise SystemExit(1)
 
 

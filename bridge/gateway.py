@@ -116,6 +116,14 @@ def _wire_payload(msg: Any, count: int) -> Any:
     return (count, ids, n, e, d)
 
 
+def _payload_array(chunks: list[bytearray]) -> np.ndarray:
+    """Decoded chunks' ``_payload`` bytes (:func:`_wire_payload`) -> one :data:`_PEER_WIRE_PREFIXED` structured array
+    (nc,), each padded to full length; over a writable buffer (the array type the compiled flush was compiled for)."""
+    size = _PEER_WIRE.itemsize + 4
+    return np.frombuffer(bytearray().join(ch if len(ch) == size else ch + _PEER_PAD[: size - len(ch)] for ch in chunks),
+                         dtype=_PEER_WIRE_PREFIXED)
+
+
 def _peer_fields(payload: bytearray) -> tuple:
     """``(count, ids, north_m, east_m, down_m)`` (lists, as the message's fields) of a decoded SWARM_PEER_REPORT's
     ``_payload`` (pymavlink's: compid and the 3 msgid bytes, then the payload as sent)."""
@@ -1083,10 +1091,7 @@ class Gateway:
             per.append(len(chs))
         if not chunks:
             return True
-        size = _PEER_WIRE.itemsize + 4
-        # (a bytearray: a writable buffer, the array type the kernel was compiled for)
-        a = np.frombuffer(bytearray().join(ch if len(ch) == size else ch + _PEER_PAD[: size - len(ch)] for ch in chunks),
-                          dtype=_PEER_WIRE_PREFIXED)
+        a = _payload_array(chunks)
         n_rep = len(reports)
         rep_sys = np.fromiter((r[0] for r in reports), dtype=np.int64, count=n_rep)
         rep_kind = np.fromiter((r[1] for r in reports), dtype=np.int64, count=n_rep)
@@ -1117,11 +1122,8 @@ class Gateway:
             per.append(len(chs))
         if not chunks:
             return None
-        size = _PEER_WIRE.itemsize
         if all(type(ch) is bytearray for ch in chunks):  # decoded from the wire: one view of the tick's payloads
-            zeros = bytes(size + 4)
-            a = np.frombuffer(b"".join(ch[4:] if len(ch) == size + 4 else ch[4:] + zeros[len(ch):] for ch in chunks),
-                              dtype=_PEER_WIRE)
+            a = _payload_array(chunks)
             cnt = a["count"].astype(np.int64)
             sel = self._lanes[None, :] < cnt[:, None]  # (nc, 16) the entries in use
             if not sel.any():
