@@ -493,6 +493,11 @@ class _Veh:
     """When the loop asked an ArduPilot vehicle for GPS_RAW_INT."""
 
 
+def _autopilot_said(v: _Veh) -> str:
+    """``"; the autopilot said: ..."`` with its last 3 warnings ("" when it sent none), for failure reasons."""
+    return "; the autopilot said: " + "; ".join(repr(t) for _, t in list(v.texts)[-3:]) if v.texts else ""
+
+
 class FlightController:
     """Arms, takes off and flies every admitted vehicle the gateway knows with ``policy`` (see module docstring).
 
@@ -684,8 +689,7 @@ class FlightController:
             why += f" (still waiting for {v.waiting_for})"
         if v.arm_refusals:
             why += f"; arming refused {v.arm_refusals} time(s)"
-        if v.texts:
-            why += "; the autopilot said: " + "; ".join(repr(t) for _, t in list(v.texts)[-3:])
+        why += _autopilot_said(v)
         v.failure = why
         self._event(now, v.sysid, "arm_failed", why)
         self._set_phase(v, FAILED, now)
@@ -1061,8 +1065,7 @@ class FlightController:
                     why += f", waiting for {v.waiting_for}"
                 if v.arm_refusals:
                     why += f", arming refused {v.arm_refusals} time(s)"
-                if v.texts:
-                    why += "; the autopilot said: " + "; ".join(repr(t) for _, t in list(v.texts)[-3:])
+                why += _autopilot_said(v)
             out[s] = why
         return out
 
