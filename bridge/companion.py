@@ -46,7 +46,7 @@ import numpy as np
 
 from bridge.decode import GCS_SYSID, dialect
 from bridge.identity import IdentityRegistry
-from bridge.links import Link, LinkError, open_link, parse_url
+from bridge.links import Link, LinkError, open_link, parse_url, tick_loop
 from bridge.signing import SigningPolicy
 
 __all__ = ["COMPANION_COMPID", "COMPANION_COUNTERS", "Companion", "CompanionConfig", "CompanionEdge"]
@@ -503,23 +503,15 @@ class CompanionEdge:
     async def run(self, stop: asyncio.Event | None = None, *, duration_s: float | None = None) -> None:
         if not self.links:
             await self.start()
-        stop = stop or asyncio.Event()
-        period = 1.0 / self.tick_hz
-        t_end = None if duration_s is None else time.monotonic() + duration_s
+        def tick() -> None:
+            now = time.monotonic()
+            for dest, sysid, msg in self.companion.tick(now):
+                self.send(dest, sysid, msg)
+            if self.on_tick is not None:
+                self.on_tick(now)
+
         try:
-            while not stop.is_set():
-                now = time.monotonic()
-                if t_end is not None and now >= t_end:
-                    break
-                for dest, sysid, msg in self.companion.tick(now):
-                    self.send(dest, sysid, msg)
-                if self.on_tick is not None:
-                    self.on_tick(now)
-                try:
-                    await asyncio.wait_for(stop.wait(), timeout=period)
-                    break
-                except asyncio.TimeoutError:
-                    pass
+            await tick_loop(tick, 1.0 / self.tick_hz, stop, duration_s=duration_s, tick_first=True)
         finally:
             self.close()
 

@@ -70,7 +70,7 @@ import numpy as np
 import torch
 
 from bridge.identity import IdentityRegistry
-from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link
+from bridge.links import GCS_SYSID, Link, LinkError, dialect, now_us, open_link, tick_loop
 from bridge.signing import SigningPolicy
 
 __all__ = ["CycleResult", "Edge", "GATEWAY_COUNTERS", "Gateway", "GatewayConfig", "StreamRequester", "VehicleState",
@@ -2052,30 +2052,22 @@ class Edge:
     async def run(self, stop: asyncio.Event | None = None, *, duration_s: float | None = None) -> None:
         if not self.links:
             await self.start()
-        stop = stop or asyncio.Event()
-        period = 1.0 / self.tick_hz
-        t_end = None if duration_s is None else time.monotonic() + duration_s
+        def tick() -> bool:
+            now = now_us() / 1e6
+            if self.poll_fusion:
+                self._emit(self.gateway.poll(now))
+            for ctl in self.controllers:
+                ctl_tick = getattr(ctl, "tick", None)
+                if ctl_tick is not None:
+                    try:
+                        self.send_all(ctl_tick(now))
+                    except Exception:
+                        self.errors += 1
+            return not all(link.finished for link in self.links)  # only logs, all played: done
+
         try:
-            while not stop.is_set():
-                if t_end is not None and time.monotonic() >= t_end:
-                    break
-                if all(link.finished for link in self.links):  # only logs, all played
-                    break
-                try:
-                    await asyncio.wait_for(stop.wait(), timeout=period)
-                    break
-                except asyncio.TimeoutError:
-                    pass
-                now = now_us() / 1e6
-                if self.poll_fusion:
-                    self._emit(self.gateway.poll(now))
-                for ctl in self.controllers:
-                    tick = getattr(ctl, "tick", None)
-                    if tick is not None:
-                        try:
-                            self.send_all(tick(now))
-                        except Exception:
-                            self.errors += 1
+            if not all(link.finished for link in self.links):
+                await tick_loop(tick, 1.0 / self.tick_hz, stop, duration_s=duration_s)
         finally:
             self.close()
 

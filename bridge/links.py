@@ -429,6 +429,26 @@ class Link:
         return True
 
 
+async def tick_loop(tick: Callable[[], bool | None], period_s: float, stop: asyncio.Event | None = None, *,
+                    duration_s: float | None = None, tick_first: bool = False) -> None:
+    """Call ``tick()`` every ``period_s`` (after each wait, or before it with ``tick_first``) until ``stop`` is set,
+    ``duration_s`` (wall s) has passed, or ``tick()`` returns False: the run loop of an edge."""
+    stop = stop or asyncio.Event()
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    while not stop.is_set():
+        if t_end is not None and time.monotonic() >= t_end:
+            break
+        if tick_first and tick() is False:
+            break
+        try:
+            await asyncio.wait_for(stop.wait(), timeout=period_s)
+            break
+        except asyncio.TimeoutError:
+            pass
+        if not tick_first and tick() is False:
+            break
+
+
 async def open_link(url: str, on_message: OnMessage | None = None, *, allowed_sysids: Iterable[int] | None = None,
                     recorder: Any = None, timeout_s: float = 5.0, tlog_speed: float = 1.0, signing: SigningPolicy | None = None,
                     identity: IdentityRegistry | None = None, link_id: int = 0, tlog_link_bits: bool = True) -> Link:
