@@ -130,8 +130,7 @@ def _peer_fields(payload: bytearray) -> tuple:
     a = np.frombuffer(bytes(payload[4:]) + bytes(_PEER_WIRE.itemsize + 4 - len(payload)), dtype=_PEER_WIRE)[0]
     return int(a["count"]), a["ids"].tolist(), a["north_m"].tolist(), a["east_m"].tolist(), a["down_m"].tolist()
 _EARTH_RADIUS_M = 6378137.0
-_NAN3 = (math.nan, math.nan, math.nan)
-_ZERO3 = (0.0, 0.0, 0.0)
+_TEL_COLS = 8
 SUMMARY_SCHEMA = "swarmguard.summary/1"
 """``schema`` value of :meth:`Gateway.summary` (docs/bridge.md documents the fields)."""
 
@@ -461,13 +460,19 @@ class _Anchor:
 class _Cycle:
     """The open cycle: its anchor (first report), contributors, expected reporters, deadline."""
 
-    __slots__ = ("anchor", "k", "contrib", "expected", "n_done", "deadline", "opened_t", "reports")
+    __slots__ = ("anchor", "k", "contrib", "expected", "n_done", "deadline", "opened_t", "meta", "chunks", "chunk_rep", "wire")
 
     def __init__(self, anchor: _Anchor, k: int, expected: set[int], opened_t: float, deadline: float) -> None:
         self.anchor = anchor
         self.k = k
-        self.reports: list[tuple[int, int, tuple[float, float, float], list]] = []
-        """(sysid, kind, own position at the report's time, chunks) of every report placed in this tick."""
+        # every report placed in this tick, assembled as it completes (flushed into the layout at the fusion):
+        self.meta: list[tuple[int, int, float, float, float]] = []
+        """(sysid, kind, own north, east, down at the report's time) per report."""
+        self.chunks: list[Any] = []
+        """Every report's chunks in order (:func:`_wire_payload`'s), ``chunk_rep`` the report of each."""
+        self.chunk_rep: list[int] = []
+        self.wire = True
+        """All chunks are wire payloads (the compiled flush can take the tick)."""
         self.contrib: dict[int, _Contrib] = {}
         self.expected = expected
         self.n_done = 0
@@ -591,6 +596,7 @@ class Gateway:
         self._max_chunks = -(-max(254, c.max_landmarks, max(c.landmark_ids or (0,)) + 1) // _PER_CHUNK)
         # layout: admitted vehicles (sorted; they are the rows too) and tracked landmarks (sorted)
         self._veh: list[int] = []
+        self._veh_idx = np.zeros(0, dtype=np.int64)  # the same, as an index array
         self._lms: list[int] = []
         self._veh_col = np.full(256, -1, dtype=np.int64)
         self._lm_col = np.full(65536, -1, dtype=np.int64)
@@ -601,6 +607,12 @@ class Gateway:
         self._lm_est = np.zeros(0, dtype=bool)
         self._lm_seen_t = np.zeros(0)
         # residual-score state per sysid (rows 0..255) and layout column
+        # own telemetry per sysid (what VehicleState's pos_ned_m / vel_ned_m_s view): north, east, down (NaN = none
+        # yet), vn, ve, vd, its time_boot_ms in s, the gateway clock it arrived at; and each sysid's clock offset
+        self._tel_tab = np.full((256, _TEL_COLS), np.nan)
+        self._tel_tab[:, 3:6] = 0.0
+        self._tel_tab[:, 7] = -math.inf
+        self._clk = np.full(256, np.nan)
         self._s_llr = np.zeros(256, dtype=np.float32)
         self._s_flags = np.zeros(256, dtype=np.int64)
         self._s_checks = np.zeros(256, dtype=np.int64)
@@ -649,10 +661,8 @@ class Gateway:
 
     def _own(self, rows_sys: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """((R, 3) own positions (NaN = none), (R, 3) own velocities) of the vehicles ``rows_sys``."""
-        us = [self._vs[s] for s in rows_sys]
-        pos = np.array([_NAN3 if u.pos_ned_m is None else u.pos_ned_m for u in us], dtype=np.float64).reshape(-1, 3)
-        vel = np.array([_ZERO3 if u.pos_ned_m is None else u.vel_ned_m_s for u in us], dtype=np.float64).reshape(-1, 3)
-        return pos, vel
+        t = self._tel_tab[rows_sys]
+        return t[:, 0:3], t[:, 3:6]
 
     def _set_geo_ref(self) -> None:
         o = self.origin
@@ -683,6 +693,7 @@ class Gateway:
             self.counters["messages_not_in_roster"] += 1
             return None
         v = VehicleState(sysid, now, self.cfg.report_period_s)
+        v.vel_ned_m_s = self._tel_tab[sysid, 3:6]  # (its position views the row once it has one)
         self.vehicles[sysid] = self._vs[sysid] = v
         return v
 
@@ -700,6 +711,7 @@ class Gateway:
         off = v.clock_off
         if off is None:
             v.clock_off, v.clock_t = s, now
+            self._clk[v.sysid] = s
             return True
         d = s - off
         if d < -_CLOCK_JUMP_S or d > _CLOCK_JUMP_S:
@@ -715,6 +727,7 @@ class Gateway:
             v.last_done.clear()
             v.last_fused_tb = v.last_report_tb = -1
             v.last_report_T = -math.inf
+            self._clk[v.sysid] = s
             return True
         v.clock_votes = 0
         if d < 0.0:
@@ -722,6 +735,7 @@ class Gateway:
         else:
             v.clock_off = off + min(d, _CLOCK_CREEP * max(0.0, now - v.clock_t))
         v.clock_t = now
+        self._clk[v.sysid] = v.clock_off
         return True
 
     # ---- messages ---------------------------------------------------------------------
@@ -737,18 +751,22 @@ class Gateway:
         if now >= self._next_maint:
             self._maintain(now)
         try:
-            sysid = msg.get_srcSystem()
-            mid = msg.get_msgId()
-        except Exception:
-            c["messages_bad"] += 1
-            return out
+            hd = msg._header  # (what pymavlink's get_srcSystem / get_msgId read)
+            sysid, mid = hd.srcSystem, hd.msgId
+        except AttributeError:
+            try:
+                sysid = msg.get_srcSystem()
+                mid = msg.get_msgId()
+            except Exception:
+                c["messages_bad"] += 1
+                return out
         v = self._vs[sysid] if isinstance(sysid, int) and 0 <= sysid < 256 else None
         if v is None:
             v = self._new_vehicle(sysid, now)
             if v is None:
                 return out
         dt = now - v.last_heard
-        v.mean_dt_s = dt if math.isinf(v.mean_dt_s) else v.mean_dt_s + 0.05 * (min(dt, 10.0) - v.mean_dt_s)
+        v.mean_dt_s = dt if not v.rx else v.mean_dt_s + 0.05 * (min(dt, 10.0) - v.mean_dt_s)
         v.last_heard = now
         v.rx += 1
         h = self._dispatch.get(mid)
@@ -860,8 +878,10 @@ class Gateway:
         if n * n + e * e + d * d > lim * lim:
             c["positions_absurd"] += 1
             return
-        v.pos_ned_m = np.array((n, e, d))
-        v.vel_ned_m_s = np.array((msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
+        s = v.sysid
+        self._tel_tab[s] = (n, e, d, msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01, tb * 1e-3, now)
+        if v.pos_ned_m is None:
+            v.pos_ned_m = self._tel_tab[s, 0:3]
         v.pos_boot_ms, v.pos_t, v.gpi_t = tb, now, now
         v.positions += 1
         c["positions"] += 1
@@ -895,8 +915,10 @@ class Gateway:
         elif vx * vx + vy * vy + vz * vz > 400.0 ** 2:
             c["fields_absurd"] += 1
             vx = vy = vz = 0.0
-        v.pos_ned_m = np.array((n, e, d))
-        v.vel_ned_m_s = np.array((vx, vy, vz))
+        s = v.sysid
+        self._tel_tab[s] = (n, e, d, vx, vy, vz, tb * 1e-3, now)
+        if v.pos_ned_m is None:
+            v.pos_ned_m = self._tel_tab[s, 0:3]
         v.pos_boot_ms, v.pos_t = tb, now
         v.positions += 1
         c["positions"] += 1
@@ -1012,7 +1034,18 @@ class Gateway:
             return out
         cyc = self._cyc
         p, w = v.pos_ned_m, v.vel_ned_m_s
-        cyc.reports.append((v.sysid, kind, (p[0] + w[0] * dt, p[1] + w[1] * dt, p[2] + w[2] * dt), slot.chunks))
+        r = len(cyc.meta)
+        cyc.meta.append((v.sysid, kind, p[0] + w[0] * dt, p[1] + w[1] * dt, p[2] + w[2] * dt))
+        chs = slot.chunks
+        cyc.chunks.extend(chs)
+        if len(chs) == 1:
+            cyc.chunk_rep.append(r)
+            if type(chs[0]) is not bytearray:
+                cyc.wire = False
+        else:
+            cyc.chunk_rep.extend([r] * len(chs))
+            if cyc.wire and not all(type(ch) is bytearray for ch in chs):
+                cyc.wire = False
         e.kinds |= 1 << kind
         if not e.done and (e.kinds & v.kinds_expect) == v.kinds_expect:
             e.done = True
@@ -1026,19 +1059,22 @@ class Gateway:
     def _flush_claims(self, cyc: _Cycle, now: float) -> None:
         """Write the cycle's reports into the preallocated claim arrays: one vectorised pass over every entry
         (per message the gateway only keeps the chunks; per cycle O(entries) numpy work in a few calls)."""
-        if not cyc.reports:
+        if not cyc.meta:
             return
         c = self.counters
-        cyc.reports, reports = [], cyc.reports
-        if self._kern is not None and self._flush_compiled(reports):
+        meta = np.array(cyc.meta, dtype=np.float64)  # (n_reports, 5)
+        chunks, chunk_rep, wire = cyc.chunks, cyc.chunk_rep, cyc.wire
+        cyc.meta, cyc.chunks, cyc.chunk_rep, cyc.wire = [], [], [], True
+        if not chunks:
             return
-        got = self._entries(reports)
+        if wire and self._kern is not None and self._flush_compiled(chunks, chunk_rep, meta):
+            return
+        got = self._entries(chunks, chunk_rep, wire)
         if got is None:
             return
         ids, rel, rep = got
         k = len(ids)
         c["claims"] += k
-        meta = np.array([(s, kind, *own) for s, kind, own, _ in reports], dtype=np.float64)  # (n_reports, 5)
         sys_ = meta[rep, 0].astype(np.int64)
         is_veh = meta[rep, 1] == _VEH
         own = meta[rep, 2:]
@@ -1077,31 +1113,18 @@ class Gateway:
         self._valid[r, cc] = ~far[ok]
         self._far[r, cc] = far[ok]
 
-    def _flush_compiled(self, reports: list) -> bool:
+    def _flush_compiled(self, chunks: list[bytearray], chunk_rep: list[int], meta: np.ndarray) -> bool:
         """:meth:`_flush_claims` in one compiled call (``kernels.layout_claims``) for a tick whose chunks are all wire
         payloads and whose entries all name entities with a column; False (nothing written) otherwise: the general
         path then counts the unknown entities, adds landmarks and handles chunks given as fields."""
-        chunks = []
-        per = []
-        for _, _, _, chs in reports:
-            for ch in chs:
-                if type(ch) is not bytearray:
-                    return False
-            chunks.extend(chs)
-            per.append(len(chs))
-        if not chunks:
-            return True
         a = _payload_array(chunks)
-        n_rep = len(reports)
-        rep_sys = np.fromiter((r[0] for r in reports), dtype=np.int64, count=n_rep)
-        rep_kind = np.fromiter((r[1] for r in reports), dtype=np.int64, count=n_rep)
-        rep_own = np.array([r[2] for r in reports], dtype=np.float64)
-        chunk_rep = np.repeat(self._arange(n_rep), per)
+        rep_sys = meta[:, 0].astype(np.int64)
+        rep_kind = meta[:, 1].astype(np.int64)
         counts = self._flush_counts
         counts[:] = 0
-        if not self._kern.layout_claims(a["ids"], a["north_m"], a["east_m"], a["down_m"], a["count"], chunk_rep, rep_sys,
-                                        rep_kind, rep_own, self._veh_col, self._lm_col, self._max_claim2, self._claims,
-                                        self._valid, self._far, counts):
+        if not self._kern.layout_claims(a["ids"], a["north_m"], a["east_m"], a["down_m"], a["count"],
+                                        np.array(chunk_rep, dtype=np.int64), rep_sys, rep_kind, np.ascontiguousarray(meta[:, 2:]), self._veh_col,
+                                        self._lm_col, self._max_claim2, self._claims, self._valid, self._far, counts):
             return False
         k, bad, nfar = counts.tolist()
         c = self.counters
@@ -1112,23 +1135,17 @@ class Gateway:
             c["claims_too_far"] += nfar
         return True
 
-    def _entries(self, reports: list) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Every entry of the reports' chunks -> ``(ids (k,) int64, offsets (k, 3) float64, report index (k,))``,
-        None when there is none. Chunks as kept by :meth:`_on_peer`: ``(count, ids, north_m, east_m, down_m)``."""
-        chunks = []
-        per = []
-        for _, _, _, chs in reports:
-            chunks.extend(chs)
-            per.append(len(chs))
-        if not chunks:
-            return None
-        if all(type(ch) is bytearray for ch in chunks):  # decoded from the wire: one view of the tick's payloads
+    def _entries(self, chunks: list, chunk_rep: list[int], wire: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Every entry of a tick's chunks (``chunk_rep``: the report of each) -> ``(ids (k,) int64, offsets (k, 3)
+        float64, report index (k,))``, None when there is none. Chunks as kept by :meth:`_on_peer` (``wire``: all
+        wire payloads), else ``(count, ids, north_m, east_m, down_m)``."""
+        rep = np.array(chunk_rep, dtype=np.int64)  # (nc,) report of each chunk
+        if wire:  # decoded from the wire: one view of the tick's payloads
             a = _payload_array(chunks)
             cnt = a["count"].astype(np.int64)
             sel = self._lanes[None, :] < cnt[:, None]  # (nc, 16) the entries in use
             if not sel.any():
                 return None
-            rep = np.repeat(self._arange(len(per)), per)  # (nc,) report of each chunk
             rel = np.stack([a["north_m"][sel], a["east_m"][sel], a["down_m"][sel]], 1).astype(np.float64)
             return a["ids"][sel].astype(np.int64), rel, np.broadcast_to(rep[:, None], sel.shape)[sel]
         chunks = [_peer_fields(ch) if type(ch) is bytearray else ch for ch in chunks]
@@ -1143,14 +1160,11 @@ class Gateway:
             ids_l: list = []
             rel_l: list = []
             rep_l: list = []
-            j = 0
-            for r, nch in enumerate(per):
-                for ch in chunks[j:j + nch]:
-                    k = ch[0]
-                    ids_l.extend(ch[1][:k])
-                    rel_l.extend(zip(ch[2][:k], ch[3][:k], ch[4][:k]))
-                    rep_l.extend([r] * k)
-                j += nch
+            for r, ch in zip(chunk_rep, chunks):
+                k = ch[0]
+                ids_l.extend(ch[1][:k])
+                rel_l.extend(zip(ch[2][:k], ch[3][:k], ch[4][:k]))
+                rep_l.extend([r] * k)
             if not ids_l:
                 return None
             return (np.array(ids_l, dtype=np.int64), np.array(rel_l, dtype=np.float64).reshape(-1, 3),
@@ -1158,7 +1172,6 @@ class Gateway:
         sel = self._lanes[None, :] < cnt[:, None]  # (nc, 16) the entries in use
         if not sel.any():
             return None
-        rep = np.repeat(self._arange(len(per)), per)  # (nc,) report of each chunk
         return ids[sel], rel.transpose(0, 2, 1)[sel], np.broadcast_to(rep[:, None], sel.shape)[sel]
 
     def _lm_cols(self, ids: np.ndarray, ok: np.ndarray, now: float) -> np.ndarray:
@@ -1359,6 +1372,7 @@ class Gateway:
         if lms:
             self._lm_col[lms] = V + np.arange(len(lms))
         self._veh, self._lms = list(veh), list(lms)
+        self._veh_idx = np.array(veh, dtype=np.int64)
         self._claims, self._valid, self._far, self._warm = claims, valid, far, warm
         self._s_llre, self._s_rsum, self._s_rcnt = llre, rsum, rcnt
         self._lm_est, self._lm_seen_t = est, seen
@@ -1638,20 +1652,10 @@ class Gateway:
     def _telemetry(self, tick_T: float, now: float) -> np.ndarray:
         """(V, 3) each admitted vehicle's own position at the tick (its telemetry, extrapolated; NaN = none fresh)."""
         age = self.cfg.max_report_age_s
-        out = np.full((len(self._veh), 3), np.nan)
-        rows, dts, ps, vs = [], [], [], []
-        for j, s in enumerate(self._veh):
-            u = self._vs[s]
-            if u.pos_ned_m is None or now - u.pos_t > age or u.clock_off is None:
-                continue
-            dt = (tick_T - u.clock_off) - u.pos_boot_ms * 1e-3
-            if -age <= dt <= age:
-                rows.append(j)
-                dts.append(dt)
-                ps.append(u.pos_ned_m)
-                vs.append(u.vel_ned_m_s)
-        if rows:
-            out[rows] = np.array(ps) + np.array(vs) * np.array(dts)[:, None]
+        t = self._tel_tab[self._veh_idx]
+        dt = (tick_T - self._clk[self._veh_idx]) - t[:, 6]  # NaN: no clock yet
+        out = t[:, 0:3] + t[:, 3:6] * dt[:, None]
+        out[~((now - t[:, 7] <= age) & (np.abs(dt) <= age))] = np.nan  # none fresh
         return out
 
     def _verdict(self, rows_sys: list[int], mask: np.ndarray, sclaims: np.ndarray, scored: np.ndarray, claims: np.ndarray,
@@ -1691,23 +1695,21 @@ class Gateway:
         V = len(self._veh)
         tel = self._telemetry(tick_T, now)  # (V, 3)
         tol = self.cfg.telemetry_tolerance_m
-        with np.errstate(invalid="ignore"):
-            off_ref = np.linalg.norm(ref[:V] - tel, axis=-1)  # (V,)
-            contra = off_ref > tol  # NaN -> False
-            disputed = []
-            confirmers: set[int] = set()
-            subjects = []
-            if contra.any():
-                dist = np.linalg.norm(claims[:, :V] - tel[None], axis=-1)  # (R, V)
-                sup = valid[:, :V] & (dist <= tol)
-                for j in np.nonzero(contra)[0].tolist():
-                    sj = self._veh[j]
-                    who = [rows_sys[i] for i in np.nonzero(sup[:, j])[0].tolist() if rows_sys[i] != sj]
-                    if who:
-                        subjects.append(sj)
-                        confirmers.update(who)
-                    else:
-                        disputed.append(sj)
+        # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
+        contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
+        disputed = []
+        confirmers: set[int] = set()
+        subjects = []
+        if contra.any():
+            sup = valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)  # (R, V)
+            for j in np.nonzero(contra)[0].tolist():
+                sj = self._veh[j]
+                who = [rows_sys[i] for i in np.nonzero(sup[:, j])[0].tolist() if rows_sys[i] != sj]
+                if who:
+                    subjects.append(sj)
+                    confirmers.update(who)
+                else:
+                    disputed.append(sj)
         if subjects:
             return (False, f"no trustworthy majority: the consensus contradicts the own telemetry of {subjects}, "
                            f"confirmed by reporters {sorted(confirmers)}", tuple(disputed))
@@ -1723,13 +1725,13 @@ class Gateway:
         """The largest group (>= 2) of dissenters that agree among themselves and whose claims about vehicles no
         telemetry contradicts ([] = none)."""
         oi = np.nonzero(outlier)[0]
-        X, M = claims[oi], valid[oi]  # (K, E, 3)
         best: list[int] = []
         if self._kern is not None:  # the same graph and components, compiled (O(K^2 E) distances)
             labels = self._kern.agree_components(claims, valid, oi.astype(np.int64), 2 * self._thr)
             big = int(np.bincount(labels).argmax())  # the first of the largest
             best = np.nonzero(labels == big)[0].tolist()
         else:
+            X, M = claims[oi], valid[oi]  # (K, E, 3)
             both = M[:, None] & M[None]
             with np.errstate(invalid="ignore"):
                 close = both & (np.linalg.norm(X[:, None] - X[None], axis=-1) <= 2 * self._thr)
@@ -1750,6 +1752,7 @@ class Gateway:
                     best = comp
         if len(best) < 2:
             return []
+        X, M = claims[oi], valid[oi]
         V = len(self._veh)
         members = {rows_sys[oi[k]] for k in best}
         with np.errstate(invalid="ignore"):
