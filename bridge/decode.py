@@ -103,10 +103,12 @@ def dialect() -> Any:
 class _Plan:
     """How to build one message class from its payload (the fast path)."""
 
-    __slots__ = ("cls", "msgid", "crc_extra", "extra", "csize", "unpack_from", "scalars", "arrays", "base", "ctor", "zeros", "make", "order")
+    __slots__ = ("cls", "header", "msgid", "crc_extra", "extra", "csize", "unpack_from", "scalars", "arrays", "base", "ctor", "zeros",
+                 "make", "order")
 
     def __init__(self, m: Any, cls: type) -> None:
         self.cls = cls
+        self.header = m.MAVLink_header
         self.msgid = cls.id
         self.crc_extra = cls.crc_extra
         self.extra = bytes((cls.crc_extra,))
@@ -144,11 +146,14 @@ class _Plan:
         self.make = self._compile()
 
     def _compile(self) -> Any:
-        """``make(t, mbuf, crc, header, payload_end)`` -> the message: generated source (like ``dataclasses``)
-        that stores each attribute on a bare instance -- CPython keeps them in the instance's inline values,
-        the cheapest way to fill an object; measured no slower than a dict display and ~3x faster than
-        pymavlink's decode loop."""
-        env: dict[str, Any] = {"_new": object.__new__, "_cls": self.cls, "_list": list}
+        """``make(t, mbuf, crc, payload_end, incompat_flags, compat_flags, mlen, seq, sysid, compid)`` -> the
+        message: generated source (like ``dataclasses``) that stores each attribute on a bare instance, its
+        header's too (in ``MAVLink_header.__init__``'s order) -- CPython keeps them in the instance's inline
+        values, the cheapest way to fill an object; measured no slower than a dict display and ~3x faster
+        than pymavlink's decode loop."""
+        env: dict[str, Any] = {"_new": object.__new__, "_cls": self.cls, "_list": list, "_H": self.header}
+        head = ["h = _new(_H)", "h.mlen = mlen", "h.seq = seq", "h.srcSystem = sysid", "h.srcComponent = compid",
+                f"h.msgId = {int(self.msgid)}", "h.incompat_flags = incompat", "h.compat_flags = compat"]
         if self.ctor is not None:  # char fields: pymavlink's constructor does the string handling -- exact by construction
             args = []
             for tip, L, is_char in self.ctor:
@@ -158,13 +163,13 @@ class _Plan:
                     args.append(f"t[{tip}]")
                 else:
                     args.append(f"_list(t[{tip}:{tip + L}])")
-            body = [f"o = _cls({', '.join(args)})"]
-            body += ["o._header = header", "o._msgbuf = mbuf", "o._payload = mbuf[6:payload_end]", "o._crc = crc"]
+            body = [*head, f"o = _cls({', '.join(args)})"]
+            body += ["o._header = h", "o._msgbuf = mbuf", "o._payload = mbuf[6:payload_end]", "o._crc = crc"]
         else:  # in pymavlink's own attribute order, so instances share the class's cached keys
-            per_packet = {"_header": "header", "_msgbuf": "mbuf", "_payload": "mbuf[6:payload_end]", "_crc": "crc"}
+            per_packet = {"_header": "h", "_msgbuf": "mbuf", "_payload": "mbuf[6:payload_end]", "_crc": "crc"}
             per_packet.update({name: f"t[{tip}]" for name, tip in self.scalars})
             per_packet.update({name: f"_list(t[{a}:{b}])" for name, a, b in self.arrays})
-            body = ["o = _new(_cls)"]
+            body = [*head, "o = _new(_cls)"]
             for k, name in enumerate(self.order):
                 if name in per_packet:
                     body.append(f"o.{name} = {per_packet[name]}")
@@ -172,7 +177,7 @@ class _Plan:
                     env[f"_b{k}"] = self.base[name]
                     body.append(f"o.{name} = _b{k}")
         body.append("return o")
-        src = "def make(t, mbuf, crc, header, payload_end):\n" + "".join(f"    {line}\n" for line in body)
+        src = "def make(t, mbuf, crc, payload_end, incompat, compat, mlen, seq, sysid, compid):\n" + "".join(f"    {line}\n" for line in body)
         exec(compile(src, f"<bridge.decode fast path: {self.cls.msgname}>", "exec"), env)
         return env["make"]
 
@@ -245,7 +250,6 @@ class Decoder:
         self._allow_unsigned = self.signing is not None and self.signing.allow_unsigned
         self.identity = identity
         self._plans = _plans(m) if fast else {}
-        self._Header = m.MAVLink_header
         self._Bad = m.MAVLink_bad_data
         self._MAVError = m.MAVError
         self._rest = b""
@@ -275,7 +279,6 @@ class Decoder:
         c = self.counters
         plans = self._plans
         crc16 = _crc16
-        Header = self._Header
         MAVError = self._MAVError
         decode = self.parser.decode
         own = self.own_sysid
@@ -342,7 +345,7 @@ class Decoder:
                         continue
                     mbuf = bytearray(mv[start:i])
                     msg = plan.make(plan.unpack_from(buf, start + 10) if mlen >= plan.csize else plan.unpack_from(buf[start + 10:end] + plan.zeros[mlen:]),
-                                    mbuf, crc, Header(plan.msgid, flags, buf[start + 3], mlen, buf[start + 4], sysid, buf[start + 6]), end - start)
+                                    mbuf, crc, end - start, flags, buf[start + 3], mlen, buf[start + 4], sysid, buf[start + 6])
                     fast += 1
                 else:
                     mbuf = bytearray(mv[start:i])

@@ -858,7 +858,7 @@ class Gateway:
         if lat_e7 == 0 and lon_e7 == 0:
             c["positions_no_fix"] += 1  # ArduPilot before its GPS fix: all zeros
             return
-        if not self._geo_ok(lat_e7, lon_e7):
+        if not (-900000000 <= lat_e7 <= 900000000 and -1800000000 <= lon_e7 <= 1800000000):  # (_geo_ok, inlined)
             c["positions_absurd"] += 1
             return
         tb = msg.time_boot_ms
@@ -873,7 +873,7 @@ class Gateway:
             else:
                 c["positions_no_origin"] += 1
                 return
-        n, e, d = self._to_ned(lat, lon, alt)
+        n, e, d = (lat - self._lat0) * self._k_n, (lon - self._lon0) * self._k_e, self._alt0 - alt  # (_to_ned, inlined)
         lim = self.cfg.max_own_distance_m
         if n * n + e * e + d * d > lim * lim:
             c["positions_absurd"] += 1
@@ -959,6 +959,11 @@ class Gateway:
             c["chunks_duplicate"] += 1  # the report of this tick is already complete
             return None
         slots = v.pending[kind]
+        if n == 1 and not slots:  # a report in one chunk, none in reassembly (up to 16 entities): no slot
+            if v.clock_off is not None and not -_CLOCK_JUMP_S <= now - (tb * 1e-3 + v.clock_off) <= _CLOCK_JUMP_S:
+                c["chunks_bad_time"] += 1  # a time_boot_ms far from this vehicle's clock: not one of its reports
+                return None
+            return self._report(v, kind, tb, [_wire_payload(msg, count)], now)
         slot = None
         for s in slots:
             if s.tb == tb:
@@ -999,13 +1004,12 @@ class Gateway:
         if slot.got != (1 << n) - 1:
             return None
         slots.remove(slot)
-        return self._report(v, kind, slot, now)
+        return self._report(v, kind, slot.tb, slot.chunks, now)
 
-    def _report(self, v: VehicleState, kind: int, slot: _Pending, now: float) -> list[CycleResult] | None:
-        """A complete report of ``v``: place it in its tick and write its claims into the cycle's arrays."""
+    def _report(self, v: VehicleState, kind: int, tb: int, chs: list, now: float) -> list[CycleResult] | None:
+        """A complete report of ``v`` (its tick ``tb``, its chunks): place it in its tick, add it to the cycle's."""
         c = self.counters
         cfg = self.cfg
-        tb = slot.tb
         c["reports_complete"] += 1
         age = cfg.max_report_age_s
         dt = (tb - v.pos_boot_ms) * 1e-3
@@ -1036,7 +1040,6 @@ class Gateway:
         p, w = v.pos_ned_m, v.vel_ned_m_s
         r = len(cyc.meta)
         cyc.meta.append((v.sysid, kind, p[0] + w[0] * dt, p[1] + w[1] * dt, p[2] + w[2] * dt))
-        chs = slot.chunks
         cyc.chunks.extend(chs)
         if len(chs) == 1:
             cyc.chunk_rep.append(r)
