@@ -624,6 +624,8 @@ class Gateway:
         self._kfu_kind: int | None = None
         self._layout_v = 0  # bumped by every relayout (the cycle's entity tuple is rebuilt only then)
         self._entities_key: tuple | None = None
+        self._cols_key: tuple | None = None
+        self._cols: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
         self._entities: tuple = ()
         if self.allowed is not None:  # the roster's vehicles are entities from the start (rows once admitted)
             self._relayout(sorted(self.allowed), [])
@@ -1424,10 +1426,12 @@ class Gateway:
         cfg = self.cfg
         c = self.counters
         t0 = time.perf_counter()
-        contrib = {s: e for s, e in cyc.contrib.items() if self._veh_col[s] >= 0}
-        rows_sys = sorted(s for s in (cyc.expected | set(contrib)) if self._veh_col[s] >= 0 and self._vs[s].admitted)
+        vcol = self._veh_col
+        contrib = {s: e for s, e in cyc.contrib.items() if vcol[s] >= 0}
+        in_tick = set(contrib)
+        rows_sys = sorted(s for s in (cyc.expected | in_tick) if vcol[s] >= 0 and self._vs[s].admitted)
         self._last_anchor = cyc.anchor
-        self._last_contrib = set(contrib)
+        self._last_contrib = in_tick
         Ts = [self._vs[s].last_report_T for s in contrib if self._vs[s].last_report_tb == contrib[s].tb]
         self._last_T = max(Ts) if Ts else cyc.anchor.T
         self._regrid(now)
@@ -1438,24 +1442,25 @@ class Gateway:
                 u.kinds_expect = e.kinds
         if not contrib or not rows_sys:
             return []
-        rows = self._veh_col[rows_sys]
-        mask = np.array([s in contrib for s in rows_sys])
+        rows = vcol[rows_sys]
+        in_rows = [s in in_tick for s in rows_sys]
+        mask = np.array(in_rows)
         V = len(self._veh)
         # landmarks: established ones, plus those more than the quorum of this tick's reporters claimed
-        n_rep = int(mask.sum())
+        n_rep = sum(in_rows)
         if self._lms:
-            lm_valid = self._valid[rows[mask], V:]
-            claimed = lm_valid.sum(0)
+            claimed = self._valid[rows[mask], V:].sum(0)
             if self._lm_allowed is None:  # a quorum of this tick's reporters establishes (and keeps) a landmark
                 quorum = claimed > cfg.landmark_quorum * n_rep
                 self._lm_est |= quorum
                 self._lm_seen_t[quorum] = now
             else:
                 self._lm_seen_t[claimed > 0] = now
+        key = (self._layout_v, self._lm_est.tobytes())
+        if key != self._cols_key:  # the cycle's columns: the vehicles, the established landmarks
             lm_cols = V + np.nonzero(self._lm_est)[0]
-        else:
-            lm_cols = np.zeros(0, dtype=np.int64)
-        cols = np.concatenate([self._arange(V), lm_cols])
+            self._cols_key, self._cols = key, (lm_cols, np.concatenate([self._arange(V), lm_cols]))
+        lm_cols, cols = self._cols
         own_pos, own_vel = self._own(rows_sys)
         tick_T = cyc.anchor.T
         if self._kern is not None:
@@ -1488,7 +1493,6 @@ class Gateway:
             if verdict != "ok":
                 c["cycles_ambiguous"] += 1
         report_t = np.array([contrib[s].t if s in contrib else np.nan for s in rows_sys])
-        key = (self._layout_v, lm_cols.tobytes())
         if key != self._entities_key:
             self._entities_key = key
             self._entities = tuple((_VEH, s) for s in self._veh) + tuple((_LM, self._lms[k - V]) for k in lm_cols.tolist())
