@@ -122,8 +122,8 @@ def test_tx_loss_on_udp_drops_the_counted_share():
     try:
         with _sitl(rx, n=2, link_faults=(LinkFault(loss_pct=30.0, vehicles=(2,), direction="tx", seed=3),)) as sitl:
             rx.pump(3.0)
-            c = sitl.call(lambda s: s.all_counters())
-            tx = sitl.call(lambda s: s.links[1].faults.tx.counters["fault_dropped"])
+            # both in one call on the SITL's loop: two calls would let a tick drop one more packet between them
+            c, tx = sitl.call(lambda s: (s.all_counters(), s.links[1].faults.tx.counters["fault_dropped"]))
     finally:
         rx.close()
     by = {1: 0, 2: 0}
