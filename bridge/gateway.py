@@ -1735,6 +1735,8 @@ class Gateway:
         best: list[int] = []
         if self._kern is not None:  # the same graph and components, compiled (O(K^2 E) distances)
             labels = self._kern.agree_components(claims, valid, oi.astype(np.int64), 2 * self._thr)
+            if int(labels[-1]) == len(labels) - 1:  # numbered by lowest member: K labels = no two agree
+                return []
             big = int(np.bincount(labels).argmax())  # the first of the largest
             best = np.nonzero(labels == big)[0].tolist()
         else:
