@@ -3,6 +3,7 @@ this test breaks when the README changes) and run as a real ``swarmguard`` proce
 change: short durations / episode counts, and free ports in place of PX4's fixed 14540+i (the suite runs beside
 other agents' tests)."""
 
+import contextlib
 import os
 import re
 import shlex
@@ -49,8 +50,11 @@ def _run(argv, cwd, timeout=300):
     return r.returncode, r.stdout + r.stderr
 
 
-def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
-    sitl, gateway, fly, replay = _tour("sitl"), _tour("gateway"), _tour("fly"), _tour("replay")
+@contextlib.contextmanager
+def _tour_sitl(tmp_path):
+    """The tour's ``sitl`` line as written (free ports, 2x speed) until the block ends, then Ctrl-C: yields (base port,
+    its liars); checks its start-up lines and its exit code 130."""
+    sitl = _tour("sitl")
     n = int(sitl[sitl.index("--vehicles") + 1])
     liars = [int(v) for v in sitl[sitl.index("--byzantine") + 1].split(",")]
     base = free_port_block(n, kind="udp")
@@ -70,16 +74,7 @@ def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
         start = "".join(head)
         assert "Ctrl-C" in start, start
         assert f" {n} landmarks" in start, start  # the scenario's landmarks without --mission
-        # the gateway line as written hears every vehicle and names the liars
-        rc, out = _run(_ports(gateway, base) + ["--duration", "15", "--no-live"], tmp_path)  # admission without a roster: 10 s was too short beside two CPU hogs
-        assert rc == 0, out
-        flat = " ".join(out.split())
-        assert f"suspects {liars}" in flat, out
-        assert "does not hear" not in flat, out
-        # fly as written: arms, takes off and flies on the fused estimates until --duration
-        rc, out = _run(_ports(fly, base) + ["--duration", "20", "--no-live"], tmp_path)
-        assert rc == 0, out
-        assert "phases:" in out and "vehicles_failed=0" in out, out
+        yield base, liars
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -88,11 +83,32 @@ def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
             proc.kill()
             proc.wait(10)
     assert proc.returncode == 130
+
+
+# (two tests, each with its own SITL: they run side by side on the suite's workers)
+def test_tour_sitl_gateway_replay_as_written(tmp_path):
+    gateway, replay = _tour("gateway"), _tour("replay")
+    with _tour_sitl(tmp_path) as (base, liars):
+        # the gateway line as written hears every vehicle and names the liars
+        rc, out = _run(_ports(gateway, base) + ["--duration", "15", "--no-live"], tmp_path)  # admission without a roster: 10 s was too short beside two CPU hogs
+        assert rc == 0, out
+        flat = " ".join(out.split())
+        assert f"suspects {liars}" in flat, out
+        assert "does not hear" not in flat, out
     # replay of the gateway's recorded log, into a run folder
     rc, out = _run(replay, tmp_path)
     assert rc == 0, out
     folders = list((tmp_path / "runs").glob("replay__gw__*"))
     assert len(folders) == 1 and (folders[0] / "consensus.csv").is_file() and (folders[0] / "report.json").is_file(), out
+
+
+def test_tour_sitl_fly_as_written(tmp_path):
+    fly = _tour("fly")
+    with _tour_sitl(tmp_path) as (base, _):
+        # fly as written: arms, takes off and flies on the fused estimates until --duration
+        rc, out = _run(_ports(fly, base) + ["--duration", "20", "--no-live"], tmp_path)
+        assert rc == 0, out
+        assert "phases:" in out and "vehicles_failed=0" in out, out
 
 
 def test_gateway_warns_when_it_hears_fewer_vehicles_than_reports_mention(tmp_path):
