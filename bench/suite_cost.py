@@ -14,6 +14,11 @@ after ``--max-s`` at the latest). ``--quick`` runs only tests/test_cli.py (the m
     SWARMGUARD_TEST_CPU_LOG=/tmp/cpu.jsonl python -m pytest && python bench/suite_cost.py /tmp/cpu.jsonl
     python bench/suite_cost.py --run                 # the suite on an idle machine: wall vs 300 s
     python bench/suite_cost.py --run --hogs 2        # beside two CPU hogs
+    python bench/suite_cost.py --run --durations-out tests/durations.json  # and refresh the suite's test order
+
+``--durations-out FILE`` writes each test's wall seconds (those of at least 1 s) from the log: the file
+tests/conftest.py orders the suite by (longest first, so that xdist's workers take the long tests at
+the start and none of them starts last).
 """
 
 from __future__ import annotations
@@ -55,7 +60,19 @@ def summarise(log: str, top: int) -> dict:
             "cpu_s": {"value": round(cpu, 1), "unit": "s", "baseline": "tests_wall_sum_s", "ratio": round(cpu / wall, 3) if wall else None}}
 
 
-def run_suite(hogs: int, quick: bool, max_s: float) -> dict:
+DURATIONS_MIN_S = 1.0
+
+
+def write_durations(log: str, path: str) -> int:
+    """``{test id: wall s}`` of the log's tests of at least :data:`DURATIONS_MIN_S` -> ``path`` (JSON, sorted by id);
+    returns how many."""
+    rows = [json.loads(line) for line in open(log) if line.strip()]
+    est = {r["test"]: round(r["wall_s"], 1) for r in rows if r["wall_s"] >= DURATIONS_MIN_S}
+    Path(path).write_text(json.dumps(dict(sorted(est.items())), indent=0) + "\n")
+    return len(est)
+
+
+def run_suite(hogs: int, quick: bool, max_s: float, durations_out: str | None = None) -> dict:
     log = tempfile.NamedTemporaryFile(prefix="suite-cpu-", suffix=".jsonl", delete=False).name
     env = dict(os.environ, SWARMGUARD_TEST_CPU_LOG=log)
     procs = [subprocess.Popen([sys.executable, "-c", HOG, str(max_s)]) for _ in range(hogs)]
@@ -79,6 +96,8 @@ def run_suite(hogs: int, quick: bool, max_s: float) -> dict:
                             "baseline_name": "issue 15's target: 5 min on an idle 2-core machine", "ratio": round(TARGET_S / wall, 3)}}
     if os.path.getsize(log):
         out.update(summarise(log, 10))
+        if durations_out and rc == 0 and not quick:
+            print(f"suite: {write_durations(log, durations_out)} test durations -> {durations_out}")
     os.unlink(log)
     return out
 
@@ -91,12 +110,19 @@ def main() -> None:
     ap.add_argument("--max-s", type=float, default=3600.0, help="--run: stop the suite (and the hogs) after this long")
     ap.add_argument("--quick", action="store_true", help="--run: only tests/test_cli.py; a log: nothing to shorten")
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--durations-out", default=None, metavar="FILE",
+                    help="also write the tests' wall s (>= 1 s) to FILE (tests/durations.json orders the suite)")
     a = ap.parse_args()
     if a.run == (a.log is not None):
         ap.error("give a CPU log, or --run")
     if a.hogs < 0 or a.max_s <= 0:
         ap.error("--hogs must be >= 0 and --max-s > 0")
-    res = run_suite(a.hogs, a.quick, a.max_s) if a.run else summarise(a.log, a.top)
+    if a.run:
+        res = run_suite(a.hogs, a.quick, a.max_s, a.durations_out)
+    else:
+        res = summarise(a.log, a.top)
+        if a.durations_out:
+            print(f"{write_durations(a.log, a.durations_out)} test durations -> {a.durations_out}")
     print(json.dumps({"bench": "suite_cost", **res}))
     if a.run and res["rc"] != 0:
         raise SystemExit(1)

@@ -70,8 +70,28 @@ def pytest_configure(config):
         print(f"conftest: compiled in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
 
 
+_DURATIONS = os.path.join(os.path.dirname(__file__), "durations.json")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The longest tests first (their measured wall s in tests/durations.json, written by ``python bench/suite_cost.py
+    --run --durations-out tests/durations.json``; tests not in it count 0 and keep their order): xdist's ``load``
+    scheduler hands the first quarter of the list out round-robin, so every worker starts on long tests and none of
+    them is left to start last."""
+    import json
+
+    try:
+        with open(_DURATIONS) as f:
+            est = json.load(f)
+    except (OSError, ValueError):
+        return
+    items.sort(key=lambda it: -float(est.get(it.nodeid, 0.0)))  # stable
+
+
 @pytest.hookimpl(optionalhook=True)  # an xdist hook: unknown (and ignored) when xdist is not loaded
 def pytest_xdist_auto_num_workers(config):
-    """``-n auto``: one worker more than the machine has cores (at most 4). The suite waits on sockets, subprocesses and
-    simulated flights a fifth of its time (summed test wall 680 s for 523 CPU-s); the extra worker fills those waits."""
-    return min(4, (os.cpu_count() or 1) + 1)
+    """``-n auto``: two workers more than the machine has cores (at most 4). The suite waits on sockets, subprocesses
+    and simulated flights half of its time (summed test wall 983 s for 470 CPU-s); the extra workers fill those waits
+    (2 idle cores, bench/suite_cost.py --run: 323 s with 3 workers, 300 s with 4; 287 s with 4 and the longest tests
+    first, one test at a time: ``--dist load --maxschedchunk 1`` and tests/durations.json)."""
+    return min(4, (os.cpu_count() or 1) + 2)
