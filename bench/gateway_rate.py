@@ -225,11 +225,14 @@ def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
     skip = next((k for k, (t, _) in enumerate(pkts) if t >= 1.0), 0)  # the first second: admission, the first cycles
     run_latency(pkts[:skip], origin, n, True)  # warm-up (the compiled kernels)
     runs: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    proc: list[np.ndarray] = []  # ours: the processing part (latency - the recorded wait)
     wait = np.zeros(0)
     for r in range(3 if quick else 5):
         for kern in ((True, False) if r % 2 == 0 else (False, True)):
             lat, wait = run_latency(pkts, origin, n, kern)
             runs[kern].append(lat)
+            if kern:
+                proc.append(lat - wait)
     row: dict = {"vehicles": n, "rate_hz": rate_hz, "recorded_s": seconds, "datagrams": len(pkts),
                  "reports_per_round": int(len(runs[True][0])),
                  "arrival_spread_note": "arrival times as a UDP receiver here saw the SITL (another process)"}
@@ -243,6 +246,10 @@ def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
     # the recorded part (the same in every round and for both): waiting for the tick's other reports to arrive
     row["recorded_wait_ms"] = {"unit": "ms", "p50": round(1e3 * float(np.percentile(wait, 50)), 3),
                                "p99": round(1e3 * float(np.percentile(wait, 99)), 3)}
+    # ours minus the wait: from the datagram that completed the tick entering the decoder to its fused cycle
+    pp = [(1e3 * float(np.percentile(x, 50)), 1e3 * float(np.percentile(x, 99))) for x in proc]
+    row["processing_ms"] = {"unit": "ms", "p50": round(statistics.median(a for a, _ in pp), 3),
+                            "p99": round(statistics.median(b for _, b in pp), 3)}
     row["target_p99_ms"] = 1.0
     return row
 
