@@ -860,7 +860,7 @@ class Gateway:
         if lat_e7 == 0 and lon_e7 == 0:
             c["positions_no_fix"] += 1  # ArduPilot before its GPS fix: all zeros
             return
-        if not (-900000000 <= lat_e7 <= 900000000 and -1800000000 <= lon_e7 <= 1800000000):  # (_geo_ok, inlined)
+        if not self._geo_ok(lat_e7, lon_e7):
             c["positions_absurd"] += 1
             return
         tb = msg.time_boot_ms
@@ -875,7 +875,7 @@ class Gateway:
             else:
                 c["positions_no_origin"] += 1
                 return
-        n, e, d = (lat - self._lat0) * self._k_n, (lon - self._lon0) * self._k_e, self._alt0 - alt  # (_to_ned, inlined)
+        n, e, d = self._to_ned(lat, lon, alt)
         lim = self.cfg.max_own_distance_m
         if n * n + e * e + d * d > lim * lim:
             c["positions_absurd"] += 1
