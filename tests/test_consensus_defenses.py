@@ -140,6 +140,11 @@ def test_paper_beta_estimator():
 def test_lemma1_threshold_values():
     assert c_alpha(0.4) == pytest.approx(0.6 / math.sqrt(0.2))
     assert noise_radius(1.0, 2, 0.999) == pytest.approx(math.sqrt(-2 * math.log(0.001)))  # chi2_2 quantile
+    from scipy.stats import chi2
+
+    for d in (1, 2, 3, 4):  # the chi2_d quantile (scipy.special's inverse incomplete gamma) against scipy.stats
+        for q in (0.5, 0.9, 0.999, 0.999999):
+            assert noise_radius(2.0, d, q) == pytest.approx(2.0 * math.sqrt(chi2.ppf(q, d)), rel=1e-12)
     assert lemma1_threshold(0.01, 2) == pytest.approx((1 + c_alpha(0.4)) * 0.01 * 3.7169, rel=1e-3)
     assert lemma1_threshold(0.0, 2, r_min=1e-3) == pytest.approx((1 + c_alpha(0.4)) * 1e-3)
     with pytest.raises(ValueError, match="alpha"):

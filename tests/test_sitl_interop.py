@@ -400,6 +400,21 @@ def test_dialect_export_is_a_standalone_module_and_the_mdef_layout(tmp_path):
     assert r.returncode == 2 and "not found" in (r.stdout + r.stderr)
 
 
+def test_generated_dialect_bytecode_is_cached_even_without_bytecode_writing(tmp_path):
+    """Every process that decodes MAVLink loads the ~1.8 MB generated module: its __pycache__ entry is written once
+    (~0.7 CPU-s of compile saved per process), also under PYTHONDONTWRITEBYTECODE."""
+    src = dialect.module_path()
+    cache = tmp_path / "cache"
+    (cache / "mavlink").mkdir(parents=True)
+    shutil.copy(src, cache / "mavlink" / src.name)
+    env = dict(os.environ, PYTHONPATH=ROOT, SWARMGUARD_CACHE=str(cache), PYTHONDONTWRITEBYTECODE="1")
+    code = "from sim.sitl import dialect; print(dialect.load().MAVLINK_MSG_ID_SWARM_PEER_REPORT)"
+    for _ in range(2):  # the second process loads the cached code
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and r.stdout.strip().isdigit(), r.stderr
+    assert [p.name for p in (cache / "mavlink" / "__pycache__").iterdir()] == [src.stem + f".{sys.implementation.cache_tag}.pyc"]
+
+
 @pytest.mark.slow
 def test_mdef_recipe_with_stock_mavlogdump_on_a_copy_of_pymavlink(tmp_path):
     """``MDEF=DIR`` makes pymavlink generate the dialect itself -- into its own dialects folder, so the test runs it

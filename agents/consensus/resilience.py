@@ -33,7 +33,6 @@ import math
 from dataclasses import dataclass, field, fields
 
 import torch
-from scipy.stats import chi2
 from torch import Tensor
 
 from sim.checks import check_number
@@ -76,7 +75,11 @@ def noise_radius(sigma: float, d: int, quantile: float = 0.999) -> float:
     ``sigma * sqrt(chi2_d.ppf(quantile))`` (3.72 sigma for d=2, q=0.999)."""
     check_number("sigma", sigma, 0.0)
     check_number("quantile", quantile, 0.0, 1.0, low_open=True, high_open=True)
-    return float(sigma * math.sqrt(chi2.ppf(quantile, d)))
+    # chi2_d.ppf(q) = 2 P^-1(d/2, q) (P the regularised lower incomplete gamma): scipy.special has it and imports in a
+    # third of scipy.stats' time (~0.7 vs ~2 CPU-s, paid by every process that starts a gateway)
+    from scipy.special import gammaincinv
+
+    return float(sigma * math.sqrt(2.0 * gammaincinv(0.5 * d, quantile)))
 
 
 def lemma1_threshold(sigma: float, d: int, *, alpha: float = 0.4, quantile: float = 0.999, r_min: float = 1e-3) -> float:

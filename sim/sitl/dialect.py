@@ -136,6 +136,20 @@ def _module_path() -> Path:
         return fallback
 
 
+def _cache_bytecode(path: Path) -> None:
+    """Write the generated module's ``__pycache__`` entry once, even where Python writes no bytecode itself
+    (``PYTHONDONTWRITEBYTECODE``): compiling its ~1.8 MB of source costs ~0.7 CPU-s in every process that decodes
+    MAVLink, loading the cached code ~0.02 s. Where it cannot be written, the import compiles in memory as before."""
+    import py_compile
+
+    if os.path.exists(importlib.util.cache_from_source(str(path))):
+        return
+    try:
+        py_compile.compile(str(path), doraise=True)
+    except (OSError, py_compile.PyCompileError):
+        pass
+
+
 def load() -> ModuleType:
     """The generated dialect module (``MAVLink``, ``MAVLink_swarm_peer_report_message``, enums...)."""
     global _module
@@ -143,6 +157,7 @@ def load() -> ModuleType:
         if _module is not None:
             return _module
         path = _module_path()
+        _cache_bytecode(path)
         full = f"pymavlink.dialects.v20.{DIALECT_NAME}"
         spec = importlib.util.spec_from_file_location(full, path)
         if spec is None or spec.loader is None:  # pragma: no cover
