@@ -85,49 +85,34 @@ def _tour_sitl(tmp_path):
     assert proc.returncode == 130
 
 
-# (two tests, each with its own SITL: they run side by side on the suite's workers)
-def test_tour_sitl_gateway_replay_as_written(tmp_path):
-    gateway, replay = _tour("gateway"), _tour("replay")
+# One SITL for the tour's three terminal-2 lines (each of them starts its own process, as a user would): the SITL is
+# the costliest part to start and run, so the lines share one, in the tour's order.
+@pytest.mark.timeout(900)  # four processes in a row; beside two CPU hogs each start takes several times its idle time
+def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
+    gateway, fly, replay = _tour("gateway"), _tour("fly"), _tour("replay")
     with _tour_sitl(tmp_path) as (base, liars):
+        n = int(_tour("sitl")[_tour("sitl").index("--vehicles") + 1])
+        # the tour's old pitfall: one gateway port for a swarm that sends each vehicle to its own port -> a warning
+        rc, out = _run(["swarmguard", "gateway", f"udpin://127.0.0.1:{base}", "--duration", "10", "--no-live"], tmp_path)
+        assert rc == 0, out
+        flat = " ".join(out.split())
+        mentioned = ", ".join(str(i) for i in range(2, n + 1))
+        assert f"warning: peer reports mention sysids [{mentioned}] that this gateway does not hear (it hears [1]" in flat, out
         # the gateway line as written hears every vehicle and names the liars
         rc, out = _run(_ports(gateway, base) + ["--duration", "15", "--no-live"], tmp_path)  # admission without a roster: 10 s was too short beside two CPU hogs
         assert rc == 0, out
         flat = " ".join(out.split())
         assert f"suspects {liars}" in flat, out
         assert "does not hear" not in flat, out
+        # fly as written: arms, takes off and flies on the fused estimates until --duration
+        rc, out = _run(_ports(fly, base) + ["--duration", "20", "--no-live"], tmp_path)
+        assert rc == 0, out
+        assert "phases:" in out and "vehicles_failed=0" in out, out
     # replay of the gateway's recorded log, into a run folder
     rc, out = _run(replay, tmp_path)
     assert rc == 0, out
     folders = list((tmp_path / "runs").glob("replay__gw__*"))
     assert len(folders) == 1 and (folders[0] / "consensus.csv").is_file() and (folders[0] / "report.json").is_file(), out
-
-
-def test_tour_sitl_fly_as_written(tmp_path):
-    fly = _tour("fly")
-    with _tour_sitl(tmp_path) as (base, _):
-        # fly as written: arms, takes off and flies on the fused estimates until --duration
-        rc, out = _run(_ports(fly, base) + ["--duration", "20", "--no-live"], tmp_path)
-        assert rc == 0, out
-        assert "phases:" in out and "vehicles_failed=0" in out, out
-
-
-def test_gateway_warns_when_it_hears_fewer_vehicles_than_reports_mention(tmp_path):
-    """The tour's old pitfall: one gateway port for a swarm that sends each vehicle to its own port."""
-    base = free_port_block(3, kind="udp")
-    argv = [sys.executable, "-m", "bridge.cli", "sitl", "--vehicles", "3", "--udp-remote-base", str(base), "--udp-local-base", "0"]
-    proc = subprocess.Popen(argv, cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        rc, out = _run(["swarmguard", "gateway", f"udpin://127.0.0.1:{base}", "--duration", "10", "--no-live"], tmp_path)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    assert rc == 0, out
-    flat = " ".join(out.split())
-    assert "warning: peer reports mention sysids [2, 3] that this gateway does not hear (it hears [1]" in flat, out
 
 
 @pytest.mark.slow
