@@ -632,6 +632,9 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
 
     torch.set_num_threads(1)
     out: dict[str, dict[str, dict[str, float]]] = {}
+    liars = {}  # the experiment's number of liars at each key (its attacked lines'; the clean line has none)
+    for run_cfg in cfgs:
+        liars[_ref_key(run_cfg)] = max(liars.get(_ref_key(run_cfg), 0), int(run_cfg.malicious or 0))
     for run_cfg in cfgs:
         key = _ref_key(run_cfg)
         if key in out:
@@ -654,7 +657,8 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
                     pol = ScriptedNavigation(kind, env.n_agents).act
                 obs = env.reset(seed=seed)  # reseeds the env: every reference plays the same episodes
                 ret = torch.zeros(env.n_envs, env.n_agents)
-                own_view = anyone = 0.0
+                own_view = anyone = peers_only = no_majority = 0.0
+                p_nm = no_honest_majority(len(team), liars[key])
                 for _ in range(env.max_cycles):
                     obs, r, done, info = env.step(pol(obs))
                     ret += r
@@ -662,11 +666,33 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
                         lm = info["sensed"][:, team][:, :, env.n_agents:]  # (B, team, landmarks)
                         own_view += float(lm.float().mean()) / env.max_cycles
                         anyone += float(lm.any(1).float().mean()) / env.max_cycles
+                        peers = lm.sum(1, keepdim=True) - lm.long()  # (B, team, landmarks): the other members who see it
+                        only = ~lm & (peers > 0)
+                        peers_only += float(only.float().mean()) / env.max_cycles
+                        no_majority += float((only * p_nm[peers]).mean()) / env.max_cycles
                 out[key].setdefault(kind, {})[col] = round(float(ret[:, team].mean()), 3)
                 if own_view and kind in ("hover", "random"):
                     out[key].setdefault(f"coverage ({kind})", {}).update(
-                        {"own view of a landmark": round(own_view, 3), "some member sees it": round(anyone, 3)})
+                        {"own view of a landmark": round(own_view, 3), "some member sees it": round(anyone, 3),
+                         "only peers see it": round(peers_only, 3), "no honest majority": round(no_majority, 3),
+                         "liars": liars[key]})
     return out
+
+
+def no_honest_majority(n: int, k: int):
+    """``p[m]``, m = 0 .. n - 1: the probability that of ``m`` reports an honest member of a team of ``n`` with ``k``
+    liars (a uniformly random set, as ``sim.attacks.sample_malicious`` draws them) receives from its peers about an
+    entity, at least half are lies -- where no median (geometric, coordinate-wise; any estimator with breakdown point
+    1/2) can be trusted to outvote them. Hypergeometric: the ``m`` reporters are drawn from the ``n - 1`` peers, ``k``
+    of whom lie. ``p[0] = 0`` (no report, nothing to be misled by)."""
+    import math
+
+    import torch
+
+    p = torch.zeros(max(n, 1), dtype=torch.float64)
+    for m in range(1, n):
+        p[m] = sum(math.comb(k, l) * math.comb(n - 1 - k, m - l) for l in range((m + 1) // 2, min(k, m) + 1)) / math.comb(n - 1, m)
+    return p
 
 
 # --- studies without their own training: beta, synthetic detection -------------------------------

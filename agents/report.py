@@ -186,12 +186,18 @@ def experiment_tables(results: dict, results_file: str = "") -> str:
                         row.append(_f(refs[key].get(kind, {}).get(c)))
             lines.append("| " + " | ".join(row) + " |")
     if cover:
-        lines += ["", "Sensing coverage on the evaluation episodes (fraction of (member, landmark) pairs perceived by the "
-                  "member itself, and of landmarks perceived by some member; mean over steps):", "",
-                  "| sensing | policy | own view of a landmark | some member sees it |", "|---|---|---|---|"]
+        lines += ["", "Sensing coverage on the evaluation episodes (mean over steps): the fraction of (member, landmark) "
+                  "pairs the member perceives itself; of landmarks some member perceives; of (member, landmark) pairs "
+                  "only its peers perceive (the member has their reports alone); and of pairs whose peers' reports "
+                  "hold no honest majority with the experiment's liars (at least half of the reporters lie, expected "
+                  "over the random liar set: `agents.experiments.no_honest_majority`) -- where no median can outvote "
+                  "the lies:", "",
+                  "| sensing | policy | own view of a landmark | some member sees it | only peers see it | "
+                  "no honest majority among the peers' reports |", "|---|---|---|---|---|---|"]
         for (k, kind), v in cover.items():
+            nm = _f(v.get("no honest majority"), 2) + (f" ({v['liars']} liars)" if "liars" in v else "")
             lines.append(f"| {k} | {kind[len('coverage ('):-1]} | {_f(v['own view of a landmark'], 2)} | "
-                         f"{_f(v['some member sees it'], 2)} |")
+                         f"{_f(v['some member sees it'], 2)} | {_f(v.get('only peers see it'), 2)} | {nm} |")
     return "\n".join(lines) + "\n"
 
 

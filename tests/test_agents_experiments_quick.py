@@ -86,6 +86,30 @@ def test_partial_sensing_lines(tmp_path):
     for s in data["settings"]:
         assert s["config"]["sensing_radius"] == 0.8
     assert "N=5, r=0.8" in data["references"]
+    for policy in ("random", "hover"):  # who could have told a member what: its own view, its peers' reports, and
+        cov = data["references"]["N=5, r=0.8"][f"coverage ({policy})"]  # how often those hold no honest majority
+        assert cov["liars"] == 2
+        assert 0.0 < cov["no honest majority"] < cov["only peers see it"] <= 1.0 - cov["own view of a landmark"]
+    assert "no honest majority among the peers' reports" in (folder / "table.md").read_text()
+
+
+def test_no_honest_majority_is_the_enumerated_probability():
+    """agents.experiments.no_honest_majority against every liar set and every set of reporters."""
+    import itertools
+
+    from agents.experiments import no_honest_majority
+
+    for n, k in ((5, 2), (9, 4), (4, 1), (3, 0)):
+        p = no_honest_majority(n, k)
+        assert len(p) == n and float(p[0]) == 0.0
+        peers = range(1, n)  # member 0 is honest; liars among its peers
+        for m in range(1, n):
+            hits = total = 0
+            for lie in itertools.combinations(peers, k):
+                for rep in itertools.combinations(peers, m):
+                    total += 1
+                    hits += 2 * len(set(lie) & set(rep)) >= m
+            assert float(p[m]) == pytest.approx(hits / total), (n, k, m)
 
 
 @pytest.mark.timeout(300)
