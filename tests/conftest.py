@@ -75,8 +75,9 @@ _DURATIONS = os.path.join(os.path.dirname(__file__), "durations.json")
 
 def pytest_collection_modifyitems(config, items):
     """The longest tests first (their measured wall s in tests/durations.json, written by ``python bench/suite_cost.py
-    --run --durations-out tests/durations.json``; tests not in it count 0 and keep their order): xdist's ``load``
-    scheduler hands the first quarter of the list out round-robin, so every worker starts on long tests and none of
+    --run --durations-out tests/durations.json``; tests not in it count 0 and keep their order). xdist's ``loadgroup``
+    scheduler (pyproject's addopts) hands out the ``xdist_group`` modules first (each on one worker, whose module
+    fixture then runs once), then one test at a time in this order: every worker starts on long tests and none of
     them is left to start last."""
     import json
 
@@ -93,5 +94,5 @@ def pytest_xdist_auto_num_workers(config):
     """``-n auto``: two workers more than the machine has cores (at most 4). The suite waits on sockets, subprocesses
     and simulated flights half of its time (summed test wall 983 s for 470 CPU-s); the extra workers fill those waits
     (2 idle cores, bench/suite_cost.py --run: 323 s with 3 workers, 300 s with 4; 287 s with 4 and the longest tests
-    first, one test at a time: ``--dist load --maxschedchunk 1`` and tests/durations.json)."""
+    first, one test at a time: ``--dist load --maxschedchunk 1`` -- now ``--dist loadgroup`` -- and tests/durations.json)."""
     return min(4, (os.cpu_count() or 1) + 2)

@@ -13,6 +13,10 @@ from agents.learners import make_learner
 from agents.train import TrainConfig, evaluate, train
 from bridge.cli import app
 
+# xdist (`--dist loadgroup`): this module's tests on one worker, so that its module fixture (`tiny_run`, a short training run) runs once, not on
+# every worker that takes one of them
+pytestmark = pytest.mark.xdist_group("agents_checkpoint")
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):

@@ -16,6 +16,10 @@ from bridge.links import dialect
 from bridge.evaluate import LockStepLoop
 from sim.sitl import SitlConfig, Swarm
 
+# xdist (`--dist loadgroup`): this module's tests on one worker, so that its module fixture (`checkpoint`, a short training run) runs once, not on
+# every worker that takes one of them
+pytestmark = pytest.mark.xdist_group("bridge_fly")
+
 m = dialect()
 HOME = SitlConfig()
 ORIGIN = (HOME.home_lat_deg, HOME.home_lon_deg, HOME.home_alt_m)

@@ -27,6 +27,10 @@ from bridge.replay import TlogWriter, plot_cycles, replay, write_cycles_csv
 from sim.attacks import AttackConfig, BiasAttack
 from sim.sitl import SitlConfig, SitlThread
 
+# xdist (`--dist loadgroup`): this module's tests on one worker, so that its module fixture (`flight`, one SITL flight of ~6 CPU-s) runs once, not on
+# every worker that takes one of them
+pytestmark = pytest.mark.xdist_group("bridge_live")
+
 m = dialect()
 LIARS = (2, 4)
 N = 5
