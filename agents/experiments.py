@@ -200,6 +200,9 @@ def _grid_fig6() -> tuple[Setting, ...]:
 
 FIG5_N = (3, 5, 9)
 FIG5_EPISODES = {3: 2000, 5: 2000, 9: 5000}
+FIG5_ABLATION_N = (3, 5)
+"""Team sizes whose Fig 5 table has every ablation row (N = 5's are the ablation experiment's runs); N = 9 has the
+paper's two lines (its 8 more rows, 40 runs of 5000 episodes, were cut for time)."""
 
 
 def _grid_fig5() -> tuple[Setting, ...]:
@@ -211,7 +214,8 @@ def _grid_fig5() -> tuple[Setting, ...]:
         ex = {"agents": n, "episodes": FIG5_EPISODES[n]}
         clean = f"N={n}: clean (MADDPG, no liars)"
         out.append(_clean(clean, ex, f"N={n}"))
-        out += _rows(_bias(k), ("mean", "geomed_su"), clean=clean, prefix=f"N={n}, {k} liars: ", group=f"N={n}",
+        keys = ABLATION if n in FIG5_ABLATION_N else ("mean", "geomed_su")
+        out += _rows(_bias(k), keys, clean=clean, prefix=f"N={n}, {k} liars: ", group=f"N={n}",
                      extra=ex, paper={"mean": paper_base[n], "geomed_su": paper_res[n]})
     return tuple(out)
 
@@ -264,7 +268,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                    note="The paper's two named end points; middle levels were cut for time."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
                    _COOP, _grid_fig5(), paper_figure="5",
-                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000."),
+                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. N=3 and 5 "
+                        "have every ablation row (N=5's are the ablation's runs); N=9 the paper's two (its ablation rows "
+                        "were cut for time)."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
                    note="Not run in this round (cut for time: 15 runs at N=9); fig5's N=9 line (4 liars) brackets it, "
