@@ -178,7 +178,7 @@ def _grid_fig7() -> tuple[Setting, ...]:
     out: list[Setting] = [_clean(paper=-17)]
     for k in FIG7_LIARS:
         att = {"attack": "replacement", "attack_params": REPLACEMENT_NORMAL, "malicious": k}
-        keys = ("mean", "geomed_su") + (("own", "excl") if k == 3 else ())
+        keys = ABLATION if k == 3 else ("mean", "geomed_su")
         out += _rows(att, keys, clean="clean (MADDPG, no liars)", prefix=f"{20 * k}% liars: ", group=f"{20 * k}% liars",
                      paper={"mean": paper_base[k], "geomed_su": -17 if k < 3 else None})
     return tuple(out)
@@ -263,7 +263,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    _COOP, _grid_fig7(), paper_figure="7",
                    note="Liars report positions drawn from N(500, 1000) per coordinate instead of the truth. "
                         "At 60 % the liars are a majority: no median-based defense can hold. The 20 and 40 % levels were "
-                        "cut for time (the ablation's 40 % bias lines are their analogue)."),
+                        "cut for time (the ablation's 40 % bias lines are their analogue). Every ablation row at 60 %."),
         Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias N(0,1) and N(500,1000)",
                    _COOP, _grid_fig6(), paper_figure="6",
                    note="The paper's two named end points; middle levels were cut for time. N(500,1000) has every ablation row "
