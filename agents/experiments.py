@@ -693,8 +693,6 @@ def no_honest_majority(n: int, k: int):
     entity, at least half are lies -- where no median (geometric, coordinate-wise; any estimator with breakdown point
     1/2) can be trusted to outvote them. Hypergeometric: the ``m`` reporters are drawn from the ``n - 1`` peers, ``k``
     of whom lie. ``p[0] = 0`` (no report, nothing to be misled by)."""
-    import math
-
     import torch
 
     p = torch.zeros(max(n, 1), dtype=torch.float64)
