@@ -192,7 +192,7 @@ def _grid_fig6() -> tuple[Setting, ...]:
     paper_base = {(0.0, 1.0): -81, (500.0, 1000.0): -159}
     out: list[Setting] = [_clean(paper=-15)]
     for mu, sigma in FIG6_LEVELS:
-        keys = ABLATION if (mu, sigma) == (500.0, 1000.0) else ("mean", "geomed_su")  # N(500,1000): the ablation's runs
+        keys = ABLATION  # (at N(500,1000) these are the ablation experiment's runs)
         out += _rows(_bias(2, {"mu": mu, "sigma": sigma}), keys, clean="clean (MADDPG, no liars)",
                      prefix=f"bias N({mu:g},{sigma:g}): ", group=f"N({mu:g},{sigma:g})",
                      paper={"mean": paper_base[(mu, sigma)], "geomed_su": -15})
@@ -231,7 +231,7 @@ def _grid_fig4b() -> tuple[Setting, ...]:
     att = _bias(1)
     clean = "clean (MADDPG, no liars)"
     out = [_clean()]
-    out += _rows(att, ("mean", "geomed_su"), clean=clean, paper={"mean": 3, "geomed_su": 11})
+    out += _rows(att, ABLATION, clean=clean, paper={"mean": 3, "geomed_su": 11})
     return tuple(out)
 
 
@@ -266,8 +266,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "cut for time (the ablation's 40 % bias lines are their analogue). Every ablation row at 60 %."),
         Experiment("fig6", "Fig 6: cooperative navigation, N=5, 2 liars, bias N(0,1) and N(500,1000)",
                    _COOP, _grid_fig6(), paper_figure="6",
-                   note="The paper's two named end points; middle levels were cut for time. N(500,1000) has every ablation row "
-                        "(the ablation experiment's runs); N(0,1) the paper's two (its ablation rows were cut for time)."),
+                   note="The paper's two named end points; middle levels were cut for time. Every ablation row at both (at "
+                        "N(500,1000) the ablation experiment's runs)."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
                    _COOP, _grid_fig5(), paper_figure="5",
                    note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. N=3 and 5 "
@@ -282,7 +282,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    episodes=2000, paper_figure="4b",
                    note="Reward = the predators' mean per-agent return (mpe2's); the prey learns with the same "
                         "algorithm and is never attacked. 2000 episodes (the paper's 5000 and the A2C / DDPG baselines were "
-                        "cut for time)."),
+                        "cut for time). Every ablation row."),
     )
 }
 
