@@ -135,29 +135,30 @@ def test_experiment_with_scenario_params(tmp_path):
 
 def test_experiment_grid_and_report(tmp_path):
     folder, jobs = plan("fig5", quick=True, out_dir=tmp_path)
-    assert len(jobs) == 9 * 2 and {c.agents for _, _, c in jobs} == {3, 5, 9}
+    assert len(jobs) == (11 + 11 + 3) * 2 and {c.agents for _, _, c in jobs} == {3, 5, 9}  # every ablation row at N = 3, 5
     assert {c.malicious for _, _, c in jobs if c.agents == 5 and c.attack == "bias"} == {2}
     assert {c.episodes for _, _, c in plan("fig5", out_dir=tmp_path)[1] if c.agents == 9} == {5000}
     with pytest.raises(ValueError, match="unknown experiment"):
         plan("nope")
     _, part = plan("fig5", quick=True, out_dir=tmp_path, only=("N=3",))
-    assert len(part) == 3 * 2 and {c.agents for _, _, c in part} == {3}
+    assert len(part) == 11 * 2 and {c.agents for _, _, c in part} == {3}
     with pytest.raises(ValueError, match="matches no setting"):
         plan("fig5", only=("N=11",))
+    four = ("own perception", "mean (undefended", "flag β (resilient)", "residual exclusion")  # of its 10 ablation rows
     folder = run_experiment("fig7", quick=True, seeds=1, episodes=16, workers=1, out_dir=tmp_path, progress=False,
-                            extra={"n_envs": 8}, eval_episodes=8)
+                            extra={"n_envs": 8}, eval_episodes=8, only=four)
     table = (folder / "table.md").read_text()
     res = json.loads((folder / "results.json").read_text())
     labels = [s["label"] for s in res["settings"]]
-    assert labels == ["clean (MADDPG, no liars)", "60% liars: mean (undefended MADDPG)",
-                      "60% liars: geometric median + state update, flag β (resilient)", "60% liars: own perception only",
+    assert labels == ["clean (MADDPG, no liars)", "60% liars: own perception only", "60% liars: mean (undefended MADDPG)",
+                      "60% liars: geometric median + state update, flag β (resilient)",
                       "60% liars: residual exclusion (geomed_su_excl)"]
     assert "| 60% liars: mean (undefended MADDPG) | 1 | 16 |" in table and "| -59 |" in table  # the paper's number
     assert "| hover (no-op) |" in table and "| script: Hungarian assignment (scipy) |" in table
     assert (folder / "curves.png").stat().st_size > 1000
     # fig7 replaces positions with the caption's N(500, 1000)
     attacked = [c for _, _, c in plan("fig7", out_dir=tmp_path)[1] if c.attack != "none"]
-    assert len(attacked) == 4 * 5 and all(c.attack == "replacement" and c.malicious == 3 and
+    assert len(attacked) == 10 * 5 and all(c.attack == "replacement" and c.malicious == 3 and
                                           c.attack_params == {"distribution": "normal", "mu": 500.0, "sigma": 1000.0}
                                           for c in attacked)
     # every experiment runs with perception noise (the defense is trivial without it)
