@@ -235,8 +235,8 @@ def _grid_fig4b() -> tuple[Setting, ...]:
     return tuple(out)
 
 
-GRID_ORDER = ("ablation", "sensing", "fig4b", "beta", "attacks_eval", "fig7", "attacks", "fig5", "fig6")
-"""The order the full grid was run in (priority first); fig4a was not run."""
+GRID_ORDER = ("ablation", "sensing", "fig4b", "beta", "attacks_eval", "fig7", "attacks", "fig5", "fig6", "fig4a")
+"""The order the full grid was run in (priority first)."""
 
 
 _COOP = {"scenario": "cooperative_navigation", "agents": 5, "sensor_noise": SENSOR_NOISE, "scenario_params": DESIGNATED}
@@ -275,8 +275,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "were cut for time)."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
-                   note="Not run in this round (cut for time: 15 runs at N=9); fig5's N=9 line (4 liars) brackets it, "
-                        "and fig4b has the A2C/DDPG baselines."),
+                   note="The clean line is Fig 5's N=9 clean runs (the same config); the paper's two lines, without "
+                        "the ablation rows (cut for time at N=9), and without the A2C / DDPG baselines."),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
                    episodes=2000, paper_figure="4b",
