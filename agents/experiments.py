@@ -192,8 +192,7 @@ def _grid_fig6() -> tuple[Setting, ...]:
     paper_base = {(0.0, 1.0): -81, (500.0, 1000.0): -159}
     out: list[Setting] = [_clean(paper=-15)]
     for mu, sigma in FIG6_LEVELS:
-        keys = ABLATION  # (at N(500,1000) these are the ablation experiment's runs)
-        out += _rows(_bias(2, {"mu": mu, "sigma": sigma}), keys, clean="clean (MADDPG, no liars)",
+        out += _rows(_bias(2, {"mu": mu, "sigma": sigma}), ABLATION, clean="clean (MADDPG, no liars)",  # N(500,1000): the ablation's runs
                      prefix=f"bias N({mu:g},{sigma:g}): ", group=f"N({mu:g},{sigma:g})",
                      paper={"mean": paper_base[(mu, sigma)], "geomed_su": -15})
     return tuple(out)
@@ -642,7 +641,8 @@ def reference_returns(cfgs, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
     out: dict[str, dict[str, dict[str, float]]] = {}
     liars = {}  # the experiment's number of liars at each key (its attacked lines'; the clean line has none)
     for run_cfg in cfgs:
-        liars[_ref_key(run_cfg)] = max(liars.get(_ref_key(run_cfg), 0), int(run_cfg.malicious or 0))
+        key = _ref_key(run_cfg)
+        liars[key] = max(liars.get(key, 0), int(run_cfg.malicious or 0))
     for run_cfg in cfgs:
         key = _ref_key(run_cfg)
         if key in out:

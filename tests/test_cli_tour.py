@@ -53,7 +53,7 @@ def _run(argv, cwd, timeout=300):
 @contextlib.contextmanager
 def _tour_sitl(tmp_path):
     """The tour's ``sitl`` line as written (free ports, 2x speed) until the block ends, then Ctrl-C: yields (base port,
-    its liars); checks its start-up lines and its exit code 130."""
+    its liars, its number of vehicles); checks its start-up lines and its exit code 130."""
     sitl = _tour("sitl")
     n = int(sitl[sitl.index("--vehicles") + 1])
     liars = [int(v) for v in sitl[sitl.index("--byzantine") + 1].split(",")]
@@ -74,7 +74,7 @@ def _tour_sitl(tmp_path):
         start = "".join(head)
         assert "Ctrl-C" in start, start
         assert f" {n} landmarks" in start, start  # the scenario's landmarks without --mission
-        yield base, liars
+        yield base, liars, n
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -90,8 +90,7 @@ def _tour_sitl(tmp_path):
 @pytest.mark.timeout(900)  # four processes in a row; beside two CPU hogs each start takes several times its idle time
 def test_tour_sitl_gateway_fly_replay_as_written(tmp_path):
     gateway, fly, replay = _tour("gateway"), _tour("fly"), _tour("replay")
-    with _tour_sitl(tmp_path) as (base, liars):
-        n = int(_tour("sitl")[_tour("sitl").index("--vehicles") + 1])
+    with _tour_sitl(tmp_path) as (base, liars, n):
         # the tour's old pitfall: one gateway port for a swarm that sends each vehicle to its own port -> a warning
         rc, out = _run(["swarmguard", "gateway", f"udpin://127.0.0.1:{base}", "--duration", "10", "--no-live"], tmp_path)
         assert rc == 0, out
