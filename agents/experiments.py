@@ -222,7 +222,7 @@ def _grid_fig5() -> tuple[Setting, ...]:
 
 def _grid_fig4a() -> tuple[Setting, ...]:
     ex = {"agents": 9, "episodes": 5000}
-    return (_clean(extra=ex), *_rows(_bias(3), ("mean", "geomed_su"), clean="clean (MADDPG, no liars)", extra=ex,
+    return (_clean(extra=ex), *_rows(_bias(3), ABLATION, clean="clean (MADDPG, no liars)", extra=ex,
                                      paper={"mean": -121, "geomed_su": -48}))
 
 
