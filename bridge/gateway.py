@@ -661,8 +661,8 @@ class Gateway:
             a = self._aranges[n] = np.arange(n, dtype=np.int64)
         return a
 
-    def _own(self, rows_sys: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        """((R, 3) own positions (NaN = none), (R, 3) own velocities) of the vehicles ``rows_sys``."""
+    def _own(self, rows_sys: list[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((R, 3) own positions (NaN = none), (R, 3) own velocities) of the vehicles ``rows_sys`` (sysids)."""
         t = self._tel_tab[rows_sys]
         return t[:, 0:3], t[:, 3:6]
 
@@ -1442,14 +1442,15 @@ class Gateway:
                 u.kinds_expect = e.kinds
         if not contrib or not rows_sys:
             return []
-        rows = vcol[rows_sys]
+        idx = np.array(rows_sys, dtype=np.int64)
+        rows = vcol[idx]
         in_rows = [s in in_tick for s in rows_sys]
         mask = np.array(in_rows)
         V = len(self._veh)
         # landmarks: established ones, plus those more than the quorum of this tick's reporters claimed
         n_rep = sum(in_rows)
         if self._lms:
-            claimed = self._valid[rows[mask], V:].sum(0)
+            claimed = self._valid[rows[mask] if n_rep < len(rows) else rows, V:].sum(0)
             if self._lm_allowed is None:  # a quorum of this tick's reporters establishes (and keeps) a landmark
                 quorum = claimed > cfg.landmark_quorum * n_rep
                 self._lm_est |= quorum
@@ -1461,11 +1462,11 @@ class Gateway:
             lm_cols = V + np.nonzero(self._lm_est)[0]
             self._cols_key, self._cols = key, (lm_cols, np.concatenate([self._arange(V), lm_cols]))
         lm_cols, cols = self._cols
-        own_pos, own_vel = self._own(rows_sys)
+        own_pos, own_vel = self._own(idx)
         tick_T = cyc.anchor.T
         if self._kern is not None:
             claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags = self._cycle_kernels(
-                rows_sys, rows, mask, cols, tick_T, now)
+                rows_sys, idx, rows, mask, cols, tick_T, now)
         else:
             ix = np.ix_(rows, cols)
             valid = self._valid[ix] & mask[:, None]
@@ -1532,14 +1533,13 @@ class Gateway:
             return float(beta), True
         return None
 
-    def _cycle_kernels(self, rows_sys: list[int], rows: np.ndarray, mask: np.ndarray, cols: np.ndarray, tick_T: float,
-                       now: float) -> tuple:
+    def _cycle_kernels(self, rows_sys: list[int], idx: np.ndarray, rows: np.ndarray, mask: np.ndarray, cols: np.ndarray,
+                       tick_T: float, now: float) -> tuple:
         """One cycle with the compiled kernels, on the layout arrays in place: fusion, baseline, verdict, scores
         (the same numbers as the torch path: :meth:`_fuse_claims`, :meth:`_baseline`, :meth:`_verdict`,
         :meth:`_score`). -> (claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags)."""
         K = self._kern
         cfg = self.cfg
-        idx = np.array(rows_sys, dtype=np.int64)
         fu = self._kernel_fusion()
         beta, su = fu if fu is not None else (0.0, False)
         lc = K.layout_fuse(self._claims, self._valid, self._far, rows, mask, cols, self._warm, use_warm=True, beta=beta,
@@ -1694,21 +1694,27 @@ class Gateway:
                   valid: np.ndarray, ref: np.ndarray, tick_T: float, now: float) -> tuple[bool, str, tuple[int, ...]]:
         """The verdict (:meth:`_verdict`) from the reporters' ``outlier`` / ``alarm`` flags (R,) -> (trusted, reason,
         disputed)."""
-        n_rep = int(mask.sum())
+        n_rep = int(np.count_nonzero(mask))
         would = outlier | alarm
-        if n_rep >= 2 and 2 * int(would.sum()) > n_rep:
+        if n_rep >= 2 and 2 * int(np.count_nonzero(would)) > n_rep:
             sus = [s for s, w in zip(rows_sys, would) if w]
             return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", ()
         V = len(self._veh)
-        tel = self._telemetry(tick_T, now)  # (V, 3)
         tol = self.cfg.telemetry_tolerance_m
-        # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
-        contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
+        if self._kern is not None:  # the same test, compiled (one call)
+            tel, contra, sup, n_contra = self._kern.telemetry_check(self._tel_tab, self._clk, self._veh_idx, tick_T, now,
+                                                                    self.cfg.max_report_age_s, ref, claims, valid, tol)
+        else:
+            tel = self._telemetry(tick_T, now)  # (V, 3)
+            # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
+            contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
+            n_contra = int(np.count_nonzero(contra))
+            if n_contra:
+                sup = valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)  # (R, V)
         disputed = []
         confirmers: set[int] = set()
         subjects = []
-        if contra.any():
-            sup = valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)  # (R, V)
+        if n_contra:
             for j in np.nonzero(contra)[0].tolist():
                 sj = self._veh[j]
                 who = [rows_sys[i] for i in np.nonzero(sup[:, j])[0].tolist() if rows_sys[i] != sj]
@@ -1720,7 +1726,7 @@ class Gateway:
         if subjects:
             return (False, f"no trustworthy majority: the consensus contradicts the own telemetry of {subjects}, "
                            f"confirmed by reporters {sorted(confirmers)}", tuple(disputed))
-        if int(outlier.sum()) >= 2:
+        if int(np.count_nonzero(outlier)) >= 2:
             amb = self._second_cluster(rows_sys, outlier, claims, valid, tel, tol)
             if amb:
                 return True, f"ambiguous: reporters {amb} agree among themselves against the majority; telemetry does not decide", \
@@ -1731,7 +1737,7 @@ class Gateway:
                         tol: float) -> list[int]:
         """The largest group (>= 2) of dissenters that agree among themselves and whose claims about vehicles no
         telemetry contradicts ([] = none)."""
-        oi = np.nonzero(outlier)[0]
+        oi = outlier.nonzero()[0]
         best: list[int] = []
         if self._kern is not None:  # the same graph and components, compiled (O(K^2 E) distances)
             labels = self._kern.agree_components(claims, valid, oi.astype(np.int64), 2 * self._thr)

@@ -179,3 +179,50 @@ def test_a_gateway_warms_only_the_kernels_it_calls(monkeypatch):
         K.compile_kernels(("layout_fuse", "nope"))
     Gateway(GatewayConfig(origin=(47.0, 8.0, 400.0), sysids=(1, 2, 3), kernels=False))  # the torch cycle warms nothing
     assert K._WARMED == set(K.GATEWAY_KERNELS)
+
+
+def test_kernel_cycle_equals_torch_cycle_when_the_consensus_contradicts_own_telemetry():
+    # vehicle 4's own telemetry (GLOBAL_POSITION_INT and LOCAL_POSITION_NED) 40 m north of where its peers see it:
+    # the consensus contradicts it and no reporter confirms it (disputed), the compiled telemetry test against numpy's
+    cfg = _cfg(9, (2, 7), 5, bias=(8.0, 3.0))
+    msgs = _wire(cfg, 8, 5, drop=0.03)
+    for _, msg in msgs:
+        if msg.get_srcSystem() == 4 and msg.get_type() == "GLOBAL_POSITION_INT":
+            msg.lat += int(40.0 / 111319.49 * 1e7)
+        elif msg.get_srcSystem() == 4 and msg.get_type() == "LOCAL_POSITION_NED":
+            msg.x += 40.0
+    ca, cb, _, _ = _both(cfg, msgs)
+    _same(ca, cb)
+    assert sum(4 in c.disputed for c in ca) >= len(ca) // 2, [c.disputed for c in ca]
+
+
+def test_telemetry_check_kernel_matches_numpy_on_stale_missing_and_nan_rows():
+    rng = np.random.default_rng(7)
+    V, L, R = 6, 3, 5
+    tab = np.full((256, 8), np.nan)
+    tab[:, 3:6] = 0.0
+    tab[:, 7] = -math.inf
+    veh = np.array([3, 4, 7, 9, 11, 12], np.int64)
+    for k, s in enumerate(veh):
+        tab[s] = (*rng.normal(0, 5, 3), *rng.normal(0, 1, 3), 10.0 + 0.01 * k, 100.0 - (0.9 if k == 2 else 0.0))
+    tab[veh[4], 0] = np.nan  # a NaN position
+    clk = np.full(256, np.nan)
+    clk[veh[:5]] = 0.5  # veh[5]: no clock yet
+    ref = np.concatenate([tab[veh, 0:3] + rng.normal(0, 3, (V, 3)), rng.normal(0, 5, (L, 3))])
+    claims = ref[None] + rng.normal(0, 3, (R, V + L, 3))
+    valid = rng.random((R, V + L)) < 0.8
+    claims[~valid] = np.nan
+    tick_T, now, age, tol = 10.6, 100.05, 0.5, 2.0
+    tel, contra, sup, nc = K.telemetry_check(tab, clk, veh, tick_T, now, age, ref, claims, valid, tol)
+    t = tab[veh]
+    dt = (tick_T - clk[veh]) - t[:, 6]
+    want = t[:, 0:3] + t[:, 3:6] * dt[:, None]
+    want[~((now - t[:, 7] <= age) & (np.abs(dt) <= age))] = np.nan
+    np.testing.assert_allclose(tel, want, rtol=0, atol=1e-12, equal_nan=True)
+    assert np.isnan(tel[[2, 5]]).all() and np.isnan(tel[4, 0]) and np.isfinite(tel[[0, 1, 3]]).all()  # stale, no clock, NaN
+    with np.errstate(invalid="ignore"):
+        want_c = ((ref[:V] - want) ** 2).sum(-1) > tol * tol
+        want_s = valid[:, :V] & (((claims[:, :V] - want[None]) ** 2).sum(-1) <= tol * tol) & want_c[None]
+    np.testing.assert_array_equal(contra, want_c)
+    np.testing.assert_array_equal(sup, want_s)
+    assert nc == int(want_c.sum()) > 0

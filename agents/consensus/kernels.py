@@ -64,6 +64,7 @@ __all__ = [
     "layout_fuse",
     "layout_score",
     "agree_components",
+    "telemetry_check",
     "layout_claims",
     "needs_compile",
     "compiled",
@@ -1265,15 +1266,53 @@ def _k_layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind
     out[2] += nfar
     return 0
 
+def _k_telemetry_check(tel_tab, clk, veh_idx, tick_T, now, age, ref, claims, valid, tol, tel, contra, sup):
+    """The majority verdict's telemetry test (bridge.gateway ``_telemetry`` / ``_majority``): tel (V, 3) <- each
+    vehicle ``veh_idx[j]``'s own position at ``tick_T`` from its telemetry row ``tel_tab[s] = (n, e, d, vn, ve, vd,
+    T, arrival)`` and clock offset ``clk[s]`` (NaN where none is fresh within ``age`` s); contra (V,) <- the consensus
+    ``ref[j]`` farther than ``tol`` from it; sup (R, V) <- (columns that contradict) reporter r's valid claim about
+    vehicle j within ``tol`` of its telemetry. Returns the number of contradicted vehicles."""
+    V = veh_idx.shape[0]
+    R = claims.shape[0]
+    tol2 = tol * tol
+    nc = 0
+    for j in range(V):
+        s = veh_idx[j]
+        dt = (tick_T - clk[s]) - tel_tab[s, 6]
+        fresh = (now - tel_tab[s, 7] <= age) and (abs(dt) <= age)  # NaN: False
+        d2 = 0.0
+        for k in range(3):
+            if fresh:
+                tel[j, k] = tel_tab[s, k] + tel_tab[s, 3 + k] * dt
+            else:
+                tel[j, k] = np.nan
+            t = ref[j, k] - tel[j, k]
+            d2 += t * t
+        contra[j] = d2 > tol2  # NaN: False
+        if contra[j]:
+            nc += 1
+    for r in range(R):
+        for j in range(V):
+            ok = False
+            if contra[j] and valid[r, j]:
+                d2 = 0.0
+                for k in range(3):
+                    t = claims[r, j, k] - tel[j, k]
+                    d2 += t * t
+                ok = d2 <= tol2
+            sup[r, j] = ok
+    return nc
+
+
 _SOURCES = (
     "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_select", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
     "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
     "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle", "_k_layout_fuse", "_k_layout_score",
-    "_k_agree_components", "_k_layout_claims",
+    "_k_agree_components", "_k_layout_claims", "_k_telemetry_check",
 )
 #: the kernels called from Python (the rest are helpers called only from compiled code)
 _ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
-                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components", "_k_layout_claims")
+                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components", "_k_layout_claims", "_k_telemetry_check")
 #: the plain Python sources (slow, but the same code: tests may run them uncompiled)
 PY_SOURCES = {name: globals()[name] for name in _SOURCES}
 
@@ -1344,9 +1383,9 @@ def _compile() -> None:
 WARMABLE = {"geometric_median_np": "_k_geomed_batch", "fuse_cycle": "_k_fuse_cycle", "state_update_np": "_k_state_update",
             "residual_suspects_np": "_k_residual_suspects", "layout_fuse": "_k_layout_fuse",
             "layout_score": "_k_layout_score", "agree_components": "_k_agree_components",
-            "layout_claims": "_k_layout_claims"}
+            "layout_claims": "_k_layout_claims", "telemetry_check": "_k_telemetry_check"}
 #: the kernels :class:`bridge.gateway.Gateway` calls (all it compiles at start-up)
-GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components", "layout_claims")
+GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components", "layout_claims", "telemetry_check")
 
 
 def _names(only) -> tuple[str, ...]:
@@ -1433,6 +1472,9 @@ def _warm(name: str) -> None:
                          rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
     elif name == "agree_components":
         agree_components(cl, np.ones((V, Ef), np.bool_), rows, 1.0)
+    elif name == "telemetry_check":
+        telemetry_check(np.zeros((256, 8)), np.zeros(256), rows, 0.0, 0.0, 1.0, np.zeros((Ef, 3)), cl, np.ones((V, Ef), np.bool_),
+                        1.0)
     elif name == "layout_claims":  # on the field views of the gateway's structured payload array (strided)
         wire = np.dtype([("t", "<u4"), ("north_m", "<f4", (16,)), ("east_m", "<f4", (16,)), ("down_m", "<f4", (16,)),
                          ("ids", "<u2", (16,)), ("k", "u1"), ("c", "u1"), ("n", "u1"), ("count", "u1")])
@@ -1964,6 +2006,23 @@ def layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind, r
     _compile()
     return _k_layout_claims(ids, north, east, down, count, chunk_rep, rep_sys, rep_kind, rep_own, veh_col, lm_col,
                             float(max_claim2), claims, valid, far, counts) == 0
+
+
+def telemetry_check(tel_tab, clk, veh_idx, tick_T: float, now: float, age: float, ref, claims, valid, tol: float):
+    """The majority verdict's telemetry test in one call (the gateway's ``_telemetry`` and contradiction test):
+    ``tel_tab (256, 8)`` float64 telemetry rows per sysid ``(n, e, d, vn, ve, vd, T s, arrival s)``, ``clk (256,)``
+    the vehicles' clock offsets, ``veh_idx (V,)`` int64 the vehicles (layout columns 0..V-1 of ``ref (E, 3)`` /
+    ``claims (R, E, 3)`` / ``valid (R, E)``). -> ``(tel (V, 3): each vehicle's own position at tick_T, NaN where
+    no telemetry is fresh within age s; contra (V,) bool: the consensus farther than tol m from it; sup (R, V)
+    bool: reporter r's claim about a contradicted vehicle j within tol of its telemetry; n_contra)``."""
+    _compile()
+    V, R = veh_idx.shape[0], claims.shape[0]
+    tel = np.empty((V, 3))
+    contra = np.empty(V, np.bool_)
+    sup = np.empty((R, V), np.bool_)
+    nc = _k_telemetry_check(tel_tab, clk, veh_idx, float(tick_T), float(now), float(age), ref, claims, valid, float(tol),
+                            tel, contra, sup)
+    return tel, contra, sup, nc
 
 
 def agree_components(claims, valid, members, radius: float) -> np.ndarray:
