@@ -1542,23 +1542,31 @@ class Gateway:
         cfg = self.cfg
         fu = self._kernel_fusion()
         beta, su = fu if fu is not None else (0.0, False)
-        lc = K.layout_fuse(self._claims, self._valid, self._far, rows, mask, cols, self._warm, use_warm=True, beta=beta,
-                           state_update=su, baseline=self._kern_base, threshold=self._thr, alarm=cfg.residual_alarm,
-                           llr=self._s_llr, llr_entity=self._s_llre, sysids=idx)
+        check = cfg.majority_check
+        # fusion, the verdict's tests and (when the cycle stands) the scores: one compiled call
+        lc, status, tel, contra, sup, fl, suspects = K.layout_cycle(
+            self._claims, self._valid, self._far, rows, mask, cols, self._warm, use_warm=True, beta=beta, state_update=su,
+            baseline=self._kern_base, threshold=self._thr, alarm=cfg.residual_alarm, llr=self._s_llr, llr_entity=self._s_llre,
+            sysids=idx, check=check, tel_tab=self._tel_tab, clk=self._clk, veh_idx=self._veh_idx, tick_T=tick_T, now=now,
+            age=cfg.max_report_age_s, tol=cfg.telemetry_tolerance_m, flags=self._s_flags, checks=self._s_checks,
+            rsum=self._s_rsum, rcnt=self._s_rcnt, steps=self._s_steps, cfg=self.scorer.cfg)
         claims, valid, ref = lc.claims, lc.valid, lc.median
         fused = lc.fused if fu is not None else self._defense_torch(claims, valid, ref)
         base = lc.mean if self._kern_base else self._baseline(claims, valid, ref)
-        if cfg.majority_check:
-            trusted, verdict, disputed = self._majority(rows_sys, mask, lc.outlier, lc.alarm, claims, valid, ref, tick_T, now)
-        else:
+        if not check:
             trusted, verdict, disputed = True, "ok", ()
-        if trusted:
-            fl, suspects = K.layout_score(self._claims, rows, cols, lc.scored, ref, lc.n, mask, idx, llr=self._s_llr,
-                                          llr_entity=self._s_llre, flags=self._s_flags, checks=self._s_checks,
-                                          rsum=self._s_rsum, rcnt=self._s_rcnt, steps=self._s_steps, cfg=self.scorer.cfg)
-            flags = fl.sum(-1)
+        elif status == 1:
+            trusted, verdict, disputed = self._no_majority(rows_sys, lc.outlier | lc.alarm, int(np.count_nonzero(mask)))
         else:
-            suspects, flags = np.zeros(len(rows_sys), dtype=bool), lc.n_flagged
+            trusted, verdict, disputed = self._telemetry_verdict(rows_sys, lc.outlier, claims, valid, tel,
+                                                                 contra if status == 2 else None, sup)
+            if status == 2 and trusted:  # the contradicted telemetry nobody confirms: the cycle stands, scored now
+                fl, suspects = K.layout_score(self._claims, rows, cols, lc.scored, ref, lc.n, mask, idx, llr=self._s_llr,
+                                              llr_entity=self._s_llre, flags=self._s_flags, checks=self._s_checks,
+                                              rsum=self._s_rsum, rcnt=self._s_rcnt, steps=self._s_steps, cfg=self.scorer.cfg)
+        flags = fl.sum(-1) if trusted else lc.n_flagged
+        if not trusted:
+            suspects = np.zeros(len(rows_sys), dtype=bool)
         scores = self._s_llr[idx].astype(np.float64)
         return claims, fused, base, ref, trusted, verdict, disputed, suspects, scores, flags
 
@@ -1693,12 +1701,12 @@ class Gateway:
     def _majority(self, rows_sys: list[int], mask: np.ndarray, outlier: np.ndarray, alarm: np.ndarray, claims: np.ndarray,
                   valid: np.ndarray, ref: np.ndarray, tick_T: float, now: float) -> tuple[bool, str, tuple[int, ...]]:
         """The verdict (:meth:`_verdict`) from the reporters' ``outlier`` / ``alarm`` flags (R,) -> (trusted, reason,
-        disputed)."""
+        disputed). (The compiled cycle, ``kernels.layout_cycle``, makes the same tests in its one call and comes here
+        through :meth:`_no_majority` and :meth:`_telemetry_verdict`.)"""
         n_rep = int(np.count_nonzero(mask))
         would = outlier | alarm
         if n_rep >= 2 and 2 * int(np.count_nonzero(would)) > n_rep:
-            sus = [s for s, w in zip(rows_sys, would) if w]
-            return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", ()
+            return self._no_majority(rows_sys, would, n_rep)
         V = len(self._veh)
         tol = self.cfg.telemetry_tolerance_m
         if self._kern is not None:  # the same test, compiled (one call)
@@ -1709,12 +1717,23 @@ class Gateway:
             # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
             contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
             n_contra = int(np.count_nonzero(contra))
-            if n_contra:
-                sup = valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)  # (R, V)
+            sup = (valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)) if n_contra else None  # (R, V)
+        return self._telemetry_verdict(rows_sys, outlier, claims, valid, tel, contra if n_contra else None, sup)
+
+    @staticmethod
+    def _no_majority(rows_sys: list[int], would: np.ndarray, n_rep: int) -> tuple[bool, str, tuple[int, ...]]:
+        """The verdict when more than half of the reporters would be suspects (step 1 of :meth:`_verdict`)."""
+        sus = [s for s, w in zip(rows_sys, would) if w]
+        return False, f"no trustworthy majority: {len(sus)} of {n_rep} reporters disagree with the consensus {sus}", ()
+
+    def _telemetry_verdict(self, rows_sys: list[int], outlier: np.ndarray, claims: np.ndarray, valid: np.ndarray,
+                           tel: np.ndarray, contra: np.ndarray | None, sup: np.ndarray | None) -> tuple[bool, str, tuple[int, ...]]:
+        """Steps 2 and 3 of :meth:`_verdict` from the telemetry test: ``tel (V, 3)``, ``contra (V,)`` (None: no vehicle
+        contradicted), ``sup (R, V)`` the reporters confirming a contradicted vehicle's telemetry."""
         disputed = []
         confirmers: set[int] = set()
         subjects = []
-        if n_contra:
+        if contra is not None:
             for j in np.nonzero(contra)[0].tolist():
                 sj = self._veh[j]
                 who = [rows_sys[i] for i in np.nonzero(sup[:, j])[0].tolist() if rows_sys[i] != sj]
@@ -1727,7 +1746,7 @@ class Gateway:
             return (False, f"no trustworthy majority: the consensus contradicts the own telemetry of {subjects}, "
                            f"confirmed by reporters {sorted(confirmers)}", tuple(disputed))
         if int(np.count_nonzero(outlier)) >= 2:
-            amb = self._second_cluster(rows_sys, outlier, claims, valid, tel, tol)
+            amb = self._second_cluster(rows_sys, outlier, claims, valid, tel, self.cfg.telemetry_tolerance_m)
             if amb:
                 return True, f"ambiguous: reporters {amb} agree among themselves against the majority; telemetry does not decide", \
                     tuple(disputed)

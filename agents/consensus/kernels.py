@@ -63,6 +63,7 @@ __all__ = [
     "LayoutCycle",
     "layout_fuse",
     "layout_score",
+    "layout_cycle",
     "agree_components",
     "telemetry_check",
     "layout_claims",
@@ -1304,15 +1305,47 @@ def _k_telemetry_check(tel_tab, clk, veh_idx, tick_T, now, age, ref, claims, val
     return nc
 
 
+def _k_layout_cycle(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, iprm, steps, fprm, do_su, base_on,
+                    s_llr, s_llre, sysids, out_claims, out_valid, out_scored, ref, fused, base, nflag, outlier, alarm_o,
+                    n, iters, kinds, check, tel_tab, clk, veh_idx, tick_T, now, age, tol, tel, contra, sup,
+                    thr, a, b_, drift, alarm, sigma, zq, min_steps, s_flags, s_checks, s_rsum, s_rcnt, s_steps, flag, sus):
+    """One whole gateway cycle in one call (bridge.gateway ``_cycle_kernels``): _k_layout_fuse, then (``check``: the
+    majority verdict on) the no-majority test (2 x the reporters of this tick that are outliers or in alarm > those
+    reporters, with at least 2) and _k_telemetry_check, then, when the cycle is trusted, _k_layout_score. Returns
+    0: scored (trusted; no telemetry contradicted; ``check`` off: always); 1: no trustworthy majority (not scored;
+    tel / contra / sup not written); 2: some vehicle's own telemetry is contradicted (tel / contra / sup written, not
+    scored: the caller decides the verdict and scores if it stands)."""
+    _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, use_warm, prm, iprm, steps, fprm, do_su, base_on,
+                   s_llr, s_llre, sysids, out_claims, out_valid, out_scored, ref, fused, base, nflag, outlier, alarm_o,
+                   n, iters, kinds)
+    if check:
+        n_rep = 0
+        n_would = 0
+        for r in range(rows.shape[0]):
+            if rmask[r]:
+                n_rep += 1
+            if outlier[r] or alarm_o[r]:
+                n_would += 1
+        if n_rep >= 2 and 2 * n_would > n_rep:
+            return 1
+        if _k_telemetry_check(tel_tab, clk, veh_idx, tick_T, now, age, ref, out_claims, out_valid, tol, tel, contra,
+                              sup) > 0:
+            return 2
+    _k_layout_score(claims, rows, cols, out_scored, ref, n, rmask, sysids, thr, a, b_, drift, alarm, sigma, zq, min_steps,
+                    s_llr, s_llre, s_flags, s_checks, s_rsum, s_rcnt, s_steps, flag, sus)
+    return 0
+
+
 _SOURCES = (
     "_k_dists", "_k_certify", "_k_argmin", "_k_sort", "_k_select", "_k_median", "_k_wmedian", "_k_step", "_k_delta_f",
     "_k_leave_2d", "_k_solve_one", "_k_new_work", "_k_rescale", "_k_geomed_batch", "_k_state_update",
     "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle", "_k_layout_fuse", "_k_layout_score",
-    "_k_agree_components", "_k_layout_claims", "_k_telemetry_check",
+    "_k_agree_components", "_k_layout_claims", "_k_telemetry_check", "_k_layout_cycle",
 )
 #: the kernels called from Python (the rest are helpers called only from compiled code)
 _ENTRY_POINTS = ("_k_geomed_batch", "_k_state_update", "_k_residual_update", "_k_residual_suspects", "_k_fuse_cycle",
-                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components", "_k_layout_claims", "_k_telemetry_check")
+                 "_k_layout_fuse", "_k_layout_score", "_k_agree_components", "_k_layout_claims", "_k_telemetry_check",
+                 "_k_layout_cycle")
 #: the plain Python sources (slow, but the same code: tests may run them uncompiled)
 PY_SOURCES = {name: globals()[name] for name in _SOURCES}
 
@@ -1383,9 +1416,9 @@ def _compile() -> None:
 WARMABLE = {"geometric_median_np": "_k_geomed_batch", "fuse_cycle": "_k_fuse_cycle", "state_update_np": "_k_state_update",
             "residual_suspects_np": "_k_residual_suspects", "layout_fuse": "_k_layout_fuse",
             "layout_score": "_k_layout_score", "agree_components": "_k_agree_components",
-            "layout_claims": "_k_layout_claims", "telemetry_check": "_k_telemetry_check"}
+            "layout_claims": "_k_layout_claims", "telemetry_check": "_k_telemetry_check", "layout_cycle": "_k_layout_cycle"}
 #: the kernels :class:`bridge.gateway.Gateway` calls (all it compiles at start-up)
-GATEWAY_KERNELS = ("layout_fuse", "layout_score", "agree_components", "layout_claims", "telemetry_check")
+GATEWAY_KERNELS = ("layout_cycle", "layout_fuse", "layout_score", "agree_components", "layout_claims", "telemetry_check")
 
 
 def _names(only) -> tuple[str, ...]:
@@ -1472,6 +1505,15 @@ def _warm(name: str) -> None:
                          rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
     elif name == "agree_components":
         agree_components(cl, np.ones((V, Ef), np.bool_), rows, 1.0)
+    elif name == "layout_cycle":
+        Vx = np.ones((V, Ef), np.bool_)
+        cols = np.arange(Ef, dtype=np.int64)
+        layout_cycle(cl, Vx, np.zeros((V, Ef), np.bool_), rows, np.ones(V, np.bool_), cols, np.full((Ef, 3), np.nan),
+                     use_warm=True, beta=1.0, state_update=True, baseline=True, threshold=1.0, alarm=6.9,
+                     llr=np.zeros(256, np.float32), llr_entity=np.zeros((256, Ef), np.float32), sysids=sy, check=True,
+                     tel_tab=np.zeros((256, 8)), clk=np.zeros(256), veh_idx=sy, tick_T=0.0, now=0.0, age=1.0, tol=1.0,
+                     flags=np.zeros(256, np.int64), checks=np.zeros(256, np.int64), rsum=np.zeros((256, Ef, 3)),
+                     rcnt=np.zeros((256, Ef)), steps=np.zeros(256, np.int64), cfg=_default_cfg())
     elif name == "telemetry_check":
         telemetry_check(np.zeros((256, 8)), np.zeros(256), rows, 0.0, 0.0, 1.0, np.zeros((Ef, 3)), cl, np.ones((V, Ef), np.bool_),
                         1.0)
@@ -1971,6 +2013,51 @@ def layout_fuse(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, 
                    outlier, alarm_o, n, iters, kinds)
     return LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
                        iters, kinds)
+
+
+def layout_cycle(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, beta: float, state_update: bool,
+                 baseline: bool, threshold: float, alarm: float, llr, llr_entity, sysids, check: bool, tel_tab, clk,
+                 veh_idx, tick_T: float, now: float, age: float, tol: float, flags, checks, rsum, rcnt, steps, cfg=None,
+                 max_iter: int = 200):
+    """A whole gateway cycle in one compiled call: :func:`layout_fuse`, then (``check``) the majority verdict's
+    no-majority test and :func:`telemetry_check` (``tel_tab``, ``clk``, ``veh_idx`` (V,) the vehicles' sysids, the
+    layout's first V columns, ``tick_T``, ``now``, ``age``, ``tol``), then :func:`layout_score` (the state arrays
+    ``llr`` ... ``steps`` updated in place) when the cycle stands. -> ``(LayoutCycle, status, tel, contra, sup, flag,
+    suspects)``: status 0 = trusted and scored (``flag (R, E)``, ``suspects (R,)``), 1 = no trustworthy majority
+    (nothing scored; tel, contra, sup unset), 2 = telemetry contradicted (``tel (V, 3)``, ``contra (V,)``, ``sup (R,
+    V)`` as :func:`telemetry_check`; nothing scored: the caller's verdict decides). Unchecked, like :func:`layout_fuse`."""
+    _compile()
+    cfg = cfg if cfg is not None else _default_cfg()
+    d = claims.shape[2]
+    thr, a, b_, drift, alarm_s, sigma, zq, min_steps = _residual_consts(cfg, d)
+    prm, iprm, isteps = _params(np.float64, None, max_iter)
+    R, E, V = rows.shape[0], cols.shape[0], veh_idx.shape[0]
+    fprm = np.array([float(beta), float(threshold), float(alarm)])
+    out_claims = np.empty((R, E, d))
+    out_valid = np.empty((R, E), np.bool_)
+    out_scored = np.empty((R, E), np.bool_)
+    med = np.empty((E, d))
+    fused = np.empty((R, E, d))
+    base = np.empty((R, E, d)) if baseline else np.empty((0, 0, d))
+    nflag = np.empty(R, np.int64)
+    outlier = np.empty(R, np.bool_)
+    alarm_o = np.empty(R, np.bool_)
+    n = np.empty(E, np.int64)
+    iters = np.empty(E, np.int32)
+    kinds = np.empty(E, np.int8)
+    tel = np.empty((V, 3))
+    contra = np.zeros(V, np.bool_)
+    sup = np.zeros((R, V), np.bool_)
+    flag = np.zeros((R, E), np.bool_)
+    sus = np.zeros(R, np.bool_)
+    status = _k_layout_cycle(claims, valid, far, rows, rmask, cols, warm, bool(use_warm), prm, iprm, isteps, fprm,
+                             bool(state_update), bool(baseline), llr, llr_entity, sysids, out_claims, out_valid, out_scored,
+                             med, fused, base, nflag, outlier, alarm_o, n, iters, kinds, bool(check), tel_tab, clk, veh_idx,
+                             float(tick_T), float(now), float(age), float(tol), tel, contra, sup, thr, a, b_, drift, alarm_s,
+                             sigma, zq, min_steps, flags, checks, rsum, rcnt, steps, flag, sus)
+    lc = LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
+                     iters, kinds)
+    return lc, int(status), tel, contra, sup, flag, sus
 
 
 def layout_score(claims, rows, cols, scored, median, n, rmask, sysids, *, llr, llr_entity, flags, checks, rsum, rcnt,
