@@ -272,8 +272,9 @@ def profile_section(n: int, cycles: int, top: int = 25) -> str:
     total = st.total_tt
     cum = {f"{k[0].rsplit('/', 1)[-1]}:{k[2]}": v[3] for k, v in st.stats.items()}
     parts = {"decode (Decoder.feed)": "decode.py:feed", "message handling (Gateway.handle, incl. fusion)": "gateway.py:handle",
-             "fusion (Gateway._fuse, incl. claims flush)": "gateway.py:_fuse", "compiled fusion (layout_fuse)": "kernels.py:layout_fuse",
-             "compiled scoring (layout_score)": "kernels.py:layout_score"}
+             "fusion (Gateway._fuse, incl. claims flush)": "gateway.py:_fuse",
+             "compiled cycle (layout_cycle: fusion, verdict tests, scores)": "kernels.py:layout_cycle",
+             "compiled claims flush (layout_claims)": "kernels.py:layout_claims"}
     lines = [f"profile: N={n}, {len(pkts)} packets, {total:.3f} s under cProfile (cumulative shares of the whole pass)"]
     for name, key in parts.items():
         lines.append(f"  {name:52s} {100 * cum.get(key, 0.0) / total:5.1f} %")

@@ -95,6 +95,8 @@ _PEER_WIRE = np.dtype([("time_boot_ms", "<u4"), ("north_m", "<f4", (_PER_CHUNK,)
 _PEER_WIRE_PREFIXED = np.dtype([("head", "V4"), *[(n, _PEER_WIRE.fields[n][0]) for n in _PEER_WIRE.names]])
 """A decoded chunk's ``_payload`` as kept (compid and the 3 msgid bytes, then the wire payload, padded)."""
 _PEER_UNPACK = _m.MAVLink_swarm_peer_report_message.unpacker.unpack
+_PEER_UNPACK_FROM = _m.MAVLink_swarm_peer_report_message.unpacker.unpack_from
+_PEER_FULL = _PEER_WIRE.itemsize + 4
 _PEER_PAD = bytes(_PEER_WIRE.itemsize)
 
 
@@ -105,11 +107,12 @@ def _wire_payload(msg: Any, count: int) -> Any:
     chunk is read from its fields), else ``(count, ids, north_m, east_m, down_m)`` as the fields give them."""
     pl = getattr(msg, "_payload", None)
     ids, n, e, d = msg.ids, msg.north_m, msg.east_m, msg.down_m
-    if type(pl) is bytearray and 4 <= len(pl) <= _PEER_WIRE.itemsize + 4:
+    if type(pl) is bytearray and 4 <= len(pl) <= _PEER_FULL:
         try:
-            t = _PEER_UNPACK(bytes(pl[4:]) + _PEER_PAD[len(pl) - 4:])
-            if (t[68] == count and t[1:17] == tuple(n) and t[17:33] == tuple(e) and t[33:49] == tuple(d)
-                    and t[49:65] == tuple(ids)):
+            # (a full-length payload, the usual case: unpacked in place; else padded as the wire's truncation left it)
+            t = _PEER_UNPACK_FROM(pl, 4) if len(pl) == _PEER_FULL else _PEER_UNPACK(bytes(pl[4:]) + _PEER_PAD[len(pl) - 4:])
+            if (t[68] == count and len(n) == len(e) == len(d) == len(ids) == _PER_CHUNK
+                    and t[1:65] == (*n, *e, *d, *ids)):
                 return pl
         except TypeError:  # fields that are not sequences: as given (the tick's conversion decides)
             pass
@@ -768,7 +771,7 @@ class Gateway:
             if v is None:
                 return out
         dt = now - v.last_heard
-        v.mean_dt_s = dt if not v.rx else v.mean_dt_s + 0.05 * (min(dt, 10.0) - v.mean_dt_s)
+        v.mean_dt_s = dt if not v.rx else v.mean_dt_s + 0.05 * ((dt if dt < 10.0 else 10.0) - v.mean_dt_s)
         v.last_heard = now
         v.rx += 1
         h = self._dispatch.get(mid)
@@ -779,6 +782,8 @@ class Gateway:
                 c["messages_bad"] += 1  # a message object that does not quack like pymavlink's
                 return out
             if r:
+                if not out:
+                    return r
                 out.extend(r)
         return out
 
