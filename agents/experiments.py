@@ -274,8 +274,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "were cut for time)."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
-                   note="The clean line is Fig 5's N=9 clean runs (the same config); the paper's two lines, without "
-                        "the ablation rows (cut for time at N=9), and without the A2C / DDPG baselines."),
+                   note="The clean line is Fig 5's N=9 clean runs (the same config). Every ablation row; the A2C / DDPG "
+                        "baselines were cut for time."),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
                    episodes=2000, paper_figure="4b",
