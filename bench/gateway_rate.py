@@ -143,12 +143,15 @@ def _live_config(n: int, rate_hz: float, port: int) -> dict:
             "udp_local_base": 0}
 
 
-def record_live(n: int, rate_hz: float, seconds: float) -> tuple[list[tuple[float, bytes]], tuple[float, float, float]]:
+def record_live(n: int, rate_hz: float, seconds: float, kernel_stamps: list | None = None) -> tuple[list[tuple[float, bytes]], tuple[float, float, float]]:
     """Record ``seconds`` of the project's SITL (N vehicles, peer reports and telemetry at ``rate_hz``, PX4 flavour, UDP)
     as a ground station on loopback receives it: ``(arrival s since the first datagram, datagram)``, and the home. The
-    SITL runs in another process (its own interpreter and GIL), the receiver here does nothing but ``recv``."""
+    SITL runs in another process (its own interpreter and GIL), the receiver here does nothing but ``recv``.
+    ``kernel_stamps`` (a list): filled with each datagram's kernel receive time (``SO_TIMESTAMPNS``: when it reached the
+    socket, before this process read it; s since the first; None where the kernel gave none)."""
     import os
     import socket
+    import struct
     import subprocess
     import sys
     from pathlib import Path
@@ -159,16 +162,27 @@ def record_live(n: int, rate_hz: float, seconds: float) -> tuple[list[tuple[floa
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
     s.bind(("127.0.0.1", 0))
     s.settimeout(0.5)
+    so_ts = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)  # (Linux's value; not in Python's module)
+    if kernel_stamps is not None and so_ts is not None:
+        s.setsockopt(socket.SOL_SOCKET, so_ts, 1)
     kw = _live_config(n, rate_hz, s.getsockname()[1])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-c", _SITL_PROC, json.dumps(kw)], stdin=subprocess.PIPE, env=env)
+    # the SITL on one CPU, this receiver on another (when the machine has two): as the vehicles and the ground station
+    # of a real swarm run on separate hosts; sharing a CPU, the sender was measured pre-empted mid-tick by this
+    # receiver's wake-ups (a tick's spread p50 0.33 ms instead of 0.10 ms)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    pin = len(cpus) >= 2
+    code = (f"import os; os.sched_setaffinity(0, {{{cpus[1]}}})\n" if pin else "") + _SITL_PROC
+    proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(kw)], stdin=subprocess.PIPE, env=env)
+    if pin:
+        os.sched_setaffinity(0, {cpus[0]})
     out: list[tuple[float, bytes]] = []
     try:
         deadline = time.monotonic() + seconds + 60.0  # bounded: start-up (imports) + the recording
-        t_first = None
+        t_first = k_first = None
         while time.monotonic() < deadline:
             try:
-                data = s.recv(65536)
+                data, anc, _, _ = s.recvmsg(65536, 64)
             except socket.timeout:
                 if proc.poll() is not None:
                     raise RuntimeError(f"the SITL process exited ({proc.returncode})") from None
@@ -177,9 +191,17 @@ def record_live(n: int, rate_hz: float, seconds: float) -> tuple[list[tuple[floa
             if t_first is None:
                 t_first = t
             out.append((t - t_first, data))
+            if kernel_stamps is not None:
+                tk = next((sec + ns * 1e-9 for lvl, typ, cd in anc if lvl == socket.SOL_SOCKET and typ == so_ts
+                           for sec, ns in (struct.unpack("qq", cd[:16]),)), None)
+                if tk is not None and k_first is None:
+                    k_first = tk
+                kernel_stamps.append(None if tk is None else tk - k_first)
             if t - t_first >= seconds:
                 break
     finally:
+        if pin:
+            os.sched_setaffinity(0, set(cpus))
         try:
             proc.communicate(b"\n", timeout=20)
         except subprocess.TimeoutExpired:
@@ -217,11 +239,33 @@ def run_latency(pkts: list[tuple[float, bytes]], origin, n: int, kernels: bool) 
     return (np.concatenate(lat), np.concatenate(wait)) if lat else (np.zeros(0), np.zeros(0))
 
 
+def _tick_spread(pkts: list[tuple[float, bytes]], kstamps: list) -> dict:
+    """p50 / p99 (ms) over report ticks of the time from the first to the last vehicle's SWARM_PEER_REPORT (vehicles
+    kind) of that tick: ``recv`` by this process's read times, ``kernel`` by the kernel's receive stamps."""
+    from bridge.links import Decoder
+
+    dec = Decoder()
+    ticks: dict[int, list[tuple[float, float | None]]] = {}
+    for k, (t, data) in enumerate(pkts):
+        tk = kstamps[k] if k < len(kstamps) else None
+        for m in dec.feed(data, datagram=True):
+            if m.get_type() == "SWARM_PEER_REPORT" and m.entity_kind == 0 and m.chunk == 0:
+                ticks.setdefault(m.time_boot_ms, []).append((t, tk))
+    out: dict = {"unit": "ms", "ticks": len(ticks)}
+    for name, j in (("recv", 0), ("kernel", 1)):
+        sp = [max(x[j] for x in v) - min(x[j] for x in v) for v in ticks.values()
+              if len(v) > 1 and all(x[j] is not None for x in v)]
+        if sp:
+            out[name] = {"p50": round(1e3 * float(np.percentile(sp, 50)), 3), "p99": round(1e3 * float(np.percentile(sp, 99)), 3)}
+    return out
+
+
 def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
     """9 vehicles x 50 Hz: p50 / p99 of arrival -> fused estimate (ms), ours vs kernels=False, interleaved rounds over
     one recording of the live SITL."""
     seconds = 4.0 if quick else 12.0
-    pkts, origin = record_live(n, rate_hz, seconds)
+    kstamps: list = []
+    pkts, origin = record_live(n, rate_hz, seconds, kstamps)
     skip = next((k for k, (t, _) in enumerate(pkts) if t >= 1.0), 0)  # the first second: admission, the first cycles
     run_latency(pkts[:skip], origin, n, True)  # warm-up (the compiled kernels)
     runs: dict[bool, list[np.ndarray]] = {True: [], False: []}
@@ -235,7 +279,8 @@ def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
                 proc.append(lat - wait)
     row: dict = {"vehicles": n, "rate_hz": rate_hz, "recorded_s": seconds, "datagrams": len(pkts),
                  "reports_per_round": int(len(runs[True][0])),
-                 "arrival_spread_note": "arrival times as a UDP receiver here saw the SITL (another process)"}
+                 "arrival_spread_note": "arrival times as a UDP receiver here saw the SITL (another process, pinned to "
+                                        "another CPU when there are two)"}
     for q in (50, 99):
         o = [1e3 * float(np.percentile(x, q)) for x in runs[True]]
         b = [1e3 * float(np.percentile(x, q)) for x in runs[False]]
@@ -246,6 +291,9 @@ def latency_section(quick: bool, n: int = 9, rate_hz: float = 50.0) -> dict:
     # the recorded part (the same in every round and for both): waiting for the tick's other reports to arrive
     row["recorded_wait_ms"] = {"unit": "ms", "p50": round(1e3 * float(np.percentile(wait, 50)), 3),
                                "p99": round(1e3 * float(np.percentile(wait, 99)), 3)}
+    # where that wait comes from: each report tick's spread (first to last vehicle's peer report) as this process read
+    # the datagrams and as the kernel stamped them on arrival at the socket (the sender's own spread)
+    row["tick_spread_ms"] = _tick_spread(pkts, kstamps)
     # ours minus the wait: from the datagram that completed the tick entering the decoder to its fused cycle
     pp = [(1e3 * float(np.percentile(x, 50)), 1e3 * float(np.percentile(x, 99))) for x in proc]
     row["processing_ms"] = {"unit": "ms", "p50": round(statistics.median(a for a, _ in pp), 3),
