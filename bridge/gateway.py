@@ -1706,23 +1706,20 @@ class Gateway:
     def _majority(self, rows_sys: list[int], mask: np.ndarray, outlier: np.ndarray, alarm: np.ndarray, claims: np.ndarray,
                   valid: np.ndarray, ref: np.ndarray, tick_T: float, now: float) -> tuple[bool, str, tuple[int, ...]]:
         """The verdict (:meth:`_verdict`) from the reporters' ``outlier`` / ``alarm`` flags (R,) -> (trusted, reason,
-        disputed). (The compiled cycle, ``kernels.layout_cycle``, makes the same tests in its one call and comes here
-        through :meth:`_no_majority` and :meth:`_telemetry_verdict`.)"""
+        disputed). The torch cycle's; the compiled cycle (``kernels.layout_cycle``: ``kernels.telemetry_check`` is this
+        telemetry test) makes the same tests in its one call and shares :meth:`_no_majority` and
+        :meth:`_telemetry_verdict` with this."""
         n_rep = int(np.count_nonzero(mask))
         would = outlier | alarm
         if n_rep >= 2 and 2 * int(np.count_nonzero(would)) > n_rep:
             return self._no_majority(rows_sys, would, n_rep)
         V = len(self._veh)
         tol = self.cfg.telemetry_tolerance_m
-        if self._kern is not None:  # the same test, compiled (one call)
-            tel, contra, sup, n_contra = self._kern.telemetry_check(self._tel_tab, self._clk, self._veh_idx, tick_T, now,
-                                                                    self.cfg.max_report_age_s, ref, claims, valid, tol)
-        else:
-            tel = self._telemetry(tick_T, now)  # (V, 3)
-            # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
-            contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
-            n_contra = int(np.count_nonzero(contra))
-            sup = (valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)) if n_contra else None  # (R, V)
+        tel = self._telemetry(tick_T, now)  # (V, 3)
+        # (claims, ref and tel are finite or NaN: no warnings; NaN compares False)
+        contra = ((ref[:V] - tel) ** 2).sum(-1) > tol * tol  # (V,)
+        n_contra = int(np.count_nonzero(contra))
+        sup = (valid[:, :V] & (((claims[:, :V] - tel[None]) ** 2).sum(-1) <= tol * tol)) if n_contra else None  # (R, V)
         return self._telemetry_verdict(rows_sys, outlier, claims, valid, tel, contra if n_contra else None, sup)
 
     @staticmethod

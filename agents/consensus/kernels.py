@@ -1973,6 +1973,20 @@ class LayoutCycle:
     """(E,) int8 KIND_* per entity."""
 
 
+def _layout_outputs(R: int, E: int, d: int, baseline: bool) -> tuple:
+    """The output arrays of _k_layout_fuse, in its argument order (out_claims ... kinds)."""
+    return (np.empty((R, E, d)), np.empty((R, E), np.bool_), np.empty((R, E), np.bool_), np.empty((E, d)),
+            np.empty((R, E, d)), np.empty((R, E, d)) if baseline else np.empty((0, 0, d)), np.empty(R, np.int64),
+            np.empty(R, np.bool_), np.empty(R, np.bool_), np.empty(E, np.int64), np.empty(E, np.int32), np.empty(E, np.int8))
+
+
+def _layout_result(out: tuple, baseline: bool) -> "LayoutCycle":
+    """:class:`LayoutCycle` of the arrays :func:`_layout_outputs` made (the mean None without ``baseline``)."""
+    out_claims, out_valid, out_scored, med, fused, base, nflag, outlier, alarm_o, n, iters, kinds = out
+    return LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
+                       iters, kinds)
+
+
 def layout_fuse(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, beta: float, state_update: bool,
                 baseline: bool, threshold: float, alarm: float, llr, llr_entity, sysids, tol=None,
                 max_iter: int = 200) -> LayoutCycle:
@@ -1996,23 +2010,12 @@ def layout_fuse(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, 
     R, E = rows.shape[0], cols.shape[0]
     d = claims.shape[2]
     fprm = np.array([float(beta), float(threshold), float(alarm)])
-    out_claims = np.empty((R, E, d))
-    out_valid = np.empty((R, E), np.bool_)
-    out_scored = np.empty((R, E), np.bool_)
-    med = np.empty((E, d))
-    fused = np.empty((R, E, d))
-    base = np.empty((R, E, d)) if baseline else np.empty((0, 0, d))
-    nflag = np.empty(R, np.int64)
-    outlier = np.empty(R, np.bool_)
-    alarm_o = np.empty(R, np.bool_)
-    n = np.empty(E, np.int64)
-    iters = np.empty(E, np.int32)
-    kinds = np.empty(E, np.int8)
+    out = _layout_outputs(R, E, d, baseline)
+    out_claims, out_valid, out_scored, med, fused, base, nflag, outlier, alarm_o, n, iters, kinds = out
     _k_layout_fuse(claims, valid, far, rows, rmask, cols, warm, bool(use_warm), prm, iprm, steps, fprm, bool(state_update),
                    bool(baseline), llr, llr_entity, sysids, out_claims, out_valid, out_scored, med, fused, base, nflag,
                    outlier, alarm_o, n, iters, kinds)
-    return LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
-                       iters, kinds)
+    return _layout_result(out, baseline)
 
 
 def layout_cycle(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool, beta: float, state_update: bool,
@@ -2033,18 +2036,8 @@ def layout_cycle(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool,
     prm, iprm, isteps = _params(np.float64, None, max_iter)
     R, E, V = rows.shape[0], cols.shape[0], veh_idx.shape[0]
     fprm = np.array([float(beta), float(threshold), float(alarm)])
-    out_claims = np.empty((R, E, d))
-    out_valid = np.empty((R, E), np.bool_)
-    out_scored = np.empty((R, E), np.bool_)
-    med = np.empty((E, d))
-    fused = np.empty((R, E, d))
-    base = np.empty((R, E, d)) if baseline else np.empty((0, 0, d))
-    nflag = np.empty(R, np.int64)
-    outlier = np.empty(R, np.bool_)
-    alarm_o = np.empty(R, np.bool_)
-    n = np.empty(E, np.int64)
-    iters = np.empty(E, np.int32)
-    kinds = np.empty(E, np.int8)
+    out = _layout_outputs(R, E, d, baseline)
+    out_claims, out_valid, out_scored, med, fused, base, nflag, outlier, alarm_o, n, iters, kinds = out
     tel = np.empty((V, 3))
     contra = np.zeros(V, np.bool_)
     sup = np.zeros((R, V), np.bool_)
@@ -2055,9 +2048,7 @@ def layout_cycle(claims, valid, far, rows, rmask, cols, warm, *, use_warm: bool,
                              med, fused, base, nflag, outlier, alarm_o, n, iters, kinds, bool(check), tel_tab, clk, veh_idx,
                              float(tick_T), float(now), float(age), float(tol), tel, contra, sup, thr, a, b_, drift, alarm_s,
                              sigma, zq, min_steps, flags, checks, rsum, rcnt, steps, flag, sus)
-    lc = LayoutCycle(out_claims, out_valid, out_scored, med, fused, base if baseline else None, nflag, outlier, alarm_o, n,
-                     iters, kinds)
-    return lc, int(status), tel, contra, sup, flag, sus
+    return _layout_result(out, baseline), int(status), tel, contra, sup, flag, sus
 
 
 def layout_score(claims, rows, cols, scored, median, n, rmask, sysids, *, llr, llr_entity, flags, checks, rsum, rcnt,
