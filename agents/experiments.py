@@ -200,9 +200,8 @@ def _grid_fig6() -> tuple[Setting, ...]:
 
 FIG5_N = (3, 5, 9)
 FIG5_EPISODES = {3: 2000, 5: 2000, 9: 5000}
-FIG5_ABLATION_N = (3, 5)
-"""Team sizes whose Fig 5 table has every ablation row (N = 5's are the ablation experiment's runs); N = 9 has the
-paper's two lines (its 8 more rows, 40 runs of 5000 episodes, were cut for time)."""
+FIG5_ABLATION_N = (3, 5, 9)
+"""Team sizes whose Fig 5 table has every ablation row (N = 5's are the ablation experiment's runs)."""
 
 
 def _grid_fig5() -> tuple[Setting, ...]:

@@ -135,7 +135,7 @@ def test_experiment_with_scenario_params(tmp_path):
 
 def test_experiment_grid_and_report(tmp_path):
     folder, jobs = plan("fig5", quick=True, out_dir=tmp_path)
-    assert len(jobs) == (11 + 11 + 3) * 2 and {c.agents for _, _, c in jobs} == {3, 5, 9}  # every ablation row at N = 3, 5
+    assert len(jobs) == (11 + 11 + 11) * 2 and {c.agents for _, _, c in jobs} == {3, 5, 9}  # every ablation row at N = 3, 5, 9
     assert {c.malicious for _, _, c in jobs if c.agents == 5 and c.attack == "bias"} == {2}
     assert {c.episodes for _, _, c in plan("fig5", out_dir=tmp_path)[1] if c.agents == 9} == {5000}
     with pytest.raises(ValueError, match="unknown experiment"):
