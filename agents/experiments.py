@@ -268,13 +268,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "N(500,1000) the ablation experiment's runs)."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
                    _COOP, _grid_fig5(), paper_figure="5",
-                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. N=3 and 5 "
-                        "have every ablation row (N=5's are the ablation's runs); N=9 the paper's two (its ablation rows "
-                        "were cut for time)."),
+                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. Every "
+                        "ablation row (N=5's are the ablation's runs)."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
-                   note="The clean line is Fig 5's N=9 clean runs (the same config); the paper's two lines, without "
-                        "the ablation rows (cut for time at N=9), and without the A2C / DDPG baselines."),
+                   note="The clean line is Fig 5's N=9 clean runs (the same config). Every ablation row; the A2C / DDPG "
+                        "baselines were cut for time."),
         Experiment("fig4b", "Fig 4b: predator-prey, 3 predators, 1 prey, 1 liar, bias N(500,1000)",
                    {"scenario": "predator_prey", "agents": 3, "sensor_noise": SENSOR_NOISE}, _grid_fig4b(),
                    episodes=2000, paper_figure="4b",
