@@ -200,9 +200,8 @@ def _grid_fig6() -> tuple[Setting, ...]:
 
 FIG5_N = (3, 5, 9)
 FIG5_EPISODES = {3: 2000, 5: 2000, 9: 5000}
-FIG5_ABLATION_N = (3, 5)
-"""Team sizes whose Fig 5 table has every ablation row (N = 5's are the ablation experiment's runs); N = 9 has the
-paper's two lines (its 8 more rows, 40 runs of 5000 episodes, were cut for time)."""
+FIG5_ABLATION_N = (3, 5, 9)
+"""Team sizes whose Fig 5 table has every ablation row (N = 5's are the ablation experiment's runs)."""
 
 
 def _grid_fig5() -> tuple[Setting, ...]:
@@ -269,9 +268,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "N(500,1000) the ablation experiment's runs)."),
         Experiment("fig5", "Fig 5: cooperative navigation, N = 3, 5, 9, 40 % liars, bias N(500,1000)",
                    _COOP, _grid_fig5(), paper_figure="5",
-                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. N=3 and 5 "
-                        "have every ablation row (N=5's are the ablation's runs); N=9 the paper's two (its ablation rows "
-                        "were cut for time)."),
+                   note="40 % of N rounded: 1, 2, 4 liars. N=7 was cut; N=9 trains 5000 episodes, N=3 and 5 2000. Every "
+                        "ablation row (N=5's are the ablation's runs)."),
         Experiment("fig4a", "Fig 4a: cooperative navigation, N=9, 3 liars, bias N(500,1000)",
                    {**_COOP, "agents": 9}, _grid_fig4a(), episodes=5000, paper_figure="4a",
                    note="The clean line is Fig 5's N=9 clean runs (the same config). Every ablation row; the A2C / DDPG "
