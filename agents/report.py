@@ -276,14 +276,32 @@ def plot_experiment(results: dict, path: Path) -> None:
                                ls=[":", "--", "-.", (0, (3, 3)), (0, (1, 3))][j % 5], label=f"{REF_NAMES.get(kind, kind)} (reference)")
         ax.set_title(gname or results["title"], fontsize=8)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, ncol=2 if len(lines) > 6 else 1)
         ax.set_xlabel("training episode", fontsize=8)
         ax.set_ylabel(f"mean episode {_reward_name(results)} (per agent)", fontsize=7)
-    for ax in list(axes.flat)[len(panels):]:
+    # one legend for every panel (the same line kinds share a style), off the curves: in the spare panel if there is
+    # one, else below the panels
+    entries: dict[str, Any] = {}
+    for ax in list(axes.flat)[:len(panels)]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(lab, h)
+    spare = list(axes.flat)[len(panels):]
+    for ax in spare:
         ax.set_visible(False)
     if len(panels) > 1:
         fig.suptitle(results["title"], fontsize=9)
-    fig.tight_layout()
+    bottom = 0.0
+    if spare and entries:
+        spare[0].set_visible(True)
+        spare[0].axis("off")
+        spare[0].legend(list(entries.values()), list(entries), loc="center", fontsize=7, frameon=False)
+    elif entries:
+        ncol = 3 if cols > 1 else 2
+        w, h = fig.get_size_inches()
+        extra = 0.15 * math.ceil(len(entries) / ncol) + 0.1
+        fig.set_size_inches(w, h + extra)
+        bottom = extra / (h + extra)
+        fig.legend(list(entries.values()), list(entries), loc="lower center", ncol=ncol, fontsize=6, frameon=False)
+    fig.tight_layout(rect=(0, bottom, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)

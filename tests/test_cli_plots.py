@@ -67,5 +67,8 @@ def test_experiment_curves_keep_resilient_visible_and_references_in_the_legend(t
     res, clean = lines["resilient"], lines["no attack"]
     assert (res.get_linestyle(), res.get_marker()) != (clean.get_linestyle(), clean.get_marker())
     assert res.get_zorder() > clean.get_zorder()  # drawn over the identical no-attack line
-    legend = {t.get_text() for t in ax.get_legend().get_texts()}
+    fig = saved[-1]  # one legend for the figure, off the curves (below a single panel, or in a spare one)
+    legends = [*fig.legends, *(a.get_legend() for a in fig.axes if a.get_legend() is not None)]
+    assert len(legends) == 1
+    legend = {t.get_text() for t in legends[0].get_texts()}
     assert set(lines_in) | {"random policy (reference)", "hover (no-op) (reference)"} <= legend
