@@ -143,6 +143,17 @@ def _live_config(n: int, rate_hz: float, port: int) -> dict:
             "udp_local_base": 0}
 
 
+def _kernel_stamp(ancdata: list, level: int, so_ts: int | None) -> float | None:
+    """The ``SO_TIMESTAMPNS`` receive time (s, CLOCK_REALTIME) in ``recvmsg``'s ancillary data, None if it has none."""
+    import struct
+
+    for lvl, typ, data in ancdata:
+        if lvl == level and typ == so_ts and len(data) >= 16:
+            sec, ns = struct.unpack("qq", data[:16])
+            return sec + ns * 1e-9
+    return None
+
+
 def record_live(n: int, rate_hz: float, seconds: float, kernel_stamps: list | None = None) -> tuple[list[tuple[float, bytes]], tuple[float, float, float]]:
     """Record ``seconds`` of the project's SITL (N vehicles, peer reports and telemetry at ``rate_hz``, PX4 flavour, UDP)
     as a ground station on loopback receives it: ``(arrival s since the first datagram, datagram)``, and the home. The
@@ -151,7 +162,6 @@ def record_live(n: int, rate_hz: float, seconds: float, kernel_stamps: list | No
     socket, before this process read it; s since the first; None where the kernel gave none)."""
     import os
     import socket
-    import struct
     import subprocess
     import sys
     from pathlib import Path
@@ -192,8 +202,7 @@ def record_live(n: int, rate_hz: float, seconds: float, kernel_stamps: list | No
                 t_first = t
             out.append((t - t_first, data))
             if kernel_stamps is not None:
-                tk = next((sec + ns * 1e-9 for lvl, typ, cd in anc if lvl == socket.SOL_SOCKET and typ == so_ts
-                           for sec, ns in (struct.unpack("qq", cd[:16]),)), None)
+                tk = _kernel_stamp(anc, socket.SOL_SOCKET, so_ts)
                 if tk is not None and k_first is None:
                     k_first = tk
                 kernel_stamps.append(None if tk is None else tk - k_first)
