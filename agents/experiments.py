@@ -98,8 +98,12 @@ ROWS: dict[str, tuple[str, dict]] = {
     "trimmed_mean": ("trimmed mean", {"algo": "maddpg", "defense": "trimmed_mean"}),
     "krum": ("Krum", {"algo": "maddpg", "defense": "krum"}),
     "excl": ("residual exclusion (geomed_su_excl)", {"algo": "maddpg", "defense": "geomed_su_excl"}),
+    "geomed_su_q": ("resilient + quorum 2β+1 (flag β)", {"algo": "resilient", "defense_params": {"quorum": "beta"}}),
+    "excl_q": ("residual exclusion + quorum (f=1)",
+               {"algo": "maddpg", "defense": "geomed_su_excl", "defense_params": {"quorum": 1}}),
 }
-"""The ablation rows: key -> (label, TrainConfig fields). ``"@clean"`` is the clean line's run
+"""The ablation rows: key -> (label, TrainConfig fields). The quorum rows (beyond the paper, for partial
+sensing) fuse an entity only where its reports can outvote the liars (>= 2f+1 of them). ``"@clean"`` is the clean line's run
 folder of the same seed (the reward β is calibrated from it)."""
 ABLATION = ("own", "mean", "mean_su", "geomed", "geomed_su", "geomed_su_reward", "coord_median", "trimmed_mean",
             "krum", "excl")
@@ -160,8 +164,8 @@ def _grid_sensing_honest() -> tuple[Setting, ...]:
     r = SENSING_HONEST_RADIUS
     ex = {"sensing_radius": r}
     clean = f"r={r:g}: clean (MADDPG, no liars)"
-    return (_clean(clean, ex), *_rows(_bias(1), ("own", "mean", "geomed_su", "excl", "geomed"), clean=clean,
-                                      prefix=f"r={r:g}, 1 liar: ", extra=ex))
+    return (_clean(clean, ex), *_rows(_bias(1), ("own", "mean", "geomed_su", "excl", "geomed", "geomed_su_q", "excl_q"),
+                                      clean=clean, prefix=f"r={r:g}, 1 liar: ", extra=ex))
 
 
 ATTACKS = {

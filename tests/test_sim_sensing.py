@@ -126,3 +126,69 @@ def test_attacked_env_with_partial_sensing_runs_and_honest_estimates_hold():
         errs.append((lm - lm_true).norm(dim=-1)[sel])
     err = torch.cat(errs)
     assert float(err.median()) < 0.05
+
+
+def _quorum_scene():
+    """1 env, 5 members, 3 entities: entity 0 reported by all 5 (1 liar among them), entity 1 by
+    members 0 and 4 (the liar), entity 2 by member 4 alone (the liar). Member 4 lies by +100."""
+    B, R, E = 1, 5, 3
+    truth = torch.tensor([[1.0, 1.0], [2.0, -1.0], [-1.0, 2.0]])
+    own = truth[None, None].expand(B, R, E, 2).clone()
+    mask = torch.zeros(B, R, E, dtype=torch.bool)
+    mask[0, :, 0] = True
+    mask[0, [0, 4], 1] = True
+    mask[0, 4, 2] = True
+    own = torch.where(mask[..., None], own, torch.zeros_like(own))  # "nothing known" where unseen
+    reports = own.clone()
+    reports[0, 4] += 100.0
+    return truth, own, reports, mask
+
+
+@pytest.mark.parametrize("quorum", [1, "beta"])
+def test_quorum_trusts_only_entities_that_can_outvote_the_liars(quorum):
+    truth, own, reports, mask = _quorum_scene()
+    plain = make_defense("geomed_su", beta=1)(own, reports, mask)
+    fus = make_defense("geomed_su", beta=1, quorum=quorum)  # f = 1 (given, or round(beta) = 1): 3 reports needed
+    out = fus(own, reports, mask)
+    # entity 0 (5 reports, 1 liar): fused as without the quorum, near the truth for every member
+    torch.testing.assert_close(out[0, :, 0], plain[0, :, 0])
+    assert float((out[0, :4, 0] - truth[0]).norm(dim=-1).max()) < 1.0
+    # entity 1 (2 reports): below the quorum -> own perception: member 0 its own view, the others "nothing known"
+    torch.testing.assert_close(out[0, :, 1], own[0, :, 1])
+    # without the quorum members 1-3, who have no view of their own, take the 2-report consensus (1 of them a lie)
+    assert not torch.allclose(plain[0, 1:4, 1], own[0, 1:4, 1])
+    # entity 2 (the liar's report alone): nobody but the liar takes it
+    torch.testing.assert_close(out[0, :, 2], own[0, :, 2])
+    assert float(plain[0, 0, 2].norm()) > 50.0
+
+
+def test_quorum_beta_follows_the_estimate_and_zero_liars_fuse_everything():
+    truth, own, reports, mask = _quorum_scene()
+    fus = make_defense("geomed_su", beta=0, quorum="beta")  # round(0) = 0 liars: 1 report is a quorum
+    torch.testing.assert_close(fus(own, reports, mask), make_defense("geomed_su", beta=0)(own, reports, mask))
+    fus.set_beta(torch.tensor([1.6]))  # round(1.6) = 2: 5 reports needed; entity 0 still fused
+    out = fus(own, reports, mask)
+    torch.testing.assert_close(out[0, 1:4, 1], own[0, 1:4, 1])
+    fus.set_beta(torch.tensor([2.6]))  # 7 reports needed: nothing is fused, everyone keeps its own perception
+    torch.testing.assert_close(fus(own, reports, mask), own)
+
+
+def test_quorum_with_residual_exclusion_counts_the_liars_still_trusted():
+    truth, own, reports, mask = _quorum_scene()
+    fus = make_defense("geomed_su_excl", sensor_noise=0.01, quorum=1)
+    out = fus(own, reports, mask)  # nobody excluded yet: entities 1 and 2 are below the quorum of 3
+    torch.testing.assert_close(out[0, :, 1:], own[0, :, 1:])
+    for _ in range(30):  # entity 0 names the liar over time
+        out = fus(own, reports, mask)
+    assert fus.suspects()[0].tolist() == [False, False, False, False, True]
+    # the liar excluded, f - 1 = 0 liars remain trusted: member 0's report of entity 1 alone reaches everyone
+    assert float((out[0, :, 1] - truth[1]).norm(dim=-1).max()) < 1e-5
+    torch.testing.assert_close(out[0, :, 2], own[0, :, 2])  # entity 2: no trusted report
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "flags"])
+def test_quorum_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="quorum"):
+        make_defense("geomed_su", quorum=bad)
+    with pytest.raises(ValueError, match="quorum"):
+        make_defense("geomed_su_excl", sensor_noise=0.01, quorum="beta" if bad == "flags" else bad)

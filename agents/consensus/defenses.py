@@ -24,9 +24,10 @@ mean              mean of the arrived reports (the simulator's no-defense baseli
 mean_su           mean + the paper's state update (an ablation)
 geomed            geometric median of the arrived reports
 geomed_su         geometric median + the paper's state update (Algorithm 1 line 21);
-                  ``beta``: a number, or ``"flags"`` (:class:`FlagBetaEstimator`)
+                  ``beta``: a number, or ``"flags"`` (:class:`FlagBetaEstimator`);
+                  ``quorum``: f or ``"beta"``, fuse only entities with >= 2f+1 reports
 geomed_su_excl    + residual scoring (Lemma 1 threshold, CUSUM over entities and time)
-                  and exclusion of suspects from the median (lines 14-15)
+                  and exclusion of suspects from the median (lines 14-15); ``quorum``: f
 coord_median      coordinate-wise median
 trimmed_mean      coordinate-wise trimmed mean (``f`` per side)
 krum, multikrum   Krum / multi-Krum (``f``, ``m``)
@@ -135,6 +136,27 @@ def _broadcast(cons: Tensor, usable: Tensor, own: Tensor) -> Tensor:
     return torch.where(usable[:, None, :, None], out, own)
 
 
+def _check_quorum(quorum, where: str, *, allow_beta: bool):
+    """``quorum``: None (off), an int f >= 0 (the assumed number of liars), or ``"beta"`` (f = the
+    rounded beta estimate of each env) where ``allow_beta``."""
+    if quorum is None or (allow_beta and quorum == "beta"):
+        return quorum
+    if isinstance(quorum, bool) or not isinstance(quorum, int) or quorum < 0:
+        extra = ", 'beta'" if allow_beta else ""
+        raise ValueError(f"{where}: quorum must be None, an int f >= 0{extra}; got {quorum!r}")
+    return quorum
+
+
+def _quorum_met(valid: Tensor, f) -> Tensor:
+    """``(B, E)`` bool: at least ``2f + 1`` reports of the entity arrived, so that they outvote f liars
+    (the breakdown bound of any median). ``f``: int or ``(B,)`` tensor (per env)."""
+    k = valid.sum(1)  # (B, E) reports per entity
+    need = 2 * torch.as_tensor(f, device=k.device) + 1
+    if need.ndim == 1:
+        need = need[:, None]
+    return k >= need
+
+
 _AGG_OPTIONS = {
     "mean": (),
     "geomed": ("tol", "max_iter"),
@@ -212,19 +234,27 @@ class StateUpdateDefense(_Base):
     step's reports and consensus before beta is read. The paper's line 14 drops beta agents
     from the median but names no rule for which; this defense keeps them all (see
     ``geomed_su_excl`` for a rule).
+
+    ``quorum`` (beyond the paper, for partial sensing): trust an entity's consensus only where
+    at least ``2f + 1`` of its reports arrived, so that an honest majority is possible with f
+    liars; elsewhere a member keeps its own perception (its own view, or "nothing known").
+    ``quorum=f`` (an int) assumes f liars; ``quorum="beta"`` takes f = round(beta), the run's
+    own estimate, per env. None (default) fuses whatever arrived.
     """
 
     name = "su"
 
-    def __init__(self, aggregator: str = "geomed", beta: float | str = 0.0, estimator=None, **options) -> None:
+    def __init__(self, aggregator: str = "geomed", beta: float | str = 0.0, estimator=None, quorum=None,
+                 **options) -> None:
         super().__init__()
+        self.quorum = _check_quorum(quorum, f"{aggregator}_su", allow_beta=True)
         if aggregator not in _AGG_OPTIONS:
             raise ValueError(f"state update: unknown aggregator {aggregator!r}; choose one of {sorted(_AGG_OPTIONS)}")
         self.name = f"{aggregator}_su"
         residual = {k: options.pop(k) for k in list(options) if k in _RESIDUAL_FIELDS}
         bad = sorted(set(options) - set(_AGG_OPTIONS[aggregator]))
         if bad:
-            valid = ["beta", "estimator", *_AGG_OPTIONS[aggregator], *_RESIDUAL_FIELDS]
+            valid = ["beta", "estimator", "quorum", *_AGG_OPTIONS[aggregator], *_RESIDUAL_FIELDS]
             raise ValueError(f"{self.name}: unknown option(s) {bad}; valid: {valid}")
         if beta == "flags":
             if estimator is not None:
@@ -279,6 +309,10 @@ class StateUpdateDefense(_Base):
         out = state_update(own, cons[:, None], beta, n)
         if own_view is not None:
             out = torch.where(own_view[..., None], out, cons[:, None].expand_as(out))
+        if self.quorum is not None:
+            f = self.quorum if self.quorum != "beta" else torch.floor(torch.as_tensor(beta, dtype=own.dtype).reshape(-1) + 0.5)
+            f = f if isinstance(f, int) or f.numel() > 1 else int(f.item())
+            usable = usable & _quorum_met(valid, f)
         return torch.where(usable[:, None, :, None], out, own)
 
     def reset(self, env_mask: Tensor | None = None) -> None:
@@ -292,8 +326,8 @@ class GeoMedStateUpdate(StateUpdateDefense):
 
     name = "geomed_su"
 
-    def __init__(self, beta: float | str = 0.0, estimator=None, **options) -> None:
-        super().__init__("geomed", beta=beta, estimator=estimator, **options)
+    def __init__(self, beta: float | str = 0.0, estimator=None, quorum=None, **options) -> None:
+        super().__init__("geomed", beta=beta, estimator=estimator, quorum=quorum, **options)
 
 
 class GeoMedResidualExclusion(_Base):
@@ -307,6 +341,11 @@ class GeoMedResidualExclusion(_Base):
     recomputed without them; (4) optionally the paper's state update with
     ``beta = max(beta, number excluded)``.
 
+    ``quorum=f`` (an int, the assumed number of liars; None = off): trust an entity's consensus
+    only where its trusted reports can outvote the liars not yet excluded, i.e. at least
+    ``2 * max(f - excluded, 0) + 1`` of them arrived; elsewhere a member keeps its own perception.
+    Once the scorer has named every liar, every report counts again.
+
     ``suspects() -> (B, R)`` names the currently excluded reporters; ``scorer`` holds
     the CUSUM and the cumulative flag counts; ``last_flags (B, R, E)``.
     """
@@ -314,8 +353,9 @@ class GeoMedResidualExclusion(_Base):
     name = "geomed_su_excl"
 
     def __init__(self, *, state_update: bool = True, beta: float = 0.0, beta_from_exclusions: bool = False, tol=None,
-                 max_iter: int = 200, **residual) -> None:
+                 max_iter: int = 200, quorum: int | None = None, **residual) -> None:
         super().__init__()
+        self.quorum = _check_quorum(quorum, "geomed_su_excl", allow_beta=False)
         check_config_kwargs(ResidualConfig, residual, "geomed_su_excl")
         self.cfg = ResidualConfig(**residual)
         StateUpdateConfig(beta=beta)
@@ -360,6 +400,9 @@ class GeoMedResidualExclusion(_Base):
             cons = cons.index_copy(0, idx, c2)
             usable = usable.index_copy(0, idx, u2)
         self.excluded = new
+        if self.quorum is not None:
+            f = (self.quorum - new.sum(-1)).clamp_min(0)  # (B,) liars that may still be among the trusted
+            usable = usable & _quorum_met(valid & ~new[:, :, None], f)
         if not self.use_state_update:
             self._last_beta = None
             return _broadcast(cons, usable, own)
