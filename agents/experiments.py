@@ -99,11 +99,14 @@ ROWS: dict[str, tuple[str, dict]] = {
     "krum": ("Krum", {"algo": "maddpg", "defense": "krum"}),
     "excl": ("residual exclusion (geomed_su_excl)", {"algo": "maddpg", "defense": "geomed_su_excl"}),
     "geomed_su_q": ("resilient + quorum 2β+1 (flag β)", {"algo": "resilient", "defense_params": {"quorum": "beta"}}),
-    "excl_q": ("residual exclusion + quorum (f=1)",
-               {"algo": "maddpg", "defense": "geomed_su_excl", "defense_params": {"quorum": 1}}),
+    "geomed_su_qf": ("resilient + quorum 2f+1 (f = the liars)",
+                     {"algo": "resilient", "defense_params": {"quorum": "@liars"}}),
+    "excl_q": ("residual exclusion + quorum 2f+1 (f = the liars)",
+               {"algo": "maddpg", "defense": "geomed_su_excl", "defense_params": {"quorum": "@liars"}}),
 }
 """The ablation rows: key -> (label, TrainConfig fields). The quorum rows (beyond the paper, for partial
-sensing) fuse an entity only where its reports can outvote the liars (>= 2f+1 of them). ``"@clean"`` is the clean line's run
+sensing) fuse an entity only where its reports can outvote the liars (>= 2f+1 of them); ``"@liars"`` is the
+line's number of liars (the bound f a deployment assumes), filled in by :func:`_rows`. ``"@clean"`` is the clean line's run
 folder of the same seed (the reward β is calibrated from it)."""
 ABLATION = ("own", "mean", "mean_su", "geomed", "geomed_su", "geomed_su_reward", "coord_median", "trimmed_mean",
             "krum", "excl")
@@ -120,6 +123,8 @@ def _rows(att: dict, keys, *, clean: str, prefix: str = "", group: str = "", ext
         fields = {**(extra or {}), **att, **ov}
         if "defense_params" in ov and "defense_params" in (extra or {}):
             fields["defense_params"] = {**extra["defense_params"], **ov["defense_params"]}
+        if fields.get("defense_params", {}).get("quorum") == "@liars":
+            fields["defense_params"] = {**fields["defense_params"], "quorum": int(att["malicious"])}
         out.append(Setting(f"{prefix}{label}", fields, (paper or {}).get(k), clean,
                            None if k == "mean" else undefended, group, k))
     return out
@@ -150,7 +155,8 @@ def _grid_sensing() -> tuple[Setting, ...]:
         ex = {"sensing_radius": r}
         clean = f"r={r:g}: clean (MADDPG, no liars)"
         out.append(_clean(clean, ex, g))
-        keys = ("own", "mean", "geomed_su") + (("excl", "geomed") if r == SENSING_ABLATION_RADIUS else ())
+        keys = ("own", "mean", "geomed_su") + (("excl", "geomed") if r == SENSING_ABLATION_RADIUS else ()) + \
+            ("geomed_su_qf", "excl_q")
         out += _rows(_bias(2), keys, clean=clean, prefix=f"r={r:g}: ", group=g, extra=ex)
     return tuple(out)
 
@@ -164,7 +170,8 @@ def _grid_sensing_honest() -> tuple[Setting, ...]:
     r = SENSING_HONEST_RADIUS
     ex = {"sensing_radius": r}
     clean = f"r={r:g}: clean (MADDPG, no liars)"
-    return (_clean(clean, ex), *_rows(_bias(1), ("own", "mean", "geomed_su", "excl", "geomed", "geomed_su_q", "excl_q"),
+    return (_clean(clean, ex), *_rows(_bias(1), ("own", "mean", "geomed_su", "excl", "geomed", "geomed_su_q", "geomed_su_qf",
+                                                        "excl_q"),
                                       clean=clean, prefix=f"r={r:g}, 1 liar: ", extra=ex))
 
 

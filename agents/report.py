@@ -206,7 +206,7 @@ REF_NAMES = {"random": "random policy", "hover": "hover (no-op)", "nearest": "sc
              "by_index": "script: landmark of own index", "hungarian": "script: Hungarian assignment (scipy)"}
 KIND_COLOURS = {"clean": "black", "mean": "tab:red", "own": "tab:orange", "mean_su": "tab:pink", "geomed": "tab:olive",
                 "geomed_su": "tab:blue", "geomed_su_reward": "tab:cyan", "coord_median": "tab:purple",
-                "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "geomed_su_q": "navy",
+                "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "geomed_su_q": "navy", "geomed_su_qf": "tab:cyan",
                 "excl_q": "darkgreen", "a2c": "gold", "ddpg": "peru"}
 
 
@@ -502,6 +502,18 @@ def findings(all_results: dict[str, dict]) -> str:
             if find(S, "geomed", g):
                 out.append(f"  At {g}: median + state update − median alone {claim(S, 'geomed_su', 'geomed', group=g)}; "
                            f"mean + state update − mean {claim(S, 'mean_su', 'mean', group=g)}.")
+    H = all_results.get("sensing_honest")
+    if H:
+        k = (find(H, "mean") or {}).get("config", {}).get("malicious", "the")
+        out.append(f"- **Partial sensing, {k} liar{'s' if k != 1 else ''} ({H['title'].split('sensing radius')[-1].strip()} "
+                   f"radius):** clean {level(H, 'clean')}, undefended {level(H, 'mean')}, own-only {level(H, 'own')}, "
+                   f"resilient {level(H, 'geomed_su')}, residual exclusion {level(H, 'excl')}.")
+        if find(H, "geomed_su_q") or find(H, "excl_q"):
+            out.append(f"  With the quorum (fuse a landmark only where its reports can outvote the liars): resilient + "
+                       f"quorum {level(H, 'geomed_su_q')}, exclusion + quorum {level(H, 'excl_q')}. Resilient + quorum − "
+                       f"own-only {claim(H, 'geomed_su_q', 'own')}; − resilient {claim(H, 'geomed_su_q', 'geomed_su')}; "
+                       f"exclusion + quorum − own-only {claim(H, 'excl_q', 'own')}; − exclusion {claim(H, 'excl_q', 'excl')}; "
+                       f"clean − exclusion + quorum {claim(H, 'clean', 'excl_q')}.")
     if T:
         for g in dict.fromkeys(s["group"] for s in T["settings"] if s["group"]):
             ex = f"; exclusion − resilient {claim(T, 'excl', 'geomed_su', group=g)}, its TPR {level(T, 'excl', g, 'eval.tpr', 2)}, " \
