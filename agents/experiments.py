@@ -165,8 +165,8 @@ SENSING_HONEST_RADIUS = 0.8
 
 
 def _grid_sensing_honest() -> tuple[Setting, ...]:
-    """Partial sensing where the peers' reports mostly hold an honest majority: 1 liar of 5 at radius 0.8 (the clean
-    line is the sensing experiment's r=0.8 clean run, the same config)."""
+    """Partial sensing with 1 liar of 5 at radius 0.8, with the quorum lines (the clean line is the sensing
+    experiment's r=0.8 clean run, the same config)."""
     r = SENSING_HONEST_RADIUS
     ex = {"sensing_radius": r}
     clean = f"r={r:g}: clean (MADDPG, no liars)"
@@ -275,10 +275,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                    note="An agent perceives only entities within the radius (itself always) and reports only those; "
                         "entities nobody perceives show at relative position 0. The full-sensing lines are the "
                         "ablation experiment's."),
-        Experiment("sensing_honest", "Partial sensing with an honest majority among the peers: cooperative navigation, "
-                   "N=5, 1 liar, bias N(500,1000), sensing radius 0.8", _COOP, _grid_sensing_honest(),
-                   note="Where consensus is needed and a median can work: with 1 liar of 5 the peers' reports of a "
-                        "landmark a member does not see hold an honest majority far more often than with 2."),
+        Experiment("sensing_honest", "Partial sensing with one liar: cooperative navigation, N=5, 1 liar, "
+                   "bias N(500,1000), sensing radius 0.8", _COOP, _grid_sensing_honest(),
+                   note="Where consensus is needed, with fewer liars than the sensing sweep's 2: with 1 liar of 5 the "
+                        "peers' reports of a landmark lack an honest majority half as often. The quorum lines fuse a "
+                        "landmark only where its reports can outvote the liars (2f+1 of them; f the line's liars, or "
+                        "the rounded flag β); the clean line is the sensing sweep's r=0.8 run."),
         Experiment("attacks", "Attacks beyond the paper: cooperative navigation, N=5, 2 liars, full sensing",
                    _COOP, _grid_attacks(),
                    note="Colluding liars share one shift per env and step; ALIE reports the honest mean + z_max "

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -275,7 +276,7 @@ def plot_experiment(results: dict, path: Path) -> None:
                 if v is not None and math.isfinite(v):
                     ax.axhline(v, color="black" if kind == "random" else "grey", lw=0.9, zorder=1,
                                ls=[":", "--", "-.", (0, (3, 3)), (0, (1, 3))][j % 5], label=f"{REF_NAMES.get(kind, kind)} (reference)")
-        ax.set_title(gname or results["title"], fontsize=8)
+        ax.set_title(gname or "\n".join(textwrap.wrap(results["title"], 100)), fontsize=8)
         ax.grid(alpha=0.3)
         ax.set_xlabel("training episode", fontsize=8)
         ax.set_ylabel(f"mean episode {_reward_name(results)} (per agent)", fontsize=7)
@@ -289,7 +290,7 @@ def plot_experiment(results: dict, path: Path) -> None:
     for ax in spare:
         ax.set_visible(False)
     if len(panels) > 1:
-        fig.suptitle(results["title"], fontsize=9)
+        fig.suptitle("\n".join(textwrap.wrap(results["title"], 120)), fontsize=9)
     bottom = 0.0
     if spare and entries:
         spare[0].set_visible(True)
@@ -384,11 +385,17 @@ def headline_table(all_results: dict[str, dict]) -> str:
     if "sensing" in all_results:
         for g in dict.fromkeys(s["group"] for s in all_results["sensing"]["settings"]):
             cols.append((g.replace("radius", "sensing radius"), all_results["sensing"], g))
+    if "sensing_honest" in all_results:
+        H = all_results["sensing_honest"]
+        k = (find(H, "mean") or {}).get("config", {}).get("malicious", "?")
+        r = (find(H, "mean") or {}).get("config", {}).get("sensing_radius", "?")
+        cols.append((f"sensing radius {r:g}, {k} of 5 lie" if isinstance(r, float) else "sensing, fewer liars", H, ""))
     if not cols:
         return ""
     kinds = [("clean", "clean, no liars"), ("mean", "undefended (mean)"), ("own", "own perception only"),
-             ("geomed_su", "resilient (geomed + state update, flag β)"), ("excl", "residual exclusion")]
-    lines = ["| N=5, 2 of 5 lie (bias N(500,1000)); greedy eval, designated reward | " +
+             ("geomed_su", "resilient (geomed + state update, flag β)"), ("excl", "residual exclusion"),
+             ("excl_q", "residual exclusion + quorum 2f+1 (partial sensing)")]
+    lines = ["| N=5, 2 of 5 lie unless the column says otherwise (bias N(500,1000)); greedy eval, designated reward | " +
              " | ".join(c[0] for c in cols) + " |", "|---|" + "---|" * len(cols)]
     for kind, name in kinds:
         row = [name]
@@ -396,7 +403,7 @@ def headline_table(all_results: dict[str, dict]) -> str:
             hit = [s for s in res["settings"] if s.get("kind") == kind and (s.get("group") or "") == g]
             row.append(fmt_ci(*line_ci(hit[0], "eval.reward")) if hit else "–")
         lines.append("| " + " | ".join(row) + " |")
-    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing") if n in all_results)
+    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing", "sensing_honest") if n in all_results)
     counts = []
     for title, res, g in cols:
         n = sorted({len(s["runs"]) for s in res["settings"] if (s.get("group") or "") == g})
@@ -502,18 +509,27 @@ def findings(all_results: dict[str, dict]) -> str:
             if find(S, "geomed", g):
                 out.append(f"  At {g}: median + state update − median alone {claim(S, 'geomed_su', 'geomed', group=g)}; "
                            f"mean + state update − mean {claim(S, 'mean_su', 'mean', group=g)}.")
+            if find(S, "excl_q", g):
+                out.append(f"  At {g}, with a quorum of 2f+1 reports: resilient + quorum {level(S, 'geomed_su_qf', g)}, "
+                           f"exclusion + quorum {level(S, 'excl_q', g)}; resilient + quorum − own-only "
+                           f"{claim(S, 'geomed_su_qf', 'own', group=g)}; exclusion + quorum − own-only "
+                           f"{claim(S, 'excl_q', 'own', group=g)}.")
     H = all_results.get("sensing_honest")
     if H:
-        k = (find(H, "mean") or {}).get("config", {}).get("malicious", "the")
-        out.append(f"- **Partial sensing, {k} liar{'s' if k != 1 else ''} ({H['title'].split('sensing radius')[-1].strip()} "
-                   f"radius):** clean {level(H, 'clean')}, undefended {level(H, 'mean')}, own-only {level(H, 'own')}, "
-                   f"resilient {level(H, 'geomed_su')}, residual exclusion {level(H, 'excl')}.")
-        if find(H, "geomed_su_q") or find(H, "excl_q"):
-            out.append(f"  With the quorum (fuse a landmark only where its reports can outvote the liars): resilient + "
-                       f"quorum {level(H, 'geomed_su_q')}, exclusion + quorum {level(H, 'excl_q')}. Resilient + quorum − "
-                       f"own-only {claim(H, 'geomed_su_q', 'own')}; − resilient {claim(H, 'geomed_su_q', 'geomed_su')}; "
-                       f"exclusion + quorum − own-only {claim(H, 'excl_q', 'own')}; − exclusion {claim(H, 'excl_q', 'excl')}; "
-                       f"clean − exclusion + quorum {claim(H, 'clean', 'excl_q')}.")
+        cfg = (find(H, "mean") or {}).get("config", {})
+        k, r = cfg.get("malicious", "?"), cfg.get("sensing_radius", "?")
+        out.append(f"- **Partial sensing, radius {r}, {k} liar{'s' if k != 1 else ''} of {cfg.get('agents', '?')}:** clean "
+                   f"{level(H, 'clean')}, undefended {level(H, 'mean')}, own-only {level(H, 'own')}, resilient "
+                   f"{level(H, 'geomed_su')}, median alone {level(H, 'geomed')}, residual exclusion {level(H, 'excl')}. "
+                   f"Resilient − own-only {claim(H, 'geomed_su', 'own')}; exclusion − own-only {claim(H, 'excl', 'own')}.")
+        if find(H, "excl_q"):
+            out.append(f"  With a quorum (fuse a landmark only where its reports can outvote the liars): resilient + quorum "
+                       f"2f+1 {level(H, 'geomed_su_qf')}, resilient + quorum 2β+1 (flag β) {level(H, 'geomed_su_q')}, "
+                       f"exclusion + quorum 2f+1 {level(H, 'excl_q')}. Exclusion + quorum − own-only "
+                       f"{claim(H, 'excl_q', 'own')}; − undefended {claim(H, 'excl_q', 'mean')}; − exclusion "
+                       f"{claim(H, 'excl_q', 'excl')}; clean − exclusion + quorum {claim(H, 'clean', 'excl_q')}; resilient + "
+                       f"quorum 2f+1 − own-only {claim(H, 'geomed_su_qf', 'own')}; flag-β quorum − own-only "
+                       f"{claim(H, 'geomed_su_q', 'own')}.")
     if T:
         for g in dict.fromkeys(s["group"] for s in T["settings"] if s["group"]):
             ex = f"; exclusion − resilient {claim(T, 'excl', 'geomed_su', group=g)}, its TPR {level(T, 'excl', g, 'eval.tpr', 2)}, " \
