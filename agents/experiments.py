@@ -98,8 +98,15 @@ ROWS: dict[str, tuple[str, dict]] = {
     "trimmed_mean": ("trimmed mean", {"algo": "maddpg", "defense": "trimmed_mean"}),
     "krum": ("Krum", {"algo": "maddpg", "defense": "krum"}),
     "excl": ("residual exclusion (geomed_su_excl)", {"algo": "maddpg", "defense": "geomed_su_excl"}),
+    "geomed_su_q": ("resilient + quorum 2β+1 (flag β)", {"algo": "resilient", "defense_params": {"quorum": "beta"}}),
+    "geomed_su_qf": ("resilient + quorum 2f+1 (f = the liars)",
+                     {"algo": "resilient", "defense_params": {"quorum": "@liars"}}),
+    "excl_q": ("residual exclusion + quorum 2f+1 (f = the liars)",
+               {"algo": "maddpg", "defense": "geomed_su_excl", "defense_params": {"quorum": "@liars"}}),
 }
-"""The ablation rows: key -> (label, TrainConfig fields). ``"@clean"`` is the clean line's run
+"""The ablation rows: key -> (label, TrainConfig fields). The quorum rows (beyond the paper, for partial
+sensing) fuse an entity only where its reports can outvote the liars (>= 2f+1 of them); ``"@liars"`` is the
+line's number of liars (the bound f a deployment assumes), filled in by :func:`_rows`. ``"@clean"`` is the clean line's run
 folder of the same seed (the reward β is calibrated from it)."""
 ABLATION = ("own", "mean", "mean_su", "geomed", "geomed_su", "geomed_su_reward", "coord_median", "trimmed_mean",
             "krum", "excl")
@@ -116,6 +123,8 @@ def _rows(att: dict, keys, *, clean: str, prefix: str = "", group: str = "", ext
         fields = {**(extra or {}), **att, **ov}
         if "defense_params" in ov and "defense_params" in (extra or {}):
             fields["defense_params"] = {**extra["defense_params"], **ov["defense_params"]}
+        if fields.get("defense_params", {}).get("quorum") == "@liars":
+            fields["defense_params"] = {**fields["defense_params"], "quorum": int(att["malicious"])}
         out.append(Setting(f"{prefix}{label}", fields, (paper or {}).get(k), clean,
                            None if k == "mean" else undefended, group, k))
     return out
@@ -146,9 +155,24 @@ def _grid_sensing() -> tuple[Setting, ...]:
         ex = {"sensing_radius": r}
         clean = f"r={r:g}: clean (MADDPG, no liars)"
         out.append(_clean(clean, ex, g))
-        keys = ("own", "mean", "geomed_su") + (("excl", "geomed") if r == SENSING_ABLATION_RADIUS else ())
+        keys = ("own", "mean", "geomed_su") + (("excl", "geomed") if r == SENSING_ABLATION_RADIUS else ()) + \
+            ("geomed_su_qf", "excl_q")
         out += _rows(_bias(2), keys, clean=clean, prefix=f"r={r:g}: ", group=g, extra=ex)
     return tuple(out)
+
+
+SENSING_HONEST_RADIUS = 0.8
+
+
+def _grid_sensing_honest() -> tuple[Setting, ...]:
+    """Partial sensing with 1 liar of 5 at radius 0.8, with the quorum lines (the clean line is the sensing
+    experiment's r=0.8 clean run, the same config)."""
+    r = SENSING_HONEST_RADIUS
+    ex = {"sensing_radius": r}
+    clean = f"r={r:g}: clean (MADDPG, no liars)"
+    return (_clean(clean, ex), *_rows(_bias(1), ("own", "mean", "geomed_su", "excl", "geomed", "geomed_su_q", "geomed_su_qf",
+                                                        "excl_q"),
+                                      clean=clean, prefix=f"r={r:g}, 1 liar: ", extra=ex))
 
 
 ATTACKS = {
@@ -251,6 +275,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                    note="An agent perceives only entities within the radius (itself always) and reports only those; "
                         "entities nobody perceives show at relative position 0. The full-sensing lines are the "
                         "ablation experiment's."),
+        Experiment("sensing_honest", "Partial sensing with one liar: cooperative navigation, N=5, 1 liar, "
+                   "bias N(500,1000), sensing radius 0.8", _COOP, _grid_sensing_honest(),
+                   note="Where consensus is needed, with fewer liars than the sensing sweep's 2: with 1 liar of 5 the "
+                        "peers' reports of a landmark lack an honest majority half as often. The quorum lines fuse a "
+                        "landmark only where its reports can outvote the liars (2f+1 of them; f the line's liars, or "
+                        "the rounded flag β); the clean line is the sensing sweep's r=0.8 run."),
         Experiment("attacks", "Attacks beyond the paper: cooperative navigation, N=5, 2 liars, full sensing",
                    _COOP, _grid_attacks(),
                    note="Colluding liars share one shift per env and step; ALIE reports the honest mean + z_max "
