@@ -175,6 +175,18 @@ def _grid_sensing_honest() -> tuple[Setting, ...]:
                                       clean=clean, prefix=f"r={r:g}, 1 liar: ", extra=ex))
 
 
+SENSING_N9_LIARS = 3
+
+
+def _grid_sensing_n9() -> tuple[Setting, ...]:
+    """Partial sensing at N = 9 (Fig 4a's team and liars, 3 of 9) at radius 0.8, 5000 episodes."""
+    r, k = SENSING_HONEST_RADIUS, SENSING_N9_LIARS
+    ex = {"sensing_radius": r, "agents": 9, "episodes": 5000}
+    clean = f"N=9, r={r:g}: clean (MADDPG, no liars)"
+    return (_clean(clean, ex), *_rows(_bias(k), ("own", "mean", "geomed_su", "excl", "geomed_su_qf", "excl_q"),
+                                      clean=clean, prefix=f"N=9, r={r:g}, {k} liars: ", extra=ex))
+
+
 ATTACKS = {
     "colluding": ("colluding, shift 0.3 (shared direction)", {"attack": "colluding", "attack_params": {"magnitude": 0.3}}),
     "stealthy": ("ALIE (z_max)", {"attack": "stealthy", "attack_params": {}}),
@@ -281,6 +293,11 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "peers' reports of a landmark lack an honest majority half as often. The quorum lines fuse a "
                         "landmark only where its reports can outvote the liars (2f+1 of them; f the line's liars, or "
                         "the rounded flag β); the clean line is the sensing sweep's r=0.8 run."),
+        Experiment("sensing_n9", "Partial sensing at N=9: cooperative navigation, 3 liars, bias N(500,1000), "
+                   "sensing radius 0.8", {**_COOP, "agents": 9}, _grid_sensing_n9(), episodes=5000,
+                   note="Fig 4a's team and liars (3 of 9) with partial sensing: more members see each landmark than at "
+                        "N=5. The quorum lines fuse a landmark only where its reports can outvote the liars (2f+1 of "
+                        "them, f = 3 minus the liars already excluded for exclusion + quorum). 5000 episodes, as Fig 4a."),
         Experiment("attacks", "Attacks beyond the paper: cooperative navigation, N=5, 2 liars, full sensing",
                    _COOP, _grid_attacks(),
                    note="Colluding liars share one shift per env and step; ALIE reports the honest mean + z_max "
