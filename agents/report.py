@@ -385,11 +385,11 @@ def headline_table(all_results: dict[str, dict]) -> str:
     if "sensing" in all_results:
         for g in dict.fromkeys(s["group"] for s in all_results["sensing"]["settings"]):
             cols.append((g.replace("radius", "sensing radius"), all_results["sensing"], g))
-    if "sensing_honest" in all_results:
-        H = all_results["sensing_honest"]
-        k = (find(H, "mean") or {}).get("config", {}).get("malicious", "?")
-        r = (find(H, "mean") or {}).get("config", {}).get("sensing_radius", "?")
-        cols.append((f"sensing radius {r:g}, {k} of 5 lie" if isinstance(r, float) else "sensing, fewer liars", H, ""))
+    for H in (all_results.get(n) for n in ("sensing_honest", "sensing_n9")):
+        if H:
+            c = (find(H, "mean") or {}).get("config", {})
+            n, k, r = c.get("agents", "?"), c.get("malicious", "?"), c.get("sensing_radius", "?")
+            cols.append(((f"N={n}, " if n != 5 else "") + f"sensing radius {r}, {k} of {n} lie", H, ""))
     if not cols:
         return ""
     kinds = [("clean", "clean, no liars"), ("mean", "undefended (mean)"), ("own", "own perception only"),
@@ -403,7 +403,8 @@ def headline_table(all_results: dict[str, dict]) -> str:
             hit = [s for s in res["settings"] if s.get("kind") == kind and (s.get("group") or "") == g]
             row.append(fmt_ci(*line_ci(hit[0], "eval.reward")) if hit else "–")
         lines.append("| " + " | ".join(row) + " |")
-    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing", "sensing_honest") if n in all_results)
+    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing", "sensing_honest", "sensing_n9")
+                    if n in all_results)
     counts = []
     for title, res, g in cols:
         n = sorted({len(s["runs"]) for s in res["settings"] if (s.get("group") or "") == g})
@@ -462,6 +463,26 @@ def level(res: dict | None, kind: str, group: str | None = None, path: str = "ev
     return fmt_ci(*line_ci(s, path), nd=nd) if s else "–"
 
 
+def _sensing_quorum_findings(H: dict) -> list[str]:
+    """The claims of a partial-sensing experiment with quorum lines (one setting, no groups)."""
+    cfg = (find(H, "mean") or {}).get("config", {})
+    k, r = cfg.get("malicious", "?"), cfg.get("sensing_radius", "?")
+    out = [f"- **Partial sensing, radius {r}, {k} liar{'s' if k != 1 else ''} of {cfg.get('agents', '?')}:** clean "
+           f"{level(H, 'clean')}, undefended {level(H, 'mean')}, own-only {level(H, 'own')}, resilient "
+           f"{level(H, 'geomed_su')}" + (f", median alone {level(H, 'geomed')}" if find(H, "geomed") else "") +
+           f", residual exclusion {level(H, 'excl')}. Resilient − own-only {claim(H, 'geomed_su', 'own')}; exclusion − "
+           f"own-only {claim(H, 'excl', 'own')}."]
+    if find(H, "excl_q"):
+        flag = (f", resilient + quorum 2β+1 (flag β) {level(H, 'geomed_su_q')}" if find(H, "geomed_su_q") else "")
+        out.append(f"  With a quorum (fuse a landmark only where its reports can outvote the liars): resilient + quorum "
+                   f"2f+1 {level(H, 'geomed_su_qf')}{flag}, exclusion + quorum 2f+1 {level(H, 'excl_q')}. Exclusion + "
+                   f"quorum − own-only {claim(H, 'excl_q', 'own')}; − undefended {claim(H, 'excl_q', 'mean')}; − exclusion "
+                   f"{claim(H, 'excl_q', 'excl')}; clean − exclusion + quorum {claim(H, 'clean', 'excl_q')}; resilient + "
+                   f"quorum 2f+1 − own-only {claim(H, 'geomed_su_qf', 'own')}" +
+                   (f"; flag-β quorum − own-only {claim(H, 'geomed_su_q', 'own')}" if find(H, "geomed_su_q") else "") + ".")
+    return out
+
+
 def findings(all_results: dict[str, dict]) -> str:
     """The results section's claims, each with its interval, computed from the results files."""
     A, S, T = all_results.get("ablation"), all_results.get("sensing"), all_results.get("attacks")
@@ -514,22 +535,9 @@ def findings(all_results: dict[str, dict]) -> str:
                            f"exclusion + quorum {level(S, 'excl_q', g)}; resilient + quorum − own-only "
                            f"{claim(S, 'geomed_su_qf', 'own', group=g)}; exclusion + quorum − own-only "
                            f"{claim(S, 'excl_q', 'own', group=g)}.")
-    H = all_results.get("sensing_honest")
-    if H:
-        cfg = (find(H, "mean") or {}).get("config", {})
-        k, r = cfg.get("malicious", "?"), cfg.get("sensing_radius", "?")
-        out.append(f"- **Partial sensing, radius {r}, {k} liar{'s' if k != 1 else ''} of {cfg.get('agents', '?')}:** clean "
-                   f"{level(H, 'clean')}, undefended {level(H, 'mean')}, own-only {level(H, 'own')}, resilient "
-                   f"{level(H, 'geomed_su')}, median alone {level(H, 'geomed')}, residual exclusion {level(H, 'excl')}. "
-                   f"Resilient − own-only {claim(H, 'geomed_su', 'own')}; exclusion − own-only {claim(H, 'excl', 'own')}.")
-        if find(H, "excl_q"):
-            out.append(f"  With a quorum (fuse a landmark only where its reports can outvote the liars): resilient + quorum "
-                       f"2f+1 {level(H, 'geomed_su_qf')}, resilient + quorum 2β+1 (flag β) {level(H, 'geomed_su_q')}, "
-                       f"exclusion + quorum 2f+1 {level(H, 'excl_q')}. Exclusion + quorum − own-only "
-                       f"{claim(H, 'excl_q', 'own')}; − undefended {claim(H, 'excl_q', 'mean')}; − exclusion "
-                       f"{claim(H, 'excl_q', 'excl')}; clean − exclusion + quorum {claim(H, 'clean', 'excl_q')}; resilient + "
-                       f"quorum 2f+1 − own-only {claim(H, 'geomed_su_qf', 'own')}; flag-β quorum − own-only "
-                       f"{claim(H, 'geomed_su_q', 'own')}.")
+    for H in (all_results.get(n) for n in ("sensing_honest", "sensing_n9")):
+        if H:
+            out += _sensing_quorum_findings(H)
     if T:
         for g in dict.fromkeys(s["group"] for s in T["settings"] if s["group"]):
             ex = f"; exclusion − resilient {claim(T, 'excl', 'geomed_su', group=g)}, its TPR {level(T, 'excl', g, 'eval.tpr', 2)}, " \
