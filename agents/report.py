@@ -207,8 +207,8 @@ REF_NAMES = {"random": "random policy", "hover": "hover (no-op)", "nearest": "sc
              "by_index": "script: landmark of own index", "hungarian": "script: Hungarian assignment (scipy)"}
 KIND_COLOURS = {"clean": "black", "mean": "tab:red", "own": "tab:orange", "mean_su": "tab:pink", "geomed": "tab:olive",
                 "geomed_su": "tab:blue", "geomed_su_reward": "tab:cyan", "coord_median": "tab:purple",
-                "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "geomed_su_q": "navy", "geomed_su_qf": "tab:cyan",
-                "excl_q": "darkgreen", "a2c": "gold", "ddpg": "peru"}
+                "trimmed_mean": "tab:brown", "krum": "tab:gray", "excl": "tab:green", "geomed_su_q": "navy",
+                "geomed_su_qf": "teal", "excl_q": "darkgreen", "a2c": "gold", "ddpg": "peru"}
 
 
 _DASHES = ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 1)), (0, (8, 2))]

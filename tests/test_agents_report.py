@@ -51,6 +51,25 @@ def test_claims_and_headline_are_computed_from_the_runs():
     assert "full sensing: 3 seeds (below 5: preliminary)" in head  # the caption counts, never assumes
 
 
+def test_partial_sensing_quorum_experiments_in_findings_and_headline():
+    res = _res({"clean": [-33, -34, -33.5], "own": [-43, -44, -43.2], "mean": [-70, -75, -73],
+                "geomed_su": [-74, -76, -77], "excl": [-47, -48, -47.5], "geomed_su_qf": [-43.1, -44.2, -43.0],
+                "excl_q": [-36, -35.5, -36.2]})
+    res["experiment"] = "sensing_honest"
+    next(s for s in res["settings"] if s["kind"] == "mean")["config"] = {"agents": 5, "malicious": 1, "sensing_radius": 0.8}
+    n9 = {**res, "experiment": "sensing_n9", "settings": [
+        {**s, "config": {"agents": 9, "malicious": 3, "sensing_radius": 0.8}} if s["kind"] == "mean" else s
+        for s in res["settings"] if s["kind"] != "excl_q"]}
+    text = findings({"sensing_honest": res, "sensing_n9": n9})
+    assert "**Partial sensing, radius 0.8, 1 liar of 5:**" in text and "**Partial sensing, radius 0.8, 3 liars of 9:**" in text
+    assert "Exclusion + quorum − own-only +7." in text  # paired: (-36 - -43), (-35.5 - -44), (-36.2 - -43.2)
+    assert text.count("With a quorum") == 1  # the N = 9 results have no exclusion + quorum line: no quorum claims
+    assert "flag-β quorum" not in text  # no 2β+1 line in these results
+    head = headline_table({"sensing_honest": res, "sensing_n9": n9})
+    assert "| sensing radius 0.8, 1 of 5 lie | N=9, sensing radius 0.8, 3 of 9 lie |" in head
+    assert "| residual exclusion + quorum 2f+1 (partial sensing) | -35.9 [" in head and head.count("–") >= 1
+
+
 def test_findings_say_when_lines_coincide_or_an_estimate_is_blind():
     same = [-28.0, -29.0, -28.5]
     res = _res({"clean": [-28, -29, -28.4], "geomed_su": [-28.1, -29.2, -28.3], "own": [-28.2, -29.0, -28.6],
