@@ -12,7 +12,8 @@ and the figures):
   sysids on their first vehicle HEARTBEAT and nothing else; without one an unknown sysid
   is admitted only after it behaves like a vehicle for ``admit_after_s`` (HEARTBEATs of a
   vehicle MAV_TYPE from compid 1, its own position, and, once the swarm reports vehicles,
-  ``admit_witnesses`` admitted reporters that see it where it says it is), at most
+  ``admit_witnesses`` admitted reporters that see it where it says it is, or that have
+  mentioned it elsewhere for ``admit_after_s``: then it joins disputed), at most
   ``max_vehicles`` of them. Vehicles not heard for ``member_timeout_s``, reporters silent
   for ``active_age_s`` and landmarks nobody claims for ``entity_timeout_s`` leave;
 - **swarm frame**: local NED metres from ``origin`` (config / mission file), else from the
@@ -160,6 +161,7 @@ GATEWAY_COUNTERS = (
     "vehicles_admitted",
     "vehicles_left",
     "vehicles_over_cap",
+    "vehicles_admitted_disputed",
     "positions",
     "positions_no_fix",
     "positions_absurd",
@@ -375,7 +377,7 @@ class VehicleState:
                  "geo", "geo_t", "fix_type", "pos_ned_m", "vel_ned_m_s", "pos_boot_ms", "pos_t", "gpi_t", "positions",
                  "home_geo", "home_local", "home_t", "clock_off", "clock_t", "clock_votes", "clock_vote_s", "clock_group",
                  "report_period_s", "report_dtb_ms", "last_report_T", "last_report_tb", "last_report_t", "reports", "kinds_expect",
-                 "last_done", "last_fused_tb", "pending", "witnesses")
+                 "last_done", "last_fused_tb", "pending", "witnesses", "mentioned_t")
 
     def __init__(self, sysid: int, now: float = -math.inf, period_s: float = 0.1) -> None:
         self.sysid = sysid
@@ -439,6 +441,8 @@ class VehicleState:
         self.pending: dict[int, list[_Pending]] = {_VEH: [], _LM: []}
         self.witnesses: set[int] = set()
         """Admitted reporters that saw it where it says it is (admission without a roster)."""
+        self.mentioned_t: float | None = None
+        """When an admitted reporter first mentioned it as a candidate, wherever it placed it (admission without a roster)."""
 
     @property
     def rate_hz(self) -> float:
@@ -828,7 +832,13 @@ class Gateway:
                     self.counters["vehicles_over_cap"] += 1
                 return
             if cfg.admit_witnesses and now - self._last_veh_report_t <= cfg.active_age_s and len(v.witnesses) < cfg.admit_witnesses:
-                return  # the swarm reports vehicles and nobody admitted sees this one where it says it is
+                # the swarm reports vehicles and nobody admitted sees this one where it says it is. A sysid nobody admitted
+                # mentions stays out (an invention); one they have mentioned for admit_after_s, only elsewhere, joins as
+                # disputed: else a liar admitted first, whose claims are all off, would keep every honest vehicle out.
+                # Once a member, its telemetry faces the majority verdict like anyone's.
+                if v.mentioned_t is None or now - v.mentioned_t < cfg.admit_after_s:
+                    return
+                self.counters["vehicles_admitted_disputed"] += 1
         self._admit(v, now)
 
     def _admit(self, v: VehicleState, now: float) -> None:
@@ -847,6 +857,7 @@ class Gateway:
         v.admitted, v.state = False, "left"
         v.first_hb_t, v.hb_count = None, 0
         v.witnesses.clear()
+        v.mentioned_t = None
         for slots in v.pending.values():
             slots.clear()
         self._n_admitted -= 1
@@ -1111,7 +1122,7 @@ class Gateway:
             if w.any():
                 self.mentioned.update(int(i) for i in np.unique(ids[w]) if 0 <= i < 256 and self._vs[int(i)] is None
                                       and (self.allowed is None or int(i) in self.allowed))
-                self._witness(sys_[w], ids[w], own[w] + rel[w])
+                self._witness(sys_[w], ids[w], own[w] + rel[w], now)
             ok &= ~unknown
         rows = self._veh_col[sys_]
         ok &= rows >= 0  # (a reporter that left the layout meanwhile)
@@ -1209,14 +1220,18 @@ class Gateway:
         to one vehicle's port of a swarm that sends each vehicle to its own port)."""
         return sorted(i for i in self.mentioned if self._vs[i] is None)
 
-    def _witness(self, reporters: np.ndarray, ids: np.ndarray, claims: np.ndarray) -> None:
+    def _witness(self, reporters: np.ndarray, ids: np.ndarray, claims: np.ndarray, now: float) -> None:
         """Admission without a roster: admitted ``reporters`` saw candidate vehicles ``ids`` at ``claims`` (NED m)."""
         if self.allowed is not None or not self.cfg.admit_witnesses:
             return
         tol = self.cfg.telemetry_tolerance_m
         for s, i, p in zip(reporters.tolist(), ids.tolist(), claims):
             u = self._vs[i] if 0 <= i < 256 else None
-            if u is None or u.admitted or u.pos_ned_m is None:
+            if u is None or u.admitted or u.first_hb_t is None:
+                continue
+            if u.mentioned_t is None:
+                u.mentioned_t = now
+            if u.pos_ned_m is None:
                 continue
             if float(np.linalg.norm(p - u.pos_ned_m)) <= tol + float(np.linalg.norm(u.vel_ned_m_s)) * self.cfg.max_report_age_s:
                 u.witnesses.add(s)
@@ -1402,6 +1417,7 @@ class Gateway:
                 elif v.state in ("candidate", "refused"):
                     v.state, v.first_hb_t, v.hb_count = "left", None, 0
                     v.witnesses.clear()
+                    v.mentioned_t = None
             for slots in v.pending.values():
                 if slots and now - slots[0].first_t > cfg.max_report_age_s:
                     kept = [s for s in slots if now - s.first_t <= cfg.max_report_age_s]

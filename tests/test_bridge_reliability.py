@@ -72,6 +72,23 @@ def test_four_invented_sysids_against_three_honest_vehicles(mode):
         assert {gw.vehicles[s].state for s in (10, 11, 12, 13)} == {"candidate"} and not gw.vehicles[10].witnesses
 
 
+def test_a_liar_admitted_first_does_not_keep_the_honest_vehicles_out():
+    """Sends: 4 SITL vehicles without a roster, vehicle 2 a liar (bias N(500, 1000) per coordinate), and the
+    honest vehicles' first 6 s dropped, so the liar is admitted alone and its claims of them are all off. Holds:
+    the honest vehicles are not kept out; each one the liar mentions joins, counted as disputed, after
+    ``admit_after_s`` of mentions; then the majority names the liar. An invented sysid nobody admitted mentions
+    stays a candidate (test above)."""
+    cfg = SitlConfig(n_vehicles=4, landmarks_ned_m=LMS, byzantine=(2,))  # the default attack: bias N(500, 1000)
+    msgs, _, _ = sitl_traffic(cfg, 160, drop=lambda t, i, msg: i != 1 and t < 6.0)  # i: the vehicle's index (sysid - 1)
+    gw = Gateway(GatewayConfig(origin=ORIGIN, admit_after_s=1.0))
+    cycles = run(gw, msgs)
+    assert gw.members() == (1, 2, 3, 4), {s: v.state for s, v in gw.vehicles.items()}
+    assert gw.counters["vehicles_admitted_disputed"] == 3  # nobody admitted saw them where they said they were
+    assert all(gw.vehicles[s].admitted_t >= 6.0 + 1.0 for s in (1, 3, 4)) and gw.vehicles[2].admitted_t < 6.0
+    late = [c for c in cycles if len(c.sysids) == 4][-20:]
+    assert len(late) == 20 and all(_named(c) == {2} for c in late)
+
+
 def test_invented_sysids_without_witnesses_are_capped_or_outvoted():
     """Sends: the same inventions with the witness rule off. Holds: with ``max_vehicles`` = 3 they are refused
     (counted); with room for them they are admitted, but their majority contradicts the honest vehicles' own
