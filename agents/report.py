@@ -211,6 +211,9 @@ KIND_COLOURS = {"clean": "black", "mean": "tab:red", "own": "tab:orange", "mean_
                 "geomed_su_qf": "teal", "excl_q": "darkgreen", "a2c": "gold", "ddpg": "peru"}
 
 
+QUORUM_SENSING = ("sensing_honest", "sensing_n9")
+"""The partial-sensing experiments with quorum lines (one setting each): a headline column and findings each."""
+
 _DASHES = ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 1)), (0, (8, 2))]
 _MARKS = ["o", "s", "^", "D", "v", "P", "X", "*"]
 
@@ -385,7 +388,7 @@ def headline_table(all_results: dict[str, dict]) -> str:
     if "sensing" in all_results:
         for g in dict.fromkeys(s["group"] for s in all_results["sensing"]["settings"]):
             cols.append((g.replace("radius", "sensing radius"), all_results["sensing"], g))
-    for H in (all_results.get(n) for n in ("sensing_honest", "sensing_n9")):
+    for H in (all_results.get(n) for n in QUORUM_SENSING):
         if H:
             c = (find(H, "mean") or {}).get("config", {})
             n, k, r = c.get("agents", "?"), c.get("malicious", "?"), c.get("sensing_radius", "?")
@@ -403,8 +406,7 @@ def headline_table(all_results: dict[str, dict]) -> str:
             hit = [s for s in res["settings"] if s.get("kind") == kind and (s.get("group") or "") == g]
             row.append(fmt_ci(*line_ci(hit[0], "eval.reward")) if hit else "–")
         lines.append("| " + " | ".join(row) + " |")
-    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing", "sensing_honest", "sensing_n9")
-                    if n in all_results)
+    src = ", ".join(f"`docs/results/{n}.json`" for n in ("ablation", "sensing", *QUORUM_SENSING) if n in all_results)
     counts = []
     for title, res, g in cols:
         n = sorted({len(s["runs"]) for s in res["settings"] if (s.get("group") or "") == g})
@@ -535,7 +537,7 @@ def findings(all_results: dict[str, dict]) -> str:
                            f"exclusion + quorum {level(S, 'excl_q', g)}; resilient + quorum − own-only "
                            f"{claim(S, 'geomed_su_qf', 'own', group=g)}; exclusion + quorum − own-only "
                            f"{claim(S, 'excl_q', 'own', group=g)}.")
-    for H in (all_results.get(n) for n in ("sensing_honest", "sensing_n9")):
+    for H in (all_results.get(n) for n in QUORUM_SENSING):
         if H:
             out += _sensing_quorum_findings(H)
     if T:

@@ -147,10 +147,9 @@ def _check_quorum(quorum, where: str, *, allow_beta: bool):
     return quorum
 
 
-def _quorum_met(valid: Tensor, f) -> Tensor:
-    """``(B, E)`` bool: at least ``2f + 1`` reports of the entity arrived, so that they outvote f liars
-    (the breakdown bound of any median). ``f``: int or ``(B,)`` tensor (per env)."""
-    k = valid.sum(1)  # (B, E) reports per entity
+def _quorum_met(k: Tensor, f) -> Tensor:
+    """``(B, E)`` bool: at least ``2f + 1`` of the entity's ``k (B, E)`` reports arrived, so that they outvote
+    f liars (the breakdown bound of any median). ``f``: int or ``(B,)`` tensor (per env)."""
     need = 2 * torch.as_tensor(f, device=k.device) + 1
     if need.ndim == 1:
         need = need[:, None]
@@ -302,7 +301,8 @@ class StateUpdateDefense(_Base):
         observe = getattr(self.estimator, "observe", None)
         if observe is not None:
             observe(clean, cons if self.aggregator == "geomed" else None, valid)
-        n = valid.sum(1).to(own.dtype)[:, None, :, None]  # (B, 1, E, 1)
+        k = valid.sum(1)  # (B, E) reports per entity
+        n = k.to(own.dtype)[:, None, :, None]  # (B, 1, E, 1)
         beta = self.current_beta()
         if isinstance(beta, Tensor):
             beta = beta.to(device=own.device, dtype=own.dtype).reshape(-1, 1, 1, 1)
@@ -311,8 +311,7 @@ class StateUpdateDefense(_Base):
             out = torch.where(own_view[..., None], out, cons[:, None].expand_as(out))
         if self.quorum is not None:
             f = self.quorum if self.quorum != "beta" else torch.floor(torch.as_tensor(beta, dtype=own.dtype).reshape(-1) + 0.5)
-            f = f if isinstance(f, int) or f.numel() > 1 else int(f.item())
-            usable = usable & _quorum_met(valid, f)
+            usable = usable & _quorum_met(k, f)
         return torch.where(usable[:, None, :, None], out, own)
 
     def reset(self, env_mask: Tensor | None = None) -> None:
@@ -400,9 +399,10 @@ class GeoMedResidualExclusion(_Base):
             cons = cons.index_copy(0, idx, c2)
             usable = usable.index_copy(0, idx, u2)
         self.excluded = new
+        k_trusted = (valid & ~new[:, :, None]).sum(1)  # (B, E) reports of the reporters not excluded
         if self.quorum is not None:
             f = (self.quorum - new.sum(-1)).clamp_min(0)  # (B,) liars that may still be among the trusted
-            usable = usable & _quorum_met(valid & ~new[:, :, None], f)
+            usable = usable & _quorum_met(k_trusted, f)
         if not self.use_state_update:
             self._last_beta = None
             return _broadcast(cons, usable, own)
@@ -410,7 +410,7 @@ class GeoMedResidualExclusion(_Base):
             n = valid.sum(1).to(own.dtype)[:, None, :, None]
             beta = torch.clamp(new.sum(-1).to(own.dtype), min=self.beta)
         else:  # the excluded are out of the median: blend with N = trusted reports and the fixed beta
-            n = (valid & ~new[:, :, None]).sum(1).to(own.dtype)[:, None, :, None]
+            n = k_trusted.to(own.dtype)[:, None, :, None]
             beta = torch.full((B,), self.beta, dtype=own.dtype, device=own.device)
         self._last_beta = beta
         out = state_update(own, cons[:, None], clamp_beta(beta.reshape(B, 1, 1, 1), n), n)
